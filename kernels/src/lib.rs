@@ -1,1 +1,27 @@
-pub fn _placeholder() {}
+//! Compute kernels for the EdgeLPR engine.
+//!
+//! Kernels know memory and math, nothing else: they take raw slices plus shapes and
+//! strides, never allocate in their hot loops, and never see a file or a graph.
+//!
+//! Activations are **NHWC** with an explicit pixel stride ([`Nhwc`]): channels are the
+//! innermost, contiguous dimension, so a SIMD register holds consecutive channels of one
+//! pixel (what XNNPACK and ncnn's packed layouts do). A pixel stride larger than the
+//! channel count lets a kernel read or write a channel slice of a wider tensor in place,
+//! which is how split and concat avoid copies.
+//!
+//! Every optimised kernel has a plain scalar reference beside it (`*_ref`), and the
+//! tests compare the two over many shapes.
+
+pub mod activation;
+pub mod conv_igemm_f32;
+pub mod conv_ref;
+pub mod dwconv_f32;
+pub mod eltwise_f32;
+pub mod gemm_f32;
+pub mod isa;
+pub mod layout;
+pub mod pool_f32;
+
+pub use activation::Activation;
+pub use isa::Isa;
+pub use layout::{ConvGeom, Epilogue, Nhwc};
