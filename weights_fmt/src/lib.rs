@@ -1,1 +1,25 @@
-pub fn _placeholder() {}
+//! `edgelpr-weights`: validated, zero-copy access to safetensors weight files for EdgeLPR.
+//!
+//! # What this crate promises
+//! - **It knows files, nothing else.** It reads and writes safetensors files (as written by
+//!   PyTorch's `save_file(model.state_dict())`), maps torchvision key names, and converts
+//!   tensor data to `f32`. It never sees SIMD kernels or model graphs: those layers depend on
+//!   it, never the other way round.
+//! - **It trusts nothing in a file.** Every length, offset, shape and string in a header is
+//!   checked before it is used; header size, tensor count, rank and tensor size are bounded by
+//!   [`Limits`] before anything is allocated for them; the header is parsed by a small strict,
+//!   linear-time, non-recursive JSON parser. Reading never panics and uses no `unsafe` beyond
+//!   the memory map itself (see [`WeightFile::open`]).
+//! - **Errors say where.** Every [`WeightError`] names the file and, where there is one, the
+//!   tensor, and renders as one line.
+//!
+//! Tensor data is exposed as unaligned little-endian bytes ([`TensorView::data`]); use
+//! [`TensorView::to_f32_vec`] or [`WeightFile::f32_tensor`] for `f32` values.
+
+mod dtype;
+mod error;
+mod limits;
+
+pub use dtype::Dtype;
+pub use error::{WeightError, WeightErrorKind};
+pub use limits::Limits;
