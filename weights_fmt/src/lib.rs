@@ -18,6 +18,7 @@
 
 mod dtype;
 mod error;
+mod header;
 mod limits;
 
 pub use dtype::Dtype;
