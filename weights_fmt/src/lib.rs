@@ -18,9 +18,15 @@
 
 mod dtype;
 mod error;
+mod file;
 mod header;
+mod keymap;
 mod limits;
+mod writer;
 
 pub use dtype::Dtype;
 pub use error::{WeightError, WeightErrorKind};
+pub use file::{TensorView, WeightFile};
+pub use keymap::KeyMap;
 pub use limits::Limits;
+pub use writer::{serialize_safetensors, write_safetensors, OwnedTensor};
