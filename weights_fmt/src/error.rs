@@ -105,7 +105,9 @@ pub enum WeightErrorKind {
         /// Length of the data section actually present.
         data_len: u64,
     },
-    /// This tensor's bytes overlap those of tensor `other`.
+    /// This tensor's bytes overlap those of tensor `other`. As in the `safetensors` crate,
+    /// this includes a zero-size tensor whose offset lies strictly inside another tensor's
+    /// data (one at a boundary is fine).
     Overlap {
         /// The other tensor's name.
         other: String,

@@ -335,13 +335,14 @@ fn validate(name: &str, bytes: &[u8], limits: &Limits) -> Result<Layout, WeightE
     let header_bytes = &bytes[8..data_start];
     let data_len = len - data_start;
 
-    let header = header::parse(header_bytes, limits, data_len).map_err(|Fail { tensor, kind }| {
-        WeightError {
-            file: name.to_owned(),
-            tensor,
-            kind,
-        }
-    })?;
+    let header =
+        header::parse(header_bytes, limits, data_len).map_err(|Fail { tensor, kind }| {
+            WeightError {
+                file: name.to_owned(),
+                tensor,
+                kind,
+            }
+        })?;
 
     let mut entries = header.entries;
     entries.sort_by_key(|e| (e.begin, e.end));

@@ -176,7 +176,10 @@ impl Parser<'_> {
         match self.peek() {
             None => format!("{msg}, found end of header"),
             Some(c @ (b'{' | b'[')) => {
-                format!("{msg}, found '{}' (nested value not allowed here)", c as char)
+                format!(
+                    "{msg}, found '{}' (nested value not allowed here)",
+                    c as char
+                )
             }
             Some(c) if c.is_ascii_graphic() => format!("{msg}, found '{}'", c as char),
             Some(c) => format!("{msg}, found byte 0x{c:02x}"),
@@ -528,7 +531,10 @@ mod tests {
         assert_eq!(h.metadata["arch"], "resnet");
         assert_eq!(h.metadata["x"], "\u{e9}\u{1F600}\"\\/\n");
         assert!(ok("{}", 0).entries.is_empty());
-        let h = ok(r#"{"s":{"dtype":"F64","shape":[],"data_offsets":[0,8]}}"#, 8);
+        let h = ok(
+            r#"{"s":{"dtype":"F64","shape":[],"data_offsets":[0,8]}}"#,
+            8,
+        );
         assert!(h.entries[0].shape.is_empty());
     }
 
@@ -538,22 +544,58 @@ mod tests {
             ("", "expected '{'"),
             ("[]", "expected '{'"),
             (r#"{"a"#, "unterminated"),
-            (r#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},}"#, "trailing comma"),
-            (r#"{"a":{"dtype":"F32","shape":[1,],"data_offsets":[0,4]}}"#, "trailing comma"),
-            (r#"{"a":{"dtype":F32,"shape":[1],"data_offsets":[0,4]}}"#, "expected a string"),
-            (r#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]}} x"#, "after the header"),
-            (r#"{"a":{"dtype":"F32","shape":[-1],"data_offsets":[0,4]}}"#, "negative"),
-            (r#"{"a":{"dtype":"F32","shape":[1.0],"data_offsets":[0,4]}}"#, "only integers"),
-            (r#"{"a":{"dtype":"F32","shape":[1e2],"data_offsets":[0,4]}}"#, "only integers"),
-            (r#"{"a":{"dtype":"F32","shape":[01],"data_offsets":[0,4]}}"#, "leading zeros"),
-            (r#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0,18446744073709551616]}}"#, "64 bits"),
-            (r#"{"a":{"dtype":"F32","shape":[[1]],"data_offsets":[0,4]}}"#, "nested"),
-            (r#"{"a":{"dtype":{"x":1},"shape":[1],"data_offsets":[0,4]}}"#, "nested"),
+            (
+                r#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},}"#,
+                "trailing comma",
+            ),
+            (
+                r#"{"a":{"dtype":"F32","shape":[1,],"data_offsets":[0,4]}}"#,
+                "trailing comma",
+            ),
+            (
+                r#"{"a":{"dtype":F32,"shape":[1],"data_offsets":[0,4]}}"#,
+                "expected a string",
+            ),
+            (
+                r#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]}} x"#,
+                "after the header",
+            ),
+            (
+                r#"{"a":{"dtype":"F32","shape":[-1],"data_offsets":[0,4]}}"#,
+                "negative",
+            ),
+            (
+                r#"{"a":{"dtype":"F32","shape":[1.0],"data_offsets":[0,4]}}"#,
+                "only integers",
+            ),
+            (
+                r#"{"a":{"dtype":"F32","shape":[1e2],"data_offsets":[0,4]}}"#,
+                "only integers",
+            ),
+            (
+                r#"{"a":{"dtype":"F32","shape":[01],"data_offsets":[0,4]}}"#,
+                "leading zeros",
+            ),
+            (
+                r#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0,18446744073709551616]}}"#,
+                "64 bits",
+            ),
+            (
+                r#"{"a":{"dtype":"F32","shape":[[1]],"data_offsets":[0,4]}}"#,
+                "nested",
+            ),
+            (
+                r#"{"a":{"dtype":{"x":1},"shape":[1],"data_offsets":[0,4]}}"#,
+                "nested",
+            ),
             (r#"{"__metadata__":{"k":{"v":"w"}}}"#, "nested"),
             (r#"{"__metadata__":{"k":1}}"#, "expected a string"),
             (r#"{"__metadata__":{"k":"a","k":"b"}}"#, "duplicate"),
             (r#"{"__metadata__":{},"__metadata__":{}}"#, "duplicate"),
-            (r#"{"a":{"dtype":"F32","dtype":"F32","shape":[1],"data_offsets":[0,4]}}"#, "duplicate"),
+            (
+                r#"{"a":{"dtype":"F32","dtype":"F32","shape":[1],"data_offsets":[0,4]}}"#,
+                "duplicate",
+            ),
             (r#"{"a\q":{}}"#, "invalid escape"),
             (r#"{"\ud800":{}}"#, "unpaired high"),
             (r#"{"\udc00":{}}"#, "unpaired low"),
@@ -561,7 +603,10 @@ mod tests {
             ("{\"a\nb\":{}}", "control character"),
             ("{\"\u{0}\":{}}", "control character"),
             (r#"{"a" {}}"#, "expected ':'"),
-            (r#"{"a":{"dtype":"F32"  "shape":[1]}}"#, "expected ',' or '}'"),
+            (
+                r#"{"a":{"dtype":"F32"  "shape":[1]}}"#,
+                "expected ',' or '}'",
+            ),
         ] {
             let msg = json_err(h);
             assert!(msg.contains(needle), "{h}: {msg:?} lacks {needle:?}");
@@ -595,51 +640,91 @@ mod tests {
 
     #[test]
     fn entry_errors() {
-        let kind = |h: &str, data_len: usize| match parse(h.as_bytes(), &Limits::default(), data_len) {
-            Err(Fail { tensor, kind }) => {
-                assert_eq!(tensor.as_deref(), Some("a"), "{h}");
-                kind
-            }
-            Ok(_) => panic!("{h}: accepted"),
-        };
+        let kind =
+            |h: &str, data_len: usize| match parse(h.as_bytes(), &Limits::default(), data_len) {
+                Err(Fail { tensor, kind }) => {
+                    assert_eq!(tensor.as_deref(), Some("a"), "{h}");
+                    kind
+                }
+                Ok(_) => panic!("{h}: accepted"),
+            };
         use WeightErrorKind as K;
         assert!(matches!(kind(r#"{"a":{}}"#, 0), K::BadEntry { .. }));
-        assert!(matches!(kind(r#"{"a":{"dtype":"F32","shape":[1]}}"#, 4), K::BadEntry { .. }));
         assert!(matches!(
-            kind(r#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4],"x":1}}"#, 4),
+            kind(r#"{"a":{"dtype":"F32","shape":[1]}}"#, 4),
             K::BadEntry { .. }
         ));
         assert!(matches!(
-            kind(r#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4,8]}}"#, 8),
+            kind(
+                r#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4],"x":1}}"#,
+                4
+            ),
             K::BadEntry { .. }
         ));
         assert!(matches!(
-            kind(r#"{"a":{"dtype":"F32","shape":[0],"data_offsets":[4,0]}}"#, 8),
+            kind(
+                r#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4,8]}}"#,
+                8
+            ),
+            K::BadEntry { .. }
+        ));
+        assert!(matches!(
+            kind(
+                r#"{"a":{"dtype":"F32","shape":[0],"data_offsets":[4,0]}}"#,
+                8
+            ),
             K::BadEntry { .. }
         ));
         assert_eq!(
-            kind(r#"{"a":{"dtype":"F8_E4M3","shape":[1],"data_offsets":[0,1]}}"#, 1),
+            kind(
+                r#"{"a":{"dtype":"F8_E4M3","shape":[1],"data_offsets":[0,1]}}"#,
+                1
+            ),
             K::UnknownDtype("F8_E4M3".into())
         );
         assert_eq!(
-            kind(r#"{"a":{"dtype":"F32","shape":[1,1,1,1,1,1,1,1,1],"data_offsets":[0,4]}}"#, 4),
+            kind(
+                r#"{"a":{"dtype":"F32","shape":[1,1,1,1,1,1,1,1,1],"data_offsets":[0,4]}}"#,
+                4
+            ),
             K::RankTooLarge { rank: 9, limit: 8 }
         );
         assert_eq!(
-            kind(r#"{"a":{"dtype":"F32","shape":[1099511627776,1099511627776],"data_offsets":[0,4]}}"#, 4),
+            kind(
+                r#"{"a":{"dtype":"F32","shape":[1099511627776,1099511627776],"data_offsets":[0,4]}}"#,
+                4
+            ),
             K::SizeOverflow
         );
         assert_eq!(
-            kind(r#"{"a":{"dtype":"F32","shape":[1073741825],"data_offsets":[0,4]}}"#, 4),
-            K::TensorTooLarge { bytes: 4294967300, limit: 4 << 30 }
+            kind(
+                r#"{"a":{"dtype":"F32","shape":[1073741825],"data_offsets":[0,4]}}"#,
+                4
+            ),
+            K::TensorTooLarge {
+                bytes: 4294967300,
+                limit: 4 << 30
+            }
         );
         assert_eq!(
-            kind(r#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}}"#, 4),
-            K::OffsetOutOfRange { end: 8, data_len: 4 }
+            kind(
+                r#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}}"#,
+                4
+            ),
+            K::OffsetOutOfRange {
+                end: 8,
+                data_len: 4
+            }
         );
         assert_eq!(
-            kind(r#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,4]}}"#, 4),
-            K::LengthMismatch { expected: 8, found: 4 }
+            kind(
+                r#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,4]}}"#,
+                4
+            ),
+            K::LengthMismatch {
+                expected: 8,
+                found: 4
+            }
         );
     }
 

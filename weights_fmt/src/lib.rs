@@ -15,6 +15,28 @@
 //!
 //! Tensor data is exposed as unaligned little-endian bytes ([`TensorView::data`]); use
 //! [`TensorView::to_f32_vec`] or [`WeightFile::f32_tensor`] for `f32` values.
+//!
+//! # Example
+//! ```
+//! use std::collections::BTreeMap;
+//! use edgelpr_weights::{serialize_safetensors, KeyMap, OwnedTensor, WeightErrorKind, WeightFile};
+//!
+//! let t = OwnedTensor::from_f32("module.fc.bias", vec![2], &[0.5, -1.0]);
+//! let bytes = serialize_safetensors(&[t], &BTreeMap::new())?;
+//! let file = WeightFile::from_bytes("demo.safetensors", bytes)?;
+//! let keys = KeyMap::new(&file);
+//! assert_eq!(keys.prefix(), "module.");
+//! assert_eq!(keys.f32_tensor("fc.bias", &[2])?, vec![0.5, -1.0]);
+//! let err = keys.f32_tensor("fc.bias", &[3]).unwrap_err();
+//! assert!(matches!(err.kind, WeightErrorKind::ShapeMismatch { .. }));
+//! assert_eq!(
+//!     err.to_string(),
+//!     r#"demo.safetensors: tensor "module.fc.bias": shape [2] expected [3]"#
+//! );
+//! # Ok::<(), edgelpr_weights::WeightError>(())
+//! ```
+
+#![deny(missing_docs)]
 
 mod dtype;
 mod error;

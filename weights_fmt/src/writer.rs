@@ -61,12 +61,15 @@ impl safetensors::View for StView<'_> {
     }
 }
 
+/// Named views plus the metadata map, ready for `safetensors::serialize`.
+type Prepared<'a> = (Vec<(&'a str, StView<'a>)>, Option<HashMap<String, String>>);
+
 /// Checks names are unique and not reserved, and each data length matches dtype and shape.
 fn prepare<'a>(
     file: &str,
     tensors: &'a [OwnedTensor],
     metadata: &BTreeMap<String, String>,
-) -> Result<(Vec<(&'a str, StView<'a>)>, Option<HashMap<String, String>>), WeightError> {
+) -> Result<Prepared<'a>, WeightError> {
     let mut names = BTreeSet::new();
     for t in tensors {
         let err = |kind| Err(WeightError::new(file, Some(&t.name), kind));
@@ -95,7 +98,10 @@ fn prepare<'a>(
             });
         }
     }
-    let views = tensors.iter().map(|t| (t.name.as_str(), StView(t))).collect();
+    let views = tensors
+        .iter()
+        .map(|t| (t.name.as_str(), StView(t)))
+        .collect();
     let meta = (!metadata.is_empty()).then(|| {
         metadata
             .iter()

@@ -67,8 +67,19 @@ fn seven_bytes() {
 #[test]
 fn missing_file_is_io() {
     let e = WeightFile::open("/nonexistent/model.safetensors").unwrap_err();
-    assert!(matches!(e.kind, K::Io { kind: std::io::ErrorKind::NotFound, .. }), "{e:?}");
-    assert!(e.to_string().starts_with("/nonexistent/model.safetensors: "));
+    assert!(
+        matches!(
+            e.kind,
+            K::Io {
+                kind: std::io::ErrorKind::NotFound,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
+    assert!(e
+        .to_string()
+        .starts_with("/nonexistent/model.safetensors: "));
 }
 
 #[test]
@@ -114,16 +125,24 @@ fn truncated_data() {
 fn bad_json_variants() {
     assert!(bad_json(r#"{"w":{"dtype":"F32}"#).contains("unterminated"));
     assert!(
-        bad_json(r#"{"w":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},}"#).contains("trailing comma")
+        bad_json(r#"{"w":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},}"#)
+            .contains("trailing comma")
     );
-    assert!(bad_json(r#"{"w":{"dtype":"F32","shape":true,"data_offsets":[0,4]}}"#).contains("expected '['"));
+    assert!(
+        bad_json(r#"{"w":{"dtype":"F32","shape":true,"data_offsets":[0,4]}}"#)
+            .contains("expected '['")
+    );
     assert!(bad_json(r#"{"w":null}"#).contains("expected '{'"));
     assert!(bad_json("hello").contains("expected '{'"));
     assert!(bad_json(
         r#"{"w":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"w":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}}"#
     )
     .contains("duplicate key"));
-    let deep = format!(r#"{{"w":{{"dtype":"F32","shape":{}1{}}}}}"#, "[".repeat(200), "]".repeat(200));
+    let deep = format!(
+        r#"{{"w":{{"dtype":"F32","shape":{}1{}}}}}"#,
+        "[".repeat(200),
+        "]".repeat(200)
+    );
     assert!(bad_json(&deep).contains("nested"));
     let deep = format!(r#"{{"__metadata__":{}"#, r#"{"k":"#.repeat(10_000));
     assert!(bad_json(&deep).contains("nested"));
@@ -152,7 +171,10 @@ fn trailing_whitespace_padding_is_accepted() {
 
 #[test]
 fn unknown_dtype() {
-    let k = tensor_err(one(r#"{"dtype":"Q4","shape":[1],"data_offsets":[0,1]}"#, &[0]), "w");
+    let k = tensor_err(
+        one(r#"{"dtype":"Q4","shape":[1],"data_offsets":[0,1]}"#, &[0]),
+        "w",
+    );
     assert_eq!(k, K::UnknownDtype("Q4".into()));
 }
 
@@ -170,8 +192,20 @@ fn negative_or_float_shape() {
 
 #[test]
 fn offsets_out_of_range() {
-    let k = tensor_err(one(r#"{"dtype":"F32","shape":[4],"data_offsets":[0,16]}"#, &[0; 8]), "w");
-    assert_eq!(k, K::OffsetOutOfRange { end: 16, data_len: 8 });
+    let k = tensor_err(
+        one(
+            r#"{"dtype":"F32","shape":[4],"data_offsets":[0,16]}"#,
+            &[0; 8],
+        ),
+        "w",
+    );
+    assert_eq!(
+        k,
+        K::OffsetOutOfRange {
+            end: 16,
+            data_len: 8
+        }
+    );
 }
 
 #[test]
@@ -182,14 +216,23 @@ fn overlapping_offsets() {
     // Also in reverse header order: the later one in the data is named.
     let h = r#"{"b":{"dtype":"F32","shape":[2],"data_offsets":[4,12]},"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}}"#;
     let e = err(raw(h, &[0; 12]));
-    assert!(e.to_string().contains("\"a\"") && e.to_string().contains("\"b\""), "{e}");
+    assert!(
+        e.to_string().contains("\"a\"") && e.to_string().contains("\"b\""),
+        "{e}"
+    );
 }
 
 #[test]
 fn gaps_and_trailing_bytes() {
     let h = r#"{"a":{"dtype":"U8","shape":[2],"data_offsets":[0,2]},"b":{"dtype":"U8","shape":[2],"data_offsets":[4,6]}}"#;
-    assert_eq!(tensor_err(raw(h, &[0; 6]), "b"), K::Gap { begin: 2, end: 4 });
-    let e = err(raw(h.replace("[0,2]", "[0,4]").replace("[2]", "[4]").as_str(), &[0; 9]));
+    assert_eq!(
+        tensor_err(raw(h, &[0; 6]), "b"),
+        K::Gap { begin: 2, end: 4 }
+    );
+    let e = err(raw(
+        h.replace("[0,2]", "[0,4]").replace("[2]", "[4]").as_str(),
+        &[0; 9],
+    ));
     assert!(matches!(e.kind, K::LengthMismatch { .. }), "{e}");
     let h = r#"{"a":{"dtype":"U8","shape":[2],"data_offsets":[0,2]}}"#;
     assert_eq!(
@@ -213,8 +256,20 @@ fn zero_size_tensors_are_legal() {
 
 #[test]
 fn length_mismatch() {
-    let k = tensor_err(one(r#"{"dtype":"F32","shape":[2],"data_offsets":[0,4]}"#, &[0; 4]), "w");
-    assert_eq!(k, K::LengthMismatch { expected: 8, found: 4 });
+    let k = tensor_err(
+        one(
+            r#"{"dtype":"F32","shape":[2],"data_offsets":[0,4]}"#,
+            &[0; 4],
+        ),
+        "w",
+    );
+    assert_eq!(
+        k,
+        K::LengthMismatch {
+            expected: 8,
+            found: 4
+        }
+    );
 }
 
 #[test]
@@ -228,7 +283,10 @@ fn overflowing_shape_product() {
     );
     assert_eq!(k, K::SizeOverflow);
     let k = tensor_err(
-        one(r#"{"dtype":"F64","shape":[4611686018427387904],"data_offsets":[0,8]}"#, &[0; 8]),
+        one(
+            r#"{"dtype":"F64","shape":[4611686018427387904],"data_offsets":[0,8]}"#,
+            &[0; 8],
+        ),
         "w",
     );
     assert_eq!(k, K::SizeOverflow);
@@ -240,8 +298,20 @@ fn tensor_too_large() {
         max_tensor_bytes: 8,
         ..Limits::default()
     };
-    let e = err_with(one(r#"{"dtype":"F32","shape":[3],"data_offsets":[0,12]}"#, &[0; 12]), &limits);
-    assert_eq!(e.kind, K::TensorTooLarge { bytes: 12, limit: 8 });
+    let e = err_with(
+        one(
+            r#"{"dtype":"F32","shape":[3],"data_offsets":[0,12]}"#,
+            &[0; 12],
+        ),
+        &limits,
+    );
+    assert_eq!(
+        e.kind,
+        K::TensorTooLarge {
+            bytes: 12,
+            limit: 8
+        }
+    );
 }
 
 #[test]
@@ -251,13 +321,22 @@ fn too_many_tensors_with_a_low_limit() {
         ..Limits::default()
     };
     let e = err_with(tiny(), &limits);
-    assert_eq!(e.kind, K::TooManyTensors { count: 101, limit: 100 });
+    assert_eq!(
+        e.kind,
+        K::TooManyTensors {
+            count: 101,
+            limit: 100
+        }
+    );
     // Header limit too.
     let limits = Limits {
         max_header_bytes: 64,
         ..Limits::default()
     };
-    assert!(matches!(err_with(tiny(), &limits).kind, K::HeaderTooLarge { .. }));
+    assert!(matches!(
+        err_with(tiny(), &limits).kind,
+        K::HeaderTooLarge { .. }
+    ));
 }
 
 #[test]
@@ -266,7 +345,13 @@ fn rank_too_large() {
         max_rank: 2,
         ..Limits::default()
     };
-    let e = err_with(one(r#"{"dtype":"U8","shape":[1,1,1],"data_offsets":[0,1]}"#, &[0]), &limits);
+    let e = err_with(
+        one(
+            r#"{"dtype":"U8","shape":[1,1,1],"data_offsets":[0,1]}"#,
+            &[0],
+        ),
+        &limits,
+    );
     assert_eq!(e.kind, K::RankTooLarge { rank: 3, limit: 2 });
     assert_eq!(e.tensor.as_deref(), Some("w"));
 }
@@ -282,19 +367,33 @@ fn good() -> WeightFile {
 
 #[test]
 fn wrong_shape_for_f32_tensor() {
-    let e = good().f32_tensor("conv1.weight", &[1, 1, 2, 1]).unwrap_err();
+    let e = good()
+        .f32_tensor("conv1.weight", &[1, 1, 2, 1])
+        .unwrap_err();
     assert_eq!(
         e.to_string(),
         "models/x.safetensors: tensor \"conv1.weight\": shape [1, 1, 1, 2] expected [1, 1, 2, 1]"
     );
-    assert_eq!(good().f32_tensor("conv1.weight", &[1, 1, 1, 2]).unwrap(), vec![1.0, 2.0]);
+    assert_eq!(
+        good().f32_tensor("conv1.weight", &[1, 1, 1, 2]).unwrap(),
+        vec![1.0, 2.0]
+    );
 }
 
 #[test]
 fn wrong_dtype_for_f32() {
     let wf = good();
     let e = wf.f32_tensor("idx", &[1]).unwrap_err();
-    assert!(matches!(e.kind, K::WrongDtype { found: Dtype::I64, .. }), "{e:?}");
+    assert!(
+        matches!(
+            e.kind,
+            K::WrongDtype {
+                found: Dtype::I64,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
     assert_eq!(e.file, "models/x.safetensors");
     assert_eq!(e.tensor.as_deref(), Some("idx"));
     let e = wf.tensor("idx").unwrap().to_f32_vec().unwrap_err();
@@ -308,15 +407,27 @@ fn missing_tensor() {
     assert!(wf.get("fc.weight").is_none());
     let e = wf.tensor("fc.weight").unwrap_err();
     assert_eq!(e.kind, K::Missing);
-    assert_eq!(e.to_string(), "models/x.safetensors: tensor \"fc.weight\": tensor not found");
-    assert_eq!(wf.f32_tensor("fc.weight", &[1]).unwrap_err().kind, K::Missing);
+    assert_eq!(
+        e.to_string(),
+        "models/x.safetensors: tensor \"fc.weight\": tensor not found"
+    );
+    assert_eq!(
+        wf.f32_tensor("fc.weight", &[1]).unwrap_err().kind,
+        K::Missing
+    );
 }
 
 #[test]
 fn nan_weight_caught_by_check_finite() {
     good().check_finite().unwrap();
     for (dtype, bytes) in [
-        ("F32", [1.0f32, f32::NAN].iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>()),
+        (
+            "F32",
+            [1.0f32, f32::NAN]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect::<Vec<u8>>(),
+        ),
         ("F16", [0u8, 0, 0x00, 0x7c].to_vec()),
         ("BF16", [0u8, 0, 0x80, 0xff].to_vec()),
     ] {

@@ -28,7 +28,10 @@ fn check_against_oracle(path: &std::path::Path) -> WeightFile {
     theirs.sort();
     assert_eq!(ours, theirs);
     let starts: Vec<usize> = wf.tensors().map(|t| t.data.as_ptr() as usize).collect();
-    assert!(starts.windows(2).all(|w| w[0] <= w[1]), "not in offset order");
+    assert!(
+        starts.windows(2).all(|w| w[0] <= w[1]),
+        "not in offset order"
+    );
     for (name, sv) in st.iter() {
         let t = wf.get(name).unwrap_or_else(|| panic!("{name} missing"));
         assert_eq!(t.name, name);
@@ -44,7 +47,10 @@ fn check_against_oracle(path: &std::path::Path) -> WeightFile {
                 .collect();
             let v = wf.f32_tensor(name, sv.shape()).unwrap();
             assert_eq!(v.len(), oracle.len());
-            assert!(v.iter().zip(&oracle).all(|(a, b)| a.to_bits() == b.to_bits()));
+            assert!(v
+                .iter()
+                .zip(&oracle)
+                .all(|(a, b)| a.to_bits() == b.to_bits()));
         }
     }
     let (_, header) = SafeTensors::read_metadata(&bytes).unwrap();

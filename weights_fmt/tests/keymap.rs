@@ -2,7 +2,9 @@
 
 use std::collections::BTreeMap;
 
-use edgelpr_weights::{serialize_safetensors, Dtype, KeyMap, OwnedTensor, WeightErrorKind, WeightFile};
+use edgelpr_weights::{
+    serialize_safetensors, Dtype, KeyMap, OwnedTensor, WeightErrorKind, WeightFile,
+};
 
 fn file(keys: &[&str]) -> WeightFile {
     let tensors: Vec<OwnedTensor> = keys
@@ -15,8 +17,11 @@ fn file(keys: &[&str]) -> WeightFile {
             }
         })
         .collect();
-    WeightFile::from_bytes("km.safetensors", serialize_safetensors(&tensors, &BTreeMap::new()).unwrap())
-        .unwrap()
+    WeightFile::from_bytes(
+        "km.safetensors",
+        serialize_safetensors(&tensors, &BTreeMap::new()).unwrap(),
+    )
+    .unwrap()
 }
 
 #[test]
@@ -80,7 +85,12 @@ fn unused_lists_never_used_keys() {
     let km = KeyMap::new(&wf);
     assert_eq!(
         km.unused(),
-        ["bn1.weight", "conv1.weight", "fc.weight", "layer1.0.conv1.weight"]
+        [
+            "bn1.weight",
+            "conv1.weight",
+            "fc.weight",
+            "layer1.0.conv1.weight"
+        ]
     );
     km.mark_used("conv1.weight");
     km.f32_tensor("fc.weight", &[2]).unwrap(); // marks used on success

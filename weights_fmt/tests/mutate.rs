@@ -42,7 +42,8 @@ fn exercise(bytes: Vec<u8>, limits: &Limits) -> bool {
 
 #[test]
 fn mutations_never_panic() {
-    let orig = std::fs::read(common::repo_fixtures().join("tiny_shufflenet_v2.safetensors")).unwrap();
+    let orig =
+        std::fs::read(common::repo_fixtures().join("tiny_shufflenet_v2.safetensors")).unwrap();
     let header_end = 8 + u64::from_le_bytes(orig[..8].try_into().unwrap()) as usize;
     let limits = Limits::default();
     let mut rng = Rng(0x9E37_79B9_7F4A_7C15);
@@ -76,7 +77,10 @@ fn mutations_never_panic() {
     }
     // Every truncation of the prefix+header, and a few of the data.
     for cut in (0..header_end.min(4096)).chain([header_end + 1, orig.len() - 1]) {
-        assert!(!exercise(orig[..cut].to_vec(), &limits), "cut at {cut} accepted");
+        assert!(
+            !exercise(orig[..cut].to_vec(), &limits),
+            "cut at {cut} accepted"
+        );
     }
     assert!(exercise(orig.clone(), &limits));
     println!("mutants: {ok} accepted, {rejected} rejected");
@@ -89,7 +93,9 @@ fn random_headers_never_panic() {
     let alphabet = b"{}[]\",:0123456789-.eE\\u \"dtype\"shape\"data_offsets\"F32\"__metadata__";
     for _ in 0..5000 {
         let n = rng.below(80);
-        let h: Vec<u8> = (0..n).map(|_| alphabet[rng.below(alphabet.len())]).collect();
+        let h: Vec<u8> = (0..n)
+            .map(|_| alphabet[rng.below(alphabet.len())])
+            .collect();
         let mut b = (h.len() as u64).to_le_bytes().to_vec();
         b.extend_from_slice(&h);
         b.extend((0..rng.below(16)).map(|_| rng.next() as u8));

@@ -9,7 +9,9 @@ use edgelpr_weights::{
 };
 
 fn pattern(n: usize, seed: u8) -> Vec<u8> {
-    (0..n).map(|i| (i as u8).wrapping_mul(31).wrapping_add(seed)).collect()
+    (0..n)
+        .map(|i| (i as u8).wrapping_mul(31).wrapping_add(seed))
+        .collect()
 }
 
 #[test]
@@ -41,11 +43,17 @@ fn every_dtype_round_trips_in_memory_and_on_disk() {
         assert_eq!(wf.metadata(), &meta);
         for t in &tensors {
             let v = wf.tensor(&t.name).unwrap();
-            assert_eq!((v.dtype, v.shape, v.data), (t.dtype, &t.shape[..], &t.data[..]));
+            assert_eq!(
+                (v.dtype, v.shape, v.data),
+                (t.dtype, &t.shape[..], &t.data[..])
+            );
             assert_eq!(v.numel(), t.shape.iter().product::<usize>());
         }
         assert_eq!(wf.f32_tensor("scalar", &[]).unwrap(), vec![1.5]);
-        assert_eq!(wf.f32_tensor("empty", &[4, 0, 2]).unwrap(), Vec::<f32>::new());
+        assert_eq!(
+            wf.f32_tensor("empty", &[4, 0, 2]).unwrap(),
+            Vec::<f32>::new()
+        );
     }
     assert_eq!(from_disk.name(), path.display().to_string());
 }
@@ -61,7 +69,10 @@ fn half_precision_converts_to_f32() {
         .iter()
         .flat_map(|&v| half::bf16::from_f32(v).to_le_bytes())
         .collect();
-    let f64b: Vec<u8> = vals.iter().flat_map(|&v| f64::from(v).to_le_bytes()).collect();
+    let f64b: Vec<u8> = vals
+        .iter()
+        .flat_map(|&v| f64::from(v).to_le_bytes())
+        .collect();
     let tensors = [
         OwnedTensor::new("h", Dtype::F16, vec![2, 3], f16),
         OwnedTensor::new("b", Dtype::BF16, vec![6], bf16),
@@ -73,8 +84,14 @@ fn half_precision_converts_to_f32() {
         serialize_safetensors(&tensors, &BTreeMap::new()).unwrap(),
     )
     .unwrap();
-    let h: Vec<f32> = vals.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
-    let b: Vec<f32> = vals.iter().map(|&v| half::bf16::from_f32(v).to_f32()).collect();
+    let h: Vec<f32> = vals
+        .iter()
+        .map(|&v| half::f16::from_f32(v).to_f32())
+        .collect();
+    let b: Vec<f32> = vals
+        .iter()
+        .map(|&v| half::bf16::from_f32(v).to_f32())
+        .collect();
     assert_eq!(wf.tensor("h").unwrap().to_f32_vec().unwrap(), h);
     assert_eq!(wf.f32_tensor("h", &[2, 3]).unwrap(), h);
     assert_eq!(wf.f32_tensor("b", &[6]).unwrap(), b);
@@ -109,7 +126,9 @@ fn writer_rejects_inconsistent_tensors() {
     assert!(serialize_safetensors(&reserved, &m).is_err());
     let e = write_safetensors("/nonexistent-dir/x.safetensors", &[], &m).unwrap_err();
     assert!(matches!(e.kind, WeightErrorKind::Io { .. }), "{e:?}");
-    assert!(e.to_string().starts_with("/nonexistent-dir/x.safetensors: "));
+    assert!(e
+        .to_string()
+        .starts_with("/nonexistent-dir/x.safetensors: "));
 }
 
 #[test]
