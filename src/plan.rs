@@ -1,0 +1,499 @@
+//! The planner: from an optimised [`Graph`] to an executable [`Plan`] for one batch
+//! size and input size.
+//!
+//! It resolves every tensor's shape, picks a kernel per node for the chosen ISA and
+//! packs its weights once, and lays out all activations in one arena:
+//!
+//! * **Layout: NHWC.** Channels innermost means a SIMD vector covers consecutive
+//!   channels of one pixel, so 1x1 convolutions are plain GEMMs over pixels, depthwise
+//!   convolutions vectorise over channels without any transposition, and a channel
+//!   slice of a tensor is just a pixel stride (XNNPACK's choice; see ANCHORS.md).
+//! * **Views instead of copies.** A channel slice (ShuffleNet's split) is a view of its
+//!   input; a concat's inputs are written by their producers straight into their place
+//!   in the concat buffer whenever the producer is a kernel with a strided output.
+//! * **Memory reuse by liveness.** Each buffer lives from the step that first writes it
+//!   to the step that last reads it; buffers are placed greedily (largest first, lowest
+//!   offset that does not collide with a buffer alive at the same time), so the arena
+//!   is far smaller than the sum of all activations. [`Plan::arena_bytes`] reports it.
+
+use crate::error::{Error, Result};
+use crate::ir::{Graph, Op, TensorId};
+use edgelpr_kernels::conv_igemm_f32::ConvWeights;
+use edgelpr_kernels::dwconv_f32::DwWeights;
+use edgelpr_kernels::gemm_f32::PackedB;
+use edgelpr_kernels::{Activation, ConvGeom, Isa, Nhwc};
+
+/// Arena offsets are multiples of this many f32s (64 bytes: one cache line, one zmm).
+const ALIGN: usize = 16;
+
+/// What a plan is built for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PlanOptions {
+    /// Images per run.
+    pub batch: usize,
+    /// Input channels: 3, or 1 for a BEV image the network would see replicated to 3
+    /// (the first convolution's weights are then summed over input channels: exact,
+    /// and a third of the work).
+    pub in_channels: usize,
+    /// Input height.
+    pub height: usize,
+    /// Input width.
+    pub width: usize,
+    /// Kernel path.
+    pub isa: Isa,
+    /// Keep the graph's taps (intermediate module outputs) readable after a run.
+    pub keep_taps: bool,
+}
+
+/// Where a tensor lives: an arena offset and its NHWC view.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Region {
+    /// First element, in f32s from the arena start.
+    pub offset: usize,
+    /// Shape and pixel stride.
+    pub view: Nhwc,
+}
+
+impl Region {
+    /// Arena range `[start, end)` this region touches.
+    pub fn span(&self) -> (usize, usize) {
+        (self.offset, self.offset + self.view.min_len())
+    }
+}
+
+/// The kernel a step runs, with its packed weights.
+#[derive(Clone, Debug)]
+pub enum Kernel {
+    /// Dense KxK (or strided 1x1) convolution as an implicit GEMM.
+    Conv {
+        /// Packed weights.
+        w: ConvWeights,
+        /// Folded bias.
+        bias: Option<Vec<f32>>,
+        /// Fused activation.
+        act: Activation,
+    },
+    /// 1x1 stride-1 convolution: a GEMM over pixels.
+    Pointwise {
+        /// Packed `[in][out]` weights.
+        w: PackedB,
+        /// Folded bias.
+        bias: Option<Vec<f32>>,
+        /// Fused activation.
+        act: Activation,
+    },
+    /// Depthwise convolution.
+    Depthwise {
+        /// Packed weights.
+        w: DwWeights,
+        /// Folded bias.
+        bias: Option<Vec<f32>>,
+        /// Fused activation.
+        act: Activation,
+    },
+    /// Max pooling.
+    MaxPool(ConvGeom),
+    /// Global average pooling.
+    GlobalAvgPool,
+    /// `act(a + b)`.
+    Add(Activation),
+    /// Copies the input into channels `ch0..` of the output (the part of a concat no
+    /// producer could write in place).
+    CopyChannels(usize),
+    /// Channel shuffle.
+    Shuffle(usize),
+    /// Squeeze-excitation scaling (`inputs = [x, s]`).
+    Scale,
+    /// Copy then L2-normalise each image's vector.
+    L2Norm,
+}
+
+impl Kernel {
+    /// Short name for listings.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Kernel::Conv { .. } => "conv_igemm",
+            Kernel::Pointwise { .. } => "gemm",
+            Kernel::Depthwise { .. } => "dwconv",
+            Kernel::MaxPool(_) => "maxpool",
+            Kernel::GlobalAvgPool => "gap",
+            Kernel::Add(_) => "add",
+            Kernel::CopyChannels(_) => "copy",
+            Kernel::Shuffle(_) => "shuffle",
+            Kernel::Scale => "scale",
+            Kernel::L2Norm => "l2norm",
+        }
+    }
+}
+
+/// One scheduled kernel call.
+#[derive(Clone, Debug)]
+pub struct Step {
+    /// Source node name.
+    pub name: String,
+    /// What runs.
+    pub kernel: Kernel,
+    /// Regions read (the residual, if any, last).
+    pub inputs: Vec<Region>,
+    /// Region written.
+    pub output: Region,
+    /// Multiply-accumulates of this step (whole batch).
+    pub macs: u64,
+}
+
+/// An executable plan: steps in order, and the arena layout they share.
+#[derive(Clone, Debug)]
+pub struct Plan {
+    /// What it was built for.
+    pub options: PlanOptions,
+    /// Kernel calls in execution order.
+    pub steps: Vec<Step>,
+    /// Arena length in f32s.
+    pub arena_len: usize,
+    /// Where the (NHWC-converted) input goes.
+    pub input: Region,
+    /// Named outputs (`descriptor`, `descriptor_l2`), as `[n, 1, 1, d]` regions.
+    pub outputs: Vec<(String, Region)>,
+    /// Named taps (when [`PlanOptions::keep_taps`]).
+    pub taps: Vec<(String, Region)>,
+    /// Sum of all activation buffer sizes without reuse, in f32s (for reports).
+    pub unshared_len: usize,
+}
+
+impl Plan {
+    /// Arena size in bytes.
+    pub fn arena_bytes(&self) -> usize {
+        self.arena_len * std::mem::size_of::<f32>()
+    }
+
+    /// Total multiply-accumulates per run.
+    pub fn macs(&self) -> u64 {
+        self.steps.iter().map(|s| s.macs).sum()
+    }
+
+    /// The region of output `name`.
+    pub fn output(&self, name: &str) -> Option<Region> {
+        self.outputs
+            .iter()
+            .chain(&self.taps)
+            .find(|(n, _)| n == name)
+            .map(|&(_, r)| r)
+    }
+}
+
+/// Spatial size `(h, w)` of every tensor for an `h x w` input; errors name the node
+/// whose window no longer fits.
+pub fn infer_sizes(g: &Graph, h: usize, w: usize) -> Result<Vec<(usize, usize)>> {
+    let mut sizes = vec![(0usize, 0usize); g.tensors.len()];
+    sizes[g.input] = (h, w);
+    for n in &g.nodes {
+        let (ih, iw) = sizes[n.inputs[0]];
+        let fit = |geom: &ConvGeom| {
+            geom.output_size(ih, iw).ok_or_else(|| {
+                Error::input(format!(
+                    "input {h}x{w} is too small: layer `{}` gets {ih}x{iw}, smaller than its {}x{} window",
+                    n.name, geom.kh, geom.kw
+                ))
+            })
+        };
+        sizes[n.output] = match &n.op {
+            Op::Conv(c) => fit(&c.geom)?,
+            Op::MaxPool(geom) => fit(geom)?,
+            Op::GlobalAvgPool | Op::Linear { .. } | Op::L2Norm => (1, 1),
+            _ => (ih, iw),
+        };
+        for &i in &n.inputs[1..] {
+            let s = sizes[i];
+            let ok = match n.op {
+                Op::ScaleChannels => s == (1, 1),
+                _ => s == (ih, iw),
+            };
+            if !ok {
+                return Err(Error::model(format!(
+                    "layer `{}`: inputs have different sizes {:?} and {:?}",
+                    n.name,
+                    (ih, iw),
+                    s
+                )));
+            }
+        }
+    }
+    Ok(sizes)
+}
+
+/// Where each tensor's storage comes from.
+#[derive(Clone, Copy, Debug)]
+struct Alias {
+    root: TensorId,
+    ch0: usize,
+}
+
+/// Builds a plan for `g` (already optimised) with `opts`.
+pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
+    if opts.batch == 0 {
+        return Err(Error::input("batch size must be at least 1"));
+    }
+    let model_c = g.channels(g.input);
+    if opts.in_channels != model_c && !(opts.in_channels == 1 && model_c == 3) {
+        return Err(Error::input(format!(
+            "input has {} channels; the model takes {model_c} (or 1, a BEV image it would see replicated)",
+            opts.in_channels
+        )));
+    }
+    let sizes = infer_sizes(g, opts.height, opts.width)?;
+    let nt = g.tensors.len();
+    let chans = |t: TensorId| {
+        if t == g.input {
+            opts.in_channels
+        } else {
+            g.channels(t)
+        }
+    };
+
+    // Aliases: slices view their input; concat inputs produced by a strided-output
+    // kernel, read nowhere else, are written in place.
+    let uses = g.use_counts();
+    let mut alias: Vec<Alias> = (0..nt).map(|t| Alias { root: t, ch0: 0 }).collect();
+    let mut in_place = vec![false; nt];
+    for n in g.nodes.iter().rev() {
+        if let Op::Concat = n.op {
+            let mut ch0 = 0;
+            for &i in &n.inputs {
+                let writes_strided = g
+                    .producer(i)
+                    .is_some_and(|p| matches!(g.nodes[p].op, Op::Conv(_)));
+                if writes_strided && uses[i] == 1 && !g.is_observed(i) && !in_place[i] {
+                    in_place[i] = true;
+                    alias[i] = Alias {
+                        root: n.output,
+                        ch0,
+                    };
+                }
+                ch0 += g.channels(i);
+            }
+        }
+    }
+    for n in &g.nodes {
+        if let Op::Slice { start } = n.op {
+            alias[n.output] = Alias {
+                root: n.inputs[0],
+                ch0: start,
+            };
+        }
+    }
+    // Resolve chains (slice of a slice, concat into a concat).
+    for t in 0..nt {
+        let mut a = alias[t];
+        while a.root != t && alias[a.root].root != a.root {
+            let up = alias[a.root];
+            a = Alias {
+                root: up.root,
+                ch0: up.ch0 + a.ch0,
+            };
+        }
+        alias[t] = a;
+    }
+
+    // Liveness per root, in step numbers (step 0 = input conversion, node i = step i + 1).
+    let forever = usize::MAX;
+    let mut first = vec![forever; nt];
+    let mut last = vec![0usize; nt];
+    let touch = |t: TensorId, s: usize, first: &mut [usize], last: &mut [usize]| {
+        let r = alias[t].root;
+        first[r] = first[r].min(s);
+        last[r] = last[r].max(s);
+    };
+    touch(g.input, 0, &mut first, &mut last);
+    for (i, n) in g.nodes.iter().enumerate() {
+        touch(n.output, i + 1, &mut first, &mut last);
+        for &t in &n.inputs {
+            touch(t, i + 1, &mut first, &mut last);
+        }
+    }
+    let observed: Vec<TensorId> = g
+        .outputs
+        .iter()
+        .chain(if opts.keep_taps { &g.taps[..] } else { &[] })
+        .map(|&(_, t)| t)
+        .collect();
+    for &t in &observed {
+        last[alias[t].root] = forever;
+    }
+
+    // Place roots: largest first, lowest non-colliding offset.
+    let root_len = |t: TensorId| {
+        let (h, w) = sizes[t];
+        opts.batch * h * w * chans(t)
+    };
+    let mut roots: Vec<TensorId> = (0..nt)
+        .filter(|&t| alias[t].root == t && first[t] != forever)
+        .collect();
+    roots.sort_by_key(|&t| std::cmp::Reverse(root_len(t)));
+    let mut placed: Vec<(usize, usize, usize, usize)> = Vec::new(); // (offset, len, first, last)
+    let mut offset_of = vec![0usize; nt];
+    let mut arena_len = 0;
+    let mut unshared_len = 0;
+    for &t in &roots {
+        let len = root_len(t).div_ceil(ALIGN) * ALIGN;
+        unshared_len += len;
+        let mut clashes: Vec<(usize, usize)> = placed
+            .iter()
+            .filter(|p| p.2 <= last[t] && first[t] <= p.3)
+            .map(|p| (p.0, p.0 + p.1))
+            .collect();
+        clashes.sort_unstable();
+        let mut off = 0;
+        for (s, e) in clashes {
+            if off + len <= s {
+                break;
+            }
+            off = off.max(e);
+        }
+        placed.push((off, len, first[t], last[t]));
+        offset_of[t] = off;
+        arena_len = arena_len.max(off + len);
+    }
+    let region = |t: TensorId| {
+        let a = alias[t];
+        let (h, w) = sizes[t];
+        Region {
+            offset: offset_of[a.root] + a.ch0,
+            view: Nhwc {
+                n: opts.batch,
+                h,
+                w,
+                c: chans(t),
+                stride: chans(a.root),
+            },
+        }
+    };
+
+    // Kernels.
+    let mut steps = Vec::new();
+    for n in &g.nodes {
+        let out = region(n.output);
+        let ins: Vec<Region> = n.inputs.iter().map(|&t| region(t)).collect();
+        let pixels = out.view.pixels() as u64;
+        let (kernel, macs) = match &n.op {
+            Op::Conv(c) => {
+                let mut weight = std::borrow::Cow::Borrowed(&c.weight[..]);
+                let mut ic = c.ic;
+                if n.inputs[0] == g.input && opts.in_channels == 1 && c.ic == 3 {
+                    if c.groups != 1 {
+                        return Err(Error::model(format!("`{}`: grouped first conv cannot take a 1-channel input", n.name)));
+                    }
+                    weight = std::borrow::Cow::Owned(sum_over_input_channels(&c.weight, c.oc, 3, c.geom.kh * c.geom.kw));
+                    ic = 1;
+                }
+                let macs = pixels * (c.oc * (ic / c.groups) * c.geom.kh * c.geom.kw) as u64;
+                let bias = c.bias.clone();
+                let g1 = c.geom;
+                let kernel = if c.groups == ic && c.groups == c.oc && ic > 1 {
+                    Kernel::Depthwise { w: DwWeights::from_oihw(&weight, ic, g1), bias, act: c.act }
+                } else if g1 == ConvGeom::square(1, 1, 0) && c.groups == 1 {
+                    Kernel::Pointwise { w: PackedB::from_out_in(&weight, c.oc, ic, opts.isa), bias, act: c.act }
+                } else {
+                    Kernel::Conv { w: ConvWeights::from_oihw(&weight, c.oc, ic, c.groups, g1, opts.isa), bias, act: c.act }
+                };
+                (kernel, macs)
+            }
+            Op::Linear { weight, bias } => {
+                let k = g.channels(n.inputs[0]);
+                let kernel = Kernel::Pointwise {
+                    w: PackedB::from_out_in(weight, out.view.c, k, opts.isa),
+                    bias: bias.clone(),
+                    act: Activation::None,
+                };
+                (kernel, pixels * weight.len() as u64)
+            }
+            Op::MaxPool(geom) => (Kernel::MaxPool(*geom), 0),
+            Op::GlobalAvgPool => (Kernel::GlobalAvgPool, 0),
+            Op::Add(a) => (Kernel::Add(*a), 0),
+            Op::Shuffle(groups) => (Kernel::Shuffle(*groups), 0),
+            Op::ScaleChannels => (Kernel::Scale, 0),
+            Op::L2Norm => (Kernel::L2Norm, 0),
+            Op::Slice { .. } => continue,
+            Op::Concat => {
+                let mut ch0 = 0;
+                for (&t, r) in n.inputs.iter().zip(&ins) {
+                    if !in_place[t] {
+                        steps.push(Step {
+                            name: format!("{} (copy {})", n.name, g.tensors[t].name),
+                            kernel: Kernel::CopyChannels(ch0),
+                            inputs: vec![*r],
+                            output: out,
+                            macs: 0,
+                        });
+                    }
+                    ch0 += r.view.c;
+                }
+                continue;
+            }
+            Op::BatchNorm(_) | Op::Act(_) => {
+                return Err(Error::model(format!(
+                    "layer `{}` ({}) could not be fused into a preceding convolution; this engine runs it only fused",
+                    n.name,
+                    n.op.kind()
+                )))
+            }
+        };
+        steps.push(Step {
+            name: n.name.clone(),
+            kernel,
+            inputs: ins,
+            output: out,
+            macs,
+        });
+    }
+
+    // Every kernel call must write memory disjoint from what it reads: the executor
+    // relies on this to hand out a mutable output slice next to shared input slices.
+    for s in &steps {
+        let (os, oe) = s.output.span();
+        for r in &s.inputs {
+            let (is, ie) = r.span();
+            if os < ie && is < oe {
+                return Err(Error::model(format!(
+                    "internal planning error: step `{}` overlaps its input",
+                    s.name
+                )));
+            }
+        }
+        if oe > arena_len {
+            return Err(Error::model(format!(
+                "internal planning error: step `{}` outside the arena",
+                s.name
+            )));
+        }
+    }
+
+    let named =
+        |list: &[(String, TensorId)]| list.iter().map(|(k, t)| (k.clone(), region(*t))).collect();
+    Ok(Plan {
+        options: opts,
+        input: region(g.input),
+        outputs: named(&g.outputs),
+        taps: if opts.keep_taps {
+            named(&g.taps)
+        } else {
+            Vec::new()
+        },
+        steps,
+        arena_len,
+        unshared_len,
+    })
+}
+
+/// Sums OIHW weights over the input channels: the exact 1-channel equivalent of a conv
+/// fed the same image in every channel.
+fn sum_over_input_channels(w: &[f32], oc: usize, ic: usize, taps: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; oc * taps];
+    for o in 0..oc {
+        for t in 0..taps {
+            out[o * taps + t] = (0..ic)
+                .map(|i| w[(o * ic + i) * taps + t] as f64)
+                .sum::<f64>() as f32;
+        }
+    }
+    out
+}

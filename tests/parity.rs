@@ -1,0 +1,118 @@
+//! Parity with PyTorch (float64 goldens): descriptors within 1e-4 relative max-abs and
+//! cosine >= 0.99999 per row; for the tiny models every tapped layer too.
+
+mod common;
+
+use common::*;
+use edgelpr::{Engine, EngineOptions, Isa, Model};
+use edgelpr_kernels::eltwise_f32::nhwc_to_nchw_f32;
+use edgelpr_kernels::Nhwc;
+use edgelpr_weights::WeightFile;
+use std::path::Path;
+
+fn check_fixture(
+    dir: &Path,
+    model_file: &str,
+    golden_file: &str,
+    isa: Isa,
+    threads: usize,
+    taps: bool,
+) {
+    let model = Model::load(dir.join(model_file)).unwrap_or_else(|e| panic!("{e}"));
+    assert!(
+        model.unused_tensors().is_empty(),
+        "{model_file}: unused {:?}",
+        model.unused_tensors()
+    );
+    let g = WeightFile::open(dir.join(golden_file)).unwrap_or_else(|e| panic!("{e}"));
+    let (ishape, input) = golden(&g, "input");
+    let (n, c, h, w) = (ishape[0], ishape[1], ishape[2], ishape[3]);
+    let opts = EngineOptions {
+        batch: n,
+        in_channels: c,
+        height: h,
+        width: w,
+        threads,
+        isa: Some(isa),
+        keep_taps: taps,
+    };
+    let mut engine = Engine::new(&model, opts).unwrap_or_else(|e| panic!("{e}"));
+    let got = engine.embed(&input).unwrap_or_else(|e| panic!("{e}"));
+    let (_, want) = golden(&g, "descriptor");
+    let (_, want_l2) = golden(&g, "descriptor_l2");
+    let err = rel_max_abs(&got.raw, &want);
+    let cos = min_row_cosine(&got.raw, &want, got.d);
+    let err_l2 = rel_max_abs(&got.l2, &want_l2);
+    println!("{model_file} [{isa}, {threads} threads]: rel max-abs {err:.2e}, min cosine {cos:.8}, l2 rel {err_l2:.2e}, arena {} KiB", engine.plan().arena_bytes() / 1024);
+    assert!(
+        err <= 1e-4,
+        "{model_file} [{isa}]: descriptor rel max-abs error {err:.3e} > 1e-4"
+    );
+    assert!(
+        cos >= 0.99999,
+        "{model_file} [{isa}]: min row cosine {cos} < 0.99999"
+    );
+    assert!(
+        err_l2 <= 1e-4,
+        "{model_file} [{isa}]: descriptor_l2 rel error {err_l2:.3e}"
+    );
+    if !taps {
+        return;
+    }
+    let names: Vec<String> = g
+        .names()
+        .filter(|k| k.starts_with("act."))
+        .map(str::to_string)
+        .collect();
+    assert!(!names.is_empty());
+    for name in names {
+        let (shape, want) = golden(&g, &name);
+        let tap = &name[4..];
+        let (view, nhwc) = engine
+            .tap(tap)
+            .unwrap_or_else(|| panic!("{model_file}: no tap `{tap}`"));
+        assert_eq!(
+            (view.c, view.h, view.w),
+            (shape[1], shape[2], shape[3]),
+            "{model_file} {tap} shape"
+        );
+        let first = Nhwc { n: 1, ..view };
+        let mut nchw = vec![0.0; first.pixels() * first.c];
+        nhwc_to_nchw_f32(&nhwc[..first.pixels() * first.c], first, &mut nchw);
+        let e = rel_max_abs(&nchw, &want);
+        assert!(
+            e <= 1e-4,
+            "{model_file}: tap `{tap}` rel max-abs error {e:.3e}"
+        );
+    }
+}
+
+#[test]
+fn tiny_fixtures_match_pytorch_on_every_isa() {
+    let dir = tiny_dir();
+    let entries: Vec<_> = index_entries(&dir)
+        .into_iter()
+        .filter(|(f, _)| f.starts_with("tiny_"))
+        .collect();
+    assert_eq!(entries.len(), 3);
+    for isa in Isa::supported() {
+        for (m, g) in &entries {
+            check_fixture(&dir, m, g, isa, 1, true);
+            check_fixture(&dir, m, g, isa, 2, false);
+        }
+    }
+}
+
+#[test]
+fn full_size_fixtures_match_pytorch() {
+    let Some(dir) = full_dir("full_size_fixtures_match_pytorch") else {
+        return;
+    };
+    let best = Isa::supported().into_iter().max().unwrap_or(Isa::Scalar);
+    for (m, g) in index_entries(&dir)
+        .into_iter()
+        .filter(|(f, _)| !f.starts_with("tiny_"))
+    {
+        check_fixture(&dir, &m, &g, best, 2, true);
+    }
+}
