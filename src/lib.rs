@@ -18,6 +18,7 @@
 //! Layering: `edgelpr-weights` knows files, `edgelpr-kernels` knows memory and math,
 //! this crate knows graphs: [`ir`] -> [`passes`] -> [`plan`] -> [`exec`].
 
+pub mod bench;
 pub mod error;
 pub mod exec;
 pub mod ir;

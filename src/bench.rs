@@ -1,0 +1,90 @@
+//! Timing a model: warm-up, then repeated runs until a time budget is spent; the
+//! median is reported (robust to the noise of shared machines).
+
+use crate::error::Result;
+use crate::model::{Engine, EngineOptions, Model};
+use std::time::Instant;
+
+/// What to measure.
+#[derive(Clone, Copy, Debug)]
+pub struct BenchConfig {
+    /// Images per run.
+    pub batch: usize,
+    /// Square input size.
+    pub size: usize,
+    /// Worker threads.
+    pub threads: usize,
+    /// Time budget for the timed runs, seconds.
+    pub seconds: f64,
+    /// Minimum timed runs, whatever the budget.
+    pub min_runs: usize,
+}
+
+/// One measurement.
+#[derive(Clone, Copy, Debug)]
+pub struct Measurement {
+    /// Median wall time of one run (one batch), milliseconds.
+    pub latency_ms: f64,
+    /// Images per second at that median.
+    pub throughput: f64,
+    /// Timed runs made.
+    pub runs: usize,
+    /// Multiply-accumulates per second, in billions.
+    pub gmacs: f64,
+    /// The plan's activation arena.
+    pub arena_bytes: usize,
+}
+
+/// Deterministic BEV-like input: sparse points of random intensity, replicated to 3
+/// channels (what `../shared/bench/peers.py` feeds the peers).
+pub fn bev_like_input(batch: usize, size: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed | 1;
+    let mut next = || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        (s >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let plane = size * size;
+    let mut v = vec![0.0f32; batch * 3 * plane];
+    for b in 0..batch {
+        for p in 0..plane {
+            let x = if next() < 0.05 { next() } else { 0.0 };
+            for c in 0..3 {
+                v[(b * 3 + c) * plane + p] = x;
+            }
+        }
+    }
+    v
+}
+
+/// Measures `model` under `cfg`.
+pub fn measure(model: &Model, cfg: &BenchConfig) -> Result<Measurement> {
+    let opts = EngineOptions {
+        batch: cfg.batch,
+        threads: cfg.threads,
+        ..EngineOptions::new(cfg.size)
+    };
+    let mut engine = Engine::new(model, opts)?;
+    let input = bev_like_input(cfg.batch, cfg.size, 42);
+    engine.run(&input)?;
+    let mut times = Vec::new();
+    let start = Instant::now();
+    while times.len() < cfg.min_runs.max(1)
+        || (start.elapsed().as_secs_f64() < cfg.seconds && times.len() < 1000)
+    {
+        let t = Instant::now();
+        engine.run(&input)?;
+        times.push(t.elapsed().as_secs_f64());
+    }
+    times.sort_by(f64::total_cmp);
+    let median = times[times.len() / 2];
+    let macs = engine.plan().macs() as f64;
+    Ok(Measurement {
+        latency_ms: median * 1e3,
+        throughput: cfg.batch as f64 / median,
+        runs: times.len(),
+        gmacs: macs / median / 1e9,
+        arena_bytes: engine.plan().arena_bytes(),
+    })
+}

@@ -1,0 +1,356 @@
+//! Command-line front end: argument parsing (clap) and printing; all work is done by
+//! the library.
+
+use clap::{Args, Parser, Subcommand};
+use edgelpr::bench::{self, BenchConfig};
+use edgelpr::{Engine, EngineOptions, Error, Isa, Model, Result};
+use edgelpr_weights::{write_safetensors, OwnedTensor, WeightFile};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+/// EdgeLPR: LiDAR place-recognition CNNs (ShuffleNetV2, MobileNetV3-Large, ResNet) on the CPU.
+///
+/// Models are safetensors files as PyTorch writes them (`save_file(model.state_dict())`,
+/// torchvision key names). The kernel path is chosen at start-up from what the CPU
+/// supports; set EDGELPR_ISA=scalar|avx2|avx512 to cap it.
+#[derive(Parser)]
+#[command(name = "edgelpr", version, about, long_about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Show a model's family, input size, descriptor size, parameter counts and weight memory.
+    Inspect(InspectArgs),
+    /// Compute descriptors for the `input` tensor of a safetensors file.
+    Embed(EmbedArgs),
+    /// Measure latency and throughput (built-in random weights when no model is given).
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+struct InspectArgs {
+    /// Weight file (.safetensors).
+    #[arg(long)]
+    model: PathBuf,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct EmbedArgs {
+    /// Weight file (.safetensors).
+    #[arg(long)]
+    model: PathBuf,
+    /// Input file holding a tensor `input`: f32 [N, C, H, W] with C = 3, or 1 for BEV images.
+    #[arg(long)]
+    input: PathBuf,
+    /// Output file: gets `descriptor` (f32 [N, d], the head's raw output) and
+    /// `descriptor_l2` (the same, L2-normalised).
+    #[arg(long)]
+    output: PathBuf,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Images per engine run; results do not depend on it.
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// Numeric precision.
+    #[arg(long, default_value = "f32")]
+    precision: String,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Weight file to benchmark (default: all three architectures with random weights).
+    #[arg(long, conflicts_with = "arch")]
+    model: Option<PathBuf>,
+    /// Built-in architecture(s), comma-separated: shufflenet_v2, mobilenet_v3_large, resnet18, resnet34.
+    #[arg(long, value_delimiter = ',')]
+    arch: Vec<String>,
+    /// Precision(s), comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "f32")]
+    precision: Vec<String>,
+    /// Batch sizes, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,32")]
+    batch: Vec<usize>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Input size (square); default 256, or the model's `input_size` metadata.
+    #[arg(long)]
+    size: Option<usize>,
+    /// Time budget per measurement, in seconds (at least 3 timed runs are made).
+    #[arg(long, default_value_t = 2.0)]
+    seconds: f64,
+    /// Print one JSON line per measurement (keys: model, precision, batch, threads,
+    /// latency_ms, throughput_img_s, and more).
+    #[arg(long)]
+    json: bool,
+}
+
+/// Parses the command line and runs it.
+pub fn main() -> Result<()> {
+    match Cli::parse().command {
+        Command::Inspect(a) => inspect(a),
+        Command::Embed(a) => embed(a),
+        Command::Bench(a) => run_bench(a),
+    }
+}
+
+fn default_threads() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}
+
+fn check_precision(p: &str) -> Result<()> {
+    match p {
+        "f32" => Ok(()),
+        "f16" | "int8" => Err(Error::input(format!(
+            "precision `{p}` is not available yet in this build (use f32)"
+        ))),
+        other => Err(Error::input(format!(
+            "unknown precision `{other}` (expected f32, f16 or int8)"
+        ))),
+    }
+}
+
+fn mib(bytes: usize) -> f64 {
+    bytes as f64 / (1024.0 * 1024.0)
+}
+
+fn inspect(a: InspectArgs) -> Result<()> {
+    let model = Model::load(&a.model)?;
+    let p = model.params();
+    let size = model.input_size();
+    let macs = model.graph().macs(size, size);
+    let engine = Engine::new(&model, EngineOptions::new(size))?;
+    let arena = engine.plan().arena_bytes();
+    let unused = model.unused_tensors();
+    if a.json {
+        println!(
+            "{{\"model\":\"{}\",\"family\":\"{}\",\"input_size\":{size},\"descriptor_dim\":{},\"params_total\":{},\"params_backbone\":{},\"params_head\":{},\"weights_f32_bytes\":{},\"weights_f16_bytes\":{},\"weights_int8_bytes\":{},\"macs\":{macs},\"arena_bytes_batch1\":{arena},\"unused_tensors\":{}}}",
+            json_escape(&a.model.display().to_string()),
+            model.family(),
+            model.descriptor_dim(),
+            p.total,
+            p.backbone,
+            p.head,
+            model.weight_bytes(4),
+            model.weight_bytes(2),
+            model.weight_bytes(1),
+            unused.len()
+        );
+        return Ok(());
+    }
+    println!("model           {}", a.model.display());
+    println!("family          {}", model.family());
+    println!("input size      {size}x{size}");
+    println!("descriptor dim  {}", model.descriptor_dim());
+    println!(
+        "parameters      {:.2} M total ({} backbone + {} head)",
+        p.total as f64 / 1e6,
+        p.backbone,
+        p.head
+    );
+    println!(
+        "weight memory   f32 {:.2} MB, f16 {:.2} MB, int8 {:.2} MB",
+        mib(model.weight_bytes(4)),
+        mib(model.weight_bytes(2)),
+        mib(model.weight_bytes(1))
+    );
+    println!(
+        "compute         {:.3} GMAC per image at {size}x{size}",
+        macs as f64 / 1e9
+    );
+    println!(
+        "arena           {:.2} MB activations at batch 1",
+        mib(arena)
+    );
+    let r = model.pass_report();
+    println!(
+        "graph           {} nodes after folding {} BatchNorms, fusing {} activations and {} residual adds",
+        model.graph().nodes.len(),
+        r.folded_bn,
+        r.fused_act,
+        r.fused_add
+    );
+    if !unused.is_empty() {
+        println!("unused tensors  {} ({})", unused.len(), unused.join(", "));
+    }
+    Ok(())
+}
+
+fn embed(a: EmbedArgs) -> Result<()> {
+    check_precision(&a.precision)?;
+    let model = Model::load(&a.model)?;
+    let file = WeightFile::open(&a.input)?;
+    let name = file.name().to_string();
+    let t = file.tensor("input")?;
+    if t.shape.len() != 4 {
+        return Err(Error::input(format!(
+            "{name}: tensor `input` has shape {:?}; expected [N, C, H, W]",
+            t.shape
+        )));
+    }
+    let (n, c, h, w) = (t.shape[0], t.shape[1], t.shape[2], t.shape[3]);
+    let input = t.to_f32_vec()?;
+    if let Some(i) = input.iter().position(|v| !v.is_finite()) {
+        return Err(Error::input(format!(
+            "{name}: tensor `input` holds a non-finite value at index {i}"
+        )));
+    }
+    let d = model.descriptor_dim();
+    let batch = a.batch.clamp(1, n.max(1));
+    let threads = a.threads.unwrap_or_else(default_threads);
+    let per = c * h * w;
+    let mut raw = vec![0.0f32; n * d];
+    let mut l2 = vec![0.0f32; n * d];
+    let mut engine: Option<(usize, Engine)> = None;
+    for start in (0..n).step_by(batch) {
+        let b = batch.min(n - start);
+        if engine.as_ref().map(|e| e.0) != Some(b) {
+            let opts = EngineOptions {
+                batch: b,
+                in_channels: c,
+                height: h,
+                width: w,
+                threads,
+                isa: None,
+                keep_taps: false,
+            };
+            engine = Some((
+                b,
+                Engine::new(&model, opts)
+                    .map_err(|e| Error::new(e.kind, format!("{name}: {}", e.message)))?,
+            ));
+        }
+        let Some((_, eng)) = engine.as_mut() else {
+            unreachable!("engine was just built")
+        };
+        eng.embed_into(
+            &input[start * per..(start + b) * per],
+            &mut raw[start * d..(start + b) * d],
+            &mut l2[start * d..(start + b) * d],
+        )?;
+    }
+    let mut meta = BTreeMap::new();
+    meta.insert("model".to_string(), a.model.display().to_string());
+    meta.insert("family".to_string(), model.family().to_string());
+    meta.insert("precision".to_string(), a.precision.clone());
+    let tensors = [
+        OwnedTensor::from_f32("descriptor", vec![n, d], &raw),
+        OwnedTensor::from_f32("descriptor_l2", vec![n, d], &l2),
+    ];
+    write_safetensors(&a.output, &tensors, &meta)?;
+    eprintln!(
+        "edgelpr: {n} descriptors of dimension {d} written to {}",
+        a.output.display()
+    );
+    Ok(())
+}
+
+fn run_bench(a: BenchArgs) -> Result<()> {
+    for p in &a.precision {
+        check_precision(p)?;
+    }
+    if a.batch.iter().any(|&b| b == 0) {
+        return Err(Error::input("--batch sizes must be at least 1"));
+    }
+    let threads = a.threads.unwrap_or_else(default_threads);
+    let mut models: Vec<(String, Model)> = Vec::new();
+    if let Some(path) = &a.model {
+        models.push((path.display().to_string(), Model::load(path)?));
+    } else {
+        let archs = if a.arch.is_empty() {
+            vec![
+                "shufflenet_v2".into(),
+                "mobilenet_v3_large".into(),
+                "resnet18".into(),
+            ]
+        } else {
+            a.arch.clone()
+        };
+        for arch in archs {
+            models.push((arch.clone(), Model::synthetic(&arch, 1000, 0x5EED)?));
+        }
+    }
+    let isa = Isa::selected().map_err(Error::input)?;
+    if !a.json {
+        println!(
+            "EdgeLPR bench: {threads} thread(s), ISA {isa}, {}s per measurement",
+            a.seconds
+        );
+    }
+    let mut rows = Vec::new();
+    for (label, model) in &models {
+        let size = a.size.unwrap_or(if a.model.is_some() {
+            model.input_size()
+        } else {
+            256
+        });
+        for precision in &a.precision {
+            for &batch in &a.batch {
+                let cfg = BenchConfig {
+                    batch,
+                    size,
+                    threads,
+                    seconds: a.seconds,
+                    min_runs: 3,
+                };
+                let m = bench::measure(model, &cfg)?;
+                if a.json {
+                    println!(
+                        "{{\"model\":\"{}\",\"precision\":\"{precision}\",\"batch\":{batch},\"threads\":{threads},\"latency_ms\":{:.4},\"throughput_img_s\":{:.3},\"size\":{size},\"isa\":\"{isa}\",\"runs\":{},\"gmac_per_s\":{:.3},\"arena_bytes\":{}}}",
+                        json_escape(label),
+                        m.latency_ms,
+                        m.throughput,
+                        m.runs,
+                        m.gmacs,
+                        m.arena_bytes
+                    );
+                } else {
+                    eprintln!(
+                        "  {label} {precision} batch {batch}: {:.2} ms ({} runs)",
+                        m.latency_ms, m.runs
+                    );
+                }
+                rows.push((label.clone(), precision.clone(), batch, m));
+            }
+        }
+    }
+    if !a.json {
+        println!();
+        println!(
+            "{:<22} {:>5} {:>6} {:>12} {:>14} {:>9} {:>10}",
+            "model", "prec", "batch", "latency ms", "throughput/s", "GMAC/s", "arena MB"
+        );
+        for (label, p, b, m) in &rows {
+            println!(
+                "{label:<22} {p:>5} {b:>6} {:>12.2} {:>14.1} {:>9.1} {:>10.2}",
+                m.latency_ms,
+                m.throughput,
+                m.gmacs,
+                mib(m.arena_bytes)
+            );
+        }
+    }
+    Ok(())
+}
+
+fn json_escape(s: &str) -> String {
+    let mut o = String::with_capacity(s.len());
+    for ch in s.chars() {
+        match ch {
+            '"' => o.push_str("\\\""),
+            '\\' => o.push_str("\\\\"),
+            c if (c as u32) < 0x20 => o.push_str(&format!("\\u{:04x}", c as u32)),
+            c => o.push(c),
+        }
+    }
+    o
+}

@@ -1,0 +1,335 @@
+//! Engine behaviour beyond parity: batch invariance, input sizes, 1-channel BEV input,
+//! and typed errors for weights that do not describe a supported network.
+
+mod common;
+
+use common::*;
+use edgelpr::models::synth::{state_dict, SynthArch};
+use edgelpr::{Engine, EngineOptions, ErrorKind, Isa, LoadOptions, Model};
+use edgelpr_weights::{serialize_safetensors, OwnedTensor, WeightFile};
+use std::collections::BTreeMap;
+
+fn tiny(name: &str) -> Model {
+    Model::load(tiny_dir().join(format!("{name}.safetensors"))).unwrap_or_else(|e| panic!("{e}"))
+}
+
+const TINY: [&str; 3] = [
+    "tiny_shufflenet_v2",
+    "tiny_mobilenet_v3_large",
+    "tiny_resnet18",
+];
+
+fn input(n: usize, c: usize, size: usize, seed: u64) -> Vec<f32> {
+    let one = edgelpr::bench::bev_like_input(n, size, seed);
+    if c == 3 {
+        return one;
+    }
+    // Channel 0 of each image.
+    let plane = size * size;
+    (0..n)
+        .flat_map(|b| one[b * 3 * plane..b * 3 * plane + plane].to_vec())
+        .collect()
+}
+
+fn embed(
+    model: &Model,
+    n: usize,
+    c: usize,
+    size: usize,
+    x: &[f32],
+    threads: usize,
+) -> edgelpr::Descriptors {
+    let opts = EngineOptions {
+        batch: n,
+        in_channels: c,
+        threads,
+        ..EngineOptions::new(size)
+    };
+    Engine::new(model, opts)
+        .and_then(|mut e| e.embed(x))
+        .unwrap_or_else(|e| panic!("{e}"))
+}
+
+#[test]
+fn batch_of_n_equals_n_batches_of_one() {
+    for name in TINY {
+        let m = tiny(name);
+        let x = input(5, 3, 64, 7);
+        let all = embed(&m, 5, 3, 64, &x, 2);
+        let per = 3 * 64 * 64;
+        for b in 0..5 {
+            let one = embed(&m, 1, 3, 64, &x[b * per..(b + 1) * per], 1);
+            assert_eq!(
+                &all.raw[b * all.d..(b + 1) * all.d],
+                &one.raw[..],
+                "{name} image {b}"
+            );
+        }
+    }
+}
+
+#[test]
+fn runs_at_every_input_size_and_one_channel_matches_three() {
+    for name in TINY {
+        let m = tiny(name);
+        for size in [64, 151, 200, 256] {
+            let x1 = input(2, 1, size, size as u64);
+            let x3 = input(2, 3, size, size as u64);
+            let d1 = embed(&m, 2, 1, size, &x1, 2);
+            let d3 = embed(&m, 2, 3, size, &x3, 2);
+            assert!(d3.raw.iter().all(|v| v.is_finite()));
+            let e = rel_max_abs(&d1.raw, &d3.raw);
+            assert!(
+                e < 1e-4,
+                "{name} at {size}: 1-channel vs replicated 3-channel differ by {e:.2e}"
+            );
+            let norm: f32 = d3.l2[..d3.d].iter().map(|v| v * v).sum();
+            assert!((norm - 1.0).abs() < 1e-5);
+        }
+    }
+}
+
+#[test]
+fn every_isa_path_agrees_with_scalar() {
+    for name in TINY {
+        let m = tiny(name);
+        let x = input(2, 3, 96, 3);
+        let run = |isa| {
+            let opts = EngineOptions {
+                batch: 2,
+                isa: Some(isa),
+                ..EngineOptions::new(96)
+            };
+            Engine::new(&m, opts).and_then(|mut e| e.embed(&x)).unwrap()
+        };
+        let want = run(Isa::Scalar);
+        for isa in Isa::supported() {
+            let e = rel_max_abs(&run(isa).raw, &want.raw);
+            assert!(e < 1e-5, "{name} {isa}: {e:.2e}");
+        }
+    }
+}
+
+#[test]
+fn synthetic_standard_architectures_build_with_table_one_counts() {
+    for (arch, params) in [
+        ("shufflenet_v2", 2_278_604),
+        ("mobilenet_v3_large", 3_932_952),
+        ("resnet18", 11_689_512),
+        ("resnet34", 21_797_672),
+    ] {
+        let m = Model::synthetic(arch, 1000, 1).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(m.params().total, params, "{arch}");
+        assert!(m.unused_tensors().is_empty());
+    }
+    // Other widths: read from shapes, not assumed.
+    for a in [
+        SynthArch::ShuffleNetV2 {
+            repeats: vec![4, 8, 4],
+            channels: vec![24, 48, 96, 192, 1024],
+        },
+        SynthArch::MobileNetV3Large { width: 0.75 },
+        SynthArch::ResNet {
+            blocks: vec![1, 1, 1, 1],
+            widths: vec![16, 32, 64, 128],
+        },
+    ] {
+        let file = edgelpr::models::synth::weight_file(&a, 64, 3).unwrap();
+        let m =
+            Model::from_weights(&file, &LoadOptions::default()).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(m.descriptor_dim(), 64);
+        let d = embed(&m, 1, 3, 64, &input(1, 3, 64, 1), 1);
+        assert!(d.raw.iter().all(|v| v.is_finite()));
+    }
+}
+
+/// The tiny ShuffleNet's tensors, editable.
+fn tensors_of(name: &str) -> (Vec<OwnedTensor>, BTreeMap<String, String>) {
+    let f = WeightFile::open(tiny_dir().join(format!("{name}.safetensors"))).unwrap();
+    let t = f
+        .tensors()
+        .map(|t| OwnedTensor::new(t.name, t.dtype, t.shape.to_vec(), t.data.to_vec()))
+        .collect();
+    (t, f.metadata().clone())
+}
+
+fn load(
+    tensors: &[OwnedTensor],
+    meta: &BTreeMap<String, String>,
+    opts: &LoadOptions,
+) -> edgelpr::Result<Model> {
+    let bytes = serialize_safetensors(tensors, meta).unwrap();
+    let f = WeightFile::from_bytes("edited.safetensors", bytes)?;
+    Model::from_weights(&f, opts)
+}
+
+#[test]
+fn broken_models_give_typed_errors_naming_the_tensor() {
+    let (t, meta) = tensors_of("tiny_shufflenet_v2");
+    let opts = LoadOptions::default();
+
+    // A missing tensor.
+    let missing: Vec<_> = t
+        .iter()
+        .filter(|x| x.name != "stage3.1.branch2.3.weight")
+        .cloned()
+        .collect();
+    let e = load(&missing, &meta, &opts).unwrap_err();
+    assert!(
+        e.message.contains("stage3.1.branch2.3.weight") && e.message.contains("edited.safetensors"),
+        "{e}"
+    );
+
+    // A wrong shape for a known key (BN of the wrong length).
+    let mut wrong = t.clone();
+    let bn = wrong
+        .iter_mut()
+        .find(|x| x.name == "conv5.1.running_var")
+        .unwrap();
+    bn.shape = vec![bn.shape[0] / 2];
+    bn.data.truncate(bn.data.len() / 2);
+    let e = load(&wrong, &meta, &opts).unwrap_err();
+    assert_eq!(e.kind, ErrorKind::InvalidFile);
+    assert!(e.message.contains("conv5.1.running_var"), "{e}");
+
+    // A conv that cannot take the previous layer's channels.
+    let mut bad_conv = t.clone();
+    let c = bad_conv
+        .iter_mut()
+        .find(|x| x.name == "conv5.0.weight")
+        .unwrap();
+    c.shape = vec![c.shape[0] / 2, c.shape[1] * 2, 1, 1];
+    let e = load(&bad_conv, &meta, &opts).unwrap_err();
+    assert_eq!(e.kind, ErrorKind::UnsupportedModel);
+    assert!(e.message.contains("conv5.0.weight"), "{e}");
+
+    // Wrong dtype for a weight.
+    let mut ints = t.clone();
+    let w = ints.iter_mut().find(|x| x.name == "fc.bias").unwrap();
+    w.dtype = edgelpr_weights::Dtype::I32;
+    let e = load(&ints, &meta, &opts).unwrap_err();
+    assert!(e.message.contains("fc.bias"), "{e}");
+
+    // Unknown architecture in the metadata; and none with unrecognisable keys.
+    let mut m2 = meta.clone();
+    m2.insert("arch".into(), "vgg16".into());
+    let e = load(&t, &m2, &opts).unwrap_err();
+    assert!(e.message.contains("vgg16"), "{e}");
+    let odd: Vec<_> = t
+        .iter()
+        .map(|x| OwnedTensor {
+            name: format!("enc.{}", x.name),
+            ..x.clone()
+        })
+        .collect();
+    let e = load(&odd, &BTreeMap::new(), &opts).unwrap_err();
+    assert!(e.message.contains("cannot tell the architecture"), "{e}");
+
+    // An unexpected extra tensor: reported, fatal only when strict.
+    let mut extra = t.clone();
+    extra.push(OwnedTensor::from_f32(
+        "projector.weight",
+        vec![2],
+        &[1.0, 2.0],
+    ));
+    let m = load(&extra, &meta, &opts).unwrap();
+    assert_eq!(m.unused_tensors(), ["projector.weight"]);
+    let e = load(
+        &extra,
+        &meta,
+        &LoadOptions {
+            strict: true,
+            ..LoadOptions::default()
+        },
+    )
+    .unwrap_err();
+    assert!(e.message.contains("projector.weight"), "{e}");
+
+    // A negative running variance.
+    let mut neg = t.clone();
+    let v = neg
+        .iter_mut()
+        .find(|x| x.name == "conv1.1.running_var")
+        .unwrap();
+    v.data[..4].copy_from_slice(&(-1.0f32).to_le_bytes());
+    let e = load(&neg, &meta, &opts).unwrap_err();
+    assert!(e.message.contains("conv1.1.running_var"), "{e}");
+}
+
+#[test]
+fn wrapper_prefixes_are_stripped_and_family_is_detected_from_keys() {
+    let (t, _) = tensors_of("tiny_resnet18");
+    let wrapped: Vec<_> = t
+        .iter()
+        .map(|x| OwnedTensor {
+            name: format!("module.backbone.{}", x.name),
+            ..x.clone()
+        })
+        .collect();
+    let m =
+        load(&wrapped, &BTreeMap::new(), &LoadOptions::default()).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(m.family(), edgelpr::Family::ResNet);
+    assert_eq!(m.params().total, 178_792);
+    let want = tiny("tiny_resnet18");
+    let x = input(1, 3, 64, 5);
+    assert_eq!(
+        embed(&m, 1, 3, 64, &x, 1).raw,
+        embed(&want, 1, 3, 64, &x, 1).raw
+    );
+}
+
+#[test]
+fn bad_inputs_are_errors_not_panics() {
+    let m = tiny("tiny_resnet18");
+    // Too small for the network's windows.
+    let e = Engine::new(&m, EngineOptions::new(0))
+        .err()
+        .expect("a 0x0 input must be refused");
+    assert_eq!(e.kind, ErrorKind::InvalidInput);
+    // Wrong channel count.
+    let e = Engine::new(
+        &m,
+        EngineOptions {
+            in_channels: 2,
+            ..EngineOptions::new(64)
+        },
+    )
+    .err()
+    .unwrap();
+    assert!(e.message.contains("2 channels"), "{e}");
+    // Zero batch; wrong input length.
+    assert!(Engine::new(
+        &m,
+        EngineOptions {
+            batch: 0,
+            ..EngineOptions::new(64)
+        }
+    )
+    .is_err());
+    let mut eng = Engine::new(&m, EngineOptions::new(64)).unwrap();
+    assert_eq!(
+        eng.embed(&[0.0; 10]).unwrap_err().kind,
+        ErrorKind::InvalidInput
+    );
+    // Unknown synthetic architecture.
+    assert!(Model::synthetic("vgg", 10, 0).is_err());
+    // A file that is not there.
+    let e = Model::load("/nonexistent/model.safetensors").unwrap_err();
+    assert!(e.message.contains("/nonexistent/model.safetensors"), "{e}");
+}
+
+#[test]
+fn synthetic_state_dicts_round_trip_through_the_loader() {
+    let a = SynthArch::preset("resnet18").unwrap();
+    let t = state_dict(&a, 10, 1);
+    let m = load(
+        &t,
+        &BTreeMap::new(),
+        &LoadOptions {
+            strict: true,
+            ..LoadOptions::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(m.descriptor_dim(), 10);
+}
