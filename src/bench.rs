@@ -88,3 +88,52 @@ pub fn measure(model: &Model, cfg: &BenchConfig) -> Result<Measurement> {
         arena_bytes: engine.plan().arena_bytes(),
     })
 }
+
+/// Time spent per kernel kind and in the slowest steps, from profiled runs.
+#[derive(Clone, Debug, Default)]
+pub struct Profile {
+    /// `(kernel, seconds per run, MACs per run)`, slowest first.
+    pub by_kernel: Vec<(String, f64, u64)>,
+    /// `(step name, kernel, seconds per run, MACs per run)`, slowest first.
+    pub steps: Vec<(String, String, f64, u64)>,
+    /// Total seconds per run.
+    pub total: f64,
+}
+
+/// Profiles `model` under `cfg`: per-step wall times, median over `runs` runs.
+pub fn profile(model: &Model, cfg: &BenchConfig, runs: usize) -> Result<Profile> {
+    let opts = EngineOptions {
+        batch: cfg.batch,
+        threads: cfg.threads,
+        ..EngineOptions::new(cfg.size)
+    };
+    let mut engine = Engine::new(model, opts)?;
+    let input = bev_like_input(cfg.batch, cfg.size, 42);
+    engine.run(&input)?;
+    let mut all: Vec<Vec<f64>> = Vec::new();
+    for _ in 0..runs.max(1) {
+        all.push(engine.run_profiled(&input)?);
+    }
+    let plan = engine.plan();
+    let mut p = Profile::default();
+    let mut kinds: Vec<(String, f64, u64)> = Vec::new();
+    for (i, step) in plan.steps.iter().enumerate() {
+        let mut ts: Vec<f64> = all.iter().map(|t| t[i]).collect();
+        ts.sort_by(f64::total_cmp);
+        let t = ts[ts.len() / 2];
+        p.total += t;
+        let k = step.kernel.name().to_string();
+        match kinds.iter_mut().find(|e| e.0 == k) {
+            Some(e) => {
+                e.1 += t;
+                e.2 += step.macs;
+            }
+            None => kinds.push((k.clone(), t, step.macs)),
+        }
+        p.steps.push((step.name.clone(), k, t, step.macs));
+    }
+    kinds.sort_by(|a, b| b.1.total_cmp(&a.1));
+    p.steps.sort_by(|a, b| b.2.total_cmp(&a.2));
+    p.by_kernel = kinds;
+    Ok(p)
+}

@@ -90,6 +90,9 @@ struct BenchArgs {
     /// latency_ms, throughput_img_s, and more).
     #[arg(long)]
     json: bool,
+    /// Also print where the time goes: per kernel kind and the slowest layers.
+    #[arg(long)]
+    profile: bool,
 }
 
 /// Parses the command line and runs it.
@@ -320,6 +323,9 @@ fn run_bench(a: BenchArgs) -> Result<()> {
                     );
                 }
                 rows.push((label.clone(), precision.clone(), batch, m));
+                if a.profile {
+                    print_profile(label, batch, &bench::profile(model, &cfg, 5)?);
+                }
             }
         }
     }
@@ -340,6 +346,33 @@ fn run_bench(a: BenchArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+fn print_profile(label: &str, batch: usize, p: &bench::Profile) {
+    println!(
+        "profile of {label}, batch {batch}: {:.3} ms per run in kernels",
+        p.total * 1e3
+    );
+    println!(
+        "  {:<14} {:>9} {:>7} {:>9}",
+        "kernel", "ms", "share", "GMAC/s"
+    );
+    for (k, t, macs) in &p.by_kernel {
+        println!(
+            "  {k:<14} {:>9.3} {:>6.1}% {:>9.1}",
+            t * 1e3,
+            100.0 * t / p.total,
+            *macs as f64 / t.max(1e-12) / 1e9
+        );
+    }
+    println!("  slowest layers:");
+    for (name, k, t, macs) in p.steps.iter().take(12) {
+        println!(
+            "    {name:<34} {k:<11} {:>8.3} ms {:>8.1} GMAC/s",
+            t * 1e3,
+            *macs as f64 / t.max(1e-12) / 1e9
+        );
+    }
 }
 
 fn json_escape(s: &str) -> String {

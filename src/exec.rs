@@ -5,7 +5,7 @@
 //! and every activation lives in it at the offset the planner chose.
 
 use crate::error::{Error, Result};
-use crate::plan::{Kernel, Plan, Region, Step};
+use crate::plan::{Elem, Kernel, Plan, Region, Step};
 use edgelpr_kernels::conv_igemm_f32::conv2d_igemm_f32;
 use edgelpr_kernels::dwconv_f32::dwconv_f32;
 use edgelpr_kernels::eltwise_f32::{
@@ -25,14 +25,20 @@ const MIN_PIXELS_PER_TASK: usize = 32;
 /// time (`run` takes `&mut self`); make one per worker thread to run in parallel.
 pub struct Executor {
     plan: Arc<Plan>,
-    arena: Vec<f32>,
+    arena: Vec<Line>,
     pool: rayon::ThreadPool,
     threads: usize,
 }
 
+/// One cache line of arena: the arena is a `Vec` of these, so every planned offset
+/// (a multiple of 64 bytes plus a multiple of the element size) is aligned for its type.
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+#[repr(C, align(64))]
+struct Line([u8; 64]);
+
 /// A raw arena pointer that may cross into rayon tasks.
 #[derive(Clone, Copy)]
-struct ArenaPtr(*mut f32);
+struct ArenaPtr(*mut u8);
 // SAFETY: the pointer is only dereferenced through `region`/`region_mut`, whose callers
 // uphold the disjointness the planner verified (see `Executor::run_step`).
 unsafe impl Send for ArenaPtr {}
@@ -40,20 +46,24 @@ unsafe impl Send for ArenaPtr {}
 unsafe impl Sync for ArenaPtr {}
 
 impl ArenaPtr {
+    /// `len` elements of `T` from byte `offset`.
+    ///
     /// # Safety
-    /// `offset..offset + len` is inside the arena and nothing writes it meanwhile.
-    unsafe fn slice<'a>(self, offset: usize, len: usize) -> &'a [f32] {
-        // SAFETY: guaranteed by the caller.
-        unsafe { std::slice::from_raw_parts(self.0.add(offset), len) }
+    /// The bytes are inside the arena, `offset` is aligned for `T`, and nothing writes
+    /// them meanwhile.
+    unsafe fn slice<'a, T: bytemuck::Pod>(self, offset: usize, len: usize) -> &'a [T] {
+        // SAFETY: guaranteed by the caller; any bit pattern is a valid `T` (Pod).
+        unsafe { std::slice::from_raw_parts(self.0.add(offset) as *const T, len) }
     }
 
+    /// `len` elements of `T` from byte `offset`, writable.
+    ///
     /// # Safety
-    /// `offset..offset + len` is inside the arena and nobody else reads or writes it
-    /// meanwhile.
+    /// As [`ArenaPtr::slice`], and nobody else reads or writes the bytes meanwhile.
     #[allow(clippy::mut_from_ref)]
-    unsafe fn slice_mut<'a>(self, offset: usize, len: usize) -> &'a mut [f32] {
+    unsafe fn slice_mut<'a, T: bytemuck::Pod>(self, offset: usize, len: usize) -> &'a mut [T] {
         // SAFETY: guaranteed by the caller.
-        unsafe { std::slice::from_raw_parts_mut(self.0.add(offset), len) }
+        unsafe { std::slice::from_raw_parts_mut(self.0.add(offset) as *mut T, len) }
     }
 }
 
@@ -66,7 +76,7 @@ impl Executor {
             .thread_name(|i| format!("edgelpr-{i}"))
             .build()
             .map_err(|e| Error::input(format!("cannot start {threads} threads: {e}")))?;
-        let arena = vec![0.0f32; plan.arena_len];
+        let arena = vec![Line([0; 64]); plan.arena_len.div_ceil(64)];
         Ok(Executor {
             plan,
             arena,
@@ -87,6 +97,18 @@ impl Executor {
 
     /// Runs the network on an NCHW input of `batch x in_channels x height x width`.
     pub fn run(&mut self, input_nchw: &[f32]) -> Result<()> {
+        self.run_timed(input_nchw, None)
+    }
+
+    /// [`Executor::run`], also recording each step's wall time (seconds) into `times`
+    /// (resized to the step count; entry `i` is step `i` of the plan).
+    pub fn run_profiled(&mut self, input_nchw: &[f32], times: &mut Vec<f64>) -> Result<()> {
+        times.clear();
+        times.resize(self.plan.steps.len(), 0.0);
+        self.run_timed(input_nchw, Some(times))
+    }
+
+    fn run_timed(&mut self, input_nchw: &[f32], mut times: Option<&mut Vec<f64>>) -> Result<()> {
         let o = self.plan.options;
         let want = o.batch * o.in_channels * o.height * o.width;
         if input_nchw.len() != want {
@@ -101,24 +123,24 @@ impl Executor {
         }
         let plan = Arc::clone(&self.plan);
         let r = plan.input;
-        nchw_to_nhwc_f32(
-            input_nchw,
-            o.batch,
-            o.in_channels,
-            o.height,
-            o.width,
-            &mut self.arena[r.offset..r.offset + r.view.min_len()],
-        );
-        let arena = ArenaPtr(self.arena.as_mut_ptr());
+        let arena = ArenaPtr(self.arena.as_mut_ptr() as *mut u8);
+        // SAFETY: the input region is inside the arena (planned), f32-aligned, and
+        // nothing else holds a reference into the arena here (`&mut self`).
+        let dst = unsafe { arena.slice_mut::<f32>(r.offset, r.view.min_len()) };
+        nchw_to_nhwc_f32(input_nchw, o.batch, o.in_channels, o.height, o.width, dst);
         let threads = self.threads;
         let isa = o.isa;
         self.pool.install(|| {
-            for step in &plan.steps {
+            for (i, step) in plan.steps.iter().enumerate() {
+                let t0 = times.as_ref().map(|_| std::time::Instant::now());
                 // SAFETY: `build_plan` checked that every step's output span is inside
                 // the arena and disjoint from its input spans; steps run one after
                 // another, so during a step nothing else touches these regions; the
                 // arena outlives this loop (it is `self.arena`, borrowed mutably).
                 unsafe { run_step(step, arena, threads, isa) };
+                if let (Some(t), Some(t0)) = (times.as_deref_mut(), t0) {
+                    t[i] += t0.elapsed().as_secs_f64();
+                }
             }
         });
         Ok(())
@@ -129,7 +151,7 @@ impl Executor {
         let r = self.plan.output(name)?;
         Some((
             Nhwc::dense(r.view.n, r.view.h, r.view.w, r.view.c),
-            gather(&self.arena, r),
+            self.gather(r),
         ))
     }
 
@@ -147,22 +169,33 @@ impl Executor {
                 v.pixels() * v.c
             )));
         }
-        for p in 0..v.pixels() {
-            let s = r.offset + p * v.stride;
-            out[p * v.c..(p + 1) * v.c].copy_from_slice(&self.arena[s..s + v.c]);
-        }
+        let all = self.gather(r);
+        out.copy_from_slice(&all);
         Ok(())
     }
-}
 
-fn gather(arena: &[f32], r: Region) -> Vec<f32> {
-    let v = r.view;
-    let mut out = Vec::with_capacity(v.pixels() * v.c);
-    for p in 0..v.pixels() {
-        let s = r.offset + p * v.stride;
-        out.extend_from_slice(&arena[s..s + v.c]);
+    /// A region's values as dense f32 (converted from its element type).
+    fn gather(&self, r: Region) -> Vec<f32> {
+        let v = r.view;
+        let bytes: &[u8] = bytemuck::cast_slice(&self.arena);
+        let mut out = Vec::with_capacity(v.pixels() * v.c);
+        for p in 0..v.pixels() {
+            let s = r.offset + p * v.stride * r.elem.size();
+            let px = &bytes[s..s + v.c * r.elem.size()];
+            match r.elem {
+                Elem::F32 => out.extend(
+                    px.chunks_exact(4)
+                        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+                ),
+                Elem::F16 => out.extend(
+                    px.chunks_exact(2)
+                        .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32()),
+                ),
+                Elem::U8 => unreachable!("quantised outputs are dequantised by their own step"),
+            }
+        }
+        out
     }
-    out
 }
 
 /// Splits `0..total` into at most `threads * 4` chunks of at least
@@ -209,7 +242,7 @@ unsafe fn run_step(step: &Step, arena: ArenaPtr, threads: usize, isa: edgelpr_ke
                 // disjoint sub-spans of the step's output span.
                 let o = unsafe {
                     arena.slice_mut(
-                        out.offset + range.start * ov.stride,
+                        out.skip_pixels(range.start),
                         (npix - 1) * ov.stride + ov.c,
                     )
                 };
@@ -217,7 +250,7 @@ unsafe fn run_step(step: &Step, arena: ArenaPtr, threads: usize, isa: edgelpr_ke
                     // SAFETY: a sub-span of an input span.
                     let s = unsafe {
                         arena.slice(
-                            r.offset + range.start * r.view.stride,
+                            r.skip_pixels(range.start),
                             (npix - 1) * r.view.stride + r.view.c,
                         )
                     };

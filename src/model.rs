@@ -280,6 +280,14 @@ impl Engine {
         self.exec.run(input_nchw)
     }
 
+    /// Runs once, returning each plan step's wall time in seconds (see
+    /// [`Executor::run_profiled`]).
+    pub fn run_profiled(&mut self, input_nchw: &[f32]) -> Result<Vec<f64>> {
+        let mut t = Vec::new();
+        self.exec.run_profiled(input_nchw, &mut t)?;
+        Ok(t)
+    }
+
     /// Runs and returns the descriptors.
     pub fn embed(&mut self, input_nchw: &[f32]) -> Result<Descriptors> {
         self.run(input_nchw)?;

@@ -23,8 +23,30 @@ use edgelpr_kernels::dwconv_f32::DwWeights;
 use edgelpr_kernels::gemm_f32::PackedB;
 use edgelpr_kernels::{Activation, ConvGeom, Isa, Nhwc};
 
-/// Arena offsets are multiples of this many f32s (64 bytes: one cache line, one zmm).
-const ALIGN: usize = 16;
+/// Arena offsets are multiples of this many bytes (one cache line, one zmm register).
+pub const ARENA_ALIGN: usize = 64;
+
+/// The storage type of an activation in the arena.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Elem {
+    /// IEEE single.
+    F32,
+    /// IEEE half.
+    F16,
+    /// Quantised unsigned byte.
+    U8,
+}
+
+impl Elem {
+    /// Bytes per element.
+    pub fn size(self) -> usize {
+        match self {
+            Elem::F32 => 4,
+            Elem::F16 => 2,
+            Elem::U8 => 1,
+        }
+    }
+}
 
 /// What a plan is built for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -45,19 +67,30 @@ pub struct PlanOptions {
     pub keep_taps: bool,
 }
 
-/// Where a tensor lives: an arena offset and its NHWC view.
+/// Where a tensor lives: a byte offset in the arena, its NHWC view (in elements) and
+/// its element type.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Region {
-    /// First element, in f32s from the arena start.
+    /// First element, in bytes from the arena start (a multiple of the element size).
     pub offset: usize,
-    /// Shape and pixel stride.
+    /// Shape and pixel stride, in elements.
     pub view: Nhwc,
+    /// Element type.
+    pub elem: Elem,
 }
 
 impl Region {
-    /// Arena range `[start, end)` this region touches.
+    /// Arena byte range `[start, end)` this region touches.
     pub fn span(&self) -> (usize, usize) {
-        (self.offset, self.offset + self.view.min_len())
+        (
+            self.offset,
+            self.offset + self.view.min_len() * self.elem.size(),
+        )
+    }
+
+    /// The same region starting `pixels` pixels later (a thread's share of it).
+    pub fn skip_pixels(&self, pixels: usize) -> usize {
+        self.offset + pixels * self.view.stride * self.elem.size()
     }
 }
 
@@ -148,7 +181,7 @@ pub struct Plan {
     pub options: PlanOptions,
     /// Kernel calls in execution order.
     pub steps: Vec<Step>,
-    /// Arena length in f32s.
+    /// Arena length in bytes.
     pub arena_len: usize,
     /// Where the (NHWC-converted) input goes.
     pub input: Region,
@@ -156,14 +189,14 @@ pub struct Plan {
     pub outputs: Vec<(String, Region)>,
     /// Named taps (when [`PlanOptions::keep_taps`]).
     pub taps: Vec<(String, Region)>,
-    /// Sum of all activation buffer sizes without reuse, in f32s (for reports).
+    /// Sum of all activation buffer sizes without reuse, in bytes (for reports).
     pub unshared_len: usize,
 }
 
 impl Plan {
     /// Arena size in bytes.
     pub fn arena_bytes(&self) -> usize {
-        self.arena_len * std::mem::size_of::<f32>()
+        self.arena_len
     }
 
     /// Total multiply-accumulates per run.
@@ -321,9 +354,10 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
     }
 
     // Place roots: largest first, lowest non-colliding offset.
+    let elem = |_t: TensorId| Elem::F32;
     let root_len = |t: TensorId| {
         let (h, w) = sizes[t];
-        opts.batch * h * w * chans(t)
+        opts.batch * h * w * chans(t) * elem(t).size()
     };
     let mut roots: Vec<TensorId> = (0..nt)
         .filter(|&t| alias[t].root == t && first[t] != forever)
@@ -334,7 +368,7 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
     let mut arena_len = 0;
     let mut unshared_len = 0;
     for &t in &roots {
-        let len = root_len(t).div_ceil(ALIGN) * ALIGN;
+        let len = root_len(t).div_ceil(ARENA_ALIGN) * ARENA_ALIGN;
         unshared_len += len;
         let mut clashes: Vec<(usize, usize)> = placed
             .iter()
@@ -356,8 +390,9 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
     let region = |t: TensorId| {
         let a = alias[t];
         let (h, w) = sizes[t];
+        let e = elem(a.root);
         Region {
-            offset: offset_of[a.root] + a.ch0,
+            offset: offset_of[a.root] + a.ch0 * e.size(),
             view: Nhwc {
                 n: opts.batch,
                 h,
@@ -365,6 +400,7 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
                 c: chans(t),
                 stride: chans(a.root),
             },
+            elem: e,
         }
     };
 
