@@ -1,1 +1,5 @@
 pub fn _placeholder() {}
+
+pub mod bev;
+pub mod image;
+pub mod pointcloud;
