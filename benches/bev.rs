@@ -31,7 +31,9 @@ fn main() {
             mode,
             ..BevConfig::default()
         };
-        g.bench_function(name, |b| b.iter(|| project(black_box(&pc), black_box(&cfg))));
+        g.bench_function(name, |b| {
+            b.iter(|| project(black_box(&pc), black_box(&cfg)))
+        });
     }
     g.finish();
     c.final_summary();

@@ -136,60 +136,62 @@ pub fn project(pc: &PointCloud, cfg: &BevConfig) -> BevImage {
         panic!("invalid BevConfig: {e}");
     }
     let n = cfg.size;
-    let mut data = vec![0.0f32; n * n];
+    // One extra "trash" cell receives every rejected point, so the loop body
+    // is branch-free (a select instead of an unpredictable branch per point).
+    let trash = n * n;
+    let mut data = vec![0.0f32; n * n + 1];
     let inv_cell = n as f32 / (2.0 * cfg.range_m);
     let r = cfg.range_m;
     let zmin = cfg.z_min.unwrap_or(f32::NEG_INFINITY);
     let zmax = cfg.z_max.unwrap_or(f32::INFINITY);
-    let nf = n as f32;
-    let len = pc
-        .x
-        .len()
-        .min(pc.y.len())
-        .min(pc.z.len())
-        .min(pc.intensity.len());
+    let ni = n as i32;
+    let len =
+        pc.x.len()
+            .min(pc.y.len())
+            .min(pc.z.len())
+            .min(pc.intensity.len());
     let (xs, ys, zs, is) = (
         &pc.x[..len],
         &pc.y[..len],
         &pc.z[..len],
         &pc.intensity[..len],
     );
-    let cell = |k: usize| -> Option<usize> {
+    let cell = |k: usize| -> usize {
         let z = zs[k];
-        if !(z >= zmin && z <= zmax) {
-            return None;
-        }
         let rf = (r - xs[k]) * inv_cell;
         let cf = (r - ys[k]) * inv_cell;
-        // Also rejects NaN.
-        if !(rf >= 0.0 && rf < nf && cf >= 0.0 && cf < nf) {
-            return None;
+        // Comparisons are false for NaN, so NaN points are rejected too; the
+        // i32 casts saturate, so huge coordinates fail the `< n` test.
+        let (ri, ci) = (rf as i32, cf as i32);
+        let ok = (z >= zmin) & (z <= zmax) & (rf >= 0.0) & (ri < ni) & (cf >= 0.0) & (ci < ni);
+        if ok {
+            ri as usize * n + ci as usize
+        } else {
+            trash
         }
-        Some(rf as usize * n + cf as usize)
     };
     match cfg.mode {
         BevMode::Intensity => {
-            for k in 0..len {
-                if let Some(idx) = cell(k) {
-                    let v = is[k].clamp(0.0, 1.0);
-                    if v > data[idx] {
-                        data[idx] = v;
-                    }
-                }
+            for (k, &i) in is.iter().enumerate() {
+                let idx = cell(k);
+                let v = i.clamp(0.0, 1.0);
+                data[idx] = data[idx].max(v);
             }
         }
         BevMode::Density { cap } => {
+            // Integer counts: consecutive returns of a ring mostly land in the
+            // same cell, and an integer add is a shorter dependency chain.
+            let mut count = vec![0u32; n * n + 1];
             for k in 0..len {
-                if let Some(idx) = cell(k) {
-                    data[idx] += 1.0;
-                }
+                count[cell(k)] += 1;
             }
             let inv = 1.0 / cap;
-            for v in &mut data {
-                *v = v.min(cap) * inv;
+            for (v, &c) in data.iter_mut().zip(&count) {
+                *v = (c as f32).min(cap) * inv;
             }
         }
     }
+    data.truncate(n * n);
     BevImage {
         width: n,
         height: n,
@@ -271,11 +273,27 @@ mod tests {
         let base = BevConfig::default();
         assert!(base.validate().is_ok());
         for c in [
-            BevConfig { size: 0, ..base.clone() },
-            BevConfig { range_m: 0.0, ..base.clone() },
-            BevConfig { range_m: f32::NAN, ..base.clone() },
-            BevConfig { z_min: Some(2.0), z_max: Some(1.0), ..base.clone() },
-            BevConfig { mode: BevMode::Density { cap: 0.0 }, ..base.clone() },
+            BevConfig {
+                size: 0,
+                ..base.clone()
+            },
+            BevConfig {
+                range_m: 0.0,
+                ..base.clone()
+            },
+            BevConfig {
+                range_m: f32::NAN,
+                ..base.clone()
+            },
+            BevConfig {
+                z_min: Some(2.0),
+                z_max: Some(1.0),
+                ..base.clone()
+            },
+            BevConfig {
+                mode: BevMode::Density { cap: 0.0 },
+                ..base.clone()
+            },
         ] {
             assert!(c.validate().is_err(), "{c:?}");
         }

@@ -228,7 +228,10 @@ fn parse_calib_tr(text: &str, path: &Path) -> Result<[f64; 12], DatasetError> {
 
 /// Parse NCLT ground truth: rows `utime, x, y, ...`; returns `(utime, x, y)`
 /// sorted by time, skipping rows whose x or y is not finite.
-pub fn parse_nclt_groundtruth(text: &str, path: &Path) -> Result<Vec<(i64, f64, f64)>, DatasetError> {
+pub fn parse_nclt_groundtruth(
+    text: &str,
+    path: &Path,
+) -> Result<Vec<(i64, f64, f64)>, DatasetError> {
     let mut out = Vec::new();
     for (ln, line) in text.lines().enumerate() {
         let line = line.trim();
@@ -239,7 +242,11 @@ pub fn parse_nclt_groundtruth(text: &str, path: &Path) -> Result<Vec<(i64, f64, 
         if cols.len() < 3 {
             return Err(DatasetError::new(
                 path,
-                format!("line {}: {} columns, expected at least 3", ln + 1, cols.len()),
+                format!(
+                    "line {}: {} columns, expected at least 3",
+                    ln + 1,
+                    cols.len()
+                ),
             ));
         }
         let bad = || DatasetError::new(path, format!("line {}: not numeric", ln + 1));
@@ -256,7 +263,10 @@ pub fn parse_nclt_groundtruth(text: &str, path: &Path) -> Result<Vec<(i64, f64, 
     }
     out.sort_by_key(|r| r.0);
     if out.is_empty() {
-        return Err(DatasetError::new(path, "no ground-truth rows with a position"));
+        return Err(DatasetError::new(
+            path,
+            "no ground-truth rows with a position",
+        ));
     }
     Ok(out)
 }
@@ -300,7 +310,12 @@ impl Dataset {
                 if poses.len() != files.len() {
                     return Err(DatasetError::new(
                         &pp,
-                        format!("{} poses but {} images in {}", poses.len(), files.len(), imgs.display()),
+                        format!(
+                            "{} poses but {} images in {}",
+                            poses.len(),
+                            files.len(),
+                            imgs.display()
+                        ),
                     ));
                 }
                 (FrameKind::Png, files, poses, 0)
@@ -317,7 +332,9 @@ impl Dataset {
                     if let (Some(name), Some(root)) =
                         (dir.file_name(), dir.parent().and_then(Path::parent))
                     {
-                        let alt = root.join("poses").join(format!("{}.txt", name.to_string_lossy()));
+                        let alt = root
+                            .join("poses")
+                            .join(format!("{}.txt", name.to_string_lossy()));
                         if alt.is_file() {
                             pp = alt;
                         }
@@ -327,17 +344,28 @@ impl Dataset {
                 if cam.len() != files.len() {
                     return Err(DatasetError::new(
                         &pp,
-                        format!("{} poses but {} scans in {}", cam.len(), files.len(), vel.display()),
+                        format!(
+                            "{} poses but {} scans in {}",
+                            cam.len(),
+                            files.len(),
+                            vel.display()
+                        ),
                     ));
                 }
-                (FrameKind::Scan(PointFormat::Kitti), files, kitti_lidar_xy(&cam, &tr), 0)
+                (
+                    FrameKind::Scan(PointFormat::Kitti),
+                    files,
+                    kitti_lidar_xy(&cam, &tr),
+                    0,
+                )
             }
             DatasetSpec::Nclt(dir) => {
                 need_dir(dir)?;
                 let vel = dir.join("velodyne_sync");
                 need_dir(&vel)?;
                 let files = list_dir(&vel, "bin")?;
-                let rd = std::fs::read_dir(dir).map_err(|e| DatasetError::new(dir, e.to_string()))?;
+                let rd =
+                    std::fs::read_dir(dir).map_err(|e| DatasetError::new(dir, e.to_string()))?;
                 let mut gts: Vec<PathBuf> = rd
                     .filter_map(|e| e.ok().map(|e| e.path()))
                     .filter(|p| {
@@ -477,7 +505,10 @@ mod tests {
             "kitti-bev:/a/b".parse::<DatasetSpec>().unwrap(),
             DatasetSpec::KittiBev("/a/b".into())
         );
-        assert_eq!("nclt:x".parse::<DatasetSpec>().unwrap().to_string(), "nclt:x");
+        assert_eq!(
+            "nclt:x".parse::<DatasetSpec>().unwrap().to_string(),
+            "nclt:x"
+        );
         assert!("foo:/x".parse::<DatasetSpec>().is_err());
         assert!("/x".parse::<DatasetSpec>().is_err());
         assert!("kitti:".parse::<DatasetSpec>().is_err());
@@ -501,7 +532,12 @@ mod tests {
         let p = Path::new("pose.txt");
         assert!(parse_poses_3x4("1 2 3\n", p).is_err());
         assert!(parse_poses_3x4("1 2 3 4 5 6 7 8 9 10 11 x\n", p).is_err());
-        assert_eq!(parse_poses_3x4("\n0 0 0 1 0 0 0 2 0 0 0 3\n\n", p).unwrap().len(), 1);
+        assert_eq!(
+            parse_poses_3x4("\n0 0 0 1 0 0 0 2 0 0 0 3\n\n", p)
+                .unwrap()
+                .len(),
+            1
+        );
     }
 
     #[test]
@@ -535,11 +571,19 @@ mod tests {
         std::fs::create_dir(d.join("velodyne")).unwrap();
         std::fs::write(d.join("velodyne/000000.bin"), [0u8; 16]).unwrap();
         std::fs::write(d.join("velodyne/000001.bin"), [0u8; 16]).unwrap();
-        std::fs::write(d.join("calib.txt"), "P0: 1 0 0 0 0 1 0 0 0 0 1 0\nTr: 1 0 0 0 0 1 0 0 0 0 1 0\n").unwrap();
+        std::fs::write(
+            d.join("calib.txt"),
+            "P0: 1 0 0 0 0 1 0 0 0 0 1 0\nTr: 1 0 0 0 0 1 0 0 0 0 1 0\n",
+        )
+        .unwrap();
         std::fs::write(d.join("poses.txt"), "1 0 0 0 0 1 0 0 0 0 1 0\n").unwrap();
         let e = Dataset::open(&DatasetSpec::Kitti(d.clone())).unwrap_err();
         assert!(e.message.contains("1 poses but 2 scans"), "{e}");
-        std::fs::write(d.join("poses.txt"), "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1 7\n").unwrap();
+        std::fs::write(
+            d.join("poses.txt"),
+            "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1 7\n",
+        )
+        .unwrap();
         let ds = Dataset::open(&DatasetSpec::Kitti(d.clone())).unwrap();
         assert_eq!(ds.pose_xy(1), (0.0, 0.0));
         assert_eq!(ds.kind, FrameKind::Scan(PointFormat::Kitti));

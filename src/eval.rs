@@ -115,7 +115,11 @@ pub fn pr_sweep(top1: &[(f64, bool)], n_pos: usize) -> (Vec<PrPoint>, f64, f64) 
             i += 1;
         }
         let prec = tp as f64 / p as f64;
-        let rec = if n_pos > 0 { tp as f64 / n_pos as f64 } else { 0.0 };
+        let rec = if n_pos > 0 {
+            tp as f64 / n_pos as f64
+        } else {
+            0.0
+        };
         if prec + rec > 0.0 {
             best_f1 = best_f1.max(2.0 * prec * rec / (prec + rec));
         }
@@ -645,7 +649,9 @@ pub fn evaluate(
         }
         Protocol::Inter { query, .. } => {
             if dataset.is_empty() || query.is_empty() {
-                return Err(EvalError::Protocol("empty database or query dataset".into()));
+                return Err(EvalError::Protocol(
+                    "empty database or query dataset".into(),
+                ));
             }
         }
     }
@@ -741,7 +747,13 @@ mod tests {
         for t in [0.3, 0.0, 1.5, q0_angle, 1.4] {
             desc.extend(ang(t));
         }
-        let poses = vec![(0.0, 0.0), (10.0, 0.0), (20.0, 0.0), (0.5, 0.0), (100.0, 0.0)];
+        let poses = vec![
+            (0.0, 0.0),
+            (10.0, 0.0),
+            (20.0, 0.0),
+            (0.5, 0.0),
+            (100.0, 0.0),
+        ];
         (desc, poses)
     }
 
@@ -779,13 +791,23 @@ mod tests {
         let j = split_protocol(&desc, 2, &poses, 3, 0, 5.0, Storage::F32)
             .unwrap()
             .to_json();
-        assert!(j.starts_with("{\"queries_total\":2,\"queries_with_match\":1,\"recall_at\":{\"1\":1,"), "{j}");
+        assert!(
+            j.starts_with("{\"queries_total\":2,\"queries_with_match\":1,\"recall_at\":{\"1\":1,"),
+            "{j}"
+        );
     }
 
     #[test]
     fn online_by_hand() {
         // Path: 0, 10, 20, 30, then back at 0.5 (revisit of frame 0) and 60 (new).
-        let poses = vec![(0.0, 0.0), (10.0, 0.0), (20.0, 0.0), (30.0, 0.0), (0.5, 0.0), (60.0, 0.0)];
+        let poses = vec![
+            (0.0, 0.0),
+            (10.0, 0.0),
+            (20.0, 0.0),
+            (30.0, 0.0),
+            (0.5, 0.0),
+            (60.0, 0.0),
+        ];
         let mut desc = Vec::new();
         for t in [0.0, 0.5, 1.0, 1.5, 0.05, 1.45] {
             desc.extend(ang(t));

@@ -149,8 +149,7 @@ pub fn load_png(path: &Path) -> Result<GrayImage, ImageError> {
 /// Encode 8-bit grey pixels (`w * h`, row-major) as PNG bytes.
 #[cfg(feature = "png")]
 pub fn encode_png_gray8(w: usize, h: usize, pixels: &[u8]) -> Result<Vec<u8>, ImageError> {
-    if pixels.len() != w * h || w == 0 || h == 0 || w > u32::MAX as usize || h > u32::MAX as usize
-    {
+    if pixels.len() != w * h || w == 0 || h == 0 || w > u32::MAX as usize || h > u32::MAX as usize {
         return Err(ImageError::new(format!(
             "cannot encode {} pixels as a {w}x{h} PNG",
             pixels.len()
@@ -298,7 +297,11 @@ impl InputNorm {
 /// Build a `[N, C, H, W]` NCHW tensor from same-sized images, the grey
 /// channel replicated `channels` times (1 or 3). Errors if the images differ
 /// in size or `channels` is not 1 or 3.
-pub fn to_nchw(images: &[GrayImage], channels: usize, norm: &InputNorm) -> Result<Vec<f32>, String> {
+pub fn to_nchw(
+    images: &[GrayImage],
+    channels: usize,
+    norm: &InputNorm,
+) -> Result<Vec<f32>, String> {
     if channels != 1 && channels != 3 {
         return Err(format!("channels must be 1 or 3, got {channels}"));
     }
@@ -354,8 +357,7 @@ mod tests {
         let src = img(2, 2, &[0.0, 1.0, 2.0, 3.0]);
         let out = resize_bilinear(&src, 4, 4);
         let want = [
-            0.0, 0.25, 0.75, 1.0, 0.5, 0.75, 1.25, 1.5, 1.5, 1.75, 2.25, 2.5, 2.0, 2.25, 2.75,
-            3.0,
+            0.0, 0.25, 0.75, 1.0, 0.5, 0.75, 1.25, 1.5, 1.5, 1.75, 2.25, 2.5, 2.0, 2.25, 2.75, 3.0,
         ];
         for (a, b) in out.data.iter().zip(want) {
             assert!((a - b).abs() < 1e-6, "{:?}", out.data);
@@ -425,7 +427,10 @@ mod tests {
             let mut e = png::Encoder::new(&mut out, 1, 1);
             e.set_color(png::ColorType::Rgb);
             e.set_depth(png::BitDepth::Eight);
-            e.write_header().unwrap().write_image_data(&[255, 0, 0]).unwrap();
+            e.write_header()
+                .unwrap()
+                .write_image_data(&[255, 0, 0])
+                .unwrap();
         }
         assert!((decode_png(&out).unwrap().data[0] - 0.299).abs() < 1e-4);
         let mut out = Vec::new();
@@ -433,7 +438,10 @@ mod tests {
             let mut e = png::Encoder::new(&mut out, 1, 1);
             e.set_color(png::ColorType::Grayscale);
             e.set_depth(png::BitDepth::Sixteen);
-            e.write_header().unwrap().write_image_data(&[0x80, 0x00]).unwrap();
+            e.write_header()
+                .unwrap()
+                .write_image_data(&[0x80, 0x00])
+                .unwrap();
         }
         assert!((decode_png(&out).unwrap().data[0] - 32768.0 / 65535.0).abs() < 1e-6);
         let e = load_png(Path::new("/nonexistent/a.png")).unwrap_err();

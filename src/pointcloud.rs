@@ -186,9 +186,8 @@ impl PointFormat {
 }
 
 fn read_bytes(path: &Path) -> Result<Vec<u8>, PointCloudError> {
-    std::fs::read(path).map_err(|e| {
-        PointCloudError::new(PointCloudErrorKind::Io, e.to_string()).with_file(path)
-    })
+    std::fs::read(path)
+        .map_err(|e| PointCloudError::new(PointCloudErrorKind::Io, e.to_string()).with_file(path))
 }
 
 /// Parse a KITTI Velodyne scan: little-endian `f32` records `x, y, z,
@@ -434,8 +433,7 @@ fn parse_pcd_header(bytes: &[u8]) -> Result<(PcdHeader, usize), PointCloudError>
     if names.is_empty() {
         return Err(bad_header("FIELDS is empty"));
     }
-    if sizes.len() != names.len() || types.len() != names.len() || counts.len() != names.len()
-    {
+    if sizes.len() != names.len() || types.len() != names.len() || counts.len() != names.len() {
         return Err(bad_header(format!(
             "FIELDS has {} entries but SIZE {}, TYPE {}, COUNT {}",
             names.len(),
@@ -530,7 +528,10 @@ pub fn read_pcd(bytes: &[u8]) -> Result<PointCloud, PointCloudError> {
     match h.data {
         PcdData::Binary => {
             let need = h.points.checked_mul(h.record_bytes).ok_or_else(|| {
-                PointCloudError::new(PointCloudErrorKind::TooLarge, "POINTS * record size overflows")
+                PointCloudError::new(
+                    PointCloudErrorKind::TooLarge,
+                    "POINTS * record size overflows",
+                )
             })?;
             if need > body.len() {
                 let kind = if h.points > body.len() {
@@ -551,7 +552,8 @@ pub fn read_pcd(bytes: &[u8]) -> Result<PointCloud, PointCloudError> {
             }
             pc = PointCloud::with_capacity(h.points);
             raw_i = Vec::with_capacity(h.points);
-            let get = |rec: &[u8], f: &PcdField| f.ty.decode(&rec[f.byte_offset..f.byte_offset + f.size]);
+            let get =
+                |rec: &[u8], f: &PcdField| f.ty.decode(&rec[f.byte_offset..f.byte_offset + f.size]);
             for rec in body[..need].chunks_exact(h.record_bytes.max(1)) {
                 let (x, y, z) = (get(rec, fx), get(rec, fy), get(rec, fz));
                 let i = fi.map(|f| get(rec, f)).unwrap_or(0.0);
@@ -736,8 +738,14 @@ mod tests {
     #[test]
     fn pcd_binary_mixed_types() {
         // x y z as F8, intensity U2, plus an ignored ring U1 field
-        let mut b = pcd_header("x y z intensity ring", "8 8 8 2 1", "F F F U U", 2, "binary")
-            .into_bytes();
+        let mut b = pcd_header(
+            "x y z intensity ring",
+            "8 8 8 2 1",
+            "F F F U U",
+            2,
+            "binary",
+        )
+        .into_bytes();
         for (x, i) in [(1.0f64, 65535u16), (2.0, 0)] {
             b.extend(x.to_le_bytes());
             b.extend((x * 2.0).to_le_bytes());

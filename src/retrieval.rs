@@ -378,7 +378,9 @@ mod tests {
         for _ in 0..n {
             let v: Vec<f32> = (0..d)
                 .map(|_| {
-                    s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    s = s
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
                     ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
                 })
                 .collect();

@@ -6,7 +6,7 @@
 #![cfg(feature = "png")]
 
 use edgelpr::dataset::{Dataset, DatasetSpec};
-use edgelpr::eval::{evaluate, EvalOptions, Embedder, Protocol, ProtocolResult};
+use edgelpr::eval::{evaluate, Embedder, EvalOptions, Protocol, ProtocolResult};
 use edgelpr::retrieval::Storage;
 use std::path::PathBuf;
 
@@ -21,7 +21,10 @@ fn data_dir(test: &str) -> Option<PathBuf> {
         return Some(p);
     }
     if std::env::var("CI").as_deref() == Ok("true") {
-        panic!("{test}: real data not found at {} (set EDGELPR_DATA)", p.display());
+        panic!(
+            "{test}: real data not found at {} (set EDGELPR_DATA)",
+            p.display()
+        );
     }
     eprintln!("{test}: skipped (no data at {})", p.display());
     None
@@ -37,7 +40,13 @@ impl Embedder for Thumbnail {
     fn input_size(&self) -> (usize, usize) {
         (16, 16)
     }
-    fn embed_batch(&self, images: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>, String> {
+    fn embed_batch(
+        &self,
+        images: &[f32],
+        n: usize,
+        h: usize,
+        w: usize,
+    ) -> Result<Vec<f32>, String> {
         assert_eq!(images.len(), n * h * w);
         let mut out = images.to_vec();
         for row in out.chunks_exact_mut(h * w) {
@@ -56,16 +65,31 @@ fn run(seq: &str, db_size: usize, want_total: usize, want_match: usize) {
         .parse()
         .unwrap();
     let ds = Dataset::open(&spec).unwrap();
-    let proto = Protocol::Split { db_size, gap: 200, pos_dist: 5.0 };
+    let proto = Protocol::Split {
+        db_size,
+        gap: 200,
+        pos_dist: 5.0,
+    };
     let mut calls = 0;
-    let rep = evaluate(&Thumbnail, &ds, &proto, &EvalOptions::default(), &mut |done, total| {
-        calls += 1;
-        assert!(done <= total);
-    })
+    let rep = evaluate(
+        &Thumbnail,
+        &ds,
+        &proto,
+        &EvalOptions::default(),
+        &mut |done, total| {
+            calls += 1;
+            assert!(done <= total);
+        },
+    )
     .unwrap();
     assert!(calls > 0);
-    let ProtocolResult::Retrieval(r) = &rep.result else { panic!("split gives retrieval metrics") };
-    assert_eq!((r.queries_total, r.queries_with_match), (want_total, want_match));
+    let ProtocolResult::Retrieval(r) = &rep.result else {
+        panic!("split gives retrieval metrics")
+    };
+    assert_eq!(
+        (r.queries_total, r.queries_with_match),
+        (want_total, want_match)
+    );
     let r1 = r.recall(1).unwrap();
     let r20 = r.recall(20).unwrap();
     assert!(r1 > 0.0 && r1 <= r20 && r20 <= 1.0);
@@ -85,9 +109,12 @@ fn run(seq: &str, db_size: usize, want_total: usize, want_match: usize) {
         rep.frames as f64 / rep.embed_seconds
     );
     // The compressed indexes must give (nearly) the same answer.
-    let desc = edgelpr::eval::embed_dataset(&Thumbnail, &ds, &EvalOptions::default(), &mut |_, _| {}).unwrap();
+    let desc =
+        edgelpr::eval::embed_dataset(&Thumbnail, &ds, &EvalOptions::default(), &mut |_, _| {})
+            .unwrap();
     for st in [Storage::F16, Storage::I8] {
-        let q = edgelpr::eval::split_protocol(&desc, 256, ds.poses_xy(), db_size, 200, 5.0, st).unwrap();
+        let q = edgelpr::eval::split_protocol(&desc, 256, ds.poses_xy(), db_size, 200, 5.0, st)
+            .unwrap();
         let q1 = q.recall(1).unwrap();
         println!("kitti_bev/{seq} storage {}: R@1 {q1:.4}", st.name());
         assert_eq!(q.queries_with_match, want_match);
@@ -112,9 +139,21 @@ fn kitti_bev_06_online() {
         return;
     };
     let ds = Dataset::open(&DatasetSpec::KittiBev(dir.join("kitti_bev/06"))).unwrap();
-    let proto = Protocol::Online { exclusion: 100, pos_dist: 5.0 };
-    let rep = evaluate(&Thumbnail, &ds, &proto, &EvalOptions::default(), &mut |_, _| {}).unwrap();
-    let ProtocolResult::Online(r) = &rep.result else { panic!("online result") };
+    let proto = Protocol::Online {
+        exclusion: 100,
+        pos_dist: 5.0,
+    };
+    let rep = evaluate(
+        &Thumbnail,
+        &ds,
+        &proto,
+        &EvalOptions::default(),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let ProtocolResult::Online(r) = &rep.result else {
+        panic!("online result")
+    };
     assert_eq!(r.queries_total, ds.len() - 101);
     assert!(r.queries_with_match > 0 && r.max_f1 > 0.0);
     println!(
