@@ -16,16 +16,25 @@
 //! ```
 //!
 //! Layering: `edgelpr-weights` knows files, `edgelpr-kernels` knows memory and math,
-//! this crate knows graphs: [`ir`] -> [`passes`] -> [`plan`] -> [`exec`].
+//! this crate knows graphs: [`ir`] -> [`passes`] -> [`plan`] -> [`exec`]. Around the
+//! network: [`pointcloud`] readers and [`bev`] projection make the input, [`image`]
+//! loads BEV PNGs, [`retrieval`] indexes descriptors, [`dataset`] and [`eval`] run the
+//! paper's place-recognition protocols.
 
 pub mod bench;
+pub mod bev;
+pub mod dataset;
 pub mod error;
+pub mod eval;
 pub mod exec;
+pub mod image;
 pub mod ir;
 pub mod model;
 pub mod models;
 pub mod passes;
 pub mod plan;
+pub mod pointcloud;
+pub mod retrieval;
 
 pub use edgelpr_kernels::Isa;
 pub use error::{Error, ErrorKind, Result};
