@@ -3,7 +3,14 @@
 
 use clap::{Args, Parser, Subcommand};
 use edgelpr::bench::{self, BenchConfig};
-use edgelpr::{Engine, EngineOptions, Error, Isa, Model, Result};
+use edgelpr::bev::{BevConfig, BevMode};
+use edgelpr::dataset::{Dataset, DatasetSpec};
+use edgelpr::embedder::ModelEmbedder;
+use edgelpr::eval::{evaluate, write_pr_curve_csv, EvalOptions, Protocol, ProtocolResult};
+use edgelpr::image::InputNorm;
+use edgelpr::pointcloud::PointFormat;
+use edgelpr::retrieval::Storage;
+use edgelpr::{Engine, EngineOptions, Error, ErrorKind, Isa, Model, Result};
 use edgelpr_weights::{write_safetensors, OwnedTensor, WeightFile};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -28,6 +35,93 @@ enum Command {
     Embed(EmbedArgs),
     /// Measure latency and throughput (built-in random weights when no model is given).
     Bench(BenchArgs),
+    /// Project a LiDAR scan to a bird's-eye-view image (PNG).
+    Bev(BevArgs),
+    /// Place-recognition accuracy on a dataset: Recall@1/5/10/20, MRR, max F1, PR-AUC.
+    Eval(EvalArgs),
+}
+
+#[derive(Args)]
+struct BevArgs {
+    /// Scan file: KITTI / NCLT velodyne .bin or PCD.
+    #[arg(long)]
+    input: PathBuf,
+    /// Scan format: kitti (f32 x, y, z, reflectance), nclt (velodyne_sync u16 records), pcd.
+    #[arg(long)]
+    format: String,
+    /// Output PNG (8-bit grey).
+    #[arg(long)]
+    output: PathBuf,
+    /// Image side in pixels.
+    #[arg(long, default_value_t = 256)]
+    size: usize,
+    /// Half-width of the covered square, metres (the image spans -range..+range around the sensor).
+    #[arg(long, default_value_t = 40.0)]
+    range: f32,
+    /// Ignore points below this height (metres, z up).
+    #[arg(long, allow_hyphen_values = true)]
+    z_min: Option<f32>,
+    /// Ignore points above this height (metres, z up).
+    #[arg(long, allow_hyphen_values = true)]
+    z_max: Option<f32>,
+    /// Pixel value: intensity (max reflectance per cell) or density (points per cell, capped).
+    #[arg(long, default_value = "intensity")]
+    mode: String,
+    /// Point count at which a density cell saturates.
+    #[arg(long, default_value_t = 10.0)]
+    density_cap: f32,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// Weight file (.safetensors).
+    #[arg(long)]
+    model: PathBuf,
+    /// Dataset: kitti:DIR (velodyne/*.bin, poses.txt, calib.txt), kitti-bev:DIR (imgs/*.png,
+    /// pose.txt), nclt:DIR (velodyne_sync/*.bin, groundtruth_*.csv).
+    #[arg(long)]
+    dataset: String,
+    /// Numeric precision.
+    #[arg(long, default_value = "f32")]
+    precision: String,
+    /// split: database = frames [0, N), queries = frames >= N + gap (BEVPlace's KITTI
+    /// regime); online: each frame searches all frames older than --exclusion (loop closure).
+    #[arg(long, default_value = "split")]
+    protocol: String,
+    /// Database size N for the split protocol (default: BEVPlace's value for KITTI 00, 02,
+    /// 05, 06 when the directory is named so: 3000, 3400, 1000, 600).
+    #[arg(long)]
+    db_size: Option<usize>,
+    /// Frames between database and queries (split protocol).
+    #[arg(long, default_value_t = 200)]
+    gap: usize,
+    /// A database frame within this xy distance (metres) of the query is a true match.
+    #[arg(long, default_value_t = 5.0)]
+    pos_dist: f64,
+    /// Recent frames excluded from the search (online protocol).
+    #[arg(long, default_value_t = 100)]
+    exclusion: usize,
+    /// A second session as queries, the --dataset one as database (inter-sequence regime).
+    #[arg(long)]
+    query_dataset: Option<String>,
+    /// Descriptor storage in the index: f32, f16 or i8.
+    #[arg(long, default_value = "f32")]
+    storage: String,
+    /// Input size (square); default: the model's input_size metadata, else 256.
+    #[arg(long)]
+    size: Option<usize>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Images per engine run.
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Print the report as one JSON object.
+    #[arg(long)]
+    json: bool,
+    /// Write the top-1 precision-recall curve as CSV (threshold, precision, recall).
+    #[arg(long)]
+    pr_curve: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -101,6 +195,8 @@ pub fn main() -> Result<()> {
         Command::Inspect(a) => inspect(a),
         Command::Embed(a) => embed(a),
         Command::Bench(a) => run_bench(a),
+        Command::Bev(a) => bev(a),
+        Command::Eval(a) => eval(a),
     }
 }
 
@@ -343,6 +439,188 @@ fn run_bench(a: BenchArgs) -> Result<()> {
                 m.gmacs,
                 mib(m.arena_bytes)
             );
+        }
+    }
+    Ok(())
+}
+
+fn bev(a: BevArgs) -> Result<()> {
+    let format: PointFormat = a.format.parse().map_err(Error::input)?;
+    let mode = match a.mode.as_str() {
+        "intensity" => BevMode::Intensity,
+        "density" => BevMode::Density { cap: a.density_cap },
+        other => {
+            return Err(Error::input(format!(
+                "unknown --mode `{other}` (expected intensity or density)"
+            )))
+        }
+    };
+    let cfg = BevConfig {
+        size: a.size,
+        range_m: a.range,
+        z_min: a.z_min,
+        z_max: a.z_max,
+        mode,
+    };
+    cfg.validate().map_err(Error::input)?;
+    let cloud = format
+        .read_file(&a.input)
+        .map_err(|e| Error::new(ErrorKind::InvalidFile, e.to_string()))?;
+    let t = std::time::Instant::now();
+    let img = edgelpr::bev::project(&cloud, &cfg);
+    let took = t.elapsed();
+    img.write_png(&a.output)
+        .map_err(|e| Error::new(ErrorKind::Io, e.to_string()))?;
+    let lit = img.data.iter().filter(|v| **v > 0.0).count();
+    eprintln!(
+        "edgelpr: {} points ({} non-finite skipped) -> {}x{} BEV, {lit} cells lit, projected in {:.3} ms, written to {}",
+        cloud.len(),
+        cloud.skipped_nonfinite,
+        img.width,
+        img.height,
+        took.as_secs_f64() * 1e3,
+        a.output.display()
+    );
+    Ok(())
+}
+
+/// BEVPlace's database size for the KITTI sequences it evaluates, from a directory name.
+fn bevplace_db_size(spec: &str) -> Option<usize> {
+    let name = spec.trim_end_matches('/').rsplit(['/', ':']).next()?;
+    match name {
+        "00" => Some(3000),
+        "02" => Some(3400),
+        "05" => Some(1000),
+        "06" => Some(600),
+        _ => None,
+    }
+}
+
+fn eval(a: EvalArgs) -> Result<()> {
+    check_precision(&a.precision)?;
+    let model = Model::load(&a.model)?;
+    let storage: Storage = a.storage.parse().map_err(Error::input)?;
+    let spec: DatasetSpec = a.dataset.parse().map_err(Error::input)?;
+    let dataset =
+        Dataset::open(&spec).map_err(|e| Error::new(ErrorKind::InvalidFile, e.to_string()))?;
+    let query = match &a.query_dataset {
+        Some(q) => {
+            let qs: DatasetSpec = q.parse().map_err(Error::input)?;
+            Some(
+                Dataset::open(&qs)
+                    .map_err(|e| Error::new(ErrorKind::InvalidFile, e.to_string()))?,
+            )
+        }
+        None => None,
+    };
+    let protocol = match (a.protocol.as_str(), &query) {
+        (_, Some(q)) => Protocol::Inter {
+            query: q,
+            pos_dist: a.pos_dist,
+        },
+        ("split", None) => {
+            let db_size = a
+                .db_size
+                .or_else(|| bevplace_db_size(&a.dataset))
+                .ok_or_else(|| {
+                    Error::input(format!(
+                        "--db-size is needed for the split protocol on {} ({} frames)",
+                        a.dataset,
+                        dataset.len()
+                    ))
+                })?;
+            Protocol::Split {
+                db_size,
+                gap: a.gap,
+                pos_dist: a.pos_dist,
+            }
+        }
+        ("online", None) => Protocol::Online {
+            exclusion: a.exclusion,
+            pos_dist: a.pos_dist,
+        },
+        (other, None) => {
+            return Err(Error::input(format!(
+                "unknown --protocol `{other}` (expected split or online)"
+            )))
+        }
+    };
+    let size = a.size.unwrap_or_else(|| model.input_size());
+    let norm = InputNorm::from_metadata(model.metadata())
+        .map_err(|e| Error::model(format!("{}: {e}", a.model.display())))?;
+    let threads = a.threads.unwrap_or_else(default_threads);
+    let embedder = ModelEmbedder::new(&model, size, size, threads, None);
+    let opts = EvalOptions {
+        batch_size: a.batch.max(1),
+        storage,
+        norm,
+        ..EvalOptions::default()
+    };
+    let quiet = a.json;
+    let mut progress = |done: usize, total: usize| {
+        if !quiet {
+            eprint!("\redgelpr: embedded {done}/{total} frames");
+            if done == total {
+                eprintln!();
+            }
+        }
+    };
+    let report = evaluate(&embedder, &dataset, &protocol, &opts, &mut progress)
+        .map_err(|e| Error::new(ErrorKind::InvalidFile, e.to_string()))?;
+    if let Some(path) = &a.pr_curve {
+        write_pr_curve_csv(path, report.result.pr_curve())
+            .map_err(|e| Error::new(ErrorKind::Io, format!("{}: {e}", path.display())))?;
+    }
+    if a.json {
+        println!("{}", report.to_json());
+        return Ok(());
+    }
+    println!(
+        "model      {} ({}, {}x{}, d={}, {})",
+        a.model.display(),
+        model.family(),
+        size,
+        size,
+        model.descriptor_dim(),
+        a.precision
+    );
+    println!(
+        "dataset    {} ({} frames{})",
+        a.dataset,
+        dataset.len(),
+        query
+            .as_ref()
+            .map(|q| format!(", queries from {} frames", q.len()))
+            .unwrap_or_default()
+    );
+    println!("protocol   {}", report.protocol);
+    println!(
+        "speed      {:.1} frames/s embedding (load + BEV + network), search {:.3} s",
+        report.frames as f64 / report.embed_seconds.max(1e-9),
+        report.search_seconds
+    );
+    match &report.result {
+        ProtocolResult::Retrieval(r) => {
+            println!(
+                "queries    {} with a true match (of {})",
+                r.queries_with_match, r.queries_total
+            );
+            let recalls: Vec<String> = r
+                .recall_at
+                .iter()
+                .map(|(k, v)| format!("R@{k} {v:.3}"))
+                .collect();
+            println!("recall     {}", recalls.join("  "));
+            println!("MRR        {:.3}", r.mrr);
+            println!("max F1     {:.3}   PR-AUC {:.3}", r.max_f1, r.pr_auc);
+        }
+        ProtocolResult::Online(r) => {
+            println!(
+                "queries    {} revisits (of {} frames searched)",
+                r.queries_with_match, r.queries_total
+            );
+            println!("recall     R@1 {:.3}", r.recall_at_1);
+            println!("max F1     {:.3}   PR-AUC {:.3}", r.max_f1, r.pr_auc);
         }
     }
     Ok(())

@@ -202,7 +202,7 @@ impl Executor {
 /// [`MIN_PIXELS_PER_TASK`] (multiples of 8).
 fn chunks(total: usize, threads: usize) -> Vec<std::ops::Range<usize>> {
     if threads <= 1 || total < 2 * MIN_PIXELS_PER_TASK {
-        return vec![0..total];
+        return std::iter::once(0..total).collect();
     }
     let n = (threads * 4).min(total / MIN_PIXELS_PER_TASK).max(1);
     let per = total.div_ceil(n).div_ceil(8) * 8;
@@ -241,10 +241,7 @@ unsafe fn run_step(step: &Step, arena: ArenaPtr, threads: usize, isa: edgelpr_ke
                 // SAFETY: each chunk's pixels are disjoint, so these output slices are
                 // disjoint sub-spans of the step's output span.
                 let o = unsafe {
-                    arena.slice_mut(
-                        out.skip_pixels(range.start),
-                        (npix - 1) * ov.stride + ov.c,
-                    )
+                    arena.slice_mut(out.skip_pixels(range.start), (npix - 1) * ov.stride + ov.c)
                 };
                 let res = residual.map(|r| {
                     // SAFETY: a sub-span of an input span.

@@ -24,6 +24,7 @@
 pub mod bench;
 pub mod bev;
 pub mod dataset;
+pub mod embedder;
 pub mod error;
 pub mod eval;
 pub mod exec;

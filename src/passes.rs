@@ -71,12 +71,12 @@ pub fn fold_batchnorm(g: &mut Graph) -> usize {
         };
         let per_oc = conv.weight.len() / conv.oc;
         let mut bias = conv.bias.take().unwrap_or_else(|| vec![0.0; conv.oc]);
-        for o in 0..conv.oc {
+        for (o, (b, ws)) in bias.iter_mut().zip(conv.weight.chunks_exact_mut(per_oc)).enumerate() {
             let s = bn.gamma[o] as f64 / (bn.var[o] as f64 + bn.eps as f64).sqrt();
-            for w in &mut conv.weight[o * per_oc..(o + 1) * per_oc] {
+            for w in ws {
                 *w = (*w as f64 * s) as f32;
             }
-            bias[o] = (bn.beta[o] as f64 + (bias[o] as f64 - bn.mean[o] as f64) * s) as f32;
+            *b = (bn.beta[o] as f64 + (*b as f64 - bn.mean[o] as f64) * s) as f32;
         }
         conv.bias = Some(bias);
         g.nodes[p].output = out;
