@@ -357,7 +357,7 @@ fn run_bench(a: BenchArgs) -> Result<()> {
     for p in &a.precision {
         check_precision(p)?;
     }
-    if a.batch.iter().any(|&b| b == 0) {
+    if a.batch.contains(&0) {
         return Err(Error::input("--batch sizes must be at least 1"));
     }
     let threads = a.threads.unwrap_or_else(default_threads);

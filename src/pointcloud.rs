@@ -193,7 +193,7 @@ fn read_bytes(path: &Path) -> Result<Vec<u8>, PointCloudError> {
 /// Parse a KITTI Velodyne scan: little-endian `f32` records `x, y, z,
 /// reflectance`. Reflectance is clamped to 0..1.
 pub fn read_kitti_bin(bytes: &[u8]) -> Result<PointCloud, PointCloudError> {
-    if bytes.len() % 16 != 0 {
+    if !bytes.len().is_multiple_of(16) {
         return Err(PointCloudError::new(
             PointCloudErrorKind::BadSize,
             format!(
@@ -220,7 +220,7 @@ pub fn read_kitti_bin_file(path: &Path) -> Result<PointCloud, PointCloudError> {
 /// u8 intensity, u8 laser_id>` (little-endian), `metres = raw * 0.005 - 100`.
 /// z is negated (NCLT's z points down); intensity is `raw / 255`.
 pub fn read_nclt_bin(bytes: &[u8]) -> Result<PointCloud, PointCloudError> {
-    if bytes.len() % 8 != 0 {
+    if !bytes.len().is_multiple_of(8) {
         return Err(PointCloudError::new(
             PointCloudErrorKind::BadSize,
             format!(

@@ -196,7 +196,7 @@ impl DescriptorIndex {
     /// non-finite value without adding anything.
     pub fn add(&mut self, rows: &[f32]) -> Result<(), String> {
         let d = self.dim;
-        if rows.len() % d != 0 {
+        if !rows.len().is_multiple_of(d) {
             return Err(format!(
                 "{} values is not a whole number of {d}-dimensional descriptors",
                 rows.len()

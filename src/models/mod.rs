@@ -160,7 +160,7 @@ impl<'k, 'a> Builder<'k, 'a> {
             return Err(bad("expected a non-empty 4-D conv weight"));
         }
         let (oc, icg, kh, kw) = (s[0], s[1], s[2], s[3]);
-        if ic % icg != 0 || oc % (ic / icg) != 0 {
+        if !ic.is_multiple_of(icg) || oc % (ic / icg) != 0 {
             return Err(bad(&format!(
                 "it cannot take the {ic} channels of the previous layer"
             )));

@@ -97,7 +97,7 @@ fn unit_forward(b: &mut Builder, x: TensorId, p: &str) -> Result<TensorId> {
         (a, branch2(b, x, p, 2)?)
     } else {
         let c = b.g.channels(x);
-        if c % 2 != 0 {
+        if !c.is_multiple_of(2) {
             return Err(Error::model(format!(
                 "`{p}`: cannot split {c} channels in half"
             )));
