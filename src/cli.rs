@@ -10,7 +10,7 @@ use edgelpr::eval::{evaluate, write_pr_curve_csv, EvalOptions, Protocol, Protoco
 use edgelpr::image::InputNorm;
 use edgelpr::pointcloud::PointFormat;
 use edgelpr::retrieval::Storage;
-use edgelpr::{Engine, EngineOptions, Error, ErrorKind, Isa, Model, Result};
+use edgelpr::{Engine, EngineOptions, Error, ErrorKind, Isa, Model, Precision, Result};
 use edgelpr_weights::{write_safetensors, OwnedTensor, WeightFile};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -321,6 +321,7 @@ fn embed(a: EmbedArgs) -> Result<()> {
                 threads,
                 isa: None,
                 keep_taps: false,
+                precision: a.precision.parse()?,
             };
             engine = Some((
                 b,
@@ -549,7 +550,15 @@ fn eval(a: EvalArgs) -> Result<()> {
     let norm = InputNorm::from_metadata(model.metadata())
         .map_err(|e| Error::model(format!("{}: {e}", a.model.display())))?;
     let threads = a.threads.unwrap_or_else(default_threads);
-    let embedder = ModelEmbedder::new(&model, size, size, threads, None);
+    let precision: Precision = a.precision.parse()?;
+    let embedder = ModelEmbedder::new(
+        &model,
+        EngineOptions {
+            threads,
+            precision,
+            ..EngineOptions::new(size)
+        },
+    );
     let opts = EvalOptions {
         batch_size: a.batch.max(1),
         storage,

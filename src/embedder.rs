@@ -4,33 +4,23 @@
 
 use crate::eval::Embedder;
 use crate::model::{Engine, EngineOptions, Model};
-use crate::Isa;
 use std::collections::HashMap;
 use std::sync::Mutex;
 
 /// A [`Model`] behind the [`Embedder`] trait.
 pub struct ModelEmbedder<'m> {
     model: &'m Model,
-    size: (usize, usize),
-    threads: usize,
-    isa: Option<Isa>,
+    options: EngineOptions,
     engines: Mutex<HashMap<usize, Engine>>,
 }
 
 impl<'m> ModelEmbedder<'m> {
-    /// Embeds at `height x width` (usually [`Model::input_size`]) with `threads` threads.
-    pub fn new(
-        model: &'m Model,
-        height: usize,
-        width: usize,
-        threads: usize,
-        isa: Option<Isa>,
-    ) -> Self {
+    /// Embeds with `options` (input size, threads, ISA cap, precision); the batch size
+    /// and channel count are set per call.
+    pub fn new(model: &'m Model, options: EngineOptions) -> Self {
         ModelEmbedder {
             model,
-            size: (height, width),
-            threads,
-            isa,
+            options,
             engines: Mutex::new(HashMap::new()),
         }
     }
@@ -48,6 +38,12 @@ impl Embedder for ModelEmbedder<'_> {
         h: usize,
         w: usize,
     ) -> Result<Vec<f32>, String> {
+        if (h, w) != (self.options.height, self.options.width) {
+            return Err(format!(
+                "embedder planned for {}x{}, got {h}x{w}",
+                self.options.height, self.options.width
+            ));
+        }
         let mut engines = self
             .engines
             .lock()
@@ -58,26 +54,16 @@ impl Embedder for ModelEmbedder<'_> {
                 let opts = EngineOptions {
                     batch: n,
                     in_channels: 1,
-                    height: h,
-                    width: w,
-                    threads: self.threads,
-                    isa: self.isa,
                     keep_taps: false,
+                    ..self.options
                 };
                 v.insert(Engine::new(self.model, opts).map_err(|e| e.message)?)
             }
         };
-        let o = engine.plan().options;
-        if (o.height, o.width) != (h, w) {
-            return Err(format!(
-                "embedder planned for {}x{}, got {h}x{w}",
-                o.height, o.width
-            ));
-        }
         engine.embed(images).map(|d| d.l2).map_err(|e| e.message)
     }
 
     fn input_size(&self) -> (usize, usize) {
-        self.size
+        (self.options.height, self.options.width)
     }
 }

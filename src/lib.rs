@@ -39,5 +39,5 @@ pub mod retrieval;
 
 pub use edgelpr_kernels::Isa;
 pub use error::{Error, ErrorKind, Result};
-pub use model::{Descriptors, Engine, EngineOptions, LoadOptions, Model, ParamCounts};
+pub use model::{Descriptors, Engine, EngineOptions, LoadOptions, Model, ParamCounts, Precision};
 pub use models::Family;

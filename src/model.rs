@@ -197,6 +197,49 @@ fn count_params(keys: &KeyMap, family: Family, unused: &[String]) -> ParamCounts
     c
 }
 
+/// Numeric precision of weights and activations.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum Precision {
+    /// IEEE single precision everywhere.
+    #[default]
+    F32,
+    /// Half-precision weights and activations.
+    F16,
+    /// Static int8 quantisation (needs a calibrated model).
+    Int8,
+}
+
+impl Precision {
+    /// `f32`, `f16` or `int8`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::F16 => "f16",
+            Precision::Int8 => "int8",
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Precision> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "f32" | "fp32" => Ok(Precision::F32),
+            "f16" | "fp16" => Ok(Precision::F16),
+            "int8" | "i8" => Ok(Precision::Int8),
+            other => Err(Error::input(format!(
+                "unknown precision `{other}` (expected f32, f16 or int8)"
+            ))),
+        }
+    }
+}
+
 /// How to plan and run a model.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct EngineOptions {
@@ -214,6 +257,8 @@ pub struct EngineOptions {
     pub isa: Option<Isa>,
     /// Keep intermediate module outputs readable ([`Engine::tap`]).
     pub keep_taps: bool,
+    /// Numeric precision.
+    pub precision: Precision,
 }
 
 impl EngineOptions {
@@ -227,6 +272,7 @@ impl EngineOptions {
             threads: 1,
             isa: None,
             keep_taps: false,
+            precision: Precision::F32,
         }
     }
 }
@@ -252,6 +298,12 @@ pub struct Engine {
 impl Engine {
     /// Plans `model` for `opts`. The ISA is chosen here, once.
     pub fn new(model: &Model, opts: EngineOptions) -> Result<Engine> {
+        if opts.precision != Precision::F32 {
+            return Err(Error::input(format!(
+                "precision {} is not supported by this build yet (f32 is)",
+                opts.precision
+            )));
+        }
         let best = Isa::selected().map_err(Error::input)?;
         let isa = opts.isa.map_or(best, |cap| cap.min(best));
         let plan = build_plan(

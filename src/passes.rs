@@ -71,7 +71,11 @@ pub fn fold_batchnorm(g: &mut Graph) -> usize {
         };
         let per_oc = conv.weight.len() / conv.oc;
         let mut bias = conv.bias.take().unwrap_or_else(|| vec![0.0; conv.oc]);
-        for (o, (b, ws)) in bias.iter_mut().zip(conv.weight.chunks_exact_mut(per_oc)).enumerate() {
+        for (o, (b, ws)) in bias
+            .iter_mut()
+            .zip(conv.weight.chunks_exact_mut(per_oc))
+            .enumerate()
+        {
             let s = bn.gamma[o] as f64 / (bn.var[o] as f64 + bn.eps as f64).sqrt();
             for w in ws {
                 *w = (*w as f64 * s) as f32;

@@ -6,7 +6,7 @@ use edgelpr::dataset::{Dataset, DatasetSpec};
 use edgelpr::embedder::ModelEmbedder;
 use edgelpr::eval::{evaluate, EvalOptions, Protocol, ProtocolResult};
 use edgelpr::image::InputNorm;
-use edgelpr::Model;
+use edgelpr::{EngineOptions, Model};
 use std::path::PathBuf;
 
 fn shared(var: &str, sub: &str, test: &str) -> Option<PathBuf> {
@@ -44,7 +44,13 @@ fn trained_shufflenet_matches_pytorch_recall_on_kitti06() {
         .parse()
         .unwrap();
     let ds = Dataset::open(&spec).unwrap_or_else(|e| panic!("{e}"));
-    let emb = ModelEmbedder::new(&model, 151, 151, 2, None);
+    let emb = ModelEmbedder::new(
+        &model,
+        EngineOptions {
+            threads: 2,
+            ..EngineOptions::new(151)
+        },
+    );
     let opts = EvalOptions {
         norm: InputNorm::from_metadata(model.metadata()).unwrap(),
         ..EvalOptions::default()

@@ -35,6 +35,7 @@ fn check_fixture(
         threads,
         isa: Some(isa),
         keep_taps: taps,
+        precision: edgelpr::Precision::F32,
     };
     let mut engine = Engine::new(&model, opts).unwrap_or_else(|e| panic!("{e}"));
     let got = engine.embed(&input).unwrap_or_else(|e| panic!("{e}"));

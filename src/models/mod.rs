@@ -204,7 +204,11 @@ impl<'k, 'a> Builder<'k, 'a> {
             var: self.tensor(&format!("{prefix}.running_var"), &c)?,
             eps,
         };
-        if let Some(v) = op.var.iter().find(|v| v.is_nan() || **v < 0.0 || v.is_infinite()) {
+        if let Some(v) = op
+            .var
+            .iter()
+            .find(|v| v.is_nan() || **v < 0.0 || v.is_infinite())
+        {
             return Err(Error::model(format!(
                 "{}: `{}{prefix}.running_var` holds {v}: a variance must be finite and >= 0",
                 self.file(),
