@@ -155,6 +155,13 @@ impl Executor {
         ))
     }
 
+    /// Tensor `t`'s values (dense NHWC f32) after a run of a plan built with
+    /// `keep_all`.
+    pub fn read_tensor(&self, t: crate::ir::TensorId) -> Option<Vec<f32>> {
+        let r = self.plan.tensors.iter().find(|(id, _)| *id == t)?.1;
+        Some(self.gather(r))
+    }
+
     /// Copies named output `name` (an `[n, 1, 1, d]` vector output) into `out` (`n * d`).
     pub fn read_into(&self, name: &str, out: &mut [f32]) -> Result<()> {
         let r = self

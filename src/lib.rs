@@ -35,6 +35,7 @@ pub mod models;
 pub mod passes;
 pub mod plan;
 pub mod pointcloud;
+pub mod quant;
 pub mod retrieval;
 
 pub use edgelpr_kernels::Isa;

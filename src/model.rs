@@ -315,6 +315,7 @@ impl Engine {
                 width: opts.width,
                 isa,
                 keep_taps: opts.keep_taps,
+                keep_all: false,
             },
         )?;
         Ok(Engine {

@@ -65,6 +65,9 @@ pub struct PlanOptions {
     pub isa: Isa,
     /// Keep the graph's taps (intermediate module outputs) readable after a run.
     pub keep_taps: bool,
+    /// Keep every tensor readable after a run (no memory reuse): what calibration
+    /// needs to see all activations of one run.
+    pub keep_all: bool,
 }
 
 /// Where a tensor lives: a byte offset in the arena, its NHWC view (in elements) and
@@ -187,6 +190,8 @@ pub struct Plan {
     pub input: Region,
     /// Named outputs (`descriptor`, `descriptor_l2`), as `[n, 1, 1, d]` regions.
     pub outputs: Vec<(String, Region)>,
+    /// Every tensor's region, by tensor id (when [`PlanOptions::keep_all`]).
+    pub tensors: Vec<(TensorId, Region)>,
     /// Named taps (when [`PlanOptions::keep_taps`]).
     pub taps: Vec<(String, Region)>,
     /// Sum of all activation buffer sizes without reuse, in bytes (for reports).
@@ -352,6 +357,9 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
     for &t in &observed {
         last[alias[t].root] = forever;
     }
+    if opts.keep_all {
+        last.iter_mut().for_each(|l| *l = forever);
+    }
 
     // Place roots: largest first, lowest non-colliding offset.
     let elem = |_t: TensorId| Elem::F32;
@@ -511,6 +519,14 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
         outputs: named(&g.outputs),
         taps: if opts.keep_taps {
             named(&g.taps)
+        } else {
+            Vec::new()
+        },
+        tensors: if opts.keep_all {
+            (0..nt)
+                .filter(|&t| first[alias[t].root] != forever)
+                .map(|t| (t, region(t)))
+                .collect()
         } else {
             Vec::new()
         },
