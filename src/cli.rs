@@ -272,11 +272,12 @@ fn inspect(a: InspectArgs) -> Result<()> {
     );
     let r = model.pass_report();
     println!(
-        "graph           {} nodes after folding {} BatchNorms, fusing {} activations and {} residual adds",
+        "graph           {} nodes after folding {} BatchNorms, fusing {} activations, {} residual adds and {} concat+shuffle pairs",
         model.graph().nodes.len(),
         r.folded_bn,
         r.fused_act,
-        r.fused_add
+        r.fused_add,
+        r.fused_shuffle
     );
     if !unused.is_empty() {
         println!("unused tensors  {} ({})", unused.len(), unused.join(", "));

@@ -13,6 +13,7 @@ use edgelpr_kernels::eltwise_f32::{
     scale_channels_f32,
 };
 use edgelpr_kernels::gemm_f32::gemm_f32;
+use edgelpr_kernels::interleave::interleave2;
 use edgelpr_kernels::pool_f32::{global_avgpool_f32, maxpool_f32};
 use edgelpr_kernels::{Epilogue, Nhwc};
 use rayon::prelude::*;
@@ -300,6 +301,14 @@ unsafe fn run_step(step: &Step, arena: ArenaPtr, threads: usize, isa: edgelpr_ke
         Kernel::Shuffle(groups) => {
             channel_shuffle_f32(input(0), step.inputs[0].view, *groups, whole_out(), ov)
         }
+        Kernel::Interleave => interleave2(
+            input(0),
+            step.inputs[0].view,
+            input(1),
+            step.inputs[1].view,
+            whole_out(),
+            ov,
+        ),
         Kernel::Scale => {
             let s = step.inputs[1];
             scale_channels_f32(

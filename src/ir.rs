@@ -91,6 +91,9 @@ pub enum Op {
     },
     /// Channel shuffle with `groups` groups.
     Shuffle(usize),
+    /// `shuffle(concat(a, b), 2)` in one pass: `out[2j] = a[j]`, `out[2j + 1] = b[j]`
+    /// (made by [`crate::passes::fuse_concat_shuffle`]).
+    Interleave,
     /// `x * s` with `s` a `[c, 1, 1]` tensor (`inputs = [x, s]`): squeeze-excitation.
     ScaleChannels,
     /// L2 normalisation of a `[d, 1, 1]` tensor.
@@ -113,6 +116,7 @@ impl Op {
             Op::Concat => "concat",
             Op::Slice { .. } => "slice",
             Op::Shuffle(_) => "shuffle",
+            Op::Interleave => "interleave",
             Op::ScaleChannels => "scale",
             Op::L2Norm => "l2norm",
         }

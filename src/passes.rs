@@ -17,6 +17,7 @@ pub fn optimize(g: &mut Graph) -> PassReport {
         folded_bn: fold_batchnorm(g),
         fused_act: fuse_activations(g),
         fused_add: fuse_residual_adds(g),
+        fused_shuffle: fuse_concat_shuffle(g),
         dead: remove_dead_nodes(g),
     }
 }
@@ -30,6 +31,8 @@ pub struct PassReport {
     pub fused_act: usize,
     /// Residual adds fused into convolutions.
     pub fused_add: usize,
+    /// Concat + 2-group shuffle pairs turned into one interleave.
+    pub fused_shuffle: usize,
     /// Dead nodes removed.
     pub dead: usize,
 }
@@ -164,6 +167,40 @@ pub fn fuse_residual_adds(g: &mut Graph) -> usize {
     fused
 }
 
+/// Turns `shuffle(concat(a, b), 2)` with equal halves into one [`Op::Interleave`], when
+/// the concat result is read only by the shuffle.
+pub fn fuse_concat_shuffle(g: &mut Graph) -> usize {
+    let mut fused = 0;
+    let mut i = 0;
+    while i < g.nodes.len() {
+        let Op::Shuffle(2) = g.nodes[i].op else {
+            i += 1;
+            continue;
+        };
+        let t = g.nodes[i].inputs[0];
+        let uses = g.use_counts();
+        let cat = g.producer(t).filter(|&p| {
+            let n = &g.nodes[p];
+            matches!(n.op, Op::Concat)
+                && n.inputs.len() == 2
+                && g.channels(n.inputs[0]) == g.channels(n.inputs[1])
+                && uses[t] == 1
+                && !g.is_observed(t)
+        });
+        match cat {
+            Some(p) => {
+                let inputs = g.nodes[p].inputs.clone();
+                g.nodes[i].op = Op::Interleave;
+                g.nodes[i].inputs = inputs;
+                g.nodes.remove(p);
+                fused += 1;
+            }
+            None => i += 1,
+        }
+    }
+    fused
+}
+
 /// Removes nodes whose output nobody reads (repeatedly, so chains go too).
 pub fn remove_dead_nodes(g: &mut Graph) -> usize {
     let mut removed = 0;
@@ -221,6 +258,7 @@ mod tests {
                 folded_bn: 1,
                 fused_act: 1,
                 fused_add: 1,
+                fused_shuffle: 0,
                 dead: 1
             }
         );

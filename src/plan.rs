@@ -138,6 +138,8 @@ pub enum Kernel {
     CopyChannels(usize),
     /// Channel shuffle.
     Shuffle(usize),
+    /// Two-way channel interleave (concat + shuffle).
+    Interleave,
     /// Squeeze-excitation scaling (`inputs = [x, s]`).
     Scale,
     /// Copy then L2-normalise each image's vector.
@@ -156,6 +158,7 @@ impl Kernel {
             Kernel::Add(_) => "add",
             Kernel::CopyChannels(_) => "copy",
             Kernel::Shuffle(_) => "shuffle",
+            Kernel::Interleave => "interleave",
             Kernel::Scale => "scale",
             Kernel::L2Norm => "l2norm",
         }
@@ -454,6 +457,7 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
             Op::GlobalAvgPool => (Kernel::GlobalAvgPool, 0),
             Op::Add(a) => (Kernel::Add(*a), 0),
             Op::Shuffle(groups) => (Kernel::Shuffle(*groups), 0),
+            Op::Interleave => (Kernel::Interleave, 0),
             Op::ScaleChannels => (Kernel::Scale, 0),
             Op::L2Norm => (Kernel::L2Norm, 0),
             Op::Slice { .. } => continue,

@@ -18,6 +18,7 @@ pub mod conv_ref;
 pub mod dwconv_f32;
 pub mod eltwise_f32;
 pub mod gemm_f32;
+pub mod interleave;
 pub mod isa;
 pub mod layout;
 pub mod pool_f32;
