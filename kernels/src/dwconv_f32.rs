@@ -1,24 +1,46 @@
-//! Depthwise convolution (groups == channels), any kernel size, stride and padding.
+//! Depthwise convolution (groups == channels), any kernel size, stride, padding and
+//! dilation, with the epilogue (bias, residual, activation) fused in registers.
 //!
-//! Layout: NHWC views; weights packed at plan time as `[kh * kw][c]` (tap-major,
-//! channels contiguous) so the inner loop is a channel-vector multiply-add. Padding is
-//! decided per tap, outside the channel loop, so the inner loop has no branch.
-//! Accumulators live in a caller-free stack block of `CB` channels.
+//! Layout: NHWC views; weights packed at plan time as `[kh * kw][cpad]` (tap-major,
+//! channels contiguous and zero-padded to a multiple of [`DW_CHANNEL_PAD`]) so every
+//! weight load is a full, unmasked vector whatever the ISA.
+//!
+//! Loop order: the pixel range is cut into output-row segments. Within a segment each
+//! channel block of one register width (16 lanes AVX-512, 8 AVX2, 4 portable) sweeps
+//! the row, so its `kh * kw` weight vectors stay in L1 (and mostly in registers) while
+//! the block walks the row. Each row is split into
+//! - a left and right border (taps that fall into the horizontal padding): a generic
+//!   per-pixel path that checks each tap;
+//! - the interior: for 3x3 and 5x5, stride 1 and 2, no dilation, a register tile of
+//!   `P` consecutive output pixels (8 on AVX-512, 4 otherwise) with no bounds checks
+//!   at all. Each weight vector is loaded once per tile and reused by its `P`
+//!   accumulators, and with stride 1 each input vector feeds up to `k` of them.
+//!   Rows cut by the vertical padding simply run fewer kernel rows.
+//!
+//! A channel tail (channels not a multiple of the width) runs the same code with masked
+//! input loads and output stores: no read past the view, no write to channels beyond
+//! `c` of a channel-slice view. Accumulation order per output is the reference's
+//! (kernel rows, then columns), with FMA.
 
-use crate::{ConvGeom, Epilogue, Isa, Nhwc};
+use crate::simd::{act, ld, simd_entry, st, Vf};
+use crate::{Activation, ConvGeom, Epilogue, Isa, Nhwc};
 use std::ops::Range;
 
-/// Channels per accumulator block.
-const CB: usize = 64;
+/// Packed weight channel counts are rounded up to a multiple of this (the widest
+/// register), with zero weights in the padding.
+pub const DW_CHANNEL_PAD: usize = 16;
 
-/// Depthwise weights packed as `[tap][channel]`.
+/// Depthwise weights packed as `[tap][cpad]`, `cpad = c` rounded up to
+/// [`DW_CHANNEL_PAD`]; the same packing serves every ISA.
 #[derive(Clone, Debug)]
 pub struct DwWeights {
     /// Window geometry.
     pub geom: ConvGeom,
     /// Channels.
     pub c: usize,
-    /// `kh * kw * c` values.
+    /// Channels per tap in `data` (`c` rounded up to [`DW_CHANNEL_PAD`]).
+    pub cpad: usize,
+    /// `kh * kw * cpad` values; padding channels are zero.
     pub data: Vec<f32>,
 }
 
@@ -27,18 +49,48 @@ impl DwWeights {
     pub fn from_oihw(w: &[f32], c: usize, geom: ConvGeom) -> DwWeights {
         let taps = geom.kh * geom.kw;
         assert_eq!(w.len(), c * taps);
-        let mut data = vec![0.0; taps * c];
+        let cpad = c.div_ceil(DW_CHANNEL_PAD) * DW_CHANNEL_PAD;
+        let mut data = vec![0.0; taps * cpad];
         for ch in 0..c {
             for t in 0..taps {
-                data[t * c + ch] = w[ch * taps + t];
+                data[t * cpad + ch] = w[ch * taps + t];
             }
         }
-        DwWeights { geom, c, data }
+        DwWeights {
+            geom,
+            c,
+            cpad,
+            data,
+        }
     }
+}
+
+/// Everything the inner loops need, as raw pointers (bounds are checked once, at entry).
+#[derive(Clone, Copy)]
+struct Ctx {
+    inp: *const f32,
+    ih: usize,
+    iw: usize,
+    is: usize,
+    wts: *const f32,
+    cpad: usize,
+    c: usize,
+    g: ConvGeom,
+    oh: usize,
+    ow: usize,
+    bias: *const f32,
+    has_bias: bool,
+    res: *const f32,
+    rs: usize,
+    has_res: bool,
+    act: Activation,
+    out: *mut f32,
+    os: usize,
 }
 
 /// Computes output pixels `pixels` of `out = epilogue(depthwise_conv(input, w))`; `out`
 /// (and the residual) start at the first pixel of the range.
+#[allow(clippy::too_many_arguments)]
 pub fn dwconv_f32(
     isa: Isa,
     input: &[f32],
@@ -49,7 +101,6 @@ pub fn dwconv_f32(
     out_view: Nhwc,
     pixels: Range<usize>,
 ) {
-    let _ = isa;
     let g = w.geom;
     let (oh, ow) = g.output_size(in_view.h, in_view.w).expect("window fits");
     assert_eq!(
@@ -57,94 +108,495 @@ pub fn dwconv_f32(
         (in_view.n, oh, ow, w.c)
     );
     assert_eq!(in_view.c, w.c);
+    assert_eq!(w.data.len(), g.kh * g.kw * w.cpad);
+    assert!(w.cpad >= w.c && w.cpad % DW_CHANNEL_PAD == 0);
     in_view.check(input.len(), "dwconv input");
+    assert!(out_view.stride >= w.c, "dwconv output stride < channels");
     assert!(pixels.end <= out_view.pixels());
-    if pixels.is_empty() {
+    if pixels.is_empty() || w.c == 0 {
         return;
     }
-    assert!(out.len() >= (pixels.len() - 1) * out_view.stride + w.c);
-    let c = w.c;
-    let mut acc = [0.0f32; CB];
-    for (i, q) in pixels.enumerate() {
-        let (b, rem) = (q / (oh * ow), q % (oh * ow));
-        let (oy, ox) = (rem / ow, rem % ow);
-        let mut c0 = 0;
-        while c0 < c {
-            let cb = (c - c0).min(CB);
-            let acc = &mut acc[..cb];
-            acc.fill(0.0);
-            for ky in 0..g.kh {
-                let iy = (oy * g.sh + ky * g.dh) as isize - g.ph as isize;
-                if iy < 0 || iy as usize >= in_view.h {
-                    continue;
-                }
-                for kx in 0..g.kw {
-                    let ix = (ox * g.sw + kx * g.dw) as isize - g.pw as isize;
-                    if ix < 0 || ix as usize >= in_view.w {
-                        continue;
-                    }
-                    let at = ((b * in_view.h + iy as usize) * in_view.w + ix as usize)
-                        * in_view.stride
-                        + c0;
-                    let t = ky * g.kw + kx;
-                    let xs = &input[at..at + cb];
-                    let ws = &w.data[t * c + c0..t * c + c0 + cb];
-                    for ((a, &x), &wv) in acc.iter_mut().zip(xs).zip(ws) {
-                        *a += x * wv;
-                    }
-                }
+    let np = pixels.len();
+    assert!(
+        out.len() >= (np - 1) * out_view.stride + w.c,
+        "dwconv output too short"
+    );
+    if let Some(b) = ep.bias {
+        assert!(b.len() >= w.c, "dwconv bias too short");
+    }
+    if let Some((r, rs)) = ep.residual {
+        assert!(
+            rs >= w.c && r.len() >= (np - 1) * rs + w.c,
+            "dwconv residual too short"
+        );
+    }
+    let ctx = Ctx {
+        inp: input.as_ptr(),
+        ih: in_view.h,
+        iw: in_view.w,
+        is: in_view.stride,
+        wts: w.data.as_ptr(),
+        cpad: w.cpad,
+        c: w.c,
+        g,
+        oh,
+        ow,
+        bias: ep.bias.map_or(std::ptr::null(), |b| b.as_ptr()),
+        has_bias: ep.bias.is_some(),
+        res: ep.residual.map_or(std::ptr::null(), |(r, _)| r.as_ptr()),
+        rs: ep.residual.map_or(0, |(_, rs)| rs),
+        has_res: ep.residual.is_some(),
+        act: ep.act,
+        out: out.as_mut_ptr(),
+        os: out_view.stride,
+    };
+    // SAFETY: the asserts above bound every access the kernels make (see `Ctx`).
+    unsafe { dw_entry(isa, &ctx, pixels) }
+}
+
+simd_entry! {
+    unsafe fn dw_entry(ctx: &Ctx, pixels: Range<usize>) => run
+}
+
+/// Splits the pixel range into row segments and picks the row kernel.
+#[inline(always)]
+unsafe fn run<V: Vf, const P: usize>(ctx: &Ctx, pixels: Range<usize>) {
+    let g = ctx.g;
+    let square = g.kh == g.kw && g.sh == g.sw && g.dh == 1 && g.dw == 1;
+    let kind = if square { (g.kh, g.sh) } else { (0, 0) };
+    let mut q = pixels.start;
+    while q < pixels.end {
+        let img = q / (ctx.oh * ctx.ow);
+        let rem = q % (ctx.oh * ctx.ow);
+        let (oy, ox0) = (rem / ctx.ow, rem % ctx.ow);
+        let ox1 = ctx.ow.min(ox0 + (pixels.end - q));
+        let seg = Seg {
+            img,
+            oy,
+            ox0,
+            ox1,
+            i0: q - pixels.start,
+        };
+        match kind {
+            (3, 1) => row::<V, 3, 1, P>(ctx, seg),
+            (3, 2) => row::<V, 3, 2, P>(ctx, seg),
+            (5, 1) => row::<V, 5, 1, P>(ctx, seg),
+            (5, 2) => row::<V, 5, 2, P>(ctx, seg),
+            _ => row_generic::<V>(ctx, seg),
+        }
+        q += ox1 - ox0;
+    }
+}
+
+/// Output pixels `ox0..ox1` of row `oy` of image `img`; `i0` is the output index (from
+/// the start of the caller's range) of pixel `ox0`.
+#[derive(Clone, Copy)]
+struct Seg {
+    img: usize,
+    oy: usize,
+    ox0: usize,
+    ox1: usize,
+    i0: usize,
+}
+
+/// A segment with no specialised kernel: every pixel through the checked path.
+#[inline(always)]
+unsafe fn row_generic<V: Vf>(ctx: &Ctx, s: Seg) {
+    let mut c0 = 0;
+    while c0 < ctx.c {
+        if ctx.c - c0 >= V::W {
+            let m = V::mask(0);
+            let bv = bias::<V, false>(ctx, c0, m);
+            for ox in s.ox0..s.ox1 {
+                pixel::<V, false>(ctx, s.img, s.oy, ox, c0, s.i0 + ox - s.ox0, m, bv);
             }
-            ep.apply_row(acc, i, c0);
-            out[i * out_view.stride + c0..i * out_view.stride + c0 + cb].copy_from_slice(acc);
-            c0 += cb;
+        } else {
+            let m = V::mask(ctx.c - c0);
+            let bv = bias::<V, true>(ctx, c0, m);
+            for ox in s.ox0..s.ox1 {
+                pixel::<V, true>(ctx, s.img, s.oy, ox, c0, s.i0 + ox - s.ox0, m, bv);
+            }
+        }
+        c0 += V::W;
+    }
+}
+
+/// A segment of a `K x K`, stride `S`, dilation 1 convolution: borders through the
+/// checked path, the interior through `P`-pixel tiles.
+#[inline(always)]
+unsafe fn row<V: Vf, const K: usize, const S: usize, const P: usize>(ctx: &Ctx, s: Seg) {
+    let (ph, pw) = (ctx.g.ph as isize, ctx.g.pw as isize);
+    // Kernel rows inside the image.
+    let iy0 = (s.oy * S) as isize - ph;
+    let ky0 = (-iy0).clamp(0, K as isize) as usize;
+    let ky1 = (ctx.ih as isize - iy0).clamp(ky0 as isize, K as isize) as usize;
+    // Output columns whose window lies inside the image horizontally.
+    let xi0 = ctx.g.pw.div_ceil(S);
+    let xi1 = if ctx.iw + ctx.g.pw >= K {
+        (ctx.iw + ctx.g.pw - K) / S + 1
+    } else {
+        0
+    };
+    let a = xi0.clamp(s.ox0, s.ox1);
+    let b = xi1.clamp(a, s.ox1);
+    let _ = pw;
+    let mut c0 = 0;
+    while c0 < ctx.c {
+        if ctx.c - c0 >= V::W {
+            block::<V, K, S, P, false>(ctx, s, iy0, ky0, ky1, a, b, c0, V::mask(0));
+        } else {
+            block::<V, K, S, P, true>(ctx, s, iy0, ky0, ky1, a, b, c0, V::mask(ctx.c - c0));
+        }
+        c0 += V::W;
+    }
+}
+
+/// One channel block of a segment; `a..b` is the interior.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+unsafe fn block<V: Vf, const K: usize, const S: usize, const P: usize, const T: bool>(
+    ctx: &Ctx,
+    s: Seg,
+    iy0: isize,
+    ky0: usize,
+    ky1: usize,
+    a: usize,
+    b: usize,
+    c0: usize,
+    m: V::M,
+) {
+    let bv = bias::<V, T>(ctx, c0, m);
+    for ox in s.ox0..a {
+        pixel::<V, T>(ctx, s.img, s.oy, ox, c0, s.i0 + ox - s.ox0, m, bv);
+    }
+    let mut ox = a;
+    while ox + P <= b {
+        tile::<V, K, S, P, T>(ctx, s, iy0, ky0, ky1, ox, c0, m, bv);
+        ox += P;
+    }
+    while ox < b {
+        tile::<V, K, S, 1, T>(ctx, s, iy0, ky0, ky1, ox, c0, m, bv);
+        ox += 1;
+    }
+    for ox in b..s.ox1 {
+        pixel::<V, T>(ctx, s.img, s.oy, ox, c0, s.i0 + ox - s.ox0, m, bv);
+    }
+}
+
+#[inline(always)]
+unsafe fn bias<V: Vf, const T: bool>(ctx: &Ctx, c0: usize, m: V::M) -> V {
+    if ctx.has_bias {
+        ld::<V, T>(ctx.bias.add(c0), m)
+    } else {
+        V::zero()
+    }
+}
+
+/// Bias, residual, activation and the store of one output vector.
+#[inline(always)]
+unsafe fn finish<V: Vf, const T: bool>(ctx: &Ctx, acc: V, bv: V, i: usize, c0: usize, m: V::M) {
+    let mut v = acc;
+    if ctx.has_bias {
+        v = v.add(bv);
+    }
+    if ctx.has_res {
+        v = v.add(ld::<V, T>(ctx.res.add(i * ctx.rs + c0), m));
+    }
+    st::<V, T>(act(v, ctx.act), ctx.out.add(i * ctx.os + c0), m);
+}
+
+/// `P` interior output pixels `ox..ox + P` of one channel block: no bounds checks.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+unsafe fn tile<V: Vf, const K: usize, const S: usize, const P: usize, const T: bool>(
+    ctx: &Ctx,
+    s: Seg,
+    iy0: isize,
+    ky0: usize,
+    ky1: usize,
+    ox: usize,
+    c0: usize,
+    m: V::M,
+    bv: V,
+) {
+    let is = ctx.is;
+    let ix = ox * S - ctx.g.pw;
+    let mut acc = [V::zero(); P];
+    for ky in ky0..ky1 {
+        let iy = (iy0 + ky as isize) as usize;
+        let rowp = ctx.inp.add(((s.img * ctx.ih + iy) * ctx.iw + ix) * is + c0);
+        let wp = ctx.wts.add(ky * K * ctx.cpad + c0);
+        for kx in 0..K {
+            let wv = V::load(wp.add(kx * ctx.cpad));
+            for (j, a) in acc.iter_mut().enumerate() {
+                let x = ld::<V, T>(rowp.add((j * S + kx) * is), m);
+                *a = x.fma(wv, *a);
+            }
         }
     }
+    let i = s.i0 + ox - s.ox0;
+    for (j, a) in acc.iter().enumerate() {
+        finish::<V, T>(ctx, *a, bv, i + j, c0, m);
+    }
+}
+
+/// One output pixel of one channel block, any geometry, each tap checked.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+unsafe fn pixel<V: Vf, const T: bool>(
+    ctx: &Ctx,
+    img: usize,
+    oy: usize,
+    ox: usize,
+    c0: usize,
+    i: usize,
+    m: V::M,
+    bv: V,
+) {
+    let g = ctx.g;
+    let mut acc = V::zero();
+    for ky in 0..g.kh {
+        let iy = (oy * g.sh + ky * g.dh) as isize - g.ph as isize;
+        if iy < 0 || iy as usize >= ctx.ih {
+            continue;
+        }
+        for kx in 0..g.kw {
+            let ix = (ox * g.sw + kx * g.dw) as isize - g.pw as isize;
+            if ix < 0 || ix as usize >= ctx.iw {
+                continue;
+            }
+            let at = ((img * ctx.ih + iy as usize) * ctx.iw + ix as usize) * ctx.is + c0;
+            let x = ld::<V, T>(ctx.inp.add(at), m);
+            let wv = V::load(ctx.wts.add((ky * g.kw + kx) * ctx.cpad + c0));
+            acc = x.fma(wv, acc);
+        }
+    }
+    finish::<V, T>(ctx, acc, bv, i, c0, m);
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::conv_ref::{conv2d_ref, max_rel_err, test_values};
-    use crate::Activation;
+
+    const ACTS: [Activation; 4] = [
+        Activation::None,
+        Activation::Relu,
+        Activation::Hardswish,
+        Activation::Hardsigmoid,
+    ];
+    /// Sentinel in the gaps of strided outputs and past their end: must survive.
+    const GUARD: f32 = 7.5;
+    const TAIL: usize = 40;
+
+    struct Case {
+        n: usize,
+        h: usize,
+        w: usize,
+        c: usize,
+        geom: ConvGeom,
+        in_extra: usize,
+        out_extra: usize,
+        act: Activation,
+        bias: bool,
+        residual: bool,
+        splits: usize,
+    }
+
+    /// Runs one case on every supported path and compares with `conv2d_ref`.
+    fn check(k: &Case, seed: u32) {
+        let Some((oh, ow)) = k.geom.output_size(k.h, k.w) else {
+            return;
+        };
+        let c = k.c;
+        let iv = Nhwc {
+            n: k.n,
+            h: k.h,
+            w: k.w,
+            c,
+            stride: c + k.in_extra,
+        };
+        let ov = Nhwc {
+            n: k.n,
+            h: oh,
+            w: ow,
+            c,
+            stride: c + k.out_extra,
+        };
+        let rs = c + (k.out_extra + 1) % 3;
+        let x = test_values(iv.min_len(), seed, 1.0);
+        let wt = test_values(c * k.geom.kh * k.geom.kw, seed + 5, 1.0);
+        let bias = test_values(c, seed + 6, 1.0);
+        let res = test_values(ov.pixels() * rs, seed + 7, 2.0);
+        let ep = Epilogue {
+            bias: k.bias.then_some(&bias[..]),
+            act: k.act,
+            residual: k.residual.then_some((&res[..], rs)),
+        };
+        let mut want = vec![GUARD; ov.min_len() + TAIL];
+        conv2d_ref(&x, iv, &wt, c, c, k.geom, &ep, &mut want, ov);
+        let dw = DwWeights::from_oihw(&wt, c, k.geom);
+        let np = ov.pixels();
+        for isa in Isa::supported() {
+            let mut got = vec![GUARD; ov.min_len() + TAIL];
+            // Uneven splits: the engine cuts ranges anywhere, mid-row included.
+            let mut cuts: Vec<usize> = (0..=k.splits).map(|s| s * np / k.splits.max(1)).collect();
+            if k.splits > 1 {
+                cuts[1] = (cuts[1] + 1).min(np);
+            }
+            for r in cuts.windows(2) {
+                let (p0, p1) = (r[0], r[1].max(r[0]));
+                let ep_r = Epilogue {
+                    residual: ep.residual.map(|(r, rs)| (&r[p0 * rs..], rs)),
+                    ..ep
+                };
+                let tail_len = got.len();
+                dwconv_f32(
+                    isa,
+                    &x,
+                    iv,
+                    &dw,
+                    &ep_r,
+                    &mut got[(p0 * ov.stride).min(tail_len)..],
+                    ov,
+                    p0..p1,
+                );
+            }
+            let e = max_rel_err(&got, &want);
+            assert!(
+                e < 1e-5,
+                "{isa}: n{} h{} w{} c{c} {:?} strides +{}/+{} {:?} bias{} res{} splits{}: err {e}",
+                k.n,
+                k.h,
+                k.w,
+                k.geom,
+                k.in_extra,
+                k.out_extra,
+                k.act,
+                k.bias,
+                k.residual,
+                k.splits
+            );
+        }
+    }
 
     #[test]
-    fn dwconv_matches_reference() {
-        let mut case = 0;
-        for &(h, w) in &[(1usize, 1usize), (5, 7), (16, 16), (9, 4)] {
-            for &c in &[1usize, 3, 8, 17, 64, 72, 130] {
-                for &(k, s) in &[(3usize, 1usize), (3, 2), (5, 1), (5, 2)] {
-                    case += 1;
-                    let geom = ConvGeom::square(k, s, k / 2);
-                    let Some((oh, ow)) = geom.output_size(h, w) else {
-                        continue;
-                    };
-                    let iv = Nhwc {
-                        n: 2,
-                        h,
-                        w,
-                        c,
-                        stride: c + case % 3,
-                    };
-                    let ov = Nhwc {
-                        n: 2,
-                        h: oh,
-                        w: ow,
-                        c,
-                        stride: c + case % 2,
-                    };
-                    let x = test_values(iv.min_len(), case as u32, 1.0);
-                    let wt = test_values(c * k * k, case as u32 + 5, 1.0);
-                    let bias = test_values(c, case as u32 + 6, 1.0);
-                    let ep = Epilogue::new(Some(&bias), Activation::Hardswish);
-                    let mut want = vec![0.0; ov.min_len()];
-                    conv2d_ref(&x, iv, &wt, c, c, geom, &ep, &mut want, ov);
-                    for isa in Isa::supported() {
-                        let dw = DwWeights::from_oihw(&wt, c, geom);
-                        let mut got = vec![0.0; ov.min_len()];
-                        dwconv_f32(isa, &x, iv, &dw, &ep, &mut got, ov, 0..ov.pixels());
-                        let e = max_rel_err(&got, &want);
-                        assert!(e < 1e-5, "h{h} w{w} c{c} k{k} s{s} {isa}: {e}");
+    fn specialised_shapes_match_reference() {
+        let sizes = [1usize, 2, 3, 5, 7, 16, 33];
+        let chans = [1usize, 3, 7, 8, 15, 16, 17, 24, 58, 72, 120, 130];
+        let mut case = 0u32;
+        for &h in &sizes {
+            for &w in &sizes {
+                for &c in &chans {
+                    for &(kk, s) in &[(3usize, 1usize), (3, 2), (5, 1), (5, 2)] {
+                        case += 1;
+                        // The big images with many channels are slow in the reference:
+                        // sample them.
+                        if h * w * c > 33 * 16 * 24 && case % 5 != 0 {
+                            continue;
+                        }
+                        let i = case as usize;
+                        check(
+                            &Case {
+                                n: 2,
+                                h,
+                                w,
+                                c,
+                                geom: ConvGeom::square(kk, s, kk / 2),
+                                in_extra: i % 3 * 5,
+                                out_extra: i % 2 * 3,
+                                act: ACTS[i % 4],
+                                bias: i % 5 != 0,
+                                residual: i % 3 == 1,
+                                splits: 1 + i % 4,
+                            },
+                            case,
+                        );
                     }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn every_epilogue_combination() {
+        let mut seed = 1000;
+        for &(h, w, c) in &[(7usize, 9usize, 17usize), (16, 16, 24), (5, 33, 58)] {
+            for &(kk, s) in &[(3usize, 1usize), (3, 2), (5, 1), (5, 2)] {
+                for act in ACTS {
+                    for (bias, residual) in
+                        [(false, false), (true, false), (false, true), (true, true)]
+                    {
+                        seed += 1;
+                        check(
+                            &Case {
+                                n: 2,
+                                h,
+                                w,
+                                c,
+                                geom: ConvGeom::square(kk, s, kk / 2),
+                                in_extra: 0,
+                                out_extra: 0,
+                                act,
+                                bias,
+                                residual,
+                                splits: 3,
+                            },
+                            seed,
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn generic_geometries_match_reference() {
+        let dil = |k: usize, s: usize, p: usize, d: usize| ConvGeom {
+            dh: d,
+            dw: d,
+            ..ConvGeom::square(k, s, p)
+        };
+        let geoms = [
+            ConvGeom::square(3, 1, 0),
+            ConvGeom::square(5, 2, 0),
+            ConvGeom::square(3, 2, 2),
+            ConvGeom::square(7, 2, 3),
+            ConvGeom::square(1, 1, 0),
+            dil(3, 1, 2, 2),
+            ConvGeom {
+                kh: 3,
+                kw: 5,
+                sh: 1,
+                sw: 2,
+                ph: 1,
+                pw: 2,
+                dh: 1,
+                dw: 1,
+            },
+        ];
+        let mut seed = 5000;
+        for g in geoms {
+            for &(h, w) in &[(1usize, 1usize), (3, 5), (8, 8), (13, 6)] {
+                for &c in &[1usize, 8, 17, 40] {
+                    seed += 1;
+                    let i = seed as usize;
+                    check(
+                        &Case {
+                            n: 2,
+                            h,
+                            w,
+                            c,
+                            geom: g,
+                            in_extra: i % 2 * 4,
+                            out_extra: i % 3,
+                            act: ACTS[i % 4],
+                            bias: true,
+                            residual: i % 2 == 0,
+                            splits: 1 + i % 3,
+                        },
+                        seed,
+                    );
                 }
             }
         }

@@ -21,6 +21,7 @@ pub mod gemm_f32;
 pub mod isa;
 pub mod layout;
 pub mod pool_f32;
+mod simd;
 
 pub use activation::Activation;
 pub use isa::Isa;

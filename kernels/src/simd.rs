@@ -1,0 +1,371 @@
+//! A minimal f32 vector abstraction so one generic kernel body serves every path.
+//!
+//! [`Vf`] is implemented for AVX-512 (`__m512`, 16 lanes), AVX2+FMA (`__m256`, 8 lanes)
+//! and a portable 4-lane vector built on the `wide` crate (SSE2 on x86-64, NEON on
+//! aarch64, plain arrays elsewhere). Kernels are written once as `#[inline(always)]`
+//! generic functions and instantiated inside a `#[target_feature]` entry point per ISA,
+//! so the intrinsics inline into code compiled for that ISA.
+//!
+//! Tails (channel counts that are not a multiple of the width) use masked loads and
+//! stores: a masked load never touches memory outside its lanes, so a kernel can read
+//! the last channels of the last pixel of a view without over-reading the slice, and a
+//! masked store never clobbers the channels beyond a channel-slice view.
+//!
+//! Every method is `unsafe`: pointers must be valid for the lanes touched, and the
+//! x86 impls may only be called from code compiled with (or running on a CPU with)
+//! their target features.
+
+use crate::Activation;
+
+/// One f32 SIMD register and the operations the kernels need.
+pub(crate) trait Vf: Copy {
+    /// Lanes.
+    const W: usize;
+    /// A lane mask selecting the first `n < W` lanes.
+    type M: Copy;
+    unsafe fn zero() -> Self;
+    unsafe fn splat(v: f32) -> Self;
+    unsafe fn load(p: *const f32) -> Self;
+    unsafe fn store(self, p: *mut f32);
+    unsafe fn mask(n: usize) -> Self::M;
+    /// Loads the masked lanes, zero elsewhere; reads only the masked lanes.
+    unsafe fn load_m(p: *const f32, m: Self::M) -> Self;
+    /// Stores the masked lanes only.
+    unsafe fn store_m(self, p: *mut f32, m: Self::M);
+    unsafe fn add(self, o: Self) -> Self;
+    unsafe fn mul(self, o: Self) -> Self;
+    unsafe fn div(self, o: Self) -> Self;
+    /// `if self > o { self } else { o }` per lane (x86 `maxps` semantics).
+    unsafe fn max(self, o: Self) -> Self;
+    /// `if self < o { self } else { o }` per lane (x86 `minps` semantics).
+    unsafe fn min(self, o: Self) -> Self;
+    /// `self * b + c`, fused where the ISA has FMA.
+    unsafe fn fma(self, b: Self, c: Self) -> Self;
+    /// Max pooling's step, exactly as the scalar reference: `self` (a new value)
+    /// replaces `acc` when `self > acc` or `self` is NaN.
+    unsafe fn pool_max(self, acc: Self) -> Self;
+    /// Sum of the lanes.
+    unsafe fn hsum(self) -> f32;
+}
+
+/// Full or masked load, chosen at compile time.
+#[inline(always)]
+pub(crate) unsafe fn ld<V: Vf, const T: bool>(p: *const f32, m: V::M) -> V {
+    if T {
+        V::load_m(p, m)
+    } else {
+        V::load(p)
+    }
+}
+
+/// Full or masked store, chosen at compile time.
+#[inline(always)]
+pub(crate) unsafe fn st<V: Vf, const T: bool>(v: V, p: *mut f32, m: V::M) {
+    if T {
+        v.store_m(p, m)
+    } else {
+        v.store(p)
+    }
+}
+
+/// The activation on a register. `x * clamp(x + 3, 0, 6) * (1 / 6)` for hardswish (the
+/// reference divides by 6: results differ by at most an ulp or so).
+#[inline(always)]
+pub(crate) unsafe fn act<V: Vf>(x: V, a: Activation) -> V {
+    match a {
+        Activation::None => x,
+        // maxps(x, 0) returns 0 for NaN, as f32::max does.
+        Activation::Relu => x.max(V::zero()),
+        Activation::Hardswish => {
+            let r = x.add(V::splat(3.0)).max(V::zero()).min(V::splat(6.0));
+            x.mul(r).mul(V::splat(1.0 / 6.0))
+        }
+        Activation::Hardsigmoid => x
+            .add(V::splat(3.0))
+            .max(V::zero())
+            .min(V::splat(6.0))
+            .mul(V::splat(1.0 / 6.0)),
+    }
+}
+
+/// The portable path: four lanes from `wide` (SSE2 / NEON / arrays).
+#[derive(Clone, Copy)]
+pub(crate) struct Portable(wide::f32x4);
+
+impl Vf for Portable {
+    const W: usize = 4;
+    type M = usize;
+    #[inline(always)]
+    unsafe fn zero() -> Self {
+        Portable(wide::f32x4::ZERO)
+    }
+    #[inline(always)]
+    unsafe fn splat(v: f32) -> Self {
+        Portable(wide::f32x4::splat(v))
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self {
+        Portable(wide::f32x4::new(p.cast::<[f32; 4]>().read_unaligned()))
+    }
+    #[inline(always)]
+    unsafe fn store(self, p: *mut f32) {
+        p.cast::<[f32; 4]>().write_unaligned(self.0.to_array())
+    }
+    #[inline(always)]
+    unsafe fn mask(n: usize) -> usize {
+        n
+    }
+    #[inline(always)]
+    unsafe fn load_m(p: *const f32, n: usize) -> Self {
+        let mut a = [0.0f32; 4];
+        std::ptr::copy_nonoverlapping(p, a.as_mut_ptr(), n);
+        Portable(wide::f32x4::new(a))
+    }
+    #[inline(always)]
+    unsafe fn store_m(self, p: *mut f32, n: usize) {
+        let a = self.0.to_array();
+        std::ptr::copy_nonoverlapping(a.as_ptr(), p, n);
+    }
+    #[inline(always)]
+    unsafe fn add(self, o: Self) -> Self {
+        Portable(self.0 + o.0)
+    }
+    #[inline(always)]
+    unsafe fn mul(self, o: Self) -> Self {
+        Portable(self.0 * o.0)
+    }
+    #[inline(always)]
+    unsafe fn div(self, o: Self) -> Self {
+        Portable(self.0 / o.0)
+    }
+    #[inline(always)]
+    unsafe fn max(self, o: Self) -> Self {
+        use wide::CmpGt;
+        Portable(self.0.cmp_gt(o.0).blend(self.0, o.0))
+    }
+    #[inline(always)]
+    unsafe fn min(self, o: Self) -> Self {
+        use wide::CmpLt;
+        Portable(self.0.cmp_lt(o.0).blend(self.0, o.0))
+    }
+    #[inline(always)]
+    unsafe fn fma(self, b: Self, c: Self) -> Self {
+        Portable(self.0.mul_add(b.0, c.0))
+    }
+    #[inline(always)]
+    unsafe fn pool_max(self, acc: Self) -> Self {
+        use wide::CmpGt;
+        let take = self.0.cmp_gt(acc.0) | self.0.is_nan();
+        Portable(take.blend(self.0, acc.0))
+    }
+    #[inline(always)]
+    unsafe fn hsum(self) -> f32 {
+        self.0.reduce_add()
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) use x86::{V256, V512};
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::Vf;
+    use std::arch::x86_64::*;
+
+    /// AVX2 + FMA, 8 lanes.
+    #[derive(Clone, Copy)]
+    pub(crate) struct V256(pub(crate) __m256);
+
+    impl Vf for V256 {
+        const W: usize = 8;
+        type M = __m256i;
+        #[inline(always)]
+        unsafe fn zero() -> Self {
+            V256(_mm256_setzero_ps())
+        }
+        #[inline(always)]
+        unsafe fn splat(v: f32) -> Self {
+            V256(_mm256_set1_ps(v))
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> Self {
+            V256(_mm256_loadu_ps(p))
+        }
+        #[inline(always)]
+        unsafe fn store(self, p: *mut f32) {
+            _mm256_storeu_ps(p, self.0)
+        }
+        #[inline(always)]
+        unsafe fn mask(n: usize) -> __m256i {
+            _mm256_cmpgt_epi32(
+                _mm256_set1_epi32(n as i32),
+                _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+            )
+        }
+        #[inline(always)]
+        unsafe fn load_m(p: *const f32, m: __m256i) -> Self {
+            V256(_mm256_maskload_ps(p, m))
+        }
+        #[inline(always)]
+        unsafe fn store_m(self, p: *mut f32, m: __m256i) {
+            _mm256_maskstore_ps(p, m, self.0)
+        }
+        #[inline(always)]
+        unsafe fn add(self, o: Self) -> Self {
+            V256(_mm256_add_ps(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn mul(self, o: Self) -> Self {
+            V256(_mm256_mul_ps(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn div(self, o: Self) -> Self {
+            V256(_mm256_div_ps(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn max(self, o: Self) -> Self {
+            V256(_mm256_max_ps(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn min(self, o: Self) -> Self {
+            V256(_mm256_min_ps(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn fma(self, b: Self, c: Self) -> Self {
+            V256(_mm256_fmadd_ps(self.0, b.0, c.0))
+        }
+        #[inline(always)]
+        unsafe fn pool_max(self, acc: Self) -> Self {
+            let nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(self.0, self.0);
+            V256(_mm256_blendv_ps(_mm256_max_ps(self.0, acc.0), self.0, nan))
+        }
+        #[inline(always)]
+        unsafe fn hsum(self) -> f32 {
+            let s = _mm_add_ps(
+                _mm256_castps256_ps128(self.0),
+                _mm256_extractf128_ps::<1>(self.0),
+            );
+            let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+            let s = _mm_add_ss(s, _mm_shuffle_ps::<1>(s, s));
+            _mm_cvtss_f32(s)
+        }
+    }
+
+    /// AVX-512F, 16 lanes.
+    #[derive(Clone, Copy)]
+    pub(crate) struct V512(pub(crate) __m512);
+
+    impl Vf for V512 {
+        const W: usize = 16;
+        type M = __mmask16;
+        #[inline(always)]
+        unsafe fn zero() -> Self {
+            V512(_mm512_setzero_ps())
+        }
+        #[inline(always)]
+        unsafe fn splat(v: f32) -> Self {
+            V512(_mm512_set1_ps(v))
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> Self {
+            V512(_mm512_loadu_ps(p))
+        }
+        #[inline(always)]
+        unsafe fn store(self, p: *mut f32) {
+            _mm512_storeu_ps(p, self.0)
+        }
+        #[inline(always)]
+        unsafe fn mask(n: usize) -> __mmask16 {
+            ((1u32 << n) - 1) as __mmask16
+        }
+        #[inline(always)]
+        unsafe fn load_m(p: *const f32, m: __mmask16) -> Self {
+            V512(_mm512_maskz_loadu_ps(m, p))
+        }
+        #[inline(always)]
+        unsafe fn store_m(self, p: *mut f32, m: __mmask16) {
+            _mm512_mask_storeu_ps(p, m, self.0)
+        }
+        #[inline(always)]
+        unsafe fn add(self, o: Self) -> Self {
+            V512(_mm512_add_ps(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn mul(self, o: Self) -> Self {
+            V512(_mm512_mul_ps(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn div(self, o: Self) -> Self {
+            V512(_mm512_div_ps(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn max(self, o: Self) -> Self {
+            V512(_mm512_max_ps(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn min(self, o: Self) -> Self {
+            V512(_mm512_min_ps(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn fma(self, b: Self, c: Self) -> Self {
+            V512(_mm512_fmadd_ps(self.0, b.0, c.0))
+        }
+        #[inline(always)]
+        unsafe fn pool_max(self, acc: Self) -> Self {
+            let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(self.0, self.0);
+            V512(_mm512_mask_mov_ps(
+                _mm512_max_ps(self.0, acc.0),
+                nan,
+                self.0,
+            ))
+        }
+        #[inline(always)]
+        unsafe fn hsum(self) -> f32 {
+            _mm512_reduce_add_ps(self.0)
+        }
+    }
+}
+
+/// Defines `unsafe fn $name(isa: Isa, args...)` that runs `$callee::<V, P>(args...)`
+/// on the path `isa` names: for AVX-512 and AVX2 inside a `#[target_feature]` function,
+/// so that the `#[inline(always)]` generic kernel body and the intrinsics it calls
+/// inline into code compiled for that ISA (a closure in between defeats this: LLVM
+/// then leaves every intrinsic as a call). `P` is a register-tile size the callee may
+/// use: 8 with AVX-512's 32 registers, 4 with the 16 of AVX2 and SSE2/NEON.
+///
+/// The engine passes only supported ISAs (see [`crate::Isa::supported`]); on targets
+/// other than x86-64 every ISA takes the portable path.
+macro_rules! simd_entry {
+    ($(#[$meta:meta])* $vis:vis unsafe fn $name:ident($($a:ident: $t:ty),* $(,)?) $(-> $r:ty)? => $callee:ident) => {
+        $(#[$meta])*
+        #[allow(clippy::too_many_arguments)]
+        $vis unsafe fn $name(isa: $crate::Isa, $($a: $t),*) $(-> $r)? {
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+            #[allow(clippy::too_many_arguments)]
+            unsafe fn avx512($($a: $t),*) $(-> $r)? {
+                $callee::<$crate::simd::V512, 8>($($a),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            #[allow(clippy::too_many_arguments)]
+            unsafe fn avx2($($a: $t),*) $(-> $r)? {
+                $callee::<$crate::simd::V256, 4>($($a),*)
+            }
+            match isa {
+                #[cfg(target_arch = "x86_64")]
+                $crate::Isa::Avx512 => {
+                    debug_assert!($crate::Isa::Avx512.is_supported());
+                    avx512($($a),*)
+                }
+                #[cfg(target_arch = "x86_64")]
+                $crate::Isa::Avx2 => {
+                    debug_assert!($crate::Isa::Avx2.is_supported());
+                    avx2($($a),*)
+                }
+                _ => $callee::<$crate::simd::Portable, 4>($($a),*),
+            }
+        }
+    };
+}
+pub(crate) use simd_entry;
