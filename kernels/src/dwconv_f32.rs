@@ -158,38 +158,83 @@ simd_entry! {
     unsafe fn dw_entry(ctx: &Ctx, pixels: Range<usize>) => run
 }
 
-/// Splits the pixel range into row segments and picks the row kernel.
+/// Bytes of input rows one band of output rows may span (see [`run`]): well inside L2.
+const BAND_BYTES: usize = 256 * 1024;
+
+/// Cuts the pixel range into bands of whole output rows, then walks each band's
+/// channel blocks, each over the band's row segments.
+///
+/// Channel blocks are the outer loop inside a band: one block's input rows (`k` rows of
+/// `w` pixels, one vector each) stay in L1 while consecutive output rows reuse them,
+/// where a pixel-outer order streams every channel of `k` rows through L1 for each
+/// output row (for c = 672 at 16 x 16 that is 130 KB, from L2 each time). The band
+/// bounds what the block passes re-read to an L2-sized slab of input, so a large
+/// layer (128 x 128 x 64 is 4 MB) is not streamed from memory once per block.
 #[inline(always)]
 unsafe fn run<V: Vf, const P: usize>(ctx: &Ctx, pixels: Range<usize>) {
+    let row_bytes = ctx.iw * ctx.is * 4 * ctx.g.sh;
+    let band = (BAND_BYTES / row_bytes.max(1)).max(1) * ctx.ow;
+    let mut q = pixels.start;
+    while q < pixels.end {
+        // End the band on a row boundary.
+        let end = ((q / ctx.ow + 1) * ctx.ow + band - ctx.ow).min(pixels.end);
+        let mut c0 = 0;
+        while c0 < ctx.c {
+            if ctx.c - c0 >= V::W {
+                blocks::<V, P, false>(ctx, q..end, pixels.start, c0, V::mask(0));
+            } else {
+                blocks::<V, P, true>(ctx, q..end, pixels.start, c0, V::mask(ctx.c - c0));
+            }
+            c0 += V::W;
+        }
+        q = end;
+    }
+}
+
+/// One channel block over the pixels `pixels` (output index 0 is pixel `first`).
+#[inline(always)]
+unsafe fn blocks<V: Vf, const P: usize, const T: bool>(
+    ctx: &Ctx,
+    pixels: Range<usize>,
+    first: usize,
+    c0: usize,
+    m: V::M,
+) {
     let g = ctx.g;
     let square = g.kh == g.kw && g.sh == g.sw && g.dh == 1 && g.dw == 1;
     let kind = if square { (g.kh, g.sh) } else { (0, 0) };
+    let bv = bias::<V, T>(ctx, c0, m);
     let mut q = pixels.start;
     while q < pixels.end {
         let img = q / (ctx.oh * ctx.ow);
         let rem = q % (ctx.oh * ctx.ow);
         let (oy, ox0) = (rem / ctx.ow, rem % ctx.ow);
         let ox1 = ctx.ow.min(ox0 + (pixels.end - q));
-        let seg = Seg {
+        let s = Seg {
             img,
             oy,
             ox0,
             ox1,
-            i0: q - pixels.start,
+            i0: q - first,
+            c0,
         };
         match kind {
-            (3, 1) => row::<V, 3, 1, P>(ctx, seg),
-            (3, 2) => row::<V, 3, 2, P>(ctx, seg),
-            (5, 1) => row::<V, 5, 1, P>(ctx, seg),
-            (5, 2) => row::<V, 5, 2, P>(ctx, seg),
-            _ => row_generic::<V>(ctx, seg),
+            (3, 1) => row::<V, 3, 1, P, T>(ctx, s, m, bv),
+            (3, 2) => row::<V, 3, 2, P, T>(ctx, s, m, bv),
+            (5, 1) => row::<V, 5, 1, P, T>(ctx, s, m, bv),
+            (5, 2) => row::<V, 5, 2, P, T>(ctx, s, m, bv),
+            _ => {
+                for ox in ox0..ox1 {
+                    pixel::<V, T>(ctx, s, ox, m, bv);
+                }
+            }
         }
         q += ox1 - ox0;
     }
 }
 
-/// Output pixels `ox0..ox1` of row `oy` of image `img`; `i0` is the output index (from
-/// the start of the caller's range) of pixel `ox0`.
+/// Output pixels `ox0..ox1` of row `oy` of image `img`, channels `c0..c0 + W`; `i0` is
+/// the output index (from the start of the caller's range) of pixel `ox0`.
 #[derive(Clone, Copy)]
 struct Seg {
     img: usize,
@@ -197,39 +242,23 @@ struct Seg {
     ox0: usize,
     ox1: usize,
     i0: usize,
+    c0: usize,
 }
 
-/// A segment with no specialised kernel: every pixel through the checked path.
+/// One segment of a `K x K`, stride `S`, dilation 1 convolution: borders through
+/// [`edge`], the interior through `P`-pixel tiles.
 #[inline(always)]
-unsafe fn row_generic<V: Vf>(ctx: &Ctx, s: Seg) {
-    let mut c0 = 0;
-    while c0 < ctx.c {
-        if ctx.c - c0 >= V::W {
-            let m = V::mask(0);
-            let bv = bias::<V, false>(ctx, c0, m);
-            for ox in s.ox0..s.ox1 {
-                pixel::<V, false>(ctx, s.img, s.oy, ox, c0, s.i0 + ox - s.ox0, m, bv);
-            }
-        } else {
-            let m = V::mask(ctx.c - c0);
-            let bv = bias::<V, true>(ctx, c0, m);
-            for ox in s.ox0..s.ox1 {
-                pixel::<V, true>(ctx, s.img, s.oy, ox, c0, s.i0 + ox - s.ox0, m, bv);
-            }
-        }
-        c0 += V::W;
-    }
-}
-
-/// A segment of a `K x K`, stride `S`, dilation 1 convolution: borders through the
-/// checked path, the interior through `P`-pixel tiles.
-#[inline(always)]
-unsafe fn row<V: Vf, const K: usize, const S: usize, const P: usize>(ctx: &Ctx, s: Seg) {
-    let (ph, pw) = (ctx.g.ph as isize, ctx.g.pw as isize);
+unsafe fn row<V: Vf, const K: usize, const S: usize, const P: usize, const T: bool>(
+    ctx: &Ctx,
+    s: Seg,
+    m: V::M,
+    bv: V,
+) {
     // Kernel rows inside the image.
-    let iy0 = (s.oy * S) as isize - ph;
+    let iy0 = (s.oy * S) as isize - ctx.g.ph as isize;
     let ky0 = (-iy0).clamp(0, K as isize) as usize;
     let ky1 = (ctx.ih as isize - iy0).clamp(ky0 as isize, K as isize) as usize;
+    let r = Rows { iy0, ky0, ky1 };
     // Output columns whose window lies inside the image horizontally.
     let xi0 = ctx.g.pw.div_ceil(S);
     let xi1 = if ctx.iw + ctx.g.pw >= K {
@@ -239,48 +268,39 @@ unsafe fn row<V: Vf, const K: usize, const S: usize, const P: usize>(ctx: &Ctx, 
     };
     let a = xi0.clamp(s.ox0, s.ox1);
     let b = xi1.clamp(a, s.ox1);
-    let _ = pw;
-    let mut c0 = 0;
-    while c0 < ctx.c {
-        if ctx.c - c0 >= V::W {
-            block::<V, K, S, P, false>(ctx, s, iy0, ky0, ky1, a, b, c0, V::mask(0));
-        } else {
-            block::<V, K, S, P, true>(ctx, s, iy0, ky0, ky1, a, b, c0, V::mask(ctx.c - c0));
-        }
-        c0 += V::W;
+    for ox in s.ox0..a {
+        edge::<V, K, S, T>(ctx, s, r, ox, m, bv);
+    }
+    let mut ox = a;
+    debug_assert!(P.is_power_of_two() && P <= 8);
+    while ox + P <= b {
+        tile::<V, K, S, P, T>(ctx, s, r, ox, m, bv);
+        ox += P;
+    }
+    // The rest in halving tiles (a 16-wide row has 14 interior pixels: 8 + 4 + 2).
+    if P > 4 && ox + 4 <= b {
+        tile::<V, K, S, 4, T>(ctx, s, r, ox, m, bv);
+        ox += 4;
+    }
+    if ox + 2 <= b {
+        tile::<V, K, S, 2, T>(ctx, s, r, ox, m, bv);
+        ox += 2;
+    }
+    if ox < b {
+        tile::<V, K, S, 1, T>(ctx, s, r, ox, m, bv);
+    }
+    for ox in b..s.ox1 {
+        edge::<V, K, S, T>(ctx, s, r, ox, m, bv);
     }
 }
 
-/// One channel block of a segment; `a..b` is the interior.
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-unsafe fn block<V: Vf, const K: usize, const S: usize, const P: usize, const T: bool>(
-    ctx: &Ctx,
-    s: Seg,
+/// The kernel rows `ky0..ky1` of an output row that fall inside the image; input row
+/// `iy0 + ky` for kernel row `ky`.
+#[derive(Clone, Copy)]
+struct Rows {
     iy0: isize,
     ky0: usize,
     ky1: usize,
-    a: usize,
-    b: usize,
-    c0: usize,
-    m: V::M,
-) {
-    let bv = bias::<V, T>(ctx, c0, m);
-    for ox in s.ox0..a {
-        pixel::<V, T>(ctx, s.img, s.oy, ox, c0, s.i0 + ox - s.ox0, m, bv);
-    }
-    let mut ox = a;
-    while ox + P <= b {
-        tile::<V, K, S, P, T>(ctx, s, iy0, ky0, ky1, ox, c0, m, bv);
-        ox += P;
-    }
-    while ox < b {
-        tile::<V, K, S, 1, T>(ctx, s, iy0, ky0, ky1, ox, c0, m, bv);
-        ox += 1;
-    }
-    for ox in b..s.ox1 {
-        pixel::<V, T>(ctx, s.img, s.oy, ox, c0, s.i0 + ox - s.ox0, m, bv);
-    }
 }
 
 #[inline(always)]
@@ -305,27 +325,53 @@ unsafe fn finish<V: Vf, const T: bool>(ctx: &Ctx, acc: V, bv: V, i: usize, c0: u
     st::<V, T>(act(v, ctx.act), ctx.out.add(i * ctx.os + c0), m);
 }
 
+/// A border pixel of a `K x K`, stride `S` row: the taps inside the image, kernel
+/// loops unrolled.
+#[inline(always)]
+unsafe fn edge<V: Vf, const K: usize, const S: usize, const T: bool>(
+    ctx: &Ctx,
+    s: Seg,
+    r: Rows,
+    ox: usize,
+    m: V::M,
+    bv: V,
+) {
+    let is = ctx.is;
+    let ix0 = (ox * S) as isize - ctx.g.pw as isize;
+    let kx0 = (-ix0).clamp(0, K as isize) as usize;
+    let kx1 = (ctx.iw as isize - ix0).clamp(kx0 as isize, K as isize) as usize;
+    let mut acc = V::zero();
+    for ky in r.ky0..r.ky1 {
+        let iy = (r.iy0 + ky as isize) as usize;
+        let wp = ctx.wts.add(ky * K * ctx.cpad + s.c0);
+        let rowp = ctx.inp.add((s.img * ctx.ih + iy) * ctx.iw * is + s.c0);
+        for kx in 0..K {
+            if kx >= kx0 && kx < kx1 {
+                let x = ld::<V, T>(rowp.add((ix0 + kx as isize) as usize * is), m);
+                acc = x.fma(V::load(wp.add(kx * ctx.cpad)), acc);
+            }
+        }
+    }
+    finish::<V, T>(ctx, acc, bv, s.i0 + ox - s.ox0, s.c0, m);
+}
+
 /// `P` interior output pixels `ox..ox + P` of one channel block: no bounds checks.
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 unsafe fn tile<V: Vf, const K: usize, const S: usize, const P: usize, const T: bool>(
     ctx: &Ctx,
     s: Seg,
-    iy0: isize,
-    ky0: usize,
-    ky1: usize,
+    r: Rows,
     ox: usize,
-    c0: usize,
     m: V::M,
     bv: V,
 ) {
     let is = ctx.is;
     let ix = ox * S - ctx.g.pw;
     let mut acc = [V::zero(); P];
-    for ky in ky0..ky1 {
-        let iy = (iy0 + ky as isize) as usize;
-        let rowp = ctx.inp.add(((s.img * ctx.ih + iy) * ctx.iw + ix) * is + c0);
-        let wp = ctx.wts.add(ky * K * ctx.cpad + c0);
+    for ky in r.ky0..r.ky1 {
+        let iy = (r.iy0 + ky as isize) as usize;
+        let rowp = ctx.inp.add(((s.img * ctx.ih + iy) * ctx.iw + ix) * is + s.c0);
+        let wp = ctx.wts.add(ky * K * ctx.cpad + s.c0);
         for kx in 0..K {
             let wv = V::load(wp.add(kx * ctx.cpad));
             for (j, a) in acc.iter_mut().enumerate() {
@@ -336,23 +382,14 @@ unsafe fn tile<V: Vf, const K: usize, const S: usize, const P: usize, const T: b
     }
     let i = s.i0 + ox - s.ox0;
     for (j, a) in acc.iter().enumerate() {
-        finish::<V, T>(ctx, *a, bv, i + j, c0, m);
+        finish::<V, T>(ctx, *a, bv, i + j, s.c0, m);
     }
 }
 
 /// One output pixel of one channel block, any geometry, each tap checked.
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
-unsafe fn pixel<V: Vf, const T: bool>(
-    ctx: &Ctx,
-    img: usize,
-    oy: usize,
-    ox: usize,
-    c0: usize,
-    i: usize,
-    m: V::M,
-    bv: V,
-) {
+unsafe fn pixel<V: Vf, const T: bool>(ctx: &Ctx, s: Seg, ox: usize, m: V::M, bv: V) {
+    let (img, oy, c0) = (s.img, s.oy, s.c0);
     let g = ctx.g;
     let mut acc = V::zero();
     for ky in 0..g.kh {
@@ -371,7 +408,7 @@ unsafe fn pixel<V: Vf, const T: bool>(
             acc = x.fma(wv, acc);
         }
     }
-    finish::<V, T>(ctx, acc, bv, i, c0, m);
+    finish::<V, T>(ctx, acc, bv, s.i0 + ox - s.ox0, c0, m);
 }
 
 #[cfg(test)]
