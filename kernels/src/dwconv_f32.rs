@@ -22,7 +22,7 @@
 //! `c` of a channel-slice view. Accumulation order per output is the reference's
 //! (kernel rows, then columns), with FMA.
 
-use crate::simd::{act, ld, simd_entry, st, Vf};
+use crate::simd::{act, act_n, ld, simd_entry, st, Vf};
 use crate::{Activation, ConvGeom, Epilogue, Isa, Nhwc};
 use std::ops::Range;
 
@@ -368,9 +368,17 @@ unsafe fn tile<V: Vf, const K: usize, const S: usize, const P: usize, const T: b
     let is = ctx.is;
     let ix = ox * S - ctx.g.pw;
     let mut acc = [V::zero(); P];
-    for ky in r.ky0..r.ky1 {
-        let iy = (r.iy0 + ky as isize) as usize;
-        let rowp = ctx.inp.add(((s.img * ctx.ih + iy) * ctx.iw + ix) * is + s.c0);
+    let row_elems = (ctx.iw * is) as isize;
+    // Input pixel (iy0, ix), which may lie above the image: only rows ky0..ky1 are read.
+    let base = ctx
+        .inp
+        .wrapping_offset(((s.img * ctx.ih) as isize + r.iy0) * row_elems)
+        .wrapping_add(ix * is + s.c0);
+    for ky in 0..K {
+        if ky < r.ky0 || ky >= r.ky1 {
+            continue;
+        }
+        let rowp = base.wrapping_offset(ky as isize * row_elems);
         let wp = ctx.wts.add(ky * K * ctx.cpad + s.c0);
         for kx in 0..K {
             let wv = V::load(wp.add(kx * ctx.cpad));
@@ -381,8 +389,17 @@ unsafe fn tile<V: Vf, const K: usize, const S: usize, const P: usize, const T: b
         }
     }
     let i = s.i0 + ox - s.ox0;
+    if ctx.has_bias {
+        acc.iter_mut().for_each(|a| *a = a.add(bv));
+    }
+    if ctx.has_res {
+        for (j, a) in acc.iter_mut().enumerate() {
+            *a = a.add(ld::<V, T>(ctx.res.add((i + j) * ctx.rs + s.c0), m));
+        }
+    }
+    act_n(&mut acc, ctx.act);
     for (j, a) in acc.iter().enumerate() {
-        finish::<V, T>(ctx, *a, bv, i + j, s.c0, m);
+        st::<V, T>(*a, ctx.out.add((i + j) * ctx.os + s.c0), m);
     }
 }
 

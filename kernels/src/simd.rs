@@ -88,6 +88,21 @@ pub(crate) unsafe fn act<V: Vf>(x: V, a: Activation) -> V {
     }
 }
 
+/// The activation on `N` registers, choosing the activation once.
+#[inline(always)]
+pub(crate) unsafe fn act_n<V: Vf, const N: usize>(xs: &mut [V; N], a: Activation) {
+    match a {
+        Activation::None => {}
+        Activation::Relu => xs.iter_mut().for_each(|x| *x = act(*x, Activation::Relu)),
+        Activation::Hardswish => xs
+            .iter_mut()
+            .for_each(|x| *x = act(*x, Activation::Hardswish)),
+        Activation::Hardsigmoid => xs
+            .iter_mut()
+            .for_each(|x| *x = act(*x, Activation::Hardsigmoid)),
+    }
+}
+
 /// The portable path: four lanes from `wide` (SSE2 / NEON / arrays).
 #[derive(Clone, Copy)]
 pub(crate) struct Portable(wide::f32x4);
