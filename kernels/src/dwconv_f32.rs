@@ -390,7 +390,9 @@ unsafe fn tile<V: Vf, const K: usize, const S: usize, const P: usize, const T: b
     }
     let i = s.i0 + ox - s.ox0;
     if ctx.has_bias {
-        acc.iter_mut().for_each(|a| *a = a.add(bv));
+        for a in acc.iter_mut() {
+            *a = a.add(bv);
+        }
     }
     if ctx.has_res {
         for (j, a) in acc.iter_mut().enumerate() {

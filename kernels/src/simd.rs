@@ -46,6 +46,8 @@ pub(crate) trait Vf: Copy {
     unsafe fn pool_max(self, acc: Self) -> Self;
     /// Sum of the lanes.
     unsafe fn hsum(self) -> f32;
+    /// Interleaves two registers: `(a0 b0 a1 b1 ..., second half)`.
+    unsafe fn zip(self, b: Self) -> (Self, Self);
 }
 
 /// Full or masked load, chosen at compile time.
@@ -88,18 +90,27 @@ pub(crate) unsafe fn act<V: Vf>(x: V, a: Activation) -> V {
     }
 }
 
-/// The activation on `N` registers, choosing the activation once.
+/// The activation on `N` registers, choosing the activation once. (Plain loops, no
+/// closures, so nothing stands between the intrinsics and the `#[target_feature]` entry.)
 #[inline(always)]
 pub(crate) unsafe fn act_n<V: Vf, const N: usize>(xs: &mut [V; N], a: Activation) {
     match a {
         Activation::None => {}
-        Activation::Relu => xs.iter_mut().for_each(|x| *x = act(*x, Activation::Relu)),
-        Activation::Hardswish => xs
-            .iter_mut()
-            .for_each(|x| *x = act(*x, Activation::Hardswish)),
-        Activation::Hardsigmoid => xs
-            .iter_mut()
-            .for_each(|x| *x = act(*x, Activation::Hardsigmoid)),
+        Activation::Relu => {
+            for x in xs.iter_mut() {
+                *x = act(*x, Activation::Relu);
+            }
+        }
+        Activation::Hardswish => {
+            for x in xs.iter_mut() {
+                *x = act(*x, Activation::Hardswish);
+            }
+        }
+        Activation::Hardsigmoid => {
+            for x in xs.iter_mut() {
+                *x = act(*x, Activation::Hardsigmoid);
+            }
+        }
     }
 }
 
@@ -177,15 +188,72 @@ impl Vf for Portable {
     unsafe fn hsum(self) -> f32 {
         self.0.reduce_add()
     }
+    #[inline(always)]
+    unsafe fn zip(self, b: Self) -> (Self, Self) {
+        let (a, b) = (self.0.to_array(), b.0.to_array());
+        (
+            Portable(wide::f32x4::new([a[0], b[0], a[1], b[1]])),
+            Portable(wide::f32x4::new([a[2], b[2], a[3], b[3]])),
+        )
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use x86::{V256, V512};
+pub(crate) use x86::{transpose8x8, V256, V512};
 
+// The AVX-512 intrinsics (and `target_feature(enable = "avx512f")`) are stable since
+// Rust 1.89: this module needs 1.89 even though the workspace still declares 1.80.
 #[cfg(target_arch = "x86_64")]
+#[clippy::msrv = "1.89"]
 mod x86 {
     use super::Vf;
     use std::arch::x86_64::*;
+
+    /// Transposes the 8 x 8 block at `src` (row stride `lds`) into `dst` (row stride
+    /// `ldd`): `dst[j * ldd + i] = src[i * lds + j]`.
+    #[inline(always)]
+    pub(crate) unsafe fn transpose8x8(src: *const f32, lds: usize, dst: *mut f32, ldd: usize) {
+        // Plain loads, no closure: a closure would not inherit the target features.
+        let r = [
+            _mm256_loadu_ps(src),
+            _mm256_loadu_ps(src.add(lds)),
+            _mm256_loadu_ps(src.add(2 * lds)),
+            _mm256_loadu_ps(src.add(3 * lds)),
+            _mm256_loadu_ps(src.add(4 * lds)),
+            _mm256_loadu_ps(src.add(5 * lds)),
+            _mm256_loadu_ps(src.add(6 * lds)),
+            _mm256_loadu_ps(src.add(7 * lds)),
+        ];
+        let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+        let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+        let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+        let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+        let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+        let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+        let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+        let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+        let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+        let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+        let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+        let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+        let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+        let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+        let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+        let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+        let o = [
+            _mm256_permute2f128_ps::<0x20>(u0, u4),
+            _mm256_permute2f128_ps::<0x20>(u1, u5),
+            _mm256_permute2f128_ps::<0x20>(u2, u6),
+            _mm256_permute2f128_ps::<0x20>(u3, u7),
+            _mm256_permute2f128_ps::<0x31>(u0, u4),
+            _mm256_permute2f128_ps::<0x31>(u1, u5),
+            _mm256_permute2f128_ps::<0x31>(u2, u6),
+            _mm256_permute2f128_ps::<0x31>(u3, u7),
+        ];
+        for (j, v) in o.iter().enumerate() {
+            _mm256_storeu_ps(dst.add(j * ldd), *v);
+        }
+    }
 
     /// AVX2 + FMA, 8 lanes.
     #[derive(Clone, Copy)]
@@ -264,6 +332,16 @@ mod x86 {
             let s = _mm_add_ss(s, _mm_shuffle_ps::<1>(s, s));
             _mm_cvtss_f32(s)
         }
+        #[inline(always)]
+        unsafe fn zip(self, b: Self) -> (Self, Self) {
+            // unpack works within 128-bit lanes: [a0 b0 a1 b1 | a4 b4 a5 b5], [a2 .. | a6 ..].
+            let lo = _mm256_unpacklo_ps(self.0, b.0);
+            let hi = _mm256_unpackhi_ps(self.0, b.0);
+            (
+                V256(_mm256_permute2f128_ps::<0x20>(lo, hi)),
+                V256(_mm256_permute2f128_ps::<0x31>(lo, hi)),
+            )
+        }
     }
 
     /// AVX-512F, 16 lanes.
@@ -337,6 +415,16 @@ mod x86 {
         #[inline(always)]
         unsafe fn hsum(self) -> f32 {
             _mm512_reduce_add_ps(self.0)
+        }
+        #[inline(always)]
+        unsafe fn zip(self, b: Self) -> (Self, Self) {
+            let lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+            let hi =
+                _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+            (
+                V512(_mm512_permutex2var_ps(self.0, lo, b.0)),
+                V512(_mm512_permutex2var_ps(self.0, hi, b.0)),
+            )
         }
     }
 }
