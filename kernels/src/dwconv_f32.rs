@@ -12,7 +12,7 @@
 //! - a left and right border (taps that fall into the horizontal padding): a generic
 //!   per-pixel path that checks each tap;
 //! - the interior: for 3x3 and 5x5, stride 1 and 2, no dilation, a register tile of
-//!   `P` consecutive output pixels (8 on AVX-512, 4 otherwise) with no bounds checks
+//!   `P` consecutive output pixels (4 on every path; see `simd_entry!`) with no bounds checks
 //!   at all. Each weight vector is loaded once per tile and reused by its `P`
 //!   accumulators, and with stride 1 each input vector feeds up to `k` of them.
 //!   Rows cut by the vertical padding simply run fewer kernel rows.

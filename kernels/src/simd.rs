@@ -434,7 +434,9 @@ mod x86 {
 /// so that the `#[inline(always)]` generic kernel body and the intrinsics it calls
 /// inline into code compiled for that ISA (a closure in between defeats this: LLVM
 /// then leaves every intrinsic as a call). `P` is a register-tile size the callee may
-/// use: 8 with AVX-512's 32 registers, 4 with the 16 of AVX2 and SSE2/NEON.
+/// use: 4 everywhere. (8 on AVX-512 measured 10-30% slower on most depthwise layer
+/// shapes, faster only on the widest 3x3 stride-1 rows: more live inputs per tile and
+/// longer remainders on 8- and 16-pixel rows.)
 ///
 /// The engine passes only supported ISAs (see [`crate::Isa::supported`]); on targets
 /// other than x86-64 every ISA takes the portable path.
@@ -447,7 +449,7 @@ macro_rules! simd_entry {
             #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
             #[allow(clippy::too_many_arguments)]
             unsafe fn avx512($($a: $t),*) $(-> $r)? {
-                $callee::<$crate::simd::V512, 8>($($a),*)
+                $callee::<$crate::simd::V512, 4>($($a),*)
             }
             #[cfg(target_arch = "x86_64")]
             #[target_feature(enable = "avx2,fma")]
