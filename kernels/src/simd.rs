@@ -143,14 +143,24 @@ impl Vf for Portable {
     }
     #[inline(always)]
     unsafe fn load_m(p: *const f32, n: usize) -> Self {
+        // A fixed 4-step loop, not copy_nonoverlapping: a runtime-length copy becomes
+        // a memcpy call per tail load.
         let mut a = [0.0f32; 4];
-        std::ptr::copy_nonoverlapping(p, a.as_mut_ptr(), n);
+        for (i, v) in a.iter_mut().enumerate() {
+            if i < n {
+                *v = *p.add(i);
+            }
+        }
         Portable(wide::f32x4::new(a))
     }
     #[inline(always)]
     unsafe fn store_m(self, p: *mut f32, n: usize) {
         let a = self.0.to_array();
-        std::ptr::copy_nonoverlapping(a.as_ptr(), p, n);
+        for (i, v) in a.iter().enumerate() {
+            if i < n {
+                *p.add(i) = *v;
+            }
+        }
     }
     #[inline(always)]
     unsafe fn add(self, o: Self) -> Self {
