@@ -22,6 +22,7 @@ pub mod interleave;
 pub mod isa;
 pub mod layout;
 pub mod pool_f32;
+mod simd;
 
 pub use activation::Activation;
 pub use isa::Isa;
