@@ -128,7 +128,15 @@ impl Executor {
         // SAFETY: the input region is inside the arena (planned), f32-aligned, and
         // nothing else holds a reference into the arena here (`&mut self`).
         let dst = unsafe { arena.slice_mut::<f32>(r.offset, r.view.min_len()) };
-        nchw_to_nhwc_f32(input_nchw, o.batch, o.in_channels, o.height, o.width, dst);
+        nchw_to_nhwc_f32(
+            o.isa,
+            input_nchw,
+            o.batch,
+            o.in_channels,
+            o.height,
+            o.width,
+            dst,
+        );
         let threads = self.threads;
         let isa = o.isa;
         self.pool.install(|| {
@@ -282,11 +290,14 @@ unsafe fn run_step(step: &Step, arena: ArenaPtr, threads: usize, isa: edgelpr_ke
                 parts.into_par_iter().for_each(run);
             }
         }
-        Kernel::MaxPool(geom) => maxpool_f32(input(0), step.inputs[0].view, *geom, whole_out(), ov),
+        Kernel::MaxPool(geom) => {
+            maxpool_f32(isa, input(0), step.inputs[0].view, *geom, whole_out(), ov)
+        }
         Kernel::GlobalAvgPool => {
-            global_avgpool_f32(input(0), step.inputs[0].view, whole_out(), ov.stride)
+            global_avgpool_f32(isa, input(0), step.inputs[0].view, whole_out(), ov.stride)
         }
         Kernel::Add(act) => add_f32(
+            isa,
             input(0),
             step.inputs[0].view,
             input(1),
@@ -299,7 +310,7 @@ unsafe fn run_step(step: &Step, arena: ArenaPtr, threads: usize, isa: edgelpr_ke
             copy_channels_f32(input(0), step.inputs[0].view, whole_out(), ov, *ch0)
         }
         Kernel::Shuffle(groups) => {
-            channel_shuffle_f32(input(0), step.inputs[0].view, *groups, whole_out(), ov)
+            channel_shuffle_f32(isa, input(0), step.inputs[0].view, *groups, whole_out(), ov)
         }
         Kernel::Interleave => interleave2(
             input(0),
@@ -312,6 +323,7 @@ unsafe fn run_step(step: &Step, arena: ArenaPtr, threads: usize, isa: edgelpr_ke
         Kernel::Scale => {
             let s = step.inputs[1];
             scale_channels_f32(
+                isa,
                 input(0),
                 step.inputs[0].view,
                 input(1),
@@ -324,7 +336,7 @@ unsafe fn run_step(step: &Step, arena: ArenaPtr, threads: usize, isa: edgelpr_ke
             let iv = step.inputs[0].view;
             let dst = whole_out();
             copy_channels_f32(input(0), iv, dst, ov, 0);
-            l2_normalize_rows_f32(dst, ov.pixels(), ov.c, ov.stride);
+            l2_normalize_rows_f32(isa, dst, ov.pixels(), ov.c, ov.stride);
         }
     }
 }

@@ -79,7 +79,12 @@ fn check_fixture(
         );
         let first = Nhwc { n: 1, ..view };
         let mut nchw = vec![0.0; first.pixels() * first.c];
-        nhwc_to_nchw_f32(&nhwc[..first.pixels() * first.c], first, &mut nchw);
+        nhwc_to_nchw_f32(
+            Isa::Scalar,
+            &nhwc[..first.pixels() * first.c],
+            first,
+            &mut nchw,
+        );
         let e = rel_max_abs(&nchw, &want);
         assert!(
             e <= 1e-4,
