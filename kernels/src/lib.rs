@@ -14,6 +14,7 @@
 
 pub mod activation;
 pub mod conv_igemm_f32;
+pub mod conv_winograd_f32;
 pub mod conv_ref;
 pub mod dwconv_f32;
 pub mod eltwise_f32;

@@ -1,0 +1,1172 @@
+//! Winograd convolution for 3x3, stride 1, padding 1, dense (groups 1) layers.
+//!
+//! `F(m x m, 3 x 3)` computes an `m x m` output tile from an `a x a` input tile
+//! (`a = m + 2`) with `a * a` element-wise products per (input, output) channel pair
+//! instead of `9 * m * m` multiply-adds: 2.25x fewer for `F(2x2)`, 4x for `F(4x4)`.
+//! With many channels the element-wise products become `a * a` independent GEMMs
+//! `(tiles x ic) * (ic x oc)`, one per transform point, which is where the time goes:
+//!
+//! 1. **Input transform.** A block of tiles is gathered from the NHWC input (taps in the
+//!    zero padding or past the image read as zero) and transformed, `V = Bt d B`, into
+//!    `V[point][tile][ic]` (channels contiguous, SIMD over channels).
+//! 2. **Tile GEMMs.** For each point, `M[point] = V[point] * U[point]` with register-tiled
+//!    microkernels (`MR` tiles x `NR` output channels per tile of accumulators); `U` (the
+//!    transformed weights, `G g Gt`, computed in f64 at plan time) is packed per point in
+//!    column panels of `NR`, so each microkernel call streams one contiguous panel.
+//! 3. **Output transform** `Y = At M A`, then bias, residual and activation on the
+//!    values in registers, and the only store to the output.
+//!
+//! Tiles are processed in blocks sized so `V` and `M` for the block stay in L2 and one
+//! point's `V` stays in L1 while that point's weight panels stream past it.
+//!
+//! Accuracy: `F(4x4)` with the usual points (0, +-1, +-2, inf) loses about one decimal
+//! digit against direct convolution; on trained-net-scaled weights the error stays at
+//! a few 1e-6 of the output's range (see the tests). `F(2x2)` is near-exact.
+//!
+//! Rows: a call computes any range of output rows (flattened over `n * oh`); tiles
+//! start at the range's first row, so any split is correct. Splitting on multiples of
+//! [`WINOGRAD_TILE`] within an image avoids partial tiles (wasted work only).
+
+use crate::{Activation, ConvGeom, Epilogue, Isa, Nhwc};
+use std::ops::Range;
+
+/// Output tile height of the default variant (`F(4x4, 3x3)`): the engine should split
+/// row ranges on multiples of it (any split is correct, others only waste work).
+pub const WINOGRAD_TILE: usize = 4;
+
+/// The most tiles one block holds (tile coordinates live on the stack).
+const MAX_BLOCK_TILES: usize = 128;
+
+/// Which Winograd transform a [`WinogradWeights`] uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Variant {
+    /// `F(2x2, 3x3)`: 4x4 input tiles, 16 tile GEMMs, 2.25x fewer multiplies.
+    F2x2,
+    /// `F(4x4, 3x3)`: 6x6 input tiles, 36 tile GEMMs, 4x fewer multiplies.
+    F4x4,
+}
+
+impl Variant {
+    /// Input tile side `a`.
+    pub fn alpha(self) -> usize {
+        match self {
+            Variant::F2x2 => 4,
+            Variant::F4x4 => 6,
+        }
+    }
+
+    /// Output tile side `m`.
+    pub fn out_tile(self) -> usize {
+        self.alpha() - 2
+    }
+
+    /// Transform points (`a * a`): one GEMM each.
+    pub fn points(self) -> usize {
+        self.alpha() * self.alpha()
+    }
+}
+
+/// Whether the Winograd kernel can run a convolution: 3x3, stride 1, padding 1,
+/// dilation 1, groups 1.
+pub fn winograd_applicable(geom: &ConvGeom, groups: usize) -> bool {
+    *geom == ConvGeom::square(3, 1, 1) && groups == 1
+}
+
+/// The variant to use for a layer of `ic -> oc` channels on `h x w` images, or `None`
+/// when direct convolution should win (too few channels for the transforms to pay).
+///
+/// Measured on the ResNet18 shapes (see `benches/winograd.rs`): `F(4x4)` is fastest
+/// wherever the output has at least two tiles per side; `F(2x2)` only when the image
+/// is so small that 4x4 tiles would be mostly padding.
+pub fn winograd_variant_for(ic: usize, oc: usize, h: usize, w: usize) -> Option<Variant> {
+    if ic < 16 || oc < 16 {
+        return None;
+    }
+    if h.min(w) < 6 {
+        Some(Variant::F2x2)
+    } else {
+        Some(Variant::F4x4)
+    }
+}
+
+/// Transformed 3x3 weights, packed for the tile GEMMs; built once at plan time.
+///
+/// Layout: `u[((point * panels + panel) * ic + i) * nr + j]` = `U[point][i][panel * nr + j]`,
+/// zero for output channels past `oc`.
+#[derive(Clone, Debug)]
+pub struct WinogradWeights {
+    variant: Variant,
+    ic: usize,
+    oc: usize,
+    nr: usize,
+    isa: Isa,
+    block_tiles: usize,
+    u: Vec<f32>,
+}
+
+impl WinogradWeights {
+    /// Transforms and packs PyTorch OIHW weights (`[oc][ic][3][3]`) with `F(4x4, 3x3)`.
+    pub fn from_oihw(w: &[f32], oc: usize, ic: usize, isa: Isa) -> WinogradWeights {
+        WinogradWeights::from_oihw_variant(w, oc, ic, Variant::F4x4, isa)
+    }
+
+    /// Transforms and packs PyTorch OIHW weights with the given variant (see
+    /// [`winograd_variant_for`]).
+    pub fn from_oihw_variant(
+        w: &[f32],
+        oc: usize,
+        ic: usize,
+        variant: Variant,
+        isa: Isa,
+    ) -> WinogradWeights {
+        assert!(ic > 0 && oc > 0);
+        assert_eq!(w.len(), oc * ic * 9, "winograd weights: expected oc * ic * 9");
+        let a = variant.alpha();
+        let pts = a * a;
+        let nr = nr_for(isa);
+        let panels = oc.div_ceil(nr);
+        let g: &[[f64; 3]] = match variant {
+            Variant::F2x2 => &G2,
+            Variant::F4x4 => &G4,
+        };
+        let mut u = vec![0.0f32; pts * panels * ic * nr];
+        for o in 0..oc {
+            let (panel, j) = (o / nr, o % nr);
+            for i in 0..ic {
+                let k = &w[(o * ic + i) * 9..(o * ic + i) * 9 + 9];
+                // t = G k (a x 3), then U = t Gt (a x a), in f64 so only the final
+                // rounding to f32 remains.
+                let mut t = [[0.0f64; 3]; 6];
+                for (r, tr) in t.iter_mut().enumerate().take(a) {
+                    for (c, tv) in tr.iter_mut().enumerate() {
+                        *tv = (0..3).map(|q| g[r][q] * k[q * 3 + c] as f64).sum();
+                    }
+                }
+                for (r, tr) in t.iter().enumerate().take(a) {
+                    for (c, gc) in g.iter().enumerate() {
+                        let v: f64 = (0..3).map(|q| tr[q] * gc[q]).sum();
+                        let p = r * a + c;
+                        u[((p * panels + panel) * ic + i) * nr + j] = v as f32;
+                    }
+                }
+            }
+        }
+        // Block size: one point's V block (tiles x ic) should sit in L1 beside a weight
+        // panel, and the whole V + M block in L2.
+        let per_tile = pts * (ic + panels * nr);
+        let by_l2 = (256 * 1024) / per_tile;
+        let by_l1 = (8 * 1024) / ic;
+        let mr = mr_for(isa);
+        let block_tiles = (by_l2.min(by_l1) / mr * mr).clamp(mr, MAX_BLOCK_TILES / mr * mr);
+        WinogradWeights {
+            variant,
+            ic,
+            oc,
+            nr,
+            isa,
+            block_tiles,
+            u,
+        }
+    }
+
+    /// Output channels.
+    pub fn oc(&self) -> usize {
+        self.oc
+    }
+
+    /// Input channels.
+    pub fn ic(&self) -> usize {
+        self.ic
+    }
+
+    /// The transform these weights were built for.
+    pub fn variant(&self) -> Variant {
+        self.variant
+    }
+
+    fn panels(&self) -> usize {
+        self.oc.div_ceil(self.nr)
+    }
+
+    /// Output channels rounded up to whole panels: the row stride of `M`.
+    fn ocp(&self) -> usize {
+        self.panels() * self.nr
+    }
+
+    fn per_tile(&self) -> usize {
+        self.variant.points() * (self.ic + self.ocp())
+    }
+}
+
+/// `G` of `F(2x2, 3x3)` (4 x 3).
+const G2: [[f64; 3]; 4] = [
+    [1.0, 0.0, 0.0],
+    [0.5, 0.5, 0.5],
+    [0.5, -0.5, 0.5],
+    [0.0, 0.0, 1.0],
+];
+
+/// `G` of `F(4x4, 3x3)` (6 x 3), points 0, 1, -1, 2, -2, inf (Lavin & Gray).
+const G4: [[f64; 3]; 6] = [
+    [1.0 / 4.0, 0.0, 0.0],
+    [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+    [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+    [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+    [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+    [0.0, 0.0, 1.0],
+];
+
+/// GEMM panel width (output channels per microkernel call) for an ISA.
+fn nr_for(isa: Isa) -> usize {
+    match isa {
+        Isa::Scalar => 8,
+        Isa::Avx2 => 16,
+        Isa::Avx512 => 32,
+    }
+}
+
+/// GEMM rows (tiles) per microkernel call for an ISA.
+fn mr_for(isa: Isa) -> usize {
+    match isa {
+        Isa::Scalar => 4,
+        Isa::Avx2 => 6,
+        Isa::Avx512 => 8,
+    }
+}
+
+/// Scratch `f32`s a call computing up to `rows_per_call` output rows needs.
+pub fn winograd_scratch_len(w: &WinogradWeights, in_view: Nhwc, rows_per_call: usize) -> usize {
+    let m = w.variant.out_tile();
+    let (oh, ow) = (in_view.h.max(1), in_view.w);
+    // A row range crosses at most ceil(r / oh) + 1 images; each image segment adds at
+    // most one partial tile row.
+    let tile_rows = rows_per_call.div_ceil(m) + rows_per_call.div_ceil(oh) + 1;
+    let tiles = tile_rows * ow.div_ceil(m);
+    w.per_tile() * tiles.min(w.block_tiles)
+}
+
+/// One output tile: image `b`, top-left output pixel `(y0, x0)`, `rows x cols` of its
+/// `m x m` outputs inside the image and the row range.
+#[derive(Clone, Copy, Default, Debug)]
+struct Tile {
+    b: usize,
+    y0: usize,
+    x0: usize,
+    rows: usize,
+    cols: usize,
+}
+
+/// Tiles covering flattened output rows `r..end`, left to right then down.
+struct Tiles {
+    r: usize,
+    end: usize,
+    x0: usize,
+    oh: usize,
+    ow: usize,
+    m: usize,
+}
+
+impl Iterator for Tiles {
+    type Item = Tile;
+    fn next(&mut self) -> Option<Tile> {
+        if self.r >= self.end || self.ow == 0 {
+            return None;
+        }
+        let b = self.r / self.oh;
+        let y0 = self.r % self.oh;
+        let seg_end = (self.end - b * self.oh).min(self.oh);
+        let rows = (seg_end - y0).min(self.m);
+        let t = Tile {
+            b,
+            y0,
+            x0: self.x0,
+            rows,
+            cols: (self.ow - self.x0).min(self.m),
+        };
+        self.x0 += self.m;
+        if self.x0 >= self.ow {
+            self.x0 = 0;
+            self.r += rows;
+        }
+        Some(t)
+    }
+}
+
+/// Computes output rows `rows` (flattened over `n * oh`: row `r` is image `r / oh`,
+/// row `r % oh`) of `out = epilogue(conv3x3_s1_p1(input, w))`.
+///
+/// `out` (and the epilogue's residual) start at the first pixel of row `rows.start`.
+/// `scratch` holds at least [`winograd_scratch_len`]`(w, in_view, rows.len())` values;
+/// nothing is allocated. `isa` must be the one `w` was built for.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_winograd_f32(
+    isa: Isa,
+    input: &[f32],
+    in_view: Nhwc,
+    w: &WinogradWeights,
+    ep: &Epilogue,
+    out: &mut [f32],
+    out_view: Nhwc,
+    rows: Range<usize>,
+    scratch: &mut [f32],
+) {
+    assert_eq!(isa, w.isa, "winograd weights were packed for {}", w.isa);
+    assert_eq!(in_view.c, w.ic, "winograd: input channels");
+    assert_eq!(
+        (out_view.n, out_view.h, out_view.w, out_view.c),
+        (in_view.n, in_view.h, in_view.w, w.oc),
+        "winograd: output shape"
+    );
+    let (oh, ow) = (out_view.h, out_view.w);
+    assert!(rows.start <= rows.end && rows.end <= out_view.n * oh);
+    in_view.check(input.len(), "winograd input");
+    if rows.is_empty() || ow == 0 {
+        return;
+    }
+    let npix = rows.len() * ow;
+    assert!(
+        out.len() >= (npix - 1) * out_view.stride + out_view.c,
+        "winograd output too short"
+    );
+    if let Some(b) = ep.bias {
+        assert!(b.len() >= w.oc, "winograd bias too short");
+    }
+    if let Some((r, rs)) = ep.residual {
+        assert!(
+            rs >= w.oc && r.len() >= (npix - 1) * rs + w.oc,
+            "winograd residual too short"
+        );
+    }
+    let m = w.variant.out_tile();
+    let tiles = Tiles {
+        r: rows.start,
+        end: rows.end,
+        x0: 0,
+        oh,
+        ow,
+        m,
+    };
+    let total = tiles_in(&rows, oh, ow, m);
+    let per_tile = w.per_tile();
+    let need = per_tile * total.min(w.block_tiles);
+    assert!(
+        scratch.len() >= need,
+        "winograd scratch: {} < {need} values",
+        scratch.len()
+    );
+    let block = w.block_tiles.min(scratch.len() / per_tile);
+    let ctx = Ctx {
+        input,
+        iv: in_view,
+        w,
+        ep,
+        os: out_view.stride,
+        oh,
+        ow,
+        row0: rows.start,
+    };
+    let mut iter = tiles;
+    let mut buf = [Tile::default(); MAX_BLOCK_TILES];
+    loop {
+        let mut t = 0;
+        for slot in buf.iter_mut().take(block) {
+            match iter.next() {
+                Some(tile) => {
+                    *slot = tile;
+                    t += 1;
+                }
+                None => break,
+            }
+        }
+        if t == 0 {
+            break;
+        }
+        run_block(isa, &ctx, &buf[..t], out, scratch);
+    }
+}
+
+/// Tiles a call over `rows` covers.
+fn tiles_in(rows: &Range<usize>, oh: usize, ow: usize, m: usize) -> usize {
+    let mut n = 0;
+    let mut r = rows.start;
+    while r < rows.end {
+        let b = r / oh;
+        let seg_end = rows.end.min((b + 1) * oh);
+        n += (seg_end - r).div_ceil(m);
+        r = seg_end;
+    }
+    n * ow.div_ceil(m)
+}
+
+/// What every block of a call shares.
+struct Ctx<'a> {
+    input: &'a [f32],
+    iv: Nhwc,
+    w: &'a WinogradWeights,
+    ep: &'a Epilogue<'a>,
+    os: usize,
+    oh: usize,
+    ow: usize,
+    row0: usize,
+}
+
+fn run_block(isa: Isa, ctx: &Ctx, tiles: &[Tile], out: &mut [f32], scratch: &mut [f32]) {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the engine passes an `isa` this CPU supports (`Isa::selected`), and
+        // `WinogradWeights` for it; the called functions only need those features.
+        Isa::Avx512 => unsafe { block_avx512(ctx, tiles, out, scratch) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above, for AVX2 + FMA.
+        Isa::Avx2 => unsafe { block_avx2(ctx, tiles, out, scratch) },
+        _ => block_generic::<8>(ctx, tiles, out, scratch, &mut gemm_scalar),
+    }
+}
+
+/// A tile GEMM: `c[r][0..nr] = sum_k a[r * lda + k] * b[k * nr + 0..nr]` for `r < rows`,
+/// `c` rows `ldc` apart.
+type GemmFn<'g> = dyn FnMut(usize, usize, &[f32], usize, &[f32], &mut [f32], usize) + 'g;
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
+unsafe fn block_avx512(ctx: &Ctx, tiles: &[Tile], out: &mut [f32], scratch: &mut [f32]) {
+    block_generic::<16>(ctx, tiles, out, scratch, &mut |rows, k, a, lda, b, c, ldc| {
+        // SAFETY: `gemm_points` hands rows of `a` holding `k` values `lda` apart, a
+        // `k x 32` panel `b` and `rows` rows of 32 values `ldc` apart in `c` (checked
+        // by the slice bounds there); this CPU has AVX-512 (the caller's contract).
+        unsafe { gemm_avx512(rows, k, a, lda, b, c, ldc) }
+    })
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn block_avx2(ctx: &Ctx, tiles: &[Tile], out: &mut [f32], scratch: &mut [f32]) {
+    block_generic::<8>(ctx, tiles, out, scratch, &mut |rows, k, a, lda, b, c, ldc| {
+        // SAFETY: as in `block_avx512`, with 16-wide panels and AVX2 + FMA.
+        unsafe { gemm_avx2(rows, k, a, lda, b, c, ldc) }
+    })
+}
+
+/// One block of tiles, all three stages; `L` is the SIMD width of the transforms
+/// (inlined into the callers' `target_feature` functions, so it vectorises for them).
+#[inline(always)]
+fn block_generic<const L: usize>(
+    ctx: &Ctx,
+    tiles: &[Tile],
+    out: &mut [f32],
+    scratch: &mut [f32],
+    gemm: &mut GemmFn,
+) {
+    let w = ctx.w;
+    let t = tiles.len();
+    let pts = w.variant.points();
+    let (ic, ocp) = (w.ic, w.ocp());
+    let (v, rest) = scratch.split_at_mut(pts * t * ic);
+    let mbuf = &mut rest[..pts * t * ocp];
+    match w.variant {
+        Variant::F4x4 => input_transform::<F43, 6, 4, L>(ctx, tiles, v),
+        Variant::F2x2 => input_transform::<F23, 4, 2, L>(ctx, tiles, v),
+    }
+    gemm_points(w, t, v, mbuf, gemm);
+    match w.variant {
+        Variant::F4x4 => output_transform::<F43, 6, 4, L>(ctx, tiles, mbuf, out),
+        Variant::F2x2 => output_transform::<F23, 4, 2, L>(ctx, tiles, mbuf, out),
+    }
+}
+
+/// `M[p] = V[p] * U[p]` for every point `p`: V is `t x ic`, M is `t x ocp`.
+#[inline(always)]
+fn gemm_points(w: &WinogradWeights, t: usize, v: &[f32], m: &mut [f32], gemm: &mut GemmFn) {
+    let (ic, nr, ocp, panels) = (w.ic, w.nr, w.ocp(), w.panels());
+    let mr = mr_for(w.isa);
+    for p in 0..w.variant.points() {
+        let vp = &v[p * t * ic..(p + 1) * t * ic];
+        let mp = &mut m[p * t * ocp..(p + 1) * t * ocp];
+        for j in 0..panels {
+            let panel = &w.u[(p * panels + j) * ic * nr..(p * panels + j + 1) * ic * nr];
+            let mut r0 = 0;
+            while r0 < t {
+                let rows = (t - r0).min(mr);
+                let a = &vp[r0 * ic..(r0 + rows) * ic];
+                let c = &mut mp[r0 * ocp + j * nr..(r0 + rows - 1) * ocp + (j + 1) * nr];
+                gemm(rows, ic, a, ic, panel, c, ocp);
+                r0 += rows;
+            }
+        }
+    }
+}
+
+/// The 1-D transforms of one variant, on vectors of `L` channels.
+trait Transform<const A: usize, const M: usize> {
+    /// `Bt d` on one column of `A` values.
+    fn bt<const L: usize>(d: [[f32; L]; A]) -> [[f32; L]; A];
+    /// `At m` on one column of `A` values.
+    fn at<const L: usize>(m: [[f32; L]; A]) -> [[f32; L]; M];
+}
+
+#[inline(always)]
+fn add<const L: usize>(a: [f32; L], b: [f32; L]) -> [f32; L] {
+    std::array::from_fn(|l| a[l] + b[l])
+}
+
+#[inline(always)]
+fn sub<const L: usize>(a: [f32; L], b: [f32; L]) -> [f32; L] {
+    std::array::from_fn(|l| a[l] - b[l])
+}
+
+/// `a + k * b`.
+#[inline(always)]
+fn madd<const L: usize>(a: [f32; L], k: f32, b: [f32; L]) -> [f32; L] {
+    std::array::from_fn(|l| k.mul_add(b[l], a[l]))
+}
+
+struct F43;
+struct F23;
+
+impl Transform<6, 4> for F43 {
+    #[inline(always)]
+    fn bt<const L: usize>(d: [[f32; L]; 6]) -> [[f32; L]; 6] {
+        let [d0, d1, d2, d3, d4, d5] = d;
+        let s42 = sub(d4, d2); // d4 - d2
+        let d13 = sub(d1, d3); // d1 - d3
+        [
+            madd(madd(d4, 4.0, d0), -5.0, d2),
+            madd(add(d3, d4), -4.0, add(d1, d2)),
+            madd(sub(d4, d3), 4.0, sub(d1, d2)),
+            madd(s42, -2.0, d13),
+            madd(s42, 2.0, d13),
+            madd(madd(d5, 4.0, d1), -5.0, d3),
+        ]
+    }
+
+    #[inline(always)]
+    fn at<const L: usize>(m: [[f32; L]; 6]) -> [[f32; L]; 4] {
+        let [m0, m1, m2, m3, m4, m5] = m;
+        let (a, b) = (add(m1, m2), sub(m1, m2));
+        let (c, d) = (add(m3, m4), sub(m3, m4));
+        [
+            add(add(m0, a), c),
+            madd(b, 2.0, d),
+            madd(a, 4.0, c),
+            madd(add(b, m5), 8.0, d),
+        ]
+    }
+}
+
+impl Transform<4, 2> for F23 {
+    #[inline(always)]
+    fn bt<const L: usize>(d: [[f32; L]; 4]) -> [[f32; L]; 4] {
+        let [d0, d1, d2, d3] = d;
+        [sub(d0, d2), add(d1, d2), sub(d2, d1), sub(d1, d3)]
+    }
+
+    #[inline(always)]
+    fn at<const L: usize>(m: [[f32; L]; 4]) -> [[f32; L]; 2] {
+        let [m0, m1, m2, m3] = m;
+        [add(add(m0, m1), m2), sub(sub(m1, m2), m3)]
+    }
+}
+
+/// Loads `n <= L` values (zero-filling the rest).
+#[inline(always)]
+fn load<const L: usize>(src: &[f32], n: usize) -> [f32; L] {
+    let mut v = [0.0f32; L];
+    if n == L {
+        v.copy_from_slice(&src[..L]);
+    } else {
+        v[..n].copy_from_slice(&src[..n]);
+    }
+    v
+}
+
+/// Gathers and transforms every tile of the block into `v[point][tile][ic]`.
+#[inline(always)]
+fn input_transform<T: Transform<A, M>, const A: usize, const M: usize, const L: usize>(
+    ctx: &Ctx,
+    tiles: &[Tile],
+    v: &mut [f32],
+) {
+    let iv = ctx.iv;
+    let (h, wd, ic) = (iv.h as isize, iv.w as isize, iv.c);
+    let nt = tiles.len();
+    for (ti, tile) in tiles.iter().enumerate() {
+        let mut c0 = 0;
+        while c0 < ic {
+            let n = (ic - c0).min(L);
+            let mut d = [[[0.0f32; L]; A]; A];
+            for (i, drow) in d.iter_mut().enumerate() {
+                let iy = tile.y0 as isize - 1 + i as isize;
+                if iy < 0 || iy >= h {
+                    continue;
+                }
+                let rowpix = (tile.b * iv.h + iy as usize) * iv.w;
+                for (j, dv) in drow.iter_mut().enumerate() {
+                    let ix = tile.x0 as isize - 1 + j as isize;
+                    if ix < 0 || ix >= wd {
+                        continue;
+                    }
+                    let at = (rowpix + ix as usize) * iv.stride + c0;
+                    *dv = load::<L>(&ctx.input[at..], n);
+                }
+            }
+            // Columns, then rows: V = Bt d B.
+            let mut tmp = [[[0.0f32; L]; A]; A];
+            for j in 0..A {
+                let col = T::bt(std::array::from_fn(|i| d[i][j]));
+                for i in 0..A {
+                    tmp[i][j] = col[i];
+                }
+            }
+            for (i, trow) in tmp.iter().enumerate() {
+                let r = T::bt(*trow);
+                for (j, rv) in r.iter().enumerate() {
+                    let at = ((i * A + j) * nt + ti) * ic + c0;
+                    v[at..at + n].copy_from_slice(&rv[..n]);
+                }
+            }
+            c0 += L;
+        }
+    }
+}
+
+/// Applies an activation to a vector.
+#[inline(always)]
+fn activate<const L: usize>(act: Activation, x: &mut [f32; L]) {
+    match act {
+        Activation::None => {}
+        Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(0.0)),
+        Activation::Hardswish => x
+            .iter_mut()
+            .for_each(|v| *v = *v * (*v + 3.0).max(0.0).min(6.0) / 6.0),
+        Activation::Hardsigmoid => x
+            .iter_mut()
+            .for_each(|v| *v = (*v + 3.0).max(0.0).min(6.0) / 6.0),
+    }
+}
+
+/// Transforms `M[point][tile][ocp]` back to output tiles, applies the epilogue and
+/// stores the in-range pixels.
+#[inline(always)]
+fn output_transform<T: Transform<A, M>, const A: usize, const M: usize, const L: usize>(
+    ctx: &Ctx,
+    tiles: &[Tile],
+    mbuf: &[f32],
+    out: &mut [f32],
+) {
+    let w = ctx.w;
+    let (oc, ocp) = (w.oc, w.ocp());
+    let nt = tiles.len();
+    let ep = ctx.ep;
+    for (ti, tile) in tiles.iter().enumerate() {
+        let mut c0 = 0;
+        while c0 < oc {
+            let n = (oc - c0).min(L);
+            // ocp is a multiple of L, so full vectors can always be read from M.
+            let mut tmp = [[[0.0f32; L]; A]; M];
+            for j in 0..A {
+                let col = T::at(std::array::from_fn(|i| {
+                    let at = ((i * A + j) * nt + ti) * ocp + c0;
+                    load::<L>(&mbuf[at..], L)
+                }));
+                for i in 0..M {
+                    tmp[i][j] = col[i];
+                }
+            }
+            let bias = match ep.bias {
+                Some(b) => load::<L>(&b[c0..], n),
+                None => [0.0; L],
+            };
+            for (i, trow) in tmp.iter().enumerate().take(tile.rows) {
+                let y = T::at(*trow);
+                let pix0 = (tile.b * ctx.oh + tile.y0 + i - ctx.row0) * ctx.ow + tile.x0;
+                for (j, yv) in y.iter().enumerate().take(tile.cols) {
+                    let p = pix0 + j;
+                    let mut acc = add(*yv, bias);
+                    if let Some((r, rs)) = ep.residual {
+                        acc = add(acc, load::<L>(&r[p * rs + c0..], n));
+                    }
+                    activate(ep.act, &mut acc);
+                    let at = p * ctx.os + c0;
+                    out[at..at + n].copy_from_slice(&acc[..n]);
+                }
+            }
+            c0 += L;
+        }
+    }
+}
+
+/// Portable tile GEMM: 8-wide panels, up to 4 rows, in plain Rust (the compiler
+/// vectorises the 8-wide inner loop with whatever the target has).
+fn gemm_scalar(
+    rows: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    c: &mut [f32],
+    ldc: usize,
+) {
+    match rows {
+        4 => gemm_scalar_rows::<4>(k, a, lda, b, c, ldc),
+        3 => gemm_scalar_rows::<3>(k, a, lda, b, c, ldc),
+        2 => gemm_scalar_rows::<2>(k, a, lda, b, c, ldc),
+        1 => gemm_scalar_rows::<1>(k, a, lda, b, c, ldc),
+        _ => unreachable!("scalar tile GEMM rows {rows}"),
+    }
+}
+
+#[inline(always)]
+fn gemm_scalar_rows<const R: usize>(
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    c: &mut [f32],
+    ldc: usize,
+) {
+    let mut acc = [[0.0f32; 8]; R];
+    let arows: [&[f32]; R] = std::array::from_fn(|r| &a[r * lda..r * lda + k]);
+    for (kk, bw) in b[..k * 8].chunks_exact(8).enumerate() {
+        for r in 0..R {
+            let x = arows[r][kk];
+            for j in 0..8 {
+                acc[r][j] += x * bw[j];
+            }
+        }
+    }
+    for (r, row) in acc.iter().enumerate() {
+        c[r * ldc..r * ldc + 8].copy_from_slice(row);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+/// AVX-512 tile GEMM, 32-wide panels, up to 8 rows.
+///
+/// # Safety
+/// The CPU supports AVX-512F; the slices hold what `gemm_points` promises (`rows` rows
+/// of `k` A values `lda` apart, a `k x 32` panel, `rows` rows of 32 C values `ldc`
+/// apart); this is checked here with assertions before any raw access.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn gemm_avx512(
+    rows: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    c: &mut [f32],
+    ldc: usize,
+) {
+    assert!(rows >= 1 && rows <= 8);
+    assert!(a.len() >= (rows - 1) * lda + k && b.len() >= k * 32);
+    assert!(c.len() >= (rows - 1) * ldc + 32);
+    let (a, b, c) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+    // SAFETY: bounds asserted above; features guaranteed by the caller.
+    unsafe {
+        match rows {
+            8 => gemm_avx512_rows::<8>(k, a, lda, b, c, ldc),
+            7 => gemm_avx512_rows::<7>(k, a, lda, b, c, ldc),
+            6 => gemm_avx512_rows::<6>(k, a, lda, b, c, ldc),
+            5 => gemm_avx512_rows::<5>(k, a, lda, b, c, ldc),
+            4 => gemm_avx512_rows::<4>(k, a, lda, b, c, ldc),
+            3 => gemm_avx512_rows::<3>(k, a, lda, b, c, ldc),
+            2 => gemm_avx512_rows::<2>(k, a, lda, b, c, ldc),
+            _ => gemm_avx512_rows::<1>(k, a, lda, b, c, ldc),
+        }
+    }
+}
+
+/// # Safety
+/// `a + r * lda + kk` for `r < R`, `kk < k`, `b + 0..k * 32` and `c + r * ldc + 0..32`
+/// are valid; AVX-512F is available.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+unsafe fn gemm_avx512_rows<const R: usize>(
+    k: usize,
+    a: *const f32,
+    lda: usize,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+) {
+    let mut acc0 = [_mm512_setzero_ps(); R];
+    let mut acc1 = [_mm512_setzero_ps(); R];
+    for kk in 0..k {
+        // SAFETY: kk < k, so the panel row and each A element are in bounds (caller).
+        unsafe {
+            let b0 = _mm512_loadu_ps(b.add(kk * 32));
+            let b1 = _mm512_loadu_ps(b.add(kk * 32 + 16));
+            for r in 0..R {
+                let x = _mm512_set1_ps(*a.add(r * lda + kk));
+                acc0[r] = _mm512_fmadd_ps(x, b0, acc0[r]);
+                acc1[r] = _mm512_fmadd_ps(x, b1, acc1[r]);
+            }
+        }
+    }
+    for r in 0..R {
+        // SAFETY: row r < R of C holds 32 values (caller).
+        unsafe {
+            _mm512_storeu_ps(c.add(r * ldc), acc0[r]);
+            _mm512_storeu_ps(c.add(r * ldc + 16), acc1[r]);
+        }
+    }
+}
+
+/// AVX2 + FMA tile GEMM, 16-wide panels, up to 6 rows.
+///
+/// # Safety
+/// As [`gemm_avx512`], with 16-wide panels and AVX2 + FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn gemm_avx2(
+    rows: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    c: &mut [f32],
+    ldc: usize,
+) {
+    assert!(rows >= 1 && rows <= 6);
+    assert!(a.len() >= (rows - 1) * lda + k && b.len() >= k * 16);
+    assert!(c.len() >= (rows - 1) * ldc + 16);
+    let (a, b, c) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+    // SAFETY: bounds asserted above; features guaranteed by the caller.
+    unsafe {
+        match rows {
+            6 => gemm_avx2_rows::<6>(k, a, lda, b, c, ldc),
+            5 => gemm_avx2_rows::<5>(k, a, lda, b, c, ldc),
+            4 => gemm_avx2_rows::<4>(k, a, lda, b, c, ldc),
+            3 => gemm_avx2_rows::<3>(k, a, lda, b, c, ldc),
+            2 => gemm_avx2_rows::<2>(k, a, lda, b, c, ldc),
+            _ => gemm_avx2_rows::<1>(k, a, lda, b, c, ldc),
+        }
+    }
+}
+
+/// # Safety
+/// `a + r * lda + kk` for `r < R`, `kk < k`, `b + 0..k * 16` and `c + r * ldc + 0..16`
+/// are valid; AVX2 and FMA are available.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn gemm_avx2_rows<const R: usize>(
+    k: usize,
+    a: *const f32,
+    lda: usize,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+) {
+    let mut acc0 = [_mm256_setzero_ps(); R];
+    let mut acc1 = [_mm256_setzero_ps(); R];
+    for kk in 0..k {
+        // SAFETY: kk < k, so the panel row and each A element are in bounds (caller).
+        unsafe {
+            let b0 = _mm256_loadu_ps(b.add(kk * 16));
+            let b1 = _mm256_loadu_ps(b.add(kk * 16 + 8));
+            for r in 0..R {
+                let x = _mm256_broadcast_ss(&*a.add(r * lda + kk));
+                acc0[r] = _mm256_fmadd_ps(x, b0, acc0[r]);
+                acc1[r] = _mm256_fmadd_ps(x, b1, acc1[r]);
+            }
+        }
+    }
+    for r in 0..R {
+        // SAFETY: row r < R of C holds 16 values (caller).
+        unsafe {
+            _mm256_storeu_ps(c.add(r * ldc), acc0[r]);
+            _mm256_storeu_ps(c.add(r * ldc + 8), acc1[r]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv_ref::{conv2d_ref, test_values};
+
+    /// `max |got - want| / max |want|` over the first `c` of every `stride` values.
+    fn rel_err(got: &[f32], want: &[f32], c: usize, stride: usize) -> f32 {
+        let valid = |i: &usize| i % stride < c;
+        let num = (0..got.len())
+            .filter(valid)
+            .map(|i| (got[i] - want[i]).abs())
+            .fold(0.0f32, f32::max);
+        let den = (0..want.len())
+            .filter(valid)
+            .map(|i| want[i].abs())
+            .fold(0.0f32, f32::max);
+        if den == 0.0 {
+            num
+        } else {
+            num / den
+        }
+    }
+
+    pub(super) struct Case {
+        pub n: usize,
+        pub h: usize,
+        pub w: usize,
+        pub ic: usize,
+        pub oc: usize,
+        pub in_pad: usize,
+        pub out_pad: usize,
+        pub residual: bool,
+        pub act: Activation,
+        pub seed: u32,
+    }
+
+    /// Runs one case on every supported ISA and both variants, whole and split into
+    /// row ranges (as threads would), returning the worst error.
+    pub(super) fn check(cs: &Case) -> f32 {
+        let (n, h, w, ic, oc) = (cs.n, cs.h, cs.w, cs.ic, cs.oc);
+        let iv = Nhwc {
+            n,
+            h,
+            w,
+            c: ic,
+            stride: ic + cs.in_pad,
+        };
+        let ov = Nhwc {
+            n,
+            h,
+            w,
+            c: oc,
+            stride: oc + cs.out_pad,
+        };
+        let x = test_values(iv.min_len(), cs.seed, 1.0);
+        let scale = (2.0 / (9.0 * ic as f32)).sqrt();
+        let wt = test_values(oc * ic * 9, cs.seed + 1, scale * 3f32.sqrt());
+        let bias = test_values(oc, cs.seed + 2, 0.1);
+        let res = test_values(ov.min_len(), cs.seed + 3, 1.0);
+        let ep = Epilogue {
+            bias: Some(&bias),
+            act: cs.act,
+            residual: if cs.residual {
+                Some((&res, ov.stride))
+            } else {
+                None
+            },
+        };
+        let mut want = vec![0.0; ov.min_len()];
+        conv2d_ref(
+            &x,
+            iv,
+            &wt,
+            oc,
+            1,
+            ConvGeom::square(3, 1, 1),
+            &ep,
+            &mut want,
+            ov,
+        );
+        let total = n * h;
+        // Splits: whole; halves; a split off a tile boundary; three uneven parts.
+        let splits: Vec<Vec<usize>> = vec![
+            vec![0, total],
+            vec![0, total / 2, total],
+            vec![0, (total / 3).max(1).min(total), total],
+            vec![0, 1.min(total), (total * 2 / 3).max(1).min(total), total],
+        ];
+        let mut worst = 0.0f32;
+        for isa in Isa::supported() {
+            for variant in [Variant::F4x4, Variant::F2x2] {
+                let ww = WinogradWeights::from_oihw_variant(&wt, oc, ic, variant, isa);
+                for cuts in &splits {
+                    let mut got = vec![f32::NAN; ov.min_len()];
+                    // Untouched padding channels must stay untouched.
+                    for (i, g) in got.iter_mut().enumerate() {
+                        if i % ov.stride >= oc {
+                            *g = 7.0;
+                        }
+                    }
+                    for part in cuts.windows(2) {
+                        let rows = part[0]..part[1];
+                        if rows.is_empty() {
+                            continue;
+                        }
+                        let p0 = rows.start * w;
+                        let mut scratch = vec![0.0; winograd_scratch_len(&ww, iv, rows.len())];
+                        let ep_part = Epilogue {
+                            residual: ep.residual.map(|(r, rs)| (&r[p0 * rs..], rs)),
+                            ..ep
+                        };
+                        conv2d_winograd_f32(
+                            isa,
+                            &x,
+                            iv,
+                            &ww,
+                            &ep_part,
+                            &mut got[p0 * ov.stride..],
+                            ov,
+                            rows,
+                            &mut scratch,
+                        );
+                    }
+                    for (i, g) in got.iter().enumerate() {
+                        if i % ov.stride >= oc {
+                            assert_eq!(*g, 7.0, "padding channel written");
+                        } else {
+                            assert!(!g.is_nan(), "output {i} not written");
+                        }
+                    }
+                    let e = rel_err(&got, &want, oc, ov.stride);
+                    let bound = match variant {
+                        Variant::F4x4 => 2e-5,
+                        Variant::F2x2 => 5e-6,
+                    };
+                    assert!(
+                        e <= bound,
+                        "n{n} {h}x{w} ic{ic} oc{oc} {isa} {variant:?} cuts {cuts:?}: err {e}"
+                    );
+                    worst = worst.max(e);
+                }
+            }
+        }
+        worst
+    }
+
+    #[test]
+    fn conv_winograd_matches_reference_over_shapes() {
+        let sizes = [1usize, 2, 3, 4, 5, 7, 8, 13, 16, 33];
+        let chans = [1usize, 3, 8, 13, 16, 17, 64, 70];
+        let acts = [
+            Activation::None,
+            Activation::Relu,
+            Activation::Hardswish,
+            Activation::Hardsigmoid,
+        ];
+        let mut seed = 1u32;
+        let mut worst = 0.0f32;
+        // Every image size with a rotating channel pair; every channel pair on a few
+        // sizes. Larger sizes with the largest channel counts are left to the ResNet
+        // test below to keep the reference fast.
+        for (si, &h) in sizes.iter().enumerate() {
+            for (wi, &w) in sizes.iter().enumerate() {
+                if (si + wi) % 3 != 0 && h != w {
+                    continue;
+                }
+                seed += 1;
+                let ic = chans[(si + 2 * wi) % 6];
+                let oc = chans[(3 * si + wi + 1) % 6];
+                let cs = Case {
+                    n: 1 + (seed as usize % 2),
+                    h,
+                    w,
+                    ic,
+                    oc,
+                    in_pad: seed as usize % 3,
+                    out_pad: (seed as usize % 2) * 5,
+                    residual: seed % 2 == 0,
+                    act: acts[seed as usize % 4],
+                    seed,
+                };
+                worst = worst.max(check(&cs));
+            }
+        }
+        for &ic in &chans {
+            for &oc in &chans {
+                for &(h, w) in &[(5usize, 7usize), (8, 8), (13, 4)] {
+                    seed += 1;
+                    let cs = Case {
+                        n: 1 + (seed as usize % 2),
+                        h,
+                        w,
+                        ic,
+                        oc,
+                        in_pad: seed as usize % 4,
+                        out_pad: (seed as usize % 3) * 2,
+                        residual: seed % 3 != 0,
+                        act: acts[seed as usize % 4],
+                        seed,
+                    };
+                    worst = worst.max(check(&cs));
+                }
+            }
+        }
+        eprintln!("conv_winograd worst relative error over shapes: {worst:e}");
+    }
+
+    /// The ResNet18 channel counts at small sizes, where F(4x4) accumulates the most
+    /// rounding (long reductions).
+    #[test]
+    fn conv_winograd_accuracy_resnet_channels() {
+        let mut worst = 0.0f32;
+        for (i, &(c, hw)) in [(64usize, 16usize), (128, 12), (256, 8), (512, 8)]
+            .iter()
+            .enumerate()
+        {
+            let cs = Case {
+                n: 1,
+                h: hw,
+                w: hw,
+                ic: c,
+                oc: c,
+                in_pad: 0,
+                out_pad: 0,
+                residual: i % 2 == 0,
+                act: Activation::None,
+                seed: 900 + i as u32,
+            };
+            let e = check(&cs);
+            eprintln!("conv_winograd {c}ch {hw}x{hw}: worst relative error {e:e}");
+            worst = worst.max(e);
+        }
+        eprintln!("conv_winograd worst relative error, ResNet channels: {worst:e}");
+    }
+
+    #[test]
+    fn conv_winograd_applicability() {
+        assert!(winograd_applicable(&ConvGeom::square(3, 1, 1), 1));
+        assert!(!winograd_applicable(&ConvGeom::square(3, 1, 1), 2));
+        assert!(!winograd_applicable(&ConvGeom::square(3, 2, 1), 1));
+        assert!(!winograd_applicable(&ConvGeom::square(3, 1, 0), 1));
+        assert!(!winograd_applicable(&ConvGeom::square(5, 1, 2), 1));
+        let mut g = ConvGeom::square(3, 1, 1);
+        g.dh = 2;
+        assert!(!winograd_applicable(&g, 1));
+    }
+}
+#[cfg(test)]
+mod dbg {
+    use super::*;
+    use crate::conv_ref::*;
+    #[test]
+    fn conv_winograd_dbg() {
+        for &(c, hw) in &[(64usize, 16usize), (256, 8), (512, 8), (512, 16)] {
+            let (ic, oc) = (c, c);
+            let iv = Nhwc::dense(1, hw, hw, ic);
+            let ov = Nhwc::dense(1, hw, hw, oc);
+            let x = test_values(iv.min_len(), 3, 1.0);
+            let scale = (2.0 / (9.0 * ic as f32)).sqrt() * 3f32.sqrt();
+            let wt = test_values(oc * ic * 9, 4, scale);
+            let mut want = vec![0.0; ov.min_len()];
+            conv2d_ref(&x, iv, &wt, oc, 1, ConvGeom::square(3, 1, 1), &Epilogue::none(), &mut want, ov);
+            let mut w64 = vec![0.0f64; ov.min_len()];
+            for y in 0..hw { for xx in 0..hw { for o in 0..oc {
+                let mut s = 0.0f64;
+                for ky in 0..3 { for kx in 0..3 {
+                    let (iy, ix) = (y as isize + ky as isize - 1, xx as isize + kx as isize - 1);
+                    if iy < 0 || ix < 0 || iy >= hw as isize || ix >= hw as isize { continue; }
+                    let pix = (iy as usize * hw + ix as usize) * ic;
+                    for i in 0..ic { s += x[pix + i] as f64 * wt[((o * ic + i) * 3 + ky) * 3 + kx] as f64; }
+                }}
+                w64[(y * hw + xx) * oc + o] = s;
+            }}}
+            let den = w64.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+            let e = |g: &[f32]| g.iter().zip(&w64).fold(0.0f64, |a, (g, w)| a.max((*g as f64 - w).abs())) / den;
+            eprintln!("{c}ch {hw}: max|ref| {den:.3} ref-vs-f64 {:e}", e(&want));
+            for isa in Isa::supported() { for v in [Variant::F4x4, Variant::F2x2] {
+                let ww = WinogradWeights::from_oihw_variant(&wt, oc, ic, v, isa);
+                let mut got = vec![0.0; ov.min_len()];
+                let mut s = vec![0.0; winograd_scratch_len(&ww, iv, hw)];
+                conv2d_winograd_f32(isa, &x, iv, &ww, &Epilogue::none(), &mut got, ov, 0..hw, &mut s);
+                eprintln!("   {isa} {v:?}: vs f64 {:e}", e(&got));
+            }}
+        }
+    }
+}
