@@ -34,6 +34,9 @@ use std::ops::Range;
 /// row ranges on multiples of it (any split is correct, others only waste work).
 pub const WINOGRAD_TILE: usize = 4;
 
+/// Reduction chunk of the tile GEMMs (see `gemm_points`).
+const KC: usize = 32;
+
 /// The most tiles one block holds (tile coordinates live on the stack).
 const MAX_BLOCK_TILES: usize = 128;
 
@@ -120,7 +123,11 @@ impl WinogradWeights {
         isa: Isa,
     ) -> WinogradWeights {
         assert!(ic > 0 && oc > 0);
-        assert_eq!(w.len(), oc * ic * 9, "winograd weights: expected oc * ic * 9");
+        assert_eq!(
+            w.len(),
+            oc * ic * 9,
+            "winograd weights: expected oc * ic * 9"
+        );
         let a = variant.alpha();
         let pts = a * a;
         let nr = nr_for(isa);
@@ -423,28 +430,40 @@ fn run_block(isa: Isa, ctx: &Ctx, tiles: &[Tile], out: &mut [f32], scratch: &mut
     }
 }
 
-/// A tile GEMM: `c[r][0..nr] = sum_k a[r * lda + k] * b[k * nr + 0..nr]` for `r < rows`,
-/// `c` rows `ldc` apart.
-type GemmFn<'g> = dyn FnMut(usize, usize, &[f32], usize, &[f32], &mut [f32], usize) + 'g;
+/// A tile GEMM: `c[r][0..nr] (+)= sum_k a[r * lda + k] * b[k * nr + 0..nr]` for
+/// `r < rows`, `c` rows `ldc` apart; the last argument says whether to add to `c`.
+type GemmFn<'g> = dyn FnMut(usize, usize, &[f32], usize, &[f32], &mut [f32], usize, bool) + 'g;
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
 unsafe fn block_avx512(ctx: &Ctx, tiles: &[Tile], out: &mut [f32], scratch: &mut [f32]) {
-    block_generic::<16>(ctx, tiles, out, scratch, &mut |rows, k, a, lda, b, c, ldc| {
-        // SAFETY: `gemm_points` hands rows of `a` holding `k` values `lda` apart, a
-        // `k x 32` panel `b` and `rows` rows of 32 values `ldc` apart in `c` (checked
-        // by the slice bounds there); this CPU has AVX-512 (the caller's contract).
-        unsafe { gemm_avx512(rows, k, a, lda, b, c, ldc) }
-    })
+    block_generic::<16>(
+        ctx,
+        tiles,
+        out,
+        scratch,
+        &mut |rows, k, a, lda, b, c, ldc, accum| {
+            // SAFETY: `gemm_points` hands rows of `a` holding `k` values `lda` apart, a
+            // `k x 32` panel `b` and `rows` rows of 32 values `ldc` apart in `c` (checked
+            // by the slice bounds there); this CPU has AVX-512 (the caller's contract).
+            unsafe { gemm_avx512(rows, k, a, lda, b, c, ldc, accum) }
+        },
+    )
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn block_avx2(ctx: &Ctx, tiles: &[Tile], out: &mut [f32], scratch: &mut [f32]) {
-    block_generic::<8>(ctx, tiles, out, scratch, &mut |rows, k, a, lda, b, c, ldc| {
-        // SAFETY: as in `block_avx512`, with 16-wide panels and AVX2 + FMA.
-        unsafe { gemm_avx2(rows, k, a, lda, b, c, ldc) }
-    })
+    block_generic::<8>(
+        ctx,
+        tiles,
+        out,
+        scratch,
+        &mut |rows, k, a, lda, b, c, ldc, accum| {
+            // SAFETY: as in `block_avx512`, with 16-wide panels and AVX2 + FMA.
+            unsafe { gemm_avx2(rows, k, a, lda, b, c, ldc, accum) }
+        },
+    )
 }
 
 /// One block of tiles, all three stages; `L` is the SIMD width of the transforms
@@ -487,9 +506,17 @@ fn gemm_points(w: &WinogradWeights, t: usize, v: &[f32], m: &mut [f32], gemm: &m
             let mut r0 = 0;
             while r0 < t {
                 let rows = (t - r0).min(mr);
-                let a = &vp[r0 * ic..(r0 + rows) * ic];
                 let c = &mut mp[r0 * ocp + j * nr..(r0 + rows - 1) * ocp + (j + 1) * nr];
-                gemm(rows, ic, a, ic, panel, c, ocp);
+                // Blocked summation: each KC-long partial sum starts from zero and is
+                // then added to C, which keeps f32 rounding far below one long chain
+                // (the transformed values cancel heavily in the output transform).
+                let mut k0 = 0;
+                while k0 < ic {
+                    let kc = (ic - k0).min(KC);
+                    let a = &vp[r0 * ic + k0..(r0 + rows - 1) * ic + k0 + kc];
+                    gemm(rows, kc, a, ic, &panel[k0 * nr..], c, ocp, k0 > 0);
+                    k0 += kc;
+                }
                 r0 += rows;
             }
         }
@@ -637,10 +664,10 @@ fn activate<const L: usize>(act: Activation, x: &mut [f32; L]) {
         Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(0.0)),
         Activation::Hardswish => x
             .iter_mut()
-            .for_each(|v| *v = *v * (*v + 3.0).max(0.0).min(6.0) / 6.0),
+            .for_each(|v| *v = *v * (*v + 3.0).clamp(0.0, 6.0) / 6.0),
         Activation::Hardsigmoid => x
             .iter_mut()
-            .for_each(|v| *v = (*v + 3.0).max(0.0).min(6.0) / 6.0),
+            .for_each(|v| *v = (*v + 3.0).clamp(0.0, 6.0) / 6.0),
     }
 }
 
@@ -668,8 +695,8 @@ fn output_transform<T: Transform<A, M>, const A: usize, const M: usize, const L:
                     let at = ((i * A + j) * nt + ti) * ocp + c0;
                     load::<L>(&mbuf[at..], L)
                 }));
-                for i in 0..M {
-                    tmp[i][j] = col[i];
+                for (trow, cv) in tmp.iter_mut().zip(col) {
+                    trow[j] = cv;
                 }
             }
             let bias = match ep.bias {
@@ -697,6 +724,7 @@ fn output_transform<T: Transform<A, M>, const A: usize, const M: usize, const L:
 
 /// Portable tile GEMM: 8-wide panels, up to 4 rows, in plain Rust (the compiler
 /// vectorises the 8-wide inner loop with whatever the target has).
+#[allow(clippy::too_many_arguments)]
 fn gemm_scalar(
     rows: usize,
     k: usize,
@@ -705,12 +733,13 @@ fn gemm_scalar(
     b: &[f32],
     c: &mut [f32],
     ldc: usize,
+    accum: bool,
 ) {
     match rows {
-        4 => gemm_scalar_rows::<4>(k, a, lda, b, c, ldc),
-        3 => gemm_scalar_rows::<3>(k, a, lda, b, c, ldc),
-        2 => gemm_scalar_rows::<2>(k, a, lda, b, c, ldc),
-        1 => gemm_scalar_rows::<1>(k, a, lda, b, c, ldc),
+        4 => gemm_scalar_rows::<4>(k, a, lda, b, c, ldc, accum),
+        3 => gemm_scalar_rows::<3>(k, a, lda, b, c, ldc, accum),
+        2 => gemm_scalar_rows::<2>(k, a, lda, b, c, ldc, accum),
+        1 => gemm_scalar_rows::<1>(k, a, lda, b, c, ldc, accum),
         _ => unreachable!("scalar tile GEMM rows {rows}"),
     }
 }
@@ -723,6 +752,7 @@ fn gemm_scalar_rows<const R: usize>(
     b: &[f32],
     c: &mut [f32],
     ldc: usize,
+    accum: bool,
 ) {
     let mut acc = [[0.0f32; 8]; R];
     let arows: [&[f32]; R] = std::array::from_fn(|r| &a[r * lda..r * lda + k]);
@@ -735,7 +765,12 @@ fn gemm_scalar_rows<const R: usize>(
         }
     }
     for (r, row) in acc.iter().enumerate() {
-        c[r * ldc..r * ldc + 8].copy_from_slice(row);
+        let cr = &mut c[r * ldc..r * ldc + 8];
+        if accum {
+            cr.iter_mut().zip(row).for_each(|(cv, v)| *cv += v);
+        } else {
+            cr.copy_from_slice(row);
+        }
     }
 }
 
@@ -750,6 +785,7 @@ use std::arch::x86_64::*;
 /// apart); this is checked here with assertions before any raw access.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
+#[allow(clippy::too_many_arguments)]
 unsafe fn gemm_avx512(
     rows: usize,
     k: usize,
@@ -758,22 +794,23 @@ unsafe fn gemm_avx512(
     b: &[f32],
     c: &mut [f32],
     ldc: usize,
+    accum: bool,
 ) {
-    assert!(rows >= 1 && rows <= 8);
+    assert!((1..=8).contains(&rows));
     assert!(a.len() >= (rows - 1) * lda + k && b.len() >= k * 32);
     assert!(c.len() >= (rows - 1) * ldc + 32);
     let (a, b, c) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
     // SAFETY: bounds asserted above; features guaranteed by the caller.
     unsafe {
         match rows {
-            8 => gemm_avx512_rows::<8>(k, a, lda, b, c, ldc),
-            7 => gemm_avx512_rows::<7>(k, a, lda, b, c, ldc),
-            6 => gemm_avx512_rows::<6>(k, a, lda, b, c, ldc),
-            5 => gemm_avx512_rows::<5>(k, a, lda, b, c, ldc),
-            4 => gemm_avx512_rows::<4>(k, a, lda, b, c, ldc),
-            3 => gemm_avx512_rows::<3>(k, a, lda, b, c, ldc),
-            2 => gemm_avx512_rows::<2>(k, a, lda, b, c, ldc),
-            _ => gemm_avx512_rows::<1>(k, a, lda, b, c, ldc),
+            8 => gemm_avx512_rows::<8>(k, a, lda, b, c, ldc, accum),
+            7 => gemm_avx512_rows::<7>(k, a, lda, b, c, ldc, accum),
+            6 => gemm_avx512_rows::<6>(k, a, lda, b, c, ldc, accum),
+            5 => gemm_avx512_rows::<5>(k, a, lda, b, c, ldc, accum),
+            4 => gemm_avx512_rows::<4>(k, a, lda, b, c, ldc, accum),
+            3 => gemm_avx512_rows::<3>(k, a, lda, b, c, ldc, accum),
+            2 => gemm_avx512_rows::<2>(k, a, lda, b, c, ldc, accum),
+            _ => gemm_avx512_rows::<1>(k, a, lda, b, c, ldc, accum),
         }
     }
 }
@@ -784,6 +821,9 @@ unsafe fn gemm_avx512(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 #[inline]
+// The AVX-512 intrinsics are stable since Rust 1.89, above the workspace's declared
+// rust-version (1.80): building the crate needs 1.89.
+#[allow(clippy::incompatible_msrv)]
 unsafe fn gemm_avx512_rows<const R: usize>(
     k: usize,
     a: *const f32,
@@ -791,6 +831,7 @@ unsafe fn gemm_avx512_rows<const R: usize>(
     b: *const f32,
     c: *mut f32,
     ldc: usize,
+    accum: bool,
 ) {
     let mut acc0 = [_mm512_setzero_ps(); R];
     let mut acc1 = [_mm512_setzero_ps(); R];
@@ -809,8 +850,13 @@ unsafe fn gemm_avx512_rows<const R: usize>(
     for r in 0..R {
         // SAFETY: row r < R of C holds 32 values (caller).
         unsafe {
-            _mm512_storeu_ps(c.add(r * ldc), acc0[r]);
-            _mm512_storeu_ps(c.add(r * ldc + 16), acc1[r]);
+            let (c0, c1) = (c.add(r * ldc), c.add(r * ldc + 16));
+            if accum {
+                acc0[r] = _mm512_add_ps(acc0[r], _mm512_loadu_ps(c0));
+                acc1[r] = _mm512_add_ps(acc1[r], _mm512_loadu_ps(c1));
+            }
+            _mm512_storeu_ps(c0, acc0[r]);
+            _mm512_storeu_ps(c1, acc1[r]);
         }
     }
 }
@@ -821,6 +867,7 @@ unsafe fn gemm_avx512_rows<const R: usize>(
 /// As [`gemm_avx512`], with 16-wide panels and AVX2 + FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
 unsafe fn gemm_avx2(
     rows: usize,
     k: usize,
@@ -829,20 +876,21 @@ unsafe fn gemm_avx2(
     b: &[f32],
     c: &mut [f32],
     ldc: usize,
+    accum: bool,
 ) {
-    assert!(rows >= 1 && rows <= 6);
+    assert!((1..=6).contains(&rows));
     assert!(a.len() >= (rows - 1) * lda + k && b.len() >= k * 16);
     assert!(c.len() >= (rows - 1) * ldc + 16);
     let (a, b, c) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
     // SAFETY: bounds asserted above; features guaranteed by the caller.
     unsafe {
         match rows {
-            6 => gemm_avx2_rows::<6>(k, a, lda, b, c, ldc),
-            5 => gemm_avx2_rows::<5>(k, a, lda, b, c, ldc),
-            4 => gemm_avx2_rows::<4>(k, a, lda, b, c, ldc),
-            3 => gemm_avx2_rows::<3>(k, a, lda, b, c, ldc),
-            2 => gemm_avx2_rows::<2>(k, a, lda, b, c, ldc),
-            _ => gemm_avx2_rows::<1>(k, a, lda, b, c, ldc),
+            6 => gemm_avx2_rows::<6>(k, a, lda, b, c, ldc, accum),
+            5 => gemm_avx2_rows::<5>(k, a, lda, b, c, ldc, accum),
+            4 => gemm_avx2_rows::<4>(k, a, lda, b, c, ldc, accum),
+            3 => gemm_avx2_rows::<3>(k, a, lda, b, c, ldc, accum),
+            2 => gemm_avx2_rows::<2>(k, a, lda, b, c, ldc, accum),
+            _ => gemm_avx2_rows::<1>(k, a, lda, b, c, ldc, accum),
         }
     }
 }
@@ -860,6 +908,7 @@ unsafe fn gemm_avx2_rows<const R: usize>(
     b: *const f32,
     c: *mut f32,
     ldc: usize,
+    accum: bool,
 ) {
     let mut acc0 = [_mm256_setzero_ps(); R];
     let mut acc1 = [_mm256_setzero_ps(); R];
@@ -878,8 +927,13 @@ unsafe fn gemm_avx2_rows<const R: usize>(
     for r in 0..R {
         // SAFETY: row r < R of C holds 16 values (caller).
         unsafe {
-            _mm256_storeu_ps(c.add(r * ldc), acc0[r]);
-            _mm256_storeu_ps(c.add(r * ldc + 8), acc1[r]);
+            let (c0, c1) = (c.add(r * ldc), c.add(r * ldc + 8));
+            if accum {
+                acc0[r] = _mm256_add_ps(acc0[r], _mm256_loadu_ps(c0));
+                acc1[r] = _mm256_add_ps(acc1[r], _mm256_loadu_ps(c1));
+            }
+            _mm256_storeu_ps(c0, acc0[r]);
+            _mm256_storeu_ps(c1, acc1[r]);
         }
     }
 }
@@ -907,22 +961,22 @@ mod tests {
         }
     }
 
-    pub(super) struct Case {
-        pub n: usize,
-        pub h: usize,
-        pub w: usize,
-        pub ic: usize,
-        pub oc: usize,
-        pub in_pad: usize,
-        pub out_pad: usize,
-        pub residual: bool,
-        pub act: Activation,
-        pub seed: u32,
+    struct Case {
+        n: usize,
+        h: usize,
+        w: usize,
+        ic: usize,
+        oc: usize,
+        in_pad: usize,
+        out_pad: usize,
+        residual: bool,
+        act: Activation,
+        seed: u32,
     }
 
     /// Runs one case on every supported ISA and both variants, whole and split into
     /// row ranges (as threads would), returning the worst error.
-    pub(super) fn check(cs: &Case) -> f32 {
+    fn check(cs: &Case) -> f32 {
         let (n, h, w, ic, oc) = (cs.n, cs.h, cs.w, cs.ic, cs.oc);
         let iv = Nhwc {
             n,
@@ -1119,6 +1173,59 @@ mod tests {
         eprintln!("conv_winograd worst relative error, ResNet channels: {worst:e}");
     }
 
+    /// Error against an f64 reference (the f32 reference has its own rounding), on
+    /// the ResNet18 channel counts with He-scaled weights: the engine's budget.
+    #[test]
+    fn conv_winograd_accuracy_vs_f64() {
+        for &(c, hw) in &[(64usize, 16usize), (256, 8), (512, 8)] {
+            let (ic, oc) = (c, c);
+            let iv = Nhwc::dense(1, hw, hw, ic);
+            let ov = Nhwc::dense(1, hw, hw, oc);
+            let x = test_values(iv.min_len(), 3, 1.0);
+            let scale = (2.0 / (9.0 * ic as f32)).sqrt() * 3f32.sqrt();
+            let wt = test_values(oc * ic * 9, 4, scale);
+            let mut want = vec![0.0f64; ov.min_len()];
+            for y in 0..hw {
+                for xx in 0..hw {
+                    for o in 0..oc {
+                        let mut s = 0.0f64;
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                let (iy, ix) = (y + ky, xx + kx);
+                                if iy < 1 || ix < 1 || iy > hw || ix > hw {
+                                    continue;
+                                }
+                                let pix = ((iy - 1) * hw + ix - 1) * ic;
+                                for i in 0..ic {
+                                    let wv = wt[((o * ic + i) * 3 + ky) * 3 + kx];
+                                    s += x[pix + i] as f64 * wv as f64;
+                                }
+                            }
+                        }
+                        want[(y * hw + xx) * oc + o] = s;
+                    }
+                }
+            }
+            let den = want.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+            for isa in Isa::supported() {
+                for v in [Variant::F4x4, Variant::F2x2] {
+                    let ww = WinogradWeights::from_oihw_variant(&wt, oc, ic, v, isa);
+                    let mut got = vec![0.0; ov.min_len()];
+                    let mut s = vec![0.0; winograd_scratch_len(&ww, iv, hw)];
+                    let ep = Epilogue::none();
+                    conv2d_winograd_f32(isa, &x, iv, &ww, &ep, &mut got, ov, 0..hw, &mut s);
+                    let e = got
+                        .iter()
+                        .zip(&want)
+                        .fold(0.0f64, |a, (g, w)| a.max((*g as f64 - w).abs()))
+                        / den;
+                    eprintln!("conv_winograd {c}ch {hw}x{hw} {isa} {v:?}: error vs f64 {e:e}");
+                    assert!(e < 1e-5, "{c}ch {isa} {v:?}: {e}");
+                }
+            }
+        }
+    }
+
     #[test]
     fn conv_winograd_applicability() {
         assert!(winograd_applicable(&ConvGeom::square(3, 1, 1), 1));
@@ -1129,44 +1236,5 @@ mod tests {
         let mut g = ConvGeom::square(3, 1, 1);
         g.dh = 2;
         assert!(!winograd_applicable(&g, 1));
-    }
-}
-#[cfg(test)]
-mod dbg {
-    use super::*;
-    use crate::conv_ref::*;
-    #[test]
-    fn conv_winograd_dbg() {
-        for &(c, hw) in &[(64usize, 16usize), (256, 8), (512, 8), (512, 16)] {
-            let (ic, oc) = (c, c);
-            let iv = Nhwc::dense(1, hw, hw, ic);
-            let ov = Nhwc::dense(1, hw, hw, oc);
-            let x = test_values(iv.min_len(), 3, 1.0);
-            let scale = (2.0 / (9.0 * ic as f32)).sqrt() * 3f32.sqrt();
-            let wt = test_values(oc * ic * 9, 4, scale);
-            let mut want = vec![0.0; ov.min_len()];
-            conv2d_ref(&x, iv, &wt, oc, 1, ConvGeom::square(3, 1, 1), &Epilogue::none(), &mut want, ov);
-            let mut w64 = vec![0.0f64; ov.min_len()];
-            for y in 0..hw { for xx in 0..hw { for o in 0..oc {
-                let mut s = 0.0f64;
-                for ky in 0..3 { for kx in 0..3 {
-                    let (iy, ix) = (y as isize + ky as isize - 1, xx as isize + kx as isize - 1);
-                    if iy < 0 || ix < 0 || iy >= hw as isize || ix >= hw as isize { continue; }
-                    let pix = (iy as usize * hw + ix as usize) * ic;
-                    for i in 0..ic { s += x[pix + i] as f64 * wt[((o * ic + i) * 3 + ky) * 3 + kx] as f64; }
-                }}
-                w64[(y * hw + xx) * oc + o] = s;
-            }}}
-            let den = w64.iter().fold(0.0f64, |a, b| a.max(b.abs()));
-            let e = |g: &[f32]| g.iter().zip(&w64).fold(0.0f64, |a, (g, w)| a.max((*g as f64 - w).abs())) / den;
-            eprintln!("{c}ch {hw}: max|ref| {den:.3} ref-vs-f64 {:e}", e(&want));
-            for isa in Isa::supported() { for v in [Variant::F4x4, Variant::F2x2] {
-                let ww = WinogradWeights::from_oihw_variant(&wt, oc, ic, v, isa);
-                let mut got = vec![0.0; ov.min_len()];
-                let mut s = vec![0.0; winograd_scratch_len(&ww, iv, hw)];
-                conv2d_winograd_f32(isa, &x, iv, &ww, &Epilogue::none(), &mut got, ov, 0..hw, &mut s);
-                eprintln!("   {isa} {v:?}: vs f64 {:e}", e(&got));
-            }}
-        }
     }
 }

@@ -14,8 +14,8 @@
 
 pub mod activation;
 pub mod conv_igemm_f32;
-pub mod conv_winograd_f32;
 pub mod conv_ref;
+pub mod conv_winograd_f32;
 pub mod dwconv_f32;
 pub mod eltwise_f32;
 pub mod gemm_f32;
