@@ -16,12 +16,14 @@
 //! 3. **Output transform** `Y = At M A`, then bias, residual and activation on the
 //!    values in registers, and the only store to the output.
 //!
-//! Tiles are processed in blocks sized so `V` and `M` for the block stay in L2 and one
-//! point's `V` stays in L1 while that point's weight panels stream past it.
+//! Tiles are processed in blocks: as many as possible per pass over `U` when `U` is
+//! large (wide layers), otherwise few enough that `V` and `M` stay in L2.
 //!
-//! Accuracy: `F(4x4)` with the usual points (0, +-1, +-2, inf) loses about one decimal
-//! digit against direct convolution; on trained-net-scaled weights the error stays at
-//! a few 1e-6 of the output's range (see the tests). `F(2x2)` is near-exact.
+//! Accuracy: `F(4x4)` with the usual points (0, +-1, +-2, inf) amplifies rounding in
+//! the tile GEMMs (the output transform cancels large transformed values), so the GEMMs
+//! sum in blocks of `KC` (32) channels; with He-scaled weights the error is then about
+//! 5e-6 of the output's range at 64-512 channels (tests check 1e-5 against an f64
+//! reference, 2e-5 against `conv2d_ref`). `F(2x2)` stays near 3e-7.
 //!
 //! Rows: a call computes any range of output rows (flattened over `n * oh`); tiles
 //! start at the range's first row, so any split is correct. Splitting on multiples of
@@ -34,8 +36,13 @@ use std::ops::Range;
 /// row ranges on multiples of it (any split is correct, others only waste work).
 pub const WINOGRAD_TILE: usize = 4;
 
-/// Reduction chunk of the tile GEMMs (see `gemm_points`).
+/// Reduction chunk of the tile GEMMs: partial sums of `KC` channels start from zero
+/// and are then added up, for accuracy (see `gemm_points`).
 const KC: usize = 32;
+
+/// Values after each point's plane of V and M, so the 16 or 36 planes a transform
+/// touches together do not sit a multiple of 4 KiB apart (all in one L1 set).
+const PLANE_PAD: usize = 16;
 
 /// The most tiles one block holds (tile coordinates live on the stack).
 const MAX_BLOCK_TILES: usize = 128;
@@ -76,16 +83,19 @@ pub fn winograd_applicable(geom: &ConvGeom, groups: usize) -> bool {
 }
 
 /// The variant to use for a layer of `ic -> oc` channels on `h x w` images, or `None`
-/// when direct convolution should win (too few channels for the transforms to pay).
+/// when direct convolution should be used instead.
 ///
-/// Measured on the ResNet18 shapes (see `benches/winograd.rs`): `F(4x4)` is fastest
-/// wherever the output has at least two tiles per side; `F(2x2)` only when the image
-/// is so small that 4x4 tiles would be mostly padding.
+/// Measured on ResNet18's shapes (`benches/winograd.rs`, AVX2 and AVX-512): `F(4x4)` is
+/// fastest from 16x16 up; on 8x8 images (4 tiles of 4x4 per image) its weights (36
+/// points, 37 MB at 512 channels) are re-streamed for too few tiles and `F(2x2)`
+/// (16 points, 4x more tiles) is 2-3x faster at batch 1 and even at batch 32.
+/// Below 16 channels the transforms cost as much as the GEMMs they save: `None` there
+/// is a judgement, not a measurement (the direct conv had no SIMD path to compare).
 pub fn winograd_variant_for(ic: usize, oc: usize, h: usize, w: usize) -> Option<Variant> {
     if ic < 16 || oc < 16 {
         return None;
     }
-    if h.min(w) < 6 {
+    if h.min(w) < 12 {
         Some(Variant::F2x2)
     } else {
         Some(Variant::F4x4)
@@ -158,13 +168,20 @@ impl WinogradWeights {
                 }
             }
         }
-        // Block size: one point's V block (tiles x ic) should sit in L1 beside a weight
-        // panel, and the whole V + M block in L2.
+        // Block size. Every block streams all of U once, so for wide layers (U is
+        // 4 * 9 * ic * oc floats: 37 MB at 512 channels, 9.4 MB at 256) the block is as
+        // large as allowed: re-reading U per block costs far more than V and M spilling
+        // from L2 to L3 (measured at batch 32). When U itself fits in L2, the block is
+        // sized so one point's V (tiles x ic) sits in L1 and the whole V + M in L2.
         let per_tile = pts * (ic + panels * nr);
-        let by_l2 = (256 * 1024) / per_tile;
-        let by_l1 = (8 * 1024) / ic;
         let mr = mr_for(isa);
-        let block_tiles = (by_l2.min(by_l1) / mr * mr).clamp(mr, MAX_BLOCK_TILES / mr * mr);
+        let block_tiles = if u.len() * 4 > 1 << 20 {
+            MAX_BLOCK_TILES
+        } else {
+            let by_l2 = (256 * 1024) / per_tile;
+            let by_l1 = (8 * 1024) / ic;
+            (by_l2.min(by_l1) / mr * mr).clamp(16, MAX_BLOCK_TILES)
+        };
         WinogradWeights {
             variant,
             ic,
@@ -202,6 +219,11 @@ impl WinogradWeights {
 
     fn per_tile(&self) -> usize {
         self.variant.points() * (self.ic + self.ocp())
+    }
+
+    /// Scratch beyond `per_tile` per tile: the padding after every V and M plane.
+    fn plane_pads(&self) -> usize {
+        2 * self.variant.points() * PLANE_PAD
     }
 }
 
@@ -249,7 +271,7 @@ pub fn winograd_scratch_len(w: &WinogradWeights, in_view: Nhwc, rows_per_call: u
     // most one partial tile row.
     let tile_rows = rows_per_call.div_ceil(m) + rows_per_call.div_ceil(oh) + 1;
     let tiles = tile_rows * ow.div_ceil(m);
-    w.per_tile() * tiles.min(w.block_tiles)
+    w.per_tile() * tiles.min(w.block_tiles) + w.plane_pads()
 }
 
 /// One output tile: image `b`, top-left output pixel `(y0, x0)`, `rows x cols` of its
@@ -355,13 +377,15 @@ pub fn conv2d_winograd_f32(
     };
     let total = tiles_in(&rows, oh, ow, m);
     let per_tile = w.per_tile();
-    let need = per_tile * total.min(w.block_tiles);
+    let need = per_tile * total.min(w.block_tiles) + w.plane_pads();
     assert!(
         scratch.len() >= need,
         "winograd scratch: {} < {need} values",
         scratch.len()
     );
-    let block = w.block_tiles.min(scratch.len() / per_tile);
+    let block = w
+        .block_tiles
+        .min((scratch.len() - w.plane_pads()) / per_tile);
     let ctx = Ctx {
         input,
         iv: in_view,
@@ -480,27 +504,37 @@ fn block_generic<const L: usize>(
     let t = tiles.len();
     let pts = w.variant.points();
     let (ic, ocp) = (w.ic, w.ocp());
-    let (v, rest) = scratch.split_at_mut(pts * t * ic);
-    let mbuf = &mut rest[..pts * t * ocp];
+    let (vs, ms) = (t * ic + PLANE_PAD, t * ocp + PLANE_PAD);
+    let (v, rest) = scratch.split_at_mut(pts * vs);
+    let mbuf = &mut rest[..pts * ms];
     match w.variant {
-        Variant::F4x4 => input_transform::<F43, 6, 4, L>(ctx, tiles, v),
-        Variant::F2x2 => input_transform::<F23, 4, 2, L>(ctx, tiles, v),
+        Variant::F4x4 => input_transform::<F43, 6, 4, L>(ctx, tiles, v, vs),
+        Variant::F2x2 => input_transform::<F23, 4, 2, L>(ctx, tiles, v, vs),
     }
-    gemm_points(w, t, v, mbuf, gemm);
+    gemm_points(w, t, v, vs, mbuf, ms, gemm);
     match w.variant {
-        Variant::F4x4 => output_transform::<F43, 6, 4, L>(ctx, tiles, mbuf, out),
-        Variant::F2x2 => output_transform::<F23, 4, 2, L>(ctx, tiles, mbuf, out),
+        Variant::F4x4 => output_transform::<F43, 6, 4, L>(ctx, tiles, mbuf, ms, out),
+        Variant::F2x2 => output_transform::<F23, 4, 2, L>(ctx, tiles, mbuf, ms, out),
     }
 }
 
-/// `M[p] = V[p] * U[p]` for every point `p`: V is `t x ic`, M is `t x ocp`.
+/// `M[p] = V[p] * U[p]` for every point `p`: V is `t x ic`, M is `t x ocp`, point
+/// planes `vs` and `ms` apart.
 #[inline(always)]
-fn gemm_points(w: &WinogradWeights, t: usize, v: &[f32], m: &mut [f32], gemm: &mut GemmFn) {
+fn gemm_points(
+    w: &WinogradWeights,
+    t: usize,
+    v: &[f32],
+    vs: usize,
+    m: &mut [f32],
+    ms: usize,
+    gemm: &mut GemmFn,
+) {
     let (ic, nr, ocp, panels) = (w.ic, w.nr, w.ocp(), w.panels());
     let mr = mr_for(w.isa);
     for p in 0..w.variant.points() {
-        let vp = &v[p * t * ic..(p + 1) * t * ic];
-        let mp = &mut m[p * t * ocp..(p + 1) * t * ocp];
+        let vp = &v[p * vs..p * vs + t * ic];
+        let mp = &mut m[p * ms..p * ms + t * ocp];
         for j in 0..panels {
             let panel = &w.u[(p * panels + j) * ic * nr..(p * panels + j + 1) * ic * nr];
             let mut r0 = 0;
@@ -612,10 +646,10 @@ fn input_transform<T: Transform<A, M>, const A: usize, const M: usize, const L: 
     ctx: &Ctx,
     tiles: &[Tile],
     v: &mut [f32],
+    vs: usize,
 ) {
     let iv = ctx.iv;
     let (h, wd, ic) = (iv.h as isize, iv.w as isize, iv.c);
-    let nt = tiles.len();
     for (ti, tile) in tiles.iter().enumerate() {
         let mut c0 = 0;
         while c0 < ic {
@@ -647,7 +681,7 @@ fn input_transform<T: Transform<A, M>, const A: usize, const M: usize, const L: 
             for (i, trow) in tmp.iter().enumerate() {
                 let r = T::bt(*trow);
                 for (j, rv) in r.iter().enumerate() {
-                    let at = ((i * A + j) * nt + ti) * ic + c0;
+                    let at = (i * A + j) * vs + ti * ic + c0;
                     v[at..at + n].copy_from_slice(&rv[..n]);
                 }
             }
@@ -678,11 +712,11 @@ fn output_transform<T: Transform<A, M>, const A: usize, const M: usize, const L:
     ctx: &Ctx,
     tiles: &[Tile],
     mbuf: &[f32],
+    ms: usize,
     out: &mut [f32],
 ) {
     let w = ctx.w;
     let (oc, ocp) = (w.oc, w.ocp());
-    let nt = tiles.len();
     let ep = ctx.ep;
     for (ti, tile) in tiles.iter().enumerate() {
         let mut c0 = 0;
@@ -692,7 +726,7 @@ fn output_transform<T: Transform<A, M>, const A: usize, const M: usize, const L:
             let mut tmp = [[[0.0f32; L]; A]; M];
             for j in 0..A {
                 let col = T::at(std::array::from_fn(|i| {
-                    let at = ((i * A + j) * nt + ti) * ocp + c0;
+                    let at = (i * A + j) * ms + ti * ocp + c0;
                     load::<L>(&mbuf[at..], L)
                 }));
                 for (trow, cv) in tmp.iter_mut().zip(col) {
@@ -1236,5 +1270,8 @@ mod tests {
         let mut g = ConvGeom::square(3, 1, 1);
         g.dh = 2;
         assert!(!winograd_applicable(&g, 1));
+        assert_eq!(winograd_variant_for(64, 64, 64, 64), Some(Variant::F4x4));
+        assert_eq!(winograd_variant_for(512, 512, 8, 8), Some(Variant::F2x2));
+        assert_eq!(winograd_variant_for(3, 64, 64, 64), None);
     }
 }
