@@ -1,0 +1,736 @@
+//! f16 GEMM with a fused epilogue: pointwise (1x1) convolution and the linear head.
+//!
+//! `C[m, n] = f16(epilogue(sum_k A[m, k] * B[k, n]))` with A and C f16 row-major with
+//! their own row strides, B packed once at plan time from f32 weights into f16 column
+//! panels ([`PackedBF16`]), zero-padded to a whole panel.
+//!
+//! Paths ([`HalfPath`]) and register tiles (`MR` rows x `NR` columns):
+//!
+//! | path         | tile  | math                                                     |
+//! |--------------|-------|----------------------------------------------------------|
+//! | `Avx512Fp16` | 8x64  | `vfmadd231ph`, 16 zmm of half accumulators, A broadcast straight from the f16 row |
+//! | `Avx512`     | 8x32  | B `vcvtph2ps` per k, f32 FMA; A rows widened once per row block |
+//! | `F16c`       | 6x16  | as `Avx512` on ymm                                       |
+//! | `Scalar`     | 4x16  | `half` conversions, f32 math                             |
+//!
+//! **Accumulation.** Half has an 11-bit significand: summing K products in half adds
+//! a rounding error of up to half an ulp of the running sum per step, so the error
+//! grows with K (a 3x3 conv over 512 channels has K = 4608). The native path
+//! therefore accumulates in half for at most [`KC_F16`] steps, widens the chunk's
+//! partial sums to f32 (`vcvtph2ps`) and adds them into an f32 tile; the epilogue runs
+//! on that f32 tile and narrows once. The f32 paths accumulate in f32 throughout. The
+//! measured errors that chose `KC_F16` are in the `f16_kc_sweep` test's output and
+//! the crate's f16 report.
+
+use crate::epilogue_f16::{store_row, EpilogueF16};
+use crate::isa_f16::HalfPath;
+use half::f16;
+
+/// Half-precision accumulation chunk of the native path: at most this many products
+/// are summed in half before the partial sums are added into f32.
+///
+/// Chosen by measurement (`f16_kc_sweep`, 64x64 outputs, He-uniform weights, signed
+/// and ReLU-like inputs; max-abs error over max |ref|):
+///
+/// | K    | KC=8   | KC=16  | KC=32  | KC=64  | KC=128 | KC=256 | all-half |
+/// |------|--------|--------|--------|--------|--------|--------|----------|
+/// | 58   | 7.5e-4 | 1.1e-3 | 1.5e-3 | 2.3e-3 | 2.3e-3 | 2.3e-3 | 2.3e-3   |
+/// | 160  | 7.0e-4 | 8.4e-4 | 1.7e-3 | 2.3e-3 | 4.9e-3 | 6.0e-3 | 6.0e-3   |
+/// | 464  | 6.0e-4 | 6.0e-4 | 8.9e-4 | 1.3e-3 | 2.1e-3 | 3.0e-3 | 5.9e-3   |
+/// | 1024 | 6.6e-4 | 6.6e-4 | 9.9e-4 | 1.3e-3 | 2.0e-3 | 3.3e-3 | 8.9e-3   |
+/// | 4608 | 7.6e-4 | 7.6e-4 | 1.1e-3 | 1.5e-3 | 2.0e-3 | 3.2e-3 | 2.0e-2   |
+///
+/// (The f32 paths measure 5e-4 to 6e-4: the final rounding to half.) The error is set
+/// by the chunk, not by K, once chunked; at 16 it is within 1.5x of the f32 paths
+/// for every K, at 32 and above it approaches or exceeds the 2e-3 budget at short K.
+/// Each flush costs two `vcvtph2ps` and an f32 add per 32 lanes, ~1/8 of the chunk's
+/// FMA work at 16.
+pub const KC_F16: usize = 16;
+
+/// Largest tile height of any path (the f32 tile buffer is sized for it).
+pub(crate) const MR_MAX: usize = 8;
+/// Largest panel width of any path.
+pub(crate) const NR_MAX: usize = 64;
+
+/// B (`k x n`) packed into `ceil(n / nr)` f16 panels, each `k x nr`, row-major,
+/// zero-padded; `nr` depends on the path it was packed for.
+#[derive(Clone, Debug)]
+pub struct PackedBF16 {
+    /// Reduction length.
+    pub k: usize,
+    /// Output columns.
+    pub n: usize,
+    /// Panel width.
+    pub nr: usize,
+    /// The path this packing is laid out for.
+    pub path: HalfPath,
+    /// `panels * k * nr` halves.
+    pub data: Vec<f16>,
+}
+
+impl PackedBF16 {
+    /// Panel width of a path's microkernel.
+    pub fn nr_for(path: HalfPath) -> usize {
+        match path {
+            HalfPath::Scalar | HalfPath::F16c => 16,
+            HalfPath::Avx512 => 32,
+            HalfPath::Avx512Fp16 => 64,
+        }
+    }
+
+    /// Tile height of a path's microkernel.
+    pub fn mr_for(path: HalfPath) -> usize {
+        match path {
+            HalfPath::Scalar => 4,
+            HalfPath::F16c => 6,
+            HalfPath::Avx512 | HalfPath::Avx512Fp16 => 8,
+        }
+    }
+
+    /// Packs a B given by `b(k, n)` (f32, rounded to nearest-even half).
+    pub fn pack_with(
+        k: usize,
+        n: usize,
+        path: HalfPath,
+        b: impl Fn(usize, usize) -> f32,
+    ) -> PackedBF16 {
+        let nr = Self::nr_for(path);
+        let panels = n.div_ceil(nr);
+        let mut data = vec![f16::ZERO; panels * k * nr];
+        for p in 0..panels {
+            for kk in 0..k {
+                for j in 0..nr.min(n - p * nr) {
+                    data[(p * k + kk) * nr + j] = f16::from_f32(b(kk, p * nr + j));
+                }
+            }
+        }
+        PackedBF16 {
+            k,
+            n,
+            nr,
+            path,
+            data,
+        }
+    }
+
+    /// Packs PyTorch-layout weights `w[n][k]` (a Linear's or 1x1 conv's `[out][in]`).
+    pub fn from_out_in(w: &[f32], n: usize, k: usize, path: HalfPath) -> PackedBF16 {
+        assert_eq!(w.len(), n * k);
+        PackedBF16::pack_with(k, n, path, |kk, col| w[col * k + kk])
+    }
+
+    /// Number of column panels.
+    pub fn panels(&self) -> usize {
+        self.n.div_ceil(self.nr)
+    }
+
+    /// Panel `p` (`k * nr` halves).
+    #[inline]
+    pub fn panel(&self, p: usize) -> &[f16] {
+        &self.data[p * self.k * self.nr..(p + 1) * self.k * self.nr]
+    }
+}
+
+/// Where a row block's A rows live: f16 (native path) or already widened to f32.
+#[derive(Clone, Copy)]
+pub(crate) enum ARows {
+    /// Row `r` at `ptr + r * lda`, `k` halves.
+    Half(*const f16, usize),
+    /// Row `r` at `ptr + r * lda`, `k` f32.
+    Single(*const f32, usize),
+}
+
+type Tile = [[f32; NR_MAX]; MR_MAX];
+
+macro_rules! by_rows {
+    ($rows:expr, $f:ident ( $($arg:expr),* )) => {
+        match $rows {
+            1 => $f::<1>($($arg),*),
+            2 => $f::<2>($($arg),*),
+            3 => $f::<3>($($arg),*),
+            4 => $f::<4>($($arg),*),
+            5 => $f::<5>($($arg),*),
+            6 => $f::<6>($($arg),*),
+            7 => $f::<7>($($arg),*),
+            8 => $f::<8>($($arg),*),
+            _ => unreachable!("tile rows"),
+        }
+    };
+}
+
+/// Portable microkernel: `acc[r][..16] = sum_kk a[r][kk] * panel[kk][..16]`.
+///
+/// # Safety
+/// `a + r * lda` readable for `k` values for `r < R`; `b` readable for `16 * k`.
+unsafe fn ukr_scalar<const R: usize>(
+    k: usize,
+    a: *const f32,
+    lda: usize,
+    b: *const f16,
+    acc: &mut Tile,
+) {
+    let mut c = [[0f32; 16]; R];
+    for kk in 0..k {
+        let mut bw = [0f32; 16];
+        for (j, v) in bw.iter_mut().enumerate() {
+            // SAFETY: `kk < k`, `j < 16`: inside the panel (caller).
+            *v = unsafe { *b.add(kk * 16 + j) }.to_f32();
+        }
+        for (r, cr) in c.iter_mut().enumerate() {
+            // SAFETY: `r < R`, `kk < k` (caller).
+            let x = unsafe { *a.add(r * lda + kk) };
+            for j in 0..16 {
+                cr[j] += x * bw[j];
+            }
+        }
+    }
+    for r in 0..R {
+        acc[r][..16].copy_from_slice(&c[r]);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::Tile;
+    use half::f16;
+    use std::arch::x86_64::*;
+
+    /// F16C microkernel, 16 columns (2 ymm) x R rows of f32 accumulators.
+    ///
+    /// # Safety
+    /// As [`super::ukr_scalar`]; AVX2/FMA/F16C available.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub unsafe fn ukr_f16c<const R: usize>(
+        k: usize,
+        a: *const f32,
+        lda: usize,
+        b: *const f16,
+        acc: &mut Tile,
+    ) {
+        let mut c0 = [_mm256_setzero_ps(); R];
+        let mut c1 = [_mm256_setzero_ps(); R];
+        for kk in 0..k {
+            // SAFETY: row `kk` of the panel (16 halves) and A element `(r, kk)` are
+            // readable (caller).
+            unsafe {
+                let bp = b.add(kk * 16) as *const __m128i;
+                let b0 = _mm256_cvtph_ps(_mm_loadu_si128(bp));
+                let b1 = _mm256_cvtph_ps(_mm_loadu_si128(bp.add(1)));
+                for r in 0..R {
+                    let x = _mm256_broadcast_ss(&*a.add(r * lda + kk));
+                    c0[r] = _mm256_fmadd_ps(x, b0, c0[r]);
+                    c1[r] = _mm256_fmadd_ps(x, b1, c1[r]);
+                }
+            }
+        }
+        for r in 0..R {
+            // SAFETY: `acc[r]` holds 64 f32.
+            unsafe {
+                _mm256_storeu_ps(acc[r].as_mut_ptr(), c0[r]);
+                _mm256_storeu_ps(acc[r].as_mut_ptr().add(8), c1[r]);
+            }
+        }
+    }
+
+    /// AVX-512F microkernel, 32 columns (2 zmm) x R rows of f32 accumulators.
+    ///
+    /// # Safety
+    /// As [`super::ukr_scalar`] with 32-wide panels; AVX-512F available.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub unsafe fn ukr_avx512<const R: usize>(
+        k: usize,
+        a: *const f32,
+        lda: usize,
+        b: *const f16,
+        acc: &mut Tile,
+    ) {
+        let mut c0 = [_mm512_setzero_ps(); R];
+        let mut c1 = [_mm512_setzero_ps(); R];
+        for kk in 0..k {
+            // SAFETY: row `kk` of the panel (32 halves) and A element `(r, kk)` are
+            // readable (caller).
+            unsafe {
+                let bp = b.add(kk * 32) as *const __m256i;
+                let b0 = _mm512_cvtph_ps(_mm256_loadu_si256(bp));
+                let b1 = _mm512_cvtph_ps(_mm256_loadu_si256(bp.add(1)));
+                for r in 0..R {
+                    let x = _mm512_set1_ps(*a.add(r * lda + kk));
+                    c0[r] = _mm512_fmadd_ps(x, b0, c0[r]);
+                    c1[r] = _mm512_fmadd_ps(x, b1, c1[r]);
+                }
+            }
+        }
+        for r in 0..R {
+            // SAFETY: `acc[r]` holds 64 f32.
+            unsafe {
+                _mm512_storeu_ps(acc[r].as_mut_ptr(), c0[r]);
+                _mm512_storeu_ps(acc[r].as_mut_ptr().add(16), c1[r]);
+            }
+        }
+    }
+
+    /// Widens the 32 half lanes of `v` and stores (or adds) them to `dst[..32]`.
+    #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512vl")]
+    #[inline]
+    unsafe fn flush_ph(v: __m512h, dst: *mut f32, add: bool) {
+        let bits = _mm512_castph_si512(v);
+        let mut lo = _mm512_cvtph_ps(_mm512_castsi512_si256(bits));
+        let mut hi = _mm512_cvtph_ps(_mm512_extracti64x4_epi64::<1>(bits));
+        // SAFETY: `dst..dst + 32` is inside a tile row (caller).
+        unsafe {
+            if add {
+                lo = _mm512_add_ps(lo, _mm512_loadu_ps(dst));
+                hi = _mm512_add_ps(hi, _mm512_loadu_ps(dst.add(16)));
+            }
+            _mm512_storeu_ps(dst, lo);
+            _mm512_storeu_ps(dst.add(16), hi);
+        }
+    }
+
+    /// Native AVX512-FP16 microkernel, 64 columns (2 zmm of 32 halves) x R rows of
+    /// half accumulators, flushed into the f32 tile every `kc` steps.
+    ///
+    /// # Safety
+    /// `a + r * lda` readable for `k` halves (`r < R`); `b` readable for `64 * k`;
+    /// AVX512-FP16 available.
+    #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512vl")]
+    pub unsafe fn ukr_fp16<const R: usize>(
+        k: usize,
+        kc: usize,
+        a: *const f16,
+        lda: usize,
+        b: *const f16,
+        acc: &mut Tile,
+    ) {
+        let mut k0 = 0;
+        let mut add = false;
+        while k0 < k {
+            let kend = (k0 + kc).min(k);
+            let mut c0 = [_mm512_setzero_ph(); R];
+            let mut c1 = [_mm512_setzero_ph(); R];
+            for kk in k0..kend {
+                // SAFETY: row `kk` of the panel (64 halves) and A element `(r, kk)`
+                // are readable (caller).
+                unsafe {
+                    let bp = b.add(kk * 64) as *const __m512i;
+                    let b0 = _mm512_castsi512_ph(_mm512_loadu_si512(bp));
+                    let b1 = _mm512_castsi512_ph(_mm512_loadu_si512(bp.add(1)));
+                    for r in 0..R {
+                        let bits = *(a.add(r * lda + kk) as *const i16);
+                        let x = _mm512_castsi512_ph(_mm512_set1_epi16(bits));
+                        c0[r] = _mm512_fmadd_ph(x, b0, c0[r]);
+                        c1[r] = _mm512_fmadd_ph(x, b1, c1[r]);
+                    }
+                }
+            }
+            for r in 0..R {
+                // SAFETY: `acc[r]` holds 64 f32.
+                unsafe {
+                    flush_ph(c0[r], acc[r].as_mut_ptr(), add);
+                    flush_ph(c1[r], acc[r].as_mut_ptr().add(32), add);
+                }
+            }
+            add = true;
+            k0 = kend;
+        }
+        if k == 0 {
+            for row in acc.iter_mut().take(R) {
+                row.fill(0.0);
+            }
+        }
+    }
+}
+
+/// Computes `rows` rows of A times every panel of `b` and stores them through the
+/// epilogue. Row `r` is output pixel `p0 + r` of `c` (row stride `ldc`); panel columns
+/// are output channels `ch_base + ...` (the group's first channel, for grouped conv).
+///
+/// # Safety
+/// `rows <= mr_for(path)`; A rows readable for `b.k` values in the representation the
+/// path uses (`Half` for `Avx512Fp16`, `Single` otherwise); `c` writable at
+/// `(p0 + r) * ldc + ch_base .. + b.n` for `r < rows`; `ep` checked to cover those
+/// pixels and channels; the CPU supports `path` and `b.path == path`.
+pub(crate) unsafe fn row_block(
+    path: HalfPath,
+    rows: usize,
+    a: ARows,
+    b: &PackedBF16,
+    kc: usize,
+    p0: usize,
+    ch_base: usize,
+    ep: &EpilogueF16,
+    c: *mut f16,
+    ldc: usize,
+) {
+    let mut acc: Tile = [[0f32; NR_MAX]; MR_MAX];
+    let k = b.k;
+    for p in 0..b.panels() {
+        let panel = b.panel(p).as_ptr();
+        let ch0 = p * b.nr;
+        let cols = (b.n - ch0).min(b.nr);
+        // SAFETY: forwarded caller contract (A rows, panel size matches the path's nr,
+        // CPU support).
+        unsafe {
+            match (path, a) {
+                (HalfPath::Scalar, ARows::Single(ap, lda)) => {
+                    by_rows!(rows, ukr_scalar(k, ap, lda, panel, &mut acc))
+                }
+                #[cfg(target_arch = "x86_64")]
+                (HalfPath::F16c, ARows::Single(ap, lda)) => {
+                    use x86::ukr_f16c;
+                    by_rows!(rows, ukr_f16c(k, ap, lda, panel, &mut acc))
+                }
+                #[cfg(target_arch = "x86_64")]
+                (HalfPath::Avx512, ARows::Single(ap, lda)) => {
+                    use x86::ukr_avx512;
+                    by_rows!(rows, ukr_avx512(k, ap, lda, panel, &mut acc))
+                }
+                #[cfg(target_arch = "x86_64")]
+                (HalfPath::Avx512Fp16, ARows::Half(ap, lda)) => {
+                    use x86::ukr_fp16;
+                    by_rows!(rows, ukr_fp16(k, kc.max(1), ap, lda, panel, &mut acc))
+                }
+                _ => unreachable!("A representation does not match the path"),
+            }
+        }
+        let ch = ch_base + ch0;
+        for (r, row) in acc.iter().enumerate().take(rows) {
+            let q = p0 + r;
+            // SAFETY: the bias covers `ch + cols` channels and the residual pixel `q`
+            // (checked by the caller); `c` row `q` is writable at `ch..ch + cols`.
+            unsafe {
+                store_row(
+                    path,
+                    row.as_ptr(),
+                    cols,
+                    ep.bias.map(|bv| bv.as_ptr().add(ch)),
+                    ep.residual.map(|(rv, rs)| rv.as_ptr().add(q * rs + ch)),
+                    ep.act,
+                    c.add(q * ldc + ch),
+                );
+            }
+        }
+    }
+}
+
+/// `C = f16(epilogue(A * B))` for `m` rows. A row `i` starts at `a[i * lda]` (`k`
+/// halves); C row `i` at `c[i * ldc]` (`b.n` halves); the residual, if any, is indexed
+/// like C with its own stride. `b` must have been packed for `path`.
+///
+/// The f32-compute paths widen each block of `MR` A rows once (a `MR * k` f32 buffer
+/// allocated once per call), then reuse it for every panel.
+pub fn gemm_f16(
+    path: HalfPath,
+    m: usize,
+    a: &[f16],
+    lda: usize,
+    b: &PackedBF16,
+    ep: &EpilogueF16,
+    c: &mut [f16],
+    ldc: usize,
+) {
+    gemm_f16_kc(path, m, a, lda, b, ep, c, ldc, KC_F16)
+}
+
+/// [`gemm_f16`] with an explicit half-accumulation chunk for the native path (the
+/// accuracy experiment that picked [`KC_F16`]; other paths ignore `kc`).
+#[doc(hidden)]
+pub fn gemm_f16_kc(
+    path: HalfPath,
+    m: usize,
+    a: &[f16],
+    lda: usize,
+    b: &PackedBF16,
+    ep: &EpilogueF16,
+    c: &mut [f16],
+    ldc: usize,
+    kc: usize,
+) {
+    let (k, n) = (b.k, b.n);
+    assert!(lda >= k && ldc >= n, "gemm_f16: stride too small");
+    assert_eq!(b.path, path, "gemm_f16: B packed for another path");
+    path.assert_supported();
+    if m == 0 {
+        return;
+    }
+    assert!(a.len() >= (m - 1) * lda + k, "gemm_f16: A too short");
+    assert!(c.len() >= (m - 1) * ldc + n, "gemm_f16: C too short");
+    ep.check(m, n);
+    let mr = PackedBF16::mr_for(path);
+    let cp = c.as_mut_ptr();
+    if path == HalfPath::Avx512Fp16 {
+        for i in (0..m).step_by(mr) {
+            let rows = (m - i).min(mr);
+            // SAFETY: rows `i..i + rows` of A hold `k` halves each, C and the
+            // epilogue were checked for `m` rows of `n` channels; path supported.
+            unsafe {
+                row_block(
+                    path,
+                    rows,
+                    ARows::Half(a.as_ptr().add(i * lda), lda),
+                    b,
+                    kc,
+                    i,
+                    0,
+                    ep,
+                    cp,
+                    ldc,
+                )
+            };
+        }
+        return;
+    }
+    let mut abuf = vec![0f32; mr * k];
+    for i in (0..m).step_by(mr) {
+        let rows = (m - i).min(mr);
+        for r in 0..rows {
+            let src = &a[(i + r) * lda..(i + r) * lda + k];
+            crate::convert_f16::f16_to_f32(path, src, &mut abuf[r * k..(r + 1) * k]);
+        }
+        // SAFETY: `abuf` holds `rows` widened rows of `k`; C and the epilogue were
+        // checked for `m` rows of `n` channels; path supported.
+        unsafe {
+            row_block(
+                path,
+                rows,
+                ARows::Single(abuf.as_ptr(), k),
+                b,
+                kc,
+                i,
+                0,
+                ep,
+                cp,
+                ldc,
+            )
+        };
+    }
+}
+
+/// Scalar reference: `C = f16(epilogue(A * B))` with B row-major `k x n` f32
+/// (`b[kk * n + j]`). Like [`PackedBF16`] it rounds B to half first (so it measures
+/// the kernels' arithmetic, not the storage format), then widens everything, sums in
+/// f64, applies the epilogue in f32 and rounds once.
+pub fn gemm_f16_ref(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f16],
+    lda: usize,
+    b: &[f32],
+    ep: &EpilogueF16,
+    c: &mut [f16],
+    ldc: usize,
+) {
+    let bh: Vec<f64> = b[..k * n]
+        .iter()
+        .map(|&v| f16::from_f32(v).to_f64())
+        .collect();
+    let mut row = vec![0.0f32; n];
+    for i in 0..m {
+        for (j, r) in row.iter_mut().enumerate() {
+            let mut s = 0.0f64;
+            for kk in 0..k {
+                s += a[i * lda + kk].to_f64() * bh[kk * n + j];
+            }
+            *r = s as f32;
+        }
+        ep.apply_row_scalar(&mut row, i, 0, &mut c[i * ldc..i * ldc + n]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv_ref::test_values;
+    use crate::epilogue_f16::testing::{rel_err_f16, to_f16};
+    use crate::Activation;
+
+    const ACTS: [Activation; 4] = [
+        Activation::None,
+        Activation::Relu,
+        Activation::Hardswish,
+        Activation::Hardsigmoid,
+    ];
+
+    /// He-uniform weights for fan-in `k` (std sqrt(2 / k)).
+    fn he(len: usize, k: usize, seed: u32) -> Vec<f32> {
+        test_values(len, seed, (6.0 / k as f32).sqrt())
+    }
+
+    /// The accuracy bound (max-abs error over max |ref|): 2e-3 everywhere except the
+    /// native path at K < 64, where a single half-accumulated chunk against a result
+    /// that cancelled to a few small outputs measured up to 2.3e-3 (whatever the chunk
+    /// length: 8 products already do it), so it gets 3e-3.
+    pub(crate) fn bound(path: HalfPath, k: usize) -> f32 {
+        if path == HalfPath::Avx512Fp16 && k < 64 {
+            3e-3
+        } else {
+            2e-3
+        }
+    }
+
+    /// Runs one case on every supported path; returns the worst error per path.
+    fn run_case(m: usize, k: usize, n: usize, case: u32, relu_input: bool) -> Vec<(HalfPath, f32)> {
+        let lda = k + (case as usize % 3);
+        let ldc = n + (case as usize % 2) * 5;
+        let mut a32 = test_values(m * lda, case, 1.0);
+        if relu_input {
+            a32.iter_mut().for_each(|v| *v = v.abs());
+        }
+        let a = to_f16(&a32);
+        let b = he(k * n, k, case + 1000);
+        let bias = test_values(n, case + 2000, 0.5);
+        let res = to_f16(&test_values(m * ldc, case + 3000, 1.0));
+        let ep = EpilogueF16 {
+            bias: if case % 3 != 0 { Some(&bias) } else { None },
+            act: ACTS[case as usize % 4],
+            residual: if case % 2 == 0 {
+                Some((&res, ldc))
+            } else {
+                None
+            },
+        };
+        let fill = f16::from_f32(0.5);
+        let mut want = vec![fill; m * ldc];
+        gemm_f16_ref(m, k, n, &a, lda, &b, &ep, &mut want, ldc);
+        let mut errs = Vec::new();
+        for path in HalfPath::supported() {
+            let packed = PackedBF16::pack_with(k, n, path, |kk, j| b[kk * n + j]);
+            let mut got = vec![fill; m * ldc];
+            gemm_f16(path, m, &a, lda, &packed, &ep, &mut got, ldc);
+            let e = rel_err_f16(&got, &want);
+            assert!(
+                e <= bound(path, k),
+                "m={m} k={k} n={n} case {case} path {path}: err {e}"
+            );
+            errs.push((path, e));
+        }
+        errs
+    }
+
+    #[test]
+    fn f16_gemm_matches_reference_over_shapes() {
+        let dims = [1usize, 2, 3, 7, 8, 15, 16, 17, 31, 32, 33, 64, 100];
+        let mut case = 0;
+        let mut worst: Vec<(HalfPath, f32, (usize, usize, usize))> = Vec::new();
+        for &m in &dims {
+            for &k in &dims {
+                for &n in &dims {
+                    case += 1;
+                    for (p, e) in run_case(m, k, n, case, case % 5 == 0) {
+                        match worst.iter_mut().find(|w| w.0 == p) {
+                            Some(w) if w.1 < e => *w = (p, e, (m, k, n)),
+                            Some(_) => {}
+                            None => worst.push((p, e, (m, k, n))),
+                        }
+                    }
+                }
+            }
+        }
+        for (p, e, mkn) in worst {
+            println!("f16 gemm shape sweep worst: path {p:<10} {e:.2e} at (m, k, n) = {mkn:?}");
+        }
+    }
+
+    #[test]
+    fn f16_gemm_long_k_and_wide_n() {
+        let mut worst: Vec<(HalfPath, usize, f32)> = Vec::new();
+        let mut case = 10_000;
+        for &k in &[464usize, 1000, 1024, 4608] {
+            for &(m, n) in &[
+                (1usize, 1000usize),
+                (7, 17),
+                (33, 100),
+                (100, 64),
+                (9, 1000),
+            ] {
+                for relu in [false, true] {
+                    case += 1;
+                    for (p, e) in run_case(m, k, n, case, relu) {
+                        match worst.iter_mut().find(|w| w.0 == p && w.1 == k) {
+                            Some(w) => w.2 = w.2.max(e),
+                            None => worst.push((p, k, e)),
+                        }
+                    }
+                }
+            }
+        }
+        for (p, k, e) in worst {
+            println!("f16 gemm worst error: path {p:<10} K={k:<5} {e:.2e}");
+        }
+    }
+
+    #[test]
+    fn f16_gemm_row_split_matches_whole() {
+        // The engine splits rows across threads by offsetting A, C and the residual.
+        let (m, k, n) = (37, 70, 45);
+        let a = to_f16(&test_values(m * k, 1, 1.0));
+        let b = he(k * n, k, 2);
+        let res = to_f16(&test_values(m * n, 3, 1.0));
+        for path in HalfPath::supported() {
+            let packed = PackedBF16::pack_with(k, n, path, |kk, j| b[kk * n + j]);
+            let ep = EpilogueF16 {
+                bias: None,
+                act: Activation::Relu,
+                residual: Some((&res, n)),
+            };
+            let mut whole = vec![f16::ZERO; m * n];
+            gemm_f16(path, m, &a, k, &packed, &ep, &mut whole, n);
+            let mut split = vec![f16::ZERO; m * n];
+            let mid = 13;
+            let (lo, hi) = split.split_at_mut(mid * n);
+            gemm_f16(path, mid, &a, k, &packed, &ep, lo, n);
+            let ep_hi = EpilogueF16 {
+                residual: Some((&res[mid * n..], n)),
+                ..ep
+            };
+            gemm_f16(path, m - mid, &a[mid * k..], k, &packed, &ep_hi, hi, n);
+            assert_eq!(whole, split, "{path}");
+        }
+    }
+
+    /// The experiment behind [`KC_F16`]: error of the native path per chunk length.
+    #[test]
+    fn f16_kc_sweep() {
+        if !HalfPath::Avx512Fp16.is_supported() {
+            return;
+        }
+        let path = HalfPath::Avx512Fp16;
+        for &k in &[58usize, 160, 464, 1024, 4608] {
+            let (m, n) = (64, 64);
+            let mut line = format!("f16 kc sweep K={k:<5}");
+            for relu in [false, true] {
+                let mut a32 = test_values(m * k, k as u32, 1.0);
+                if relu {
+                    a32.iter_mut().for_each(|v| *v = v.abs());
+                }
+                let a = to_f16(&a32);
+                let b = he(k * n, k, 7);
+                let ep = EpilogueF16::none();
+                let mut want = vec![f16::ZERO; m * n];
+                gemm_f16_ref(m, k, n, &a, k, &b, &ep, &mut want, n);
+                let packed = PackedBF16::pack_with(k, n, path, |kk, j| b[kk * n + j]);
+                line += if relu {
+                    " | relu-input:"
+                } else {
+                    " | signed-input:"
+                };
+                for kc in [8usize, 16, 32, 64, 128, 256, 4608] {
+                    let mut got = vec![f16::ZERO; m * n];
+                    gemm_f16_kc(path, m, &a, k, &packed, &ep, &mut got, n, kc);
+                    line += &format!(" kc{kc}={:.1e}", rel_err_f16(&got, &want));
+                }
+            }
+            println!("{line}");
+        }
+    }
+
+    #[test]
+    fn f16_from_out_in_is_transpose() {
+        let w = test_values(6, 1, 1.0); // n=2, k=3
+        let p = PackedBF16::from_out_in(&w, 2, 3, HalfPath::Scalar);
+        assert_eq!(p.panel(0)[0], f16::from_f32(w[0]));
+        assert_eq!(p.panel(0)[1], f16::from_f32(w[3]));
+        assert_eq!(p.panel(0)[16], f16::from_f32(w[1]));
+    }
+}

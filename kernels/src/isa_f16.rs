@@ -1,0 +1,138 @@
+//! Which f16 kernel path to run, chosen from the engine's [`Isa`] cap.
+//!
+//! f16 tensors are stored as IEEE half everywhere; what differs is where the math
+//! happens. With AVX512-FP16 the GEMM accumulates natively in half (`vfmadd231ph`,
+//! 32 lanes per zmm) in bounded chunks; everywhere else a kernel widens to f32 in
+//! registers (`vcvtph2ps`), computes in f32 and narrows once at the store.
+//!
+//! Like [`Isa`], a [`HalfPath`] is decided once by the engine and handed to the
+//! kernels; kernels never detect features on their own. Every public kernel asserts
+//! [`HalfPath::is_supported`] before entering `target_feature` code, because running
+//! such code on a CPU without the feature is undefined behaviour.
+
+use crate::Isa;
+use std::fmt;
+
+/// An f16 kernel path, ordered from least to most capable.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum HalfPath {
+    /// Portable Rust: `half` crate conversions, f32 math.
+    Scalar,
+    /// x86-64 AVX2 + FMA + F16C: `vcvtph2ps` to f32, f32 FMA, one `vcvtps2ph` per store.
+    F16c,
+    /// x86-64 AVX-512F/BW/VL: 16-lane `vcvtph2ps` to f32, f32 FMA.
+    Avx512,
+    /// x86-64 AVX512-FP16: native half FMA (`vfmadd231ph`) with chunked f32 sums.
+    Avx512Fp16,
+}
+
+/// Whether this CPU has AVX512-FP16 (with the F/BW/VL subsets its kernels also use).
+pub fn has_avx512_fp16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512fp16")
+            && std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+impl HalfPath {
+    /// Every path, in increasing order.
+    pub const ALL: [HalfPath; 4] = [
+        HalfPath::Scalar,
+        HalfPath::F16c,
+        HalfPath::Avx512,
+        HalfPath::Avx512Fp16,
+    ];
+
+    /// The best f16 path under an ISA cap: `Avx512` becomes `Avx512Fp16` when the CPU
+    /// has AVX512-FP16, `Avx2` means F16C (which [`Isa::detect`] requires for `Avx2`).
+    pub fn best_for(isa: Isa) -> HalfPath {
+        let p = match isa {
+            Isa::Scalar => HalfPath::Scalar,
+            Isa::Avx2 => HalfPath::F16c,
+            Isa::Avx512 if has_avx512_fp16() => HalfPath::Avx512Fp16,
+            Isa::Avx512 => HalfPath::Avx512,
+        };
+        if p.is_supported() {
+            p
+        } else {
+            HalfPath::Scalar
+        }
+    }
+
+    /// The ISA level this path needs.
+    pub fn isa(self) -> Isa {
+        match self {
+            HalfPath::Scalar => Isa::Scalar,
+            HalfPath::F16c => Isa::Avx2,
+            HalfPath::Avx512 | HalfPath::Avx512Fp16 => Isa::Avx512,
+        }
+    }
+
+    /// Whether this CPU can run `self`.
+    pub fn is_supported(self) -> bool {
+        match self {
+            HalfPath::Avx512Fp16 => Isa::Avx512.is_supported() && has_avx512_fp16(),
+            p => p.isa().is_supported(),
+        }
+    }
+
+    /// The paths this CPU supports, in increasing order (tests run each).
+    pub fn supported() -> Vec<HalfPath> {
+        HalfPath::ALL
+            .into_iter()
+            .filter(|p| p.is_supported())
+            .collect()
+    }
+
+    /// Lower-case name (`scalar`, `f16c`, `avx512`, `avx512fp16`).
+    pub fn name(self) -> &'static str {
+        match self {
+            HalfPath::Scalar => "scalar",
+            HalfPath::F16c => "f16c",
+            HalfPath::Avx512 => "avx512",
+            HalfPath::Avx512Fp16 => "avx512fp16",
+        }
+    }
+
+    /// Panics (an engine bug) when the CPU cannot run this path: every public f16
+    /// kernel calls this before it enters `target_feature` code.
+    #[inline]
+    pub fn assert_supported(self) {
+        assert!(
+            self.is_supported(),
+            "f16 path {self} is not supported by this CPU"
+        );
+    }
+}
+
+impl fmt::Display for HalfPath {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn f16_best_for_respects_the_cap() {
+        assert_eq!(HalfPath::best_for(Isa::Scalar), HalfPath::Scalar);
+        for isa in Isa::supported() {
+            let p = HalfPath::best_for(isa);
+            assert!(p.isa() <= isa, "{p} exceeds cap {isa}");
+            assert!(p.is_supported());
+        }
+        if Isa::Avx512.is_supported() && has_avx512_fp16() {
+            assert_eq!(HalfPath::best_for(Isa::Avx512), HalfPath::Avx512Fp16);
+        }
+        assert_eq!(HalfPath::supported()[0], HalfPath::Scalar);
+    }
+}
