@@ -13,6 +13,7 @@
 //! tests compare the two over many shapes.
 
 pub mod activation;
+pub mod conv_igemm_f16;
 pub mod conv_igemm_f32;
 pub mod conv_ref;
 pub mod convert_f16;

@@ -1,0 +1,345 @@
+//! f16 dense KxK convolution (any stride, padding, dilation, groups) as an implicit
+//! GEMM over taps, on the [`gemm_f16`](crate::gemm_f16) microkernels.
+//!
+//! Layout: NHWC f16 views. Weights are packed at plan time ([`ConvWeightsF16`]) per
+//! group as a GEMM B with `K = kh * kw * (in_ch / groups)` in tap-major order
+//! (`k = tap * icg + ic`), in f16 panels for the plan's [`HalfPath`].
+//!
+//! For each tile of `MR` output pixels the kernel gathers the tile's A rows (`MR x K`,
+//! one `icg` run per tap, a zero run where the tap falls in the padding) into a
+//! per-call buffer, then sweeps every panel of output channels over it: f16 for the
+//! native path (which broadcasts from it), widened to f32 for the f32-compute paths,
+//! so the gather (and widening) is paid once per pixel tile, not once per panel. The
+//! native path's half accumulation is chunked exactly as in GEMM ([`KC_F16`] steps of
+//! the full K, across tap boundaries).
+
+use crate::epilogue_f16::EpilogueF16;
+use crate::gemm_f16::{row_block, ARows, PackedBF16, KC_F16};
+use crate::isa_f16::HalfPath;
+use crate::{ConvGeom, Nhwc};
+use half::f16;
+use std::ops::Range;
+
+/// Convolution weights packed for [`conv2d_igemm_f16`].
+#[derive(Clone, Debug)]
+pub struct ConvWeightsF16 {
+    /// Window geometry.
+    pub geom: ConvGeom,
+    /// Group count.
+    pub groups: usize,
+    /// Input channels per group.
+    pub icg: usize,
+    /// Output channels per group.
+    pub ocg: usize,
+    /// One packed B per group (`K = kh * kw * icg`).
+    pub packed: Vec<PackedBF16>,
+    /// The path the panels are laid out for.
+    pub path: HalfPath,
+}
+
+impl ConvWeightsF16 {
+    /// Packs PyTorch OIHW f32 weights (`[oc][ic / groups][kh][kw]`), rounding to half.
+    pub fn from_oihw(
+        w: &[f32],
+        oc: usize,
+        ic: usize,
+        groups: usize,
+        geom: ConvGeom,
+        path: HalfPath,
+    ) -> ConvWeightsF16 {
+        assert!(groups > 0 && ic % groups == 0 && oc % groups == 0);
+        let (icg, ocg) = (ic / groups, oc / groups);
+        let taps = geom.kh * geom.kw;
+        assert_eq!(w.len(), oc * icg * taps);
+        let packed = (0..groups)
+            .map(|g| {
+                PackedBF16::pack_with(taps * icg, ocg, path, |k, j| {
+                    let (t, i) = (k / icg, k % icg);
+                    w[((g * ocg + j) * icg + i) * taps + t]
+                })
+            })
+            .collect();
+        ConvWeightsF16 {
+            geom,
+            groups,
+            icg,
+            ocg,
+            packed,
+            path,
+        }
+    }
+
+    /// Output channels.
+    pub fn oc(&self) -> usize {
+        self.ocg * self.groups
+    }
+}
+
+/// Computes output pixels `pixels` (flattened over `n * oh * ow`) of
+/// `out = f16(epilogue(conv(input, w)))`.
+///
+/// `out` starts at the first pixel of the range (element `pixels.start * out_view.stride`
+/// of the full output); the epilogue's residual is indexed the same way. Allocates one
+/// `MR x K` gather buffer per call.
+pub fn conv2d_igemm_f16(
+    path: HalfPath,
+    input: &[f16],
+    in_view: Nhwc,
+    w: &ConvWeightsF16,
+    ep: &EpilogueF16,
+    out: &mut [f16],
+    out_view: Nhwc,
+    pixels: Range<usize>,
+) {
+    let g = w.geom;
+    let (oh, ow) = g
+        .output_size(in_view.h, in_view.w)
+        .expect("conv window fits");
+    assert_eq!(
+        (out_view.n, out_view.h, out_view.w, out_view.c),
+        (in_view.n, oh, ow, w.oc())
+    );
+    assert_eq!(in_view.c, w.icg * w.groups);
+    assert_eq!(w.path, path, "conv weights packed for another path");
+    assert!(pixels.end <= out_view.pixels());
+    assert!(out_view.stride >= out_view.c);
+    in_view.check(input.len(), "conv_f16 input");
+    path.assert_supported();
+    let npix = pixels.len();
+    if npix == 0 {
+        return;
+    }
+    assert!(
+        out.len() >= (npix - 1) * out_view.stride + out_view.c,
+        "conv_f16 output too short"
+    );
+    ep.check(npix, w.oc());
+    let icg = w.icg;
+    let taps = g.kh * g.kw;
+    let kk = taps * icg;
+    let mr = PackedBF16::mr_for(path);
+    let native = path == HalfPath::Avx512Fp16;
+    let mut a16 = vec![f16::ZERO; if native { mr * kk } else { 0 }];
+    let mut a32 = vec![0f32; if native { 0 } else { mr * kk }];
+    let op = out.as_mut_ptr();
+    let mut i = 0;
+    while i < npix {
+        let rows = (npix - i).min(mr);
+        for (gi, packed) in w.packed.iter().enumerate() {
+            let ic0 = gi * icg;
+            for r in 0..rows {
+                let q = pixels.start + i + r;
+                let (b, rem) = (q / (oh * ow), q % (oh * ow));
+                let (oy, ox) = (rem / ow, rem % ow);
+                for ky in 0..g.kh {
+                    let iy = (oy * g.sh + ky * g.dh) as isize - g.ph as isize;
+                    for kx in 0..g.kw {
+                        let ix = (ox * g.sw + kx * g.dw) as isize - g.pw as isize;
+                        let dst = r * kk + (ky * g.kw + kx) * icg;
+                        let inside = iy >= 0
+                            && ix >= 0
+                            && (iy as usize) < in_view.h
+                            && (ix as usize) < in_view.w;
+                        let src = if inside {
+                            let at = ((b * in_view.h + iy as usize) * in_view.w + ix as usize)
+                                * in_view.stride
+                                + ic0;
+                            Some(&input[at..at + icg])
+                        } else {
+                            None
+                        };
+                        match (native, src) {
+                            (true, Some(s)) => a16[dst..dst + icg].copy_from_slice(s),
+                            (true, None) => a16[dst..dst + icg].fill(f16::ZERO),
+                            (false, Some(s)) => {
+                                crate::convert_f16::f16_to_f32(path, s, &mut a32[dst..dst + icg])
+                            }
+                            (false, None) => a32[dst..dst + icg].fill(0.0),
+                        }
+                    }
+                }
+            }
+            let a = if native {
+                ARows::Half(a16.as_ptr(), kk)
+            } else {
+                ARows::Single(a32.as_ptr(), kk)
+            };
+            // SAFETY: the buffer holds `rows` gathered rows of `K` values in the
+            // path's representation; output and epilogue were checked for `npix`
+            // pixels of `oc` channels and this group's channels end at
+            // `(gi + 1) * ocg <= oc`; the path is supported and matches the packing.
+            unsafe {
+                row_block(
+                    path,
+                    rows,
+                    a,
+                    packed,
+                    KC_F16,
+                    i,
+                    gi * w.ocg,
+                    ep,
+                    op,
+                    out_view.stride,
+                )
+            };
+        }
+        i += rows;
+    }
+}
+
+/// Scalar reference: widens the input and residual, rounds the weights to half (as
+/// the packing does), runs [`conv2d_ref`](crate::conv_ref::conv2d_ref) in f32 and
+/// rounds each written output once. Elements of `out` outside the view's channels are
+/// left as they were.
+pub fn conv2d_f16_ref(
+    input: &[f16],
+    in_view: Nhwc,
+    weights_oihw: &[f32],
+    oc: usize,
+    groups: usize,
+    geom: ConvGeom,
+    ep: &EpilogueF16,
+    out: &mut [f16],
+    out_view: Nhwc,
+) {
+    let x: Vec<f32> = input.iter().map(|v| v.to_f32()).collect();
+    let wt: Vec<f32> = weights_oihw
+        .iter()
+        .map(|&v| f16::from_f32(v).to_f32())
+        .collect();
+    let res: Option<(Vec<f32>, usize)> = ep
+        .residual
+        .map(|(r, rs)| (r.iter().map(|v| v.to_f32()).collect(), rs));
+    let ep32 = crate::Epilogue {
+        bias: ep.bias,
+        act: ep.act,
+        residual: res.as_ref().map(|(r, rs)| (&r[..], *rs)),
+    };
+    let mut o: Vec<f32> = out.iter().map(|v| v.to_f32()).collect();
+    crate::conv_ref::conv2d_ref(&x, in_view, &wt, oc, groups, geom, &ep32, &mut o, out_view);
+    for (d, s) in out.iter_mut().zip(&o) {
+        *d = f16::from_f32(*s);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv_ref::test_values;
+    use crate::epilogue_f16::testing::{rel_err_f16, to_f16};
+    use crate::Activation;
+
+    const ACTS: [Activation; 4] = [
+        Activation::None,
+        Activation::Relu,
+        Activation::Hardswish,
+        Activation::Hardsigmoid,
+    ];
+
+    #[test]
+    fn f16_igemm_matches_reference() {
+        let mut case = 0u32;
+        // (h, w, ic, oc, k, stride, pad, groups, dil)
+        let shapes = [
+            (5, 7, 3, 8, 3, 2, 1, 1, 1),
+            (9, 9, 3, 24, 3, 2, 1, 1, 1),
+            (8, 6, 4, 9, 7, 2, 3, 1, 1),
+            (6, 6, 16, 16, 3, 1, 1, 1, 1),
+            (7, 5, 13, 17, 3, 1, 1, 1, 2),
+            (4, 4, 6, 10, 1, 2, 0, 2, 1),
+            (10, 3, 8, 8, 5, 1, 2, 4, 1),
+            (1, 1, 5, 3, 3, 1, 1, 1, 1),
+            (3, 3, 2, 5, 3, 1, 0, 1, 1),
+            (8, 8, 64, 70, 3, 1, 1, 1, 1),
+            (5, 5, 33, 65, 3, 2, 1, 1, 1),
+            (4, 4, 512, 33, 3, 1, 1, 1, 1), // K = 4608, the ResNet layer4 conv
+            (3, 5, 256, 130, 3, 1, 1, 1, 1),
+            (12, 12, 3, 64, 7, 2, 3, 1, 1), // ResNet stem
+        ];
+        let mut worst: Vec<(HalfPath, f32)> = Vec::new();
+        for &(h, w, ic, oc, k, s, p, groups, dil) in &shapes {
+            for &n in &[1usize, 2] {
+                case += 1;
+                let mut geom = ConvGeom::square(k, s, p);
+                geom.dh = dil;
+                geom.dw = dil;
+                let (oh, ow) = geom.output_size(h, w).unwrap();
+                let in_stride = ic + (case as usize % 3);
+                let out_stride = oc + (case as usize % 2) * 3;
+                let iv = Nhwc {
+                    n,
+                    h,
+                    w,
+                    c: ic,
+                    stride: in_stride,
+                };
+                let ov = Nhwc {
+                    n,
+                    h: oh,
+                    w: ow,
+                    c: oc,
+                    stride: out_stride,
+                };
+                let fan_in = ic / groups * k * k;
+                let x = to_f16(&test_values(iv.min_len(), case, 1.0));
+                let wt = test_values(oc * fan_in, case + 7, (6.0 / fan_in as f32).sqrt());
+                let bias = test_values(oc, case + 9, 0.5);
+                let res = to_f16(&test_values(ov.min_len(), case + 11, 1.0));
+                let ep = EpilogueF16 {
+                    bias: if case % 3 != 0 { Some(&bias) } else { None },
+                    act: ACTS[case as usize % 4],
+                    residual: if case % 2 == 1 {
+                        Some((&res, out_stride))
+                    } else {
+                        None
+                    },
+                };
+                let fill = f16::from_f32(-7.0);
+                let mut want = vec![fill; ov.min_len()];
+                conv2d_f16_ref(&x, iv, &wt, oc, groups, geom, &ep, &mut want, ov);
+                for path in HalfPath::supported() {
+                    let cw = ConvWeightsF16::from_oihw(&wt, oc, ic, groups, geom, path);
+                    let mut got = vec![fill; ov.min_len()];
+                    // Three ranges, as three threads would run them.
+                    let total = ov.pixels();
+                    let cuts = [0, total / 3, total * 2 / 3 + 1, total];
+                    let mut rest = &mut got[..];
+                    let mut done = 0;
+                    for wnd in cuts.windows(2) {
+                        let (lo, hi) = (wnd[0].min(total), wnd[1].min(total));
+                        if lo >= hi {
+                            continue;
+                        }
+                        let at = (hi - done) * out_stride;
+                        let (part, tail) = rest.split_at_mut(at.min(rest.len()));
+                        let part_ep = EpilogueF16 {
+                            residual: ep.residual.map(|(r, rs)| (&r[lo * rs..], rs)),
+                            ..ep
+                        };
+                        conv2d_igemm_f16(path, &x, iv, &cw, &part_ep, part, ov, lo..hi);
+                        rest = tail;
+                        done = hi;
+                    }
+                    let e = rel_err_f16(&got, &want);
+                    let bound = if path == HalfPath::Avx512Fp16 && fan_in < 64 {
+                        3e-3
+                    } else {
+                        2e-3
+                    };
+                    assert!(
+                        e <= bound,
+                        "case {case} {:?} path {path}: err {e}",
+                        (h, w, ic, oc, k, s, p, groups)
+                    );
+                    match worst.iter_mut().find(|w| w.0 == path) {
+                        Some(w) => w.1 = w.1.max(e),
+                        None => worst.push((path, e)),
+                    }
+                }
+            }
+        }
+        for (p, e) in worst {
+            println!("f16 igemm worst error: path {p:<10} {e:.2e}");
+        }
+    }
+}
