@@ -17,6 +17,7 @@ pub mod conv_igemm_f16;
 pub mod conv_igemm_f32;
 pub mod conv_ref;
 pub mod convert_f16;
+pub mod dwconv_f16;
 pub mod dwconv_f32;
 pub mod eltwise_f32;
 pub mod epilogue_f16;
