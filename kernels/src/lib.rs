@@ -19,6 +19,7 @@ pub mod conv_ref;
 pub mod convert_f16;
 pub mod dwconv_f16;
 pub mod dwconv_f32;
+pub mod eltwise_f16;
 pub mod eltwise_f32;
 pub mod epilogue_f16;
 pub mod gemm_f16;
@@ -26,6 +27,7 @@ pub mod gemm_f32;
 pub mod isa;
 pub mod isa_f16;
 pub mod layout;
+pub mod pool_f16;
 pub mod pool_f32;
 
 pub use activation::Activation;

@@ -1,0 +1,171 @@
+//! f16 max pooling and global average pooling over NHWC views.
+//!
+//! Max pool follows PyTorch (`nn.MaxPool2d`, `ceil_mode=False`; padded positions count
+//! as -inf, NaN propagates); the maximum of halves is exact, so every path agrees bit
+//! for bit. Global average pool accumulates each channel **in f32** over all pixels of
+//! an image (in pixel order, 64-channel blocks widened with the path's conversion),
+//! divides once and rounds once: summing 4096 pixels in half would lose ~6 bits.
+
+use crate::convert_f16::{f16_to_f32, f32_to_f16};
+use crate::isa_f16::HalfPath;
+use crate::{ConvGeom, Nhwc};
+use half::f16;
+
+const BLK: usize = 64;
+
+/// `out = maxpool(input)`; `out` is `[n, oh, ow, c]` with its own stride.
+pub fn maxpool_f16(
+    path: HalfPath,
+    input: &[f16],
+    in_view: Nhwc,
+    geom: ConvGeom,
+    out: &mut [f16],
+    out_view: Nhwc,
+) {
+    let (oh, ow) = geom.output_size(in_view.h, in_view.w).expect("window fits");
+    assert_eq!(
+        (out_view.n, out_view.h, out_view.w, out_view.c),
+        (in_view.n, oh, ow, in_view.c)
+    );
+    in_view.check(input.len(), "maxpool_f16 input");
+    out_view.check(out.len(), "maxpool_f16 output");
+    let c = in_view.c;
+    let (mut acc, mut tmp) = ([0f32; BLK], [0f32; BLK]);
+    for b in 0..in_view.n {
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let o = ((b * oh + oy) * ow + ox) * out_view.stride;
+                let mut c0 = 0;
+                while c0 < c {
+                    let l = (c - c0).min(BLK);
+                    let acc = &mut acc[..l];
+                    acc.fill(f32::NEG_INFINITY);
+                    for ky in 0..geom.kh {
+                        let iy = (oy * geom.sh + ky * geom.dh) as isize - geom.ph as isize;
+                        if iy < 0 || iy as usize >= in_view.h {
+                            continue;
+                        }
+                        for kx in 0..geom.kw {
+                            let ix = (ox * geom.sw + kx * geom.dw) as isize - geom.pw as isize;
+                            if ix < 0 || ix as usize >= in_view.w {
+                                continue;
+                            }
+                            let at = ((b * in_view.h + iy as usize) * in_view.w + ix as usize)
+                                * in_view.stride
+                                + c0;
+                            let t = &mut tmp[..l];
+                            f16_to_f32(path, &input[at..at + l], t);
+                            for (d, &x) in acc.iter_mut().zip(t.iter()) {
+                                if x > *d || x.is_nan() {
+                                    *d = x;
+                                }
+                            }
+                        }
+                    }
+                    f32_to_f16(path, acc, &mut out[o + c0..o + c0 + l]);
+                    c0 += l;
+                }
+            }
+        }
+    }
+}
+
+/// `out[b * ldo + ch] = f16(mean over pixels of input[b, :, :, ch])`, summed in f32.
+pub fn global_avgpool_f16(
+    path: HalfPath,
+    input: &[f16],
+    in_view: Nhwc,
+    out: &mut [f16],
+    ldo: usize,
+) {
+    in_view.check(input.len(), "global_avgpool_f16 input");
+    let c = in_view.c;
+    let hw = in_view.h * in_view.w;
+    assert!(ldo >= c && out.len() >= in_view.n.saturating_sub(1) * ldo + c);
+    let inv = 1.0 / hw as f32;
+    let (mut acc, mut tmp) = ([0f32; BLK], [0f32; BLK]);
+    for b in 0..in_view.n {
+        let mut c0 = 0;
+        while c0 < c {
+            let l = (c - c0).min(BLK);
+            let acc = &mut acc[..l];
+            acc.fill(0.0);
+            for p in 0..hw {
+                let at = (b * hw + p) * in_view.stride + c0;
+                let t = &mut tmp[..l];
+                f16_to_f32(path, &input[at..at + l], t);
+                for (d, &x) in acc.iter_mut().zip(t.iter()) {
+                    *d += x;
+                }
+            }
+            acc.iter_mut().for_each(|d| *d *= inv);
+            f32_to_f16(path, acc, &mut out[b * ldo + c0..b * ldo + c0 + l]);
+            c0 += l;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv_ref::test_values;
+    use crate::epilogue_f16::testing::to_f16;
+    use crate::pool_f32::{global_avgpool_f32, maxpool_f32};
+
+    #[test]
+    fn f16_maxpool_matches_f32_exactly() {
+        for &(h, w, c) in &[(8usize, 8usize, 3usize), (7, 5, 17), (1, 1, 2), (16, 9, 72)] {
+            let g = ConvGeom::square(3, 2, 1);
+            let (oh, ow) = g.output_size(h, w).unwrap();
+            let iv = Nhwc {
+                n: 2,
+                h,
+                w,
+                c,
+                stride: c + 1,
+            };
+            let x = to_f16(&test_values(iv.min_len(), (h * w * c) as u32, 3.0));
+            let x32: Vec<f32> = x.iter().map(|v| v.to_f32()).collect();
+            let ov = Nhwc::dense(2, oh, ow, c);
+            let mut want = vec![0.0; ov.min_len()];
+            maxpool_f32(&x32, iv, g, &mut want, ov);
+            for path in HalfPath::supported() {
+                let mut got = vec![f16::ZERO; ov.min_len()];
+                maxpool_f16(path, &x, iv, g, &mut got, ov);
+                assert_eq!(got, to_f16(&want), "{path}");
+            }
+        }
+    }
+
+    #[test]
+    fn f16_avgpool_accumulates_in_f32() {
+        // 64x64 pixels of 1 + small offsets: a half accumulator would stall at 2048
+        // (ulp 2) long before the 4096-pixel sum; the f32 one gets the mean right.
+        let iv = Nhwc {
+            n: 2,
+            h: 64,
+            w: 64,
+            c: 70,
+            stride: 72,
+        };
+        let x = to_f16(
+            &test_values(iv.min_len(), 5, 0.25)
+                .iter()
+                .map(|v| v + 1.0)
+                .collect::<Vec<_>>(),
+        );
+        let x32: Vec<f32> = x.iter().map(|v| v.to_f32()).collect();
+        let mut want = vec![0.0; 2 * 80];
+        global_avgpool_f32(&x32, iv, &mut want, 80);
+        for path in HalfPath::supported() {
+            let mut got = vec![f16::ZERO; 2 * 80];
+            global_avgpool_f16(path, &x, iv, &mut got, 80);
+            for b in 0..2 {
+                for ch in 0..70 {
+                    let (g, w) = (got[b * 80 + ch].to_f32(), want[b * 80 + ch]);
+                    assert!((g - w).abs() <= w.abs() * 4.9e-4, "{path}: {g} vs {w}");
+                }
+            }
+        }
+    }
+}
