@@ -13,6 +13,13 @@
 //! native path's half accumulation is chunked exactly as in GEMM ([`KC_F16`] steps of
 //! the full K, across tap boundaries).
 
+// Kernel signatures mirror the f32 kernels: raw slices, views, strides, a range.
+#![allow(clippy::too_many_arguments)]
+// The AVX-512 (Rust 1.89) and AVX512-FP16 (1.94) intrinsics are newer than the
+// workspace's declared `rust-version` (1.80); this crate needs the toolchain it is
+// built with (1.95), and the MSRV bump belongs to the workspace manifest.
+#![allow(clippy::incompatible_msrv)]
+
 use crate::epilogue_f16::EpilogueF16;
 use crate::gemm_f16::{row_block, ARows, PackedBF16, KC_F16};
 use crate::isa_f16::HalfPath;

@@ -6,6 +6,13 @@
 //! `half::f16::from_f32` on the portable path), so conversions are bit-identical
 //! across paths for every non-NaN value.
 
+// Kernel signatures mirror the f32 kernels: raw slices, views, strides, a range.
+#![allow(clippy::too_many_arguments)]
+// The AVX-512 (Rust 1.89) and AVX512-FP16 (1.94) intrinsics are newer than the
+// workspace's declared `rust-version` (1.80); this crate needs the toolchain it is
+// built with (1.95), and the MSRV bump belongs to the workspace manifest.
+#![allow(clippy::incompatible_msrv)]
+
 use crate::isa_f16::HalfPath;
 use crate::Nhwc;
 use half::f16;

@@ -11,6 +11,13 @@
 //! `f16_dwconv_matches_reference` (He-uniform weights, fan-in 9 or 25): native half
 //! accumulation stays within 2e-3 of the f32 reference; see that test's output.
 
+// Kernel signatures mirror the f32 kernels: raw slices, views, strides, a range.
+#![allow(clippy::too_many_arguments)]
+// The AVX-512 (Rust 1.89) and AVX512-FP16 (1.94) intrinsics are newer than the
+// workspace's declared `rust-version` (1.80); this crate needs the toolchain it is
+// built with (1.95), and the MSRV bump belongs to the workspace manifest.
+#![allow(clippy::incompatible_msrv)]
+
 use crate::epilogue_f16::EpilogueF16;
 use crate::isa_f16::HalfPath;
 use crate::{Activation, ConvGeom, Nhwc};

@@ -6,6 +6,13 @@
 //! compute in f32 on the stack block and narrow once, so each output is rounded
 //! exactly once, bit-identically on every path.
 
+// Kernel signatures mirror the f32 kernels: raw slices, views, strides, a range.
+#![allow(clippy::too_many_arguments)]
+// The AVX-512 (Rust 1.89) and AVX512-FP16 (1.94) intrinsics are newer than the
+// workspace's declared `rust-version` (1.80); this crate needs the toolchain it is
+// built with (1.95), and the MSRV bump belongs to the workspace manifest.
+#![allow(clippy::incompatible_msrv)]
+
 use crate::convert_f16::{f16_to_f32, f32_to_f16};
 use crate::isa_f16::HalfPath;
 use crate::{Activation, Nhwc};

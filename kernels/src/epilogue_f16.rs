@@ -6,6 +6,13 @@
 //! an f16 tensor of the output's shape with its own pixel stride, like every other
 //! activation in an f16 plan.
 
+// Kernel signatures mirror the f32 kernels: raw slices, views, strides, a range.
+#![allow(clippy::too_many_arguments)]
+// The AVX-512 (Rust 1.89) and AVX512-FP16 (1.94) intrinsics are newer than the
+// workspace's declared `rust-version` (1.80); this crate needs the toolchain it is
+// built with (1.95), and the MSRV bump belongs to the workspace manifest.
+#![allow(clippy::incompatible_msrv)]
+
 use crate::isa_f16::HalfPath;
 use crate::Activation;
 use half::f16;

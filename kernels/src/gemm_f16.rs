@@ -22,6 +22,13 @@
 //! measured errors that chose `KC_F16` are in the `f16_kc_sweep` test's output and
 //! the crate's f16 report.
 
+// Kernel signatures mirror the f32 kernels: raw slices, views, strides, a range.
+#![allow(clippy::too_many_arguments)]
+// The AVX-512 (Rust 1.89) and AVX512-FP16 (1.94) intrinsics are newer than the
+// workspace's declared `rust-version` (1.80); this crate needs the toolchain it is
+// built with (1.95), and the MSRV bump belongs to the workspace manifest.
+#![allow(clippy::incompatible_msrv)]
+
 use crate::epilogue_f16::{store_row, EpilogueF16};
 use crate::isa_f16::HalfPath;
 use half::f16;
