@@ -13,15 +13,23 @@
 //! tests compare the two over many shapes.
 
 pub mod activation;
+pub mod conv_igemm_f16;
 pub mod conv_igemm_f32;
 pub mod conv_ref;
 pub mod conv_winograd_f32;
+pub mod convert_f16;
+pub mod dwconv_f16;
 pub mod dwconv_f32;
+pub mod eltwise_f16;
 pub mod eltwise_f32;
+pub mod epilogue_f16;
+pub mod gemm_f16;
 pub mod gemm_f32;
 pub mod interleave;
 pub mod isa;
+pub mod isa_f16;
 pub mod layout;
+pub mod pool_f16;
 pub mod pool_f32;
 mod simd;
 
