@@ -58,7 +58,7 @@ mod tests {
             copy_channels_f32(&a, av, &mut cat, cat_v, 0);
             copy_channels_f32(&b, bv, &mut cat, cat_v, c);
             let mut want = vec![0.0; cat_v.min_len()];
-            channel_shuffle_f32(&cat, cat_v, 2, &mut want, cat_v);
+            channel_shuffle_f32(crate::Isa::Scalar, &cat, cat_v, 2, &mut want, cat_v);
             let mut got = vec![0.0; cat_v.min_len()];
             interleave2(&a, av, &b, bv, &mut got, cat_v);
             assert_eq!(got, want);

@@ -135,7 +135,7 @@ mod tests {
             let x32: Vec<f32> = x.iter().map(|v| v.to_f32()).collect();
             let ov = Nhwc::dense(2, oh, ow, c);
             let mut want = vec![0.0; ov.min_len()];
-            maxpool_f32(&x32, iv, g, &mut want, ov);
+            maxpool_f32(crate::Isa::Scalar, &x32, iv, g, &mut want, ov);
             for path in HalfPath::supported() {
                 let mut got = vec![f16::ZERO; ov.min_len()];
                 maxpool_f16(path, &x, iv, g, &mut got, ov);
@@ -163,7 +163,7 @@ mod tests {
         );
         let x32: Vec<f32> = x.iter().map(|v| v.to_f32()).collect();
         let mut want = vec![0.0; 2 * 80];
-        global_avgpool_f32(&x32, iv, &mut want, 80);
+        global_avgpool_f32(crate::Isa::Scalar, &x32, iv, &mut want, 80);
         for path in HalfPath::supported() {
             let mut got = vec![f16::ZERO; 2 * 80];
             global_avgpool_f16(path, &x, iv, &mut got, 80);
