@@ -1,0 +1,319 @@
+//! Dense KxK int8 convolution (groups = 1; any kernel size, stride, padding, dilation)
+//! as an implicit GEMM over filter taps, plus the scalar reference for every int8
+//! convolution (dense, grouped, depthwise).
+//!
+//! Layout: u8 NHWC input/output views ([`Nhwc`], pixel stride >= channels); weights
+//! given in PyTorch OIHW order as s8 and packed at plan time ([`QConvWeights`]) into a
+//! [`QPackedB`] with one K segment per tap (`seg_k = in_ch`, tap-major), so each tap's A
+//! row is simply the input pixel under it. No im2col buffer: for each tile of
+//! [`QMR`] output pixels the kernel builds the `taps x QMR` row pointers (the
+//! indirection XNNPACK stores, here computed per tile into one buffer allocated per
+//! call), then runs the GEMM microkernels of `qgemm_u8s8` over every column panel.
+//!
+//! Padding: a tap that falls outside the image points at a row filled with the input
+//! zero point, which contributes `(a_zp - a_zp) * w = 0` once the packed bias has folded
+//! `-a_zp * sum w` over all taps: the same result as the reference, which skips it.
+//!
+//! `out` starts at the first pixel of `pixels` (flattened `n * oh * ow` order), so the
+//! engine can hand disjoint pixel ranges to threads.
+
+use crate::qgemm_u8s8::{run_row_tile, QPackedB, QMR};
+use crate::qpath::QPath;
+use crate::requant::QRequant;
+use crate::{ConvGeom, Nhwc};
+use std::ops::Range;
+
+/// Dense int8 convolution weights packed for [`qconv2d_igemm_u8s8`].
+#[derive(Clone, Debug)]
+pub struct QConvWeights {
+    /// Window geometry.
+    pub geom: ConvGeom,
+    /// Input channels.
+    pub ic: usize,
+    /// Output channels.
+    pub oc: usize,
+    /// Packed weights and folded bias (`segs = kh * kw`, `seg_k = ic`).
+    pub packed: QPackedB,
+    pad_row: Vec<u8>,
+}
+
+impl QConvWeights {
+    /// Packs s8 OIHW weights `[oc][ic][kh][kw]` with i32 bias (`oc` values, in units of
+    /// `a_scale * w_scale[o]`) for inputs with zero point `a_zp`.
+    pub fn from_oihw(
+        w_oihw: &[i8],
+        oc: usize,
+        ic: usize,
+        geom: ConvGeom,
+        bias: &[i32],
+        a_zp: u8,
+        path: QPath,
+    ) -> QConvWeights {
+        let taps = geom.kh * geom.kw;
+        assert_eq!(w_oihw.len(), oc * ic * taps, "qconv: weight length");
+        let packed = QPackedB::pack_with(taps, ic, oc, bias, a_zp, path, |t, i, o| {
+            w_oihw[(o * ic + i) * taps + t]
+        });
+        QConvWeights {
+            geom,
+            ic,
+            oc,
+            packed,
+            pad_row: vec![a_zp; ic.max(1)],
+        }
+    }
+}
+
+/// Computes output pixels `pixels` of `out = requant(conv(input - a_zp, w) + bias)`.
+///
+/// `out` starts at the first pixel of the range (element `pixels.start *
+/// out_view.stride` of the full output).
+pub fn qconv2d_igemm_u8s8(
+    path: QPath,
+    input: &[u8],
+    in_view: Nhwc,
+    w: &QConvWeights,
+    rq: &QRequant,
+    out: &mut [u8],
+    out_view: Nhwc,
+    pixels: Range<usize>,
+) {
+    path.assert_supported();
+    let g = w.geom;
+    let (oh, ow) = g
+        .output_size(in_view.h, in_view.w)
+        .expect("qconv window fits");
+    assert_eq!(
+        (out_view.n, out_view.h, out_view.w, out_view.c),
+        (in_view.n, oh, ow, w.oc),
+        "qconv output view"
+    );
+    assert_eq!(in_view.c, w.ic, "qconv input channels");
+    assert_eq!(rq.channels(), w.oc, "qconv requant channels");
+    assert!(pixels.end <= out_view.pixels(), "qconv pixel range");
+    in_view.check(input.len(), "qconv input");
+    assert!(out_view.stride >= out_view.c, "qconv output stride");
+    let npix = pixels.len();
+    if npix == 0 || w.oc == 0 {
+        return;
+    }
+    assert!(
+        out.len() >= (npix - 1) * out_view.stride + out_view.c,
+        "qconv output too short"
+    );
+    let taps = g.kh * g.kw;
+    let pad = w.pad_row.as_ptr();
+    let mut ptrs = vec![pad; taps * QMR];
+    let mut i = 0;
+    while i < npix {
+        let rows = (npix - i).min(QMR);
+        for r in 0..QMR {
+            let q = pixels.start + i + r.min(rows - 1);
+            let (b, rem) = (q / (oh * ow), q % (oh * ow));
+            let (oy, ox) = (rem / ow, rem % ow);
+            let y0 = (oy * g.sh) as isize - g.ph as isize;
+            let x0 = (ox * g.sw) as isize - g.pw as isize;
+            for ky in 0..g.kh {
+                let iy = y0 + (ky * g.dh) as isize;
+                for kx in 0..g.kw {
+                    let ix = x0 + (kx * g.dw) as isize;
+                    let inside = iy >= 0
+                        && ix >= 0
+                        && (iy as usize) < in_view.h
+                        && (ix as usize) < in_view.w;
+                    ptrs[(ky * g.kw + kx) * QMR + r] = if inside {
+                        let at = ((b * in_view.h + iy as usize) * in_view.w + ix as usize)
+                            * in_view.stride;
+                        // In bounds: pixel `at` of a checked view has `ic` channels.
+                        input[at..at + w.ic].as_ptr()
+                    } else {
+                        pad
+                    };
+                }
+            }
+        }
+        // SAFETY: the path is supported (asserted); every pointer is a pixel of the
+        // checked input view or the pad row, each with `ic = seg_k` readable bytes; out
+        // rows `i..i + rows` hold `oc` bytes each at the checked stride.
+        unsafe {
+            run_row_tile(
+                path,
+                &w.packed,
+                rq,
+                &ptrs,
+                rows,
+                out.as_mut_ptr().add(i * out_view.stride),
+                out_view.stride,
+            )
+        };
+        i += rows;
+    }
+}
+
+/// Scalar reference int8 convolution from the definition (any groups, so it also
+/// defines depthwise): `out[p, o] = requant(bias[o] + sum (x - a_zp) * w)` over the
+/// taps inside the image (padding is the zero point, i.e. contributes nothing), with
+/// s8 OIHW weights `[oc][ic / groups][kh][kw]` and i32 wrapping accumulation.
+pub fn qconv2d_u8s8_ref(
+    input: &[u8],
+    in_view: Nhwc,
+    a_zp: u8,
+    w_oihw: &[i8],
+    oc: usize,
+    groups: usize,
+    geom: ConvGeom,
+    bias: &[i32],
+    rq: &QRequant,
+    out: &mut [u8],
+    out_view: Nhwc,
+) {
+    let (oh, ow) = geom.output_size(in_view.h, in_view.w).expect("window fits");
+    assert_eq!(
+        (out_view.n, out_view.h, out_view.w, out_view.c),
+        (in_view.n, oh, ow, oc)
+    );
+    assert!(groups > 0 && in_view.c % groups == 0 && oc % groups == 0);
+    in_view.check(input.len(), "qconv ref input");
+    out_view.check(out.len(), "qconv ref output");
+    let (icg, ocg) = (in_view.c / groups, oc / groups);
+    let taps = geom.kh * geom.kw;
+    assert_eq!(w_oihw.len(), oc * icg * taps);
+    for b in 0..in_view.n {
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let p = (b * oh + oy) * ow + ox;
+                for o in 0..oc {
+                    let gi = o / ocg;
+                    let mut acc = bias[o];
+                    for i in 0..icg {
+                        for ky in 0..geom.kh {
+                            let iy = (oy * geom.sh + ky * geom.dh) as isize - geom.ph as isize;
+                            if iy < 0 || iy >= in_view.h as isize {
+                                continue;
+                            }
+                            for kx in 0..geom.kw {
+                                let ix = (ox * geom.sw + kx * geom.dw) as isize - geom.pw as isize;
+                                if ix < 0 || ix >= in_view.w as isize {
+                                    continue;
+                                }
+                                let pix = (b * in_view.h + iy as usize) * in_view.w + ix as usize;
+                                let x =
+                                    input[pix * in_view.stride + gi * icg + i] as i32 - a_zp as i32;
+                                let wv = w_oihw[((o * icg + i) * geom.kh + ky) * geom.kw + kx];
+                                acc = acc.wrapping_add(x * wv as i32);
+                            }
+                        }
+                    }
+                    out[p * out_view.stride + o] = rq.apply(acc, o);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::qgemm_u8s8::{test_bytes, test_weights};
+
+    #[test]
+    fn qconv_igemm_matches_reference_on_every_path() {
+        // (h, w, ic, oc, k, stride, pad, dil)
+        let shapes = [
+            (5, 7, 3, 8, 3, 2, 1, 1),
+            (9, 9, 3, 24, 3, 2, 1, 1),
+            (8, 6, 4, 9, 7, 2, 3, 1),
+            (6, 6, 16, 16, 3, 1, 1, 1),
+            (7, 5, 13, 17, 3, 1, 1, 2),
+            (4, 4, 6, 10, 1, 2, 0, 1),
+            (10, 3, 5, 65, 5, 1, 2, 1),
+            (1, 1, 5, 3, 3, 1, 1, 1),
+            (3, 3, 2, 5, 3, 1, 0, 1),
+            (11, 9, 33, 100, 3, 1, 1, 1),
+            (8, 8, 64, 64, 3, 1, 1, 1),
+            (6, 7, 1, 31, 3, 2, 0, 1),
+        ];
+        let zps = [0u8, 128, 255, 17];
+        let mut case = 0u32;
+        for &(h, wd, ic, oc, k, s, p, dil) in &shapes {
+            for &n in &[1usize, 2] {
+                case += 1;
+                let mut geom = ConvGeom::square(k, s, p);
+                geom.dh = dil;
+                geom.dw = dil;
+                let (oh, ow) = geom.output_size(h, wd).unwrap();
+                let iv = Nhwc {
+                    n,
+                    h,
+                    w: wd,
+                    c: ic,
+                    stride: ic + (case as usize % 3),
+                };
+                let ov = Nhwc {
+                    n,
+                    h: oh,
+                    w: ow,
+                    c: oc,
+                    stride: oc + (case as usize % 2) * 3,
+                };
+                let a_zp = zps[case as usize % 4];
+                let x = test_bytes(iv.min_len(), case);
+                let wt = test_weights(oc * ic * k * k, case + 7);
+                let bias: Vec<i32> = (0..oc).map(|o| (o as i32 - 5) * 977).collect();
+                let mult: Vec<f32> = (0..oc)
+                    .map(|o| 0.4 / (ic * k * k) as f32 / 60.0 * (1.0 + o as f32 * 0.03))
+                    .collect();
+                let ozp = zps[(case as usize + 1) % 4];
+                let (lo, hi) = if case % 3 == 0 { (ozp, 255) } else { (0, 255) };
+                let rq = QRequant::new(&mult, ozp, lo, hi);
+                let mut want = vec![0x5Au8; ov.min_len()];
+                qconv2d_u8s8_ref(&x, iv, a_zp, &wt, oc, 1, geom, &bias, &rq, &mut want, ov);
+                // The output must not be constant (the multipliers keep it in range).
+                assert!(want.iter().any(|&v| v != want[0]) || ov.pixels() * oc < 4);
+                for path in QPath::supported() {
+                    let cw = QConvWeights::from_oihw(&wt, oc, ic, geom, &bias, a_zp, path);
+                    let mut got = vec![0x5Au8; ov.min_len()];
+                    let total = ov.pixels();
+                    let mid = total / 2 + 1;
+                    let mid = mid.min(total);
+                    let (lo_half, hi_half) = got.split_at_mut((mid * ov.stride).min(ov.min_len()));
+                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, lo_half, ov, 0..mid);
+                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, hi_half, ov, mid..total);
+                    assert_eq!(
+                        got,
+                        want,
+                        "case {case} {:?} path {path}",
+                        (h, wd, ic, oc, k, s, p, dil, n)
+                    );
+                }
+            }
+        }
+    }
+
+    /// Padding with the zero point must be exact even with the extreme zero points and
+    /// saturating weights (the pad row contributes a_zp * w before the correction).
+    #[test]
+    fn qconv_padding_with_extreme_zero_points() {
+        for &a_zp in &[0u8, 255, 128] {
+            for &(xv, wv) in &[(0u8, 127i8), (255, -127), (255, 127), (0, -127)] {
+                let (h, wd, ic, oc) = (5, 4, 7, 19);
+                let geom = ConvGeom::square(3, 1, 2);
+                let (oh, ow) = geom.output_size(h, wd).unwrap();
+                let iv = Nhwc::dense(1, h, wd, ic);
+                let ov = Nhwc::dense(1, oh, ow, oc);
+                let x = vec![xv; iv.min_len()];
+                let wt = vec![wv; oc * ic * 9];
+                let bias = vec![0i32; oc];
+                let rq = QRequant::new(&vec![1.0 / 2000.0; oc], 128, 0, 255);
+                let mut want = vec![0u8; ov.min_len()];
+                qconv2d_u8s8_ref(&x, iv, a_zp, &wt, oc, 1, geom, &bias, &rq, &mut want, ov);
+                for path in QPath::supported() {
+                    let cw = QConvWeights::from_oihw(&wt, oc, ic, geom, &bias, a_zp, path);
+                    let mut got = vec![0u8; ov.min_len()];
+                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, &mut got, ov, 0..ov.pixels());
+                    assert_eq!(got, want, "a_zp {a_zp} x {xv} w {wv} path {path}");
+                }
+            }
+        }
+    }
+}
