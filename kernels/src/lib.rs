@@ -22,6 +22,7 @@ pub mod isa;
 pub mod layout;
 pub mod pool_f32;
 pub mod qconv_igemm_u8s8;
+pub mod qdwconv_u8s8;
 pub mod qgemm_u8s8;
 pub mod qpath;
 pub mod requant;
