@@ -23,8 +23,10 @@ pub mod layout;
 pub mod pool_f32;
 pub mod qconv_igemm_u8s8;
 pub mod qdwconv_u8s8;
+pub mod qeltwise_u8;
 pub mod qgemm_u8s8;
 pub mod qpath;
+pub mod qpool_u8;
 pub mod requant;
 
 pub use activation::Activation;

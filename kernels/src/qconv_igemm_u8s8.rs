@@ -17,6 +17,12 @@
 //! `out` starts at the first pixel of `pixels` (flattened `n * oh * ow` order), so the
 //! engine can hand disjoint pixel ranges to threads.
 
+// AVX-512 intrinsics and the `avx512*` / `avxvnni` target features are stable since
+// Rust 1.89, above the workspace's declared rust-version (1.80): this module needs
+// 1.89. Kernel entry points take shapes, strides and parameters explicitly, hence the
+// long argument lists.
+#![allow(clippy::incompatible_msrv, clippy::too_many_arguments)]
+
 use crate::qgemm_u8s8::{run_row_tile, QPackedB, QMR};
 use crate::qpath::QPath;
 use crate::requant::QRequant;

@@ -18,6 +18,12 @@
 //! bounce buffer (AVX2). The epilogue is the shared requantisation (`requant`).
 //! `AvxVnni` runs the AVX2 code and `Avx512Vnni` the AVX-512BW code (no VNNI needed).
 
+// AVX-512 intrinsics and the `avx512*` / `avxvnni` target features are stable since
+// Rust 1.89, above the workspace's declared rust-version (1.80): this module needs
+// 1.89. Kernel entry points take shapes, strides and parameters explicitly, hence the
+// long argument lists.
+#![allow(clippy::incompatible_msrv, clippy::too_many_arguments)]
+
 use crate::qpath::QPath;
 use crate::requant::QRequant;
 #[cfg(target_arch = "x86_64")]

@@ -40,6 +40,12 @@
 //! The epilogue adds the packed bias, requantises in f32 (see `requant`) and stores the
 //! tile's valid columns only (masked stores on AVX-512, a bounce buffer on AVX2).
 
+// AVX-512 intrinsics and the `avx512*` / `avxvnni` target features are stable since
+// Rust 1.89, above the workspace's declared rust-version (1.80): this module needs
+// 1.89. Kernel entry points take shapes, strides and parameters explicitly, hence the
+// long argument lists.
+#![allow(clippy::incompatible_msrv, clippy::too_many_arguments)]
+
 use crate::qpath::QPath;
 use crate::requant::QRequant;
 #[cfg(target_arch = "x86_64")]
@@ -453,7 +459,7 @@ pub(crate) unsafe fn run_row_tile(
     c: *mut u8,
     ldc: usize,
 ) {
-    debug_assert!(a.len() >= b.segs * QMR && rows >= 1 && rows <= QMR);
+    debug_assert!(a.len() >= b.segs * QMR && (1..=QMR).contains(&rows));
     let (lo, hi, zp) = rq.bounds();
     let kg = b.segs * b.seg_kg;
     for p in 0..b.panels() {

@@ -23,6 +23,12 @@
 //!
 //! The SIMD helpers here are `#[inline]` building blocks for the kernel files.
 
+// AVX-512 intrinsics and the `avx512*` / `avxvnni` target features are stable since
+// Rust 1.89, above the workspace's declared rust-version (1.80): this module needs
+// 1.89. Kernel entry points take shapes, strides and parameters explicitly, hence the
+// long argument lists.
+#![allow(clippy::incompatible_msrv, clippy::too_many_arguments)]
+
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 

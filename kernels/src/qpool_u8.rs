@@ -1,0 +1,166 @@
+//! Int8 pooling over u8 NHWC views: max pooling (exact: the max of quantised values is
+//! the quantised max, input and output share scale and zero point) and global average
+//! pooling (i32 sums, requantised to the output's scale).
+//!
+//! Max pool follows PyTorch (`ceil_mode=False`): padded positions never win. Both loops
+//! run over a pixel's contiguous channels, so the compiler vectorises them (`pmaxub`,
+//! widening adds) on the baseline target; no explicit SIMD path is needed.
+
+// Kernel entry points take shapes, strides and parameters explicitly.
+#![allow(clippy::too_many_arguments)]
+
+use crate::requant::requantize_ref;
+use crate::{ConvGeom, Nhwc};
+
+/// `out = maxpool(input)` on u8; `out` is `[n, oh, ow, c]`.
+pub fn qmaxpool_u8(input: &[u8], in_view: Nhwc, geom: ConvGeom, out: &mut [u8], out_view: Nhwc) {
+    let (oh, ow) = geom.output_size(in_view.h, in_view.w).expect("window fits");
+    assert_eq!(
+        (out_view.n, out_view.h, out_view.w, out_view.c),
+        (in_view.n, oh, ow, in_view.c)
+    );
+    in_view.check(input.len(), "qmaxpool input");
+    out_view.check(out.len(), "qmaxpool output");
+    let c = in_view.c;
+    for b in 0..in_view.n {
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let o = ((b * oh + oy) * ow + ox) * out_view.stride;
+                let dst = &mut out[o..o + c];
+                // 0 is the smallest u8, so it never beats a real value (a window that is
+                // all padding, which PyTorch forbids, yields 0).
+                dst.fill(0);
+                for ky in 0..geom.kh {
+                    let iy = (oy * geom.sh + ky * geom.dh) as isize - geom.ph as isize;
+                    if iy < 0 || iy as usize >= in_view.h {
+                        continue;
+                    }
+                    for kx in 0..geom.kw {
+                        let ix = (ox * geom.sw + kx * geom.dw) as isize - geom.pw as isize;
+                        if ix < 0 || ix as usize >= in_view.w {
+                            continue;
+                        }
+                        let at = ((b * in_view.h + iy as usize) * in_view.w + ix as usize)
+                            * in_view.stride;
+                        for (d, &x) in dst.iter_mut().zip(&input[at..at + c]) {
+                            *d = (*d).max(x);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `out[b][ch] = requant(sum over pixels (x - in_zp))` with the per-tensor multiplier
+/// `mult = in_scale / (h * w * out_scale)`; `out` is `n x c`, row stride `ldo`.
+///
+/// Sums are i32 (exact up to 8.4M pixels per image); rounding is [`requantize_ref`].
+pub fn qglobal_avgpool_u8(
+    input: &[u8],
+    in_view: Nhwc,
+    in_zp: u8,
+    mult: f32,
+    (out_zp, qmin, qmax): (u8, u8, u8),
+    out: &mut [u8],
+    ldo: usize,
+) {
+    in_view.check(input.len(), "qglobal_avgpool input");
+    let c = in_view.c;
+    let hw = in_view.h * in_view.w;
+    assert!(ldo >= c && out.len() >= in_view.n.saturating_sub(1) * ldo + c);
+    assert!(mult.is_finite() && qmin <= qmax);
+    let mut sum = vec![0i32; c];
+    let corr = (hw as i32).wrapping_mul(in_zp as i32);
+    for b in 0..in_view.n {
+        sum.fill(0);
+        for p in 0..hw {
+            let at = (b * hw + p) * in_view.stride;
+            for (s, &x) in sum.iter_mut().zip(&input[at..at + c]) {
+                *s = s.wrapping_add(x as i32);
+            }
+        }
+        for (o, &s) in out[b * ldo..b * ldo + c].iter_mut().zip(&sum) {
+            *o = requantize_ref(s.wrapping_sub(corr), mult, out_zp as i32, qmin, qmax);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pool_f32::maxpool_f32;
+    use crate::qgemm_u8s8::test_bytes;
+
+    #[test]
+    fn qmaxpool_matches_float_maxpool_exactly() {
+        for &(h, w, c, k, s, p) in &[
+            (7, 9, 5, 3, 2, 1),
+            (8, 8, 64, 3, 2, 1),
+            (5, 4, 17, 2, 2, 0),
+            (3, 3, 1, 3, 1, 1),
+        ] {
+            let geom = ConvGeom::square(k, s, p);
+            let (oh, ow) = geom.output_size(h, w).unwrap();
+            let iv = Nhwc {
+                n: 2,
+                h,
+                w,
+                c,
+                stride: c + 2,
+            };
+            let ov = Nhwc {
+                n: 2,
+                h: oh,
+                w: ow,
+                c,
+                stride: c + 1,
+            };
+            let x = test_bytes(iv.min_len(), c as u32);
+            let xf: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+            let mut want = vec![0f32; ov.min_len()];
+            maxpool_f32(&xf, iv, geom, &mut want, ov);
+            let mut got = vec![0u8; ov.min_len()];
+            qmaxpool_u8(&x, iv, geom, &mut got, ov);
+            for px in 0..ov.pixels() {
+                for ch in 0..c {
+                    assert_eq!(got[px * ov.stride + ch] as f32, want[px * ov.stride + ch]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn qglobal_avgpool_is_the_requantised_mean() {
+        let (n, h, w, c) = (2, 7, 5, 19);
+        let iv = Nhwc {
+            n,
+            h,
+            w,
+            c,
+            stride: 23,
+        };
+        let x = test_bytes(iv.min_len(), 3);
+        for &zp in &[0u8, 128, 255] {
+            let (in_scale, out_scale, out_zp) = (0.1f32, 0.05f32, 60u8);
+            let mult = in_scale / ((h * w) as f32 * out_scale);
+            let mut out = vec![0u8; (n - 1) * 21 + c];
+            qglobal_avgpool_u8(&x, iv, zp, mult, (out_zp, 0, 255), &mut out, 21);
+            for b in 0..n {
+                for ch in 0..c {
+                    let s: i32 = (0..h * w)
+                        .map(|p| x[(b * h * w + p) * 23 + ch] as i32 - zp as i32)
+                        .sum();
+                    assert_eq!(
+                        out[b * 21 + ch],
+                        requantize_ref(s, mult, out_zp as i32, 0, 255)
+                    );
+                    let mean = in_scale * s as f32 / (h * w) as f32;
+                    let deq = out_scale * (out[b * 21 + ch] as f32 - out_zp as f32);
+                    let clipped = mean.clamp(-out_scale * 60.0, out_scale * 195.0);
+                    assert!((deq - clipped).abs() <= out_scale * 0.5 + 1e-6);
+                }
+            }
+        }
+    }
+}
