@@ -37,7 +37,8 @@
 //!   the epilogue joins the halves. Exact for any s8 weight, including -128.
 //! - Scalar: the same layout in plain loops.
 //!
-//! The epilogue adds the packed bias, requantises in f32 (see `requant`) and stores the
+//! The packed bias seeds the accumulators (VNNI paths) or is added in the epilogue
+//! (AVX2, scalar); the epilogue requantises in f32 (see `requant`) and stores the
 //! tile's valid columns only (masked stores on AVX-512, a bounce buffer on AVX2).
 
 // AVX-512 intrinsics and the `avx512*` / `avxvnni` target features are stable since
@@ -199,6 +200,41 @@ unsafe fn load_tail(p: *const u8, n: usize) -> i32 {
     }
 }
 
+/// The segment's `QMR` row pointers.
+///
+/// # Safety
+/// `u.a` holds `u.segs * QMR` pointers and `s < u.segs`.
+#[inline(always)]
+unsafe fn seg_rows(u: &Uk, s: usize) -> [*const u8; QMR] {
+    let mut rows = [std::ptr::null::<u8>(); QMR];
+    for (r, row) in rows.iter_mut().enumerate() {
+        // SAFETY: in bounds by the caller's contract.
+        *row = unsafe { *u.a.add(s * QMR + r) };
+    }
+    rows
+}
+
+/// The 4 A bytes of k-group `g` of every row, as i32 (little-endian), for broadcasting.
+/// A tail group (`rem` in 1..=3 valid bytes) reads only the valid bytes.
+///
+/// # Safety
+/// Each row is valid for `4 * g + 4` bytes (full group) or `4 * g + rem` bytes (tail).
+#[inline(always)]
+unsafe fn a_group(rows: &[*const u8; QMR], g: usize, rem: usize) -> [i32; QMR] {
+    let mut x = [0i32; QMR];
+    for (v, &row) in x.iter_mut().zip(rows) {
+        // SAFETY: by the caller's contract.
+        *v = unsafe {
+            if rem == 0 {
+                row.add(4 * g).cast::<i32>().read_unaligned()
+            } else {
+                load_tail(row.add(4 * g), rem)
+            }
+        };
+    }
+    x
+}
+
 /// Portable microkernel over one panel block of up to 64 columns.
 ///
 /// # Safety
@@ -241,41 +277,58 @@ unsafe fn uk_scalar(u: &Uk) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
 unsafe fn uk_avx512vnni<const NB: usize>(u: &Uk) {
+    // Accumulators start at the packed bias (i32 addition is associative mod 2^32), which
+    // takes an add per output vector out of the epilogue.
     let mut acc = [[_mm512_setzero_si512(); NB]; QMR];
+    for j in 0..NB {
+        // SAFETY: the bias is padded to whole 64-column panels.
+        let b = unsafe { _mm512_loadu_si512(u.bias.add(16 * j).cast()) };
+        for accr in acc.iter_mut() {
+            accr[j] = b;
+        }
+    }
     let full = u.seg_k / 4;
     let rem = u.seg_k % 4;
     let mut bp = u.b;
-    for s in 0..u.segs {
-        let mut rows = [std::ptr::null::<u8>(); QMR];
-        for (r, row) in rows.iter_mut().enumerate() {
-            // SAFETY: `a` holds `segs * QMR` pointers.
-            *row = unsafe { *u.a.add(s * QMR + r) };
-        }
-        for g in 0..full + (rem != 0) as usize {
+    // One k-group: NB B vectors, QMR broadcasts, QMR * NB dot products.
+    macro_rules! group {
+        ($x:expr) => {{
+            let x = $x;
             let mut bv = [_mm512_setzero_si512(); NB];
             for (j, v) in bv.iter_mut().enumerate() {
-                // SAFETY: k-group `g` of this segment holds `NB * 64` bytes at `bp`.
+                // SAFETY: the k-group holds `NB * 64` bytes at `bp`.
                 *v = unsafe { _mm512_loadu_si512(bp.add(64 * j).cast()) };
             }
             for r in 0..QMR {
-                // SAFETY: a full group reads 4 of the row's `seg_k` bytes; the tail
-                // group reads only the `rem` valid ones.
-                let x = unsafe {
-                    if g < full {
-                        rows[r].add(4 * g).cast::<i32>().read_unaligned()
-                    } else {
-                        load_tail(rows[r].add(4 * g), rem)
-                    }
-                };
-                let av = _mm512_set1_epi32(x);
+                let av = _mm512_set1_epi32(x[r]);
                 for j in 0..NB {
                     acc[r][j] = _mm512_dpbusd_epi32(acc[r][j], av, bv[j]);
                 }
             }
             // SAFETY: stays within (or one past) the panel.
             bp = unsafe { bp.add(u.kstride) };
+        }};
+    }
+    for s in 0..u.segs {
+        // SAFETY: `s < segs`; rows hold `seg_k` bytes: full groups read 4 of them,
+        // the tail group only the `rem` valid ones.
+        let rows = unsafe { seg_rows(u, s) };
+        for g in 0..full {
+            group!(unsafe { a_group(&rows, g, 0) });
+        }
+        if rem != 0 {
+            group!(unsafe { a_group(&rows, full, rem) });
         }
     }
+    // Hand the accumulators to the epilogue in a separate array, so that its
+    // row/column loops (which need not unroll) never force `acc` out of registers.
+    let mut fin = [[_mm512_setzero_si512(); NB]; QMR];
+    for r in 0..QMR {
+        for j in 0..NB {
+            fin[r][j] = acc[r][j];
+        }
+    }
+    let acc = fin;
     let rq = Rq512::new(u.lo, u.hi, u.zp);
     for j in 0..NB {
         let col0 = 16 * j;
@@ -284,16 +337,11 @@ unsafe fn uk_avx512vnni<const NB: usize>(u: &Uk) {
         }
         let n = (u.cols - col0).min(16);
         let mask: __mmask16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
-        // SAFETY: bias and multipliers are padded to whole 64-column panels.
-        let (bias, mult) = unsafe {
-            (
-                _mm512_loadu_si512(u.bias.add(col0).cast()),
-                _mm512_loadu_ps(u.mult.add(col0)),
-            )
-        };
+        // SAFETY: the multipliers are padded to whole 64-column panels.
+        let mult = unsafe { _mm512_loadu_ps(u.mult.add(col0)) };
         for (r, accr) in acc.iter().enumerate() {
             if r < u.rows {
-                let v = rq.requant(_mm512_add_epi32(accr[j], bias), mult);
+                let v = rq.requant(accr[j], mult);
                 // SAFETY: the mask writes only columns `col0..col0 + n` of row `r`,
                 // all inside C.
                 unsafe { _mm_mask_storeu_epi8(u.c.add(r * u.ldc + col0).cast(), mask, v) };
@@ -329,18 +377,22 @@ pub(crate) unsafe fn store_low_bytes(dst: *mut u8, v: __m128i, n: usize) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,avxvnni")]
 unsafe fn uk_avxvnni(u: &Uk) {
-    let mut acc = [[_mm256_setzero_si256(); 2]; QMR];
+    // Accumulators start at the packed bias, as in the AVX-512 kernel.
+    // SAFETY: the bias is padded to whole panels.
+    let bias = unsafe {
+        [
+            _mm256_loadu_si256(u.bias.cast()),
+            _mm256_loadu_si256(u.bias.add(8).cast()),
+        ]
+    };
+    let mut acc = [bias; QMR];
     let full = u.seg_k / 4;
     let rem = u.seg_k % 4;
     let mut bp = u.b;
-    for s in 0..u.segs {
-        let mut rows = [std::ptr::null::<u8>(); QMR];
-        for (r, row) in rows.iter_mut().enumerate() {
-            // SAFETY: `a` holds `segs * QMR` pointers.
-            *row = unsafe { *u.a.add(s * QMR + r) };
-        }
-        for g in 0..full + (rem != 0) as usize {
-            // SAFETY: the block's 16 columns of k-group `g` are 64 bytes at `bp`.
+    macro_rules! group {
+        ($x:expr) => {{
+            let x = $x;
+            // SAFETY: the block's 16 columns of the k-group are 64 bytes at `bp`.
             let (b0, b1) = unsafe {
                 (
                     _mm256_loadu_si256(bp.cast()),
@@ -348,22 +400,29 @@ unsafe fn uk_avxvnni(u: &Uk) {
                 )
             };
             for r in 0..QMR {
-                // SAFETY: as in the AVX-512 kernel: only the row's valid bytes are read.
-                let x = unsafe {
-                    if g < full {
-                        rows[r].add(4 * g).cast::<i32>().read_unaligned()
-                    } else {
-                        load_tail(rows[r].add(4 * g), rem)
-                    }
-                };
-                let av = _mm256_set1_epi32(x);
+                let av = _mm256_set1_epi32(x[r]);
                 acc[r][0] = _mm256_dpbusd_avx_epi32(acc[r][0], av, b0);
                 acc[r][1] = _mm256_dpbusd_avx_epi32(acc[r][1], av, b1);
             }
             // SAFETY: stays within (or one past) the panel.
             bp = unsafe { bp.add(u.kstride) };
+        }};
+    }
+    for s in 0..u.segs {
+        // SAFETY: as in the AVX-512 kernel.
+        let rows = unsafe { seg_rows(u, s) };
+        for g in 0..full {
+            group!(unsafe { a_group(&rows, g, 0) });
+        }
+        if rem != 0 {
+            group!(unsafe { a_group(&rows, full, rem) });
         }
     }
+    let mut fin = [[_mm256_setzero_si256(); 2]; QMR];
+    for r in 0..QMR {
+        fin[r] = [acc[r][0], acc[r][1]];
+    }
+    let acc = fin;
     let rq = Rq256::new(u.lo, u.hi, u.zp);
     for h in 0..2 {
         let col0 = 8 * h;
@@ -371,16 +430,11 @@ unsafe fn uk_avxvnni(u: &Uk) {
             break;
         }
         let n = (u.cols - col0).min(8);
-        // SAFETY: bias and multipliers are padded to whole panels.
-        let (bias, mult) = unsafe {
-            (
-                _mm256_loadu_si256(u.bias.add(col0).cast()),
-                _mm256_loadu_ps(u.mult.add(col0)),
-            )
-        };
+        // SAFETY: the multipliers are padded to whole panels.
+        let mult = unsafe { _mm256_loadu_ps(u.mult.add(col0)) };
         for (r, accr) in acc.iter().enumerate() {
             if r < u.rows {
-                let v = rq.requant(_mm256_add_epi32(accr[h], bias), mult);
+                let v = rq.requant(accr[h], mult);
                 // SAFETY: writes `n` bytes of row `r` inside C.
                 unsafe { store_low_bytes(u.c.add(r * u.ldc + col0), v, n) };
             }
@@ -401,35 +455,38 @@ unsafe fn uk_avx2(u: &Uk) {
     let full = u.seg_k / 4;
     let rem = u.seg_k % 4;
     let mut bp = u.b;
-    for s in 0..u.segs {
-        let mut rows = [std::ptr::null::<u8>(); QMR];
-        for (r, row) in rows.iter_mut().enumerate() {
-            // SAFETY: `a` holds `segs * QMR` pointers.
-            *row = unsafe { *u.a.add(s * QMR + r) };
-        }
-        for g in 0..full + (rem != 0) as usize {
-            // SAFETY: the block's 8 columns of k-group `g` are 32 bytes at `bp`.
+    macro_rules! group {
+        ($x:expr) => {{
+            let x = $x;
+            // SAFETY: the block's 8 columns of the k-group are 32 bytes at `bp`.
             let braw = unsafe { _mm256_loadu_si256(bp.cast()) };
             let b_lo = _mm256_cvtepi8_epi16(_mm256_castsi256_si128(braw));
             let b_hi = _mm256_cvtepi8_epi16(_mm256_extracti128_si256::<1>(braw));
             for r in 0..QMR {
-                // SAFETY: only the row's valid bytes are read.
-                let x = unsafe {
-                    if g < full {
-                        rows[r].add(4 * g).cast::<i32>().read_unaligned()
-                    } else {
-                        load_tail(rows[r].add(4 * g), rem)
-                    }
-                };
                 // [a0 a1 a2 a3] repeated, as i16: pairs (a0, a1), (a2, a3) per i32 lane.
-                let av = _mm256_cvtepu8_epi16(_mm_set1_epi32(x));
+                let av = _mm256_cvtepu8_epi16(_mm_set1_epi32(x[r]));
                 acc[r][0] = _mm256_add_epi32(acc[r][0], _mm256_madd_epi16(av, b_lo));
                 acc[r][1] = _mm256_add_epi32(acc[r][1], _mm256_madd_epi16(av, b_hi));
             }
             // SAFETY: stays within (or one past) the panel.
             bp = unsafe { bp.add(u.kstride) };
+        }};
+    }
+    for s in 0..u.segs {
+        // SAFETY: as in the AVX-512 kernel.
+        let rows = unsafe { seg_rows(u, s) };
+        for g in 0..full {
+            group!(unsafe { a_group(&rows, g, 0) });
+        }
+        if rem != 0 {
+            group!(unsafe { a_group(&rows, full, rem) });
         }
     }
+    let mut fin = [[_mm256_setzero_si256(); 2]; QMR];
+    for r in 0..QMR {
+        fin[r] = [acc[r][0], acc[r][1]];
+    }
+    let acc = fin;
     let rq = Rq256::new(u.lo, u.hi, u.zp);
     // SAFETY: bias and multipliers are padded to whole panels.
     let (bias, mult) = unsafe { (_mm256_loadu_si256(u.bias.cast()), _mm256_loadu_ps(u.mult)) };

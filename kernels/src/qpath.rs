@@ -10,7 +10,6 @@
 //! The 256-entry table lookup has its own, orthogonal choice ([`LutPath`]): AVX-512 VBMI
 //! (`vpermi2b`) or scalar.
 
-
 use crate::Isa;
 use std::fmt;
 
