@@ -314,9 +314,11 @@ unsafe fn uk_avx512vnni<const NB: usize>(u: &Uk) {
         // the tail group only the `rem` valid ones.
         let rows = unsafe { seg_rows(u, s) };
         for g in 0..full {
+            // SAFETY: group `g < seg_k / 4` lies inside every row.
             group!(unsafe { a_group(&rows, g, 0) });
         }
         if rem != 0 {
+            // SAFETY: the tail reads bytes `4 * full..seg_k` of every row.
             group!(unsafe { a_group(&rows, full, rem) });
         }
     }
@@ -412,9 +414,11 @@ unsafe fn uk_avxvnni(u: &Uk) {
         // SAFETY: as in the AVX-512 kernel.
         let rows = unsafe { seg_rows(u, s) };
         for g in 0..full {
+            // SAFETY: group `g < seg_k / 4` lies inside every row.
             group!(unsafe { a_group(&rows, g, 0) });
         }
         if rem != 0 {
+            // SAFETY: the tail reads bytes `4 * full..seg_k` of every row.
             group!(unsafe { a_group(&rows, full, rem) });
         }
     }
@@ -476,9 +480,11 @@ unsafe fn uk_avx2(u: &Uk) {
         // SAFETY: as in the AVX-512 kernel.
         let rows = unsafe { seg_rows(u, s) };
         for g in 0..full {
+            // SAFETY: group `g < seg_k / 4` lies inside every row.
             group!(unsafe { a_group(&rows, g, 0) });
         }
         if rem != 0 {
+            // SAFETY: the tail reads bytes `4 * full..seg_k` of every row.
             group!(unsafe { a_group(&rows, full, rem) });
         }
     }
