@@ -119,7 +119,7 @@ mod tests {
             let x = test_bytes(iv.min_len(), c as u32);
             let xf: Vec<f32> = x.iter().map(|&v| v as f32).collect();
             let mut want = vec![0f32; ov.min_len()];
-            maxpool_f32(&xf, iv, geom, &mut want, ov);
+            maxpool_f32(crate::Isa::Scalar, &xf, iv, geom, &mut want, ov);
             let mut got = vec![0u8; ov.min_len()];
             qmaxpool_u8(&x, iv, geom, &mut got, ov);
             for px in 0..ov.pixels() {
