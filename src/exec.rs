@@ -5,18 +5,33 @@
 //! and every activation lives in it at the offset the planner chose.
 
 use crate::error::{Error, Result};
-use crate::plan::{Elem, Kernel, Plan, Region, Step};
+use crate::plan::{ConvW, DwW, Elem, GemmW, Kernel, Plan, Region, Step};
+use edgelpr_kernels::conv_igemm_f16::conv2d_igemm_f16;
 use edgelpr_kernels::conv_igemm_f32::conv2d_igemm_f32;
+use edgelpr_kernels::conv_winograd_f32::{
+    conv2d_winograd_f32, winograd_scratch_len, WINOGRAD_TILE,
+};
+use edgelpr_kernels::convert_f16::nchw_f32_to_nhwc_f16;
+use edgelpr_kernels::dwconv_f16::dwconv_f16;
 use edgelpr_kernels::dwconv_f32::dwconv_f32;
+use edgelpr_kernels::eltwise_f16::{
+    add_f16, channel_shuffle_f16, copy_channels_f16, scale_channels_f16,
+};
 use edgelpr_kernels::eltwise_f32::{
     add_f32, channel_shuffle_f32, copy_channels_f32, l2_normalize_rows_f32, nchw_to_nhwc_f32,
     scale_channels_f32,
 };
+use edgelpr_kernels::epilogue_f16::EpilogueF16;
+use edgelpr_kernels::gemm_f16::gemm_f16;
 use edgelpr_kernels::gemm_f32::gemm_f32;
 use edgelpr_kernels::interleave::interleave2;
+use edgelpr_kernels::isa_f16::HalfPath;
+use edgelpr_kernels::pool_f16::{global_avgpool_f16, maxpool_f16};
 use edgelpr_kernels::pool_f32::{global_avgpool_f32, maxpool_f32};
-use edgelpr_kernels::{Epilogue, Nhwc};
+use edgelpr_kernels::{Epilogue, Isa, Nhwc};
+use half::f16;
 use rayon::prelude::*;
+use std::ops::Range;
 use std::sync::Arc;
 
 /// Smallest number of output pixels worth handing to a thread.
@@ -27,6 +42,8 @@ const MIN_PIXELS_PER_TASK: usize = 32;
 pub struct Executor {
     plan: Arc<Plan>,
     arena: Vec<Line>,
+    /// Winograd working memory: `threads` slices of `scratch.len() / threads`.
+    scratch: Vec<f32>,
     pool: rayon::ThreadPool,
     threads: usize,
 }
@@ -78,9 +95,28 @@ impl Executor {
             .build()
             .map_err(|e| Error::input(format!("cannot start {threads} threads: {e}")))?;
         let arena = vec![Line([0; 64]); plan.arena_len.div_ceil(64)];
+        let per_thread = plan
+            .steps
+            .iter()
+            .filter_map(|s| match &s.kernel {
+                Kernel::Winograd { w, .. } => {
+                    let rows = s.output.view.n * s.output.view.h;
+                    let largest_chunk = winograd_parts(rows, threads)
+                        .iter()
+                        .map(|r| r.len())
+                        .max()
+                        .unwrap_or(rows);
+                    Some(winograd_scratch_len(w, s.inputs[0].view, largest_chunk))
+                }
+                _ => None,
+            })
+            .max()
+            .unwrap_or(0);
+        let scratch = vec![0.0f32; per_thread * threads];
         Ok(Executor {
             plan,
             arena,
+            scratch,
             pool,
             threads,
         })
@@ -125,20 +161,38 @@ impl Executor {
         let plan = Arc::clone(&self.plan);
         let r = plan.input;
         let arena = ArenaPtr(self.arena.as_mut_ptr() as *mut u8);
-        // SAFETY: the input region is inside the arena (planned), f32-aligned, and
-        // nothing else holds a reference into the arena here (`&mut self`).
-        let dst = unsafe { arena.slice_mut::<f32>(r.offset, r.view.min_len()) };
-        nchw_to_nhwc_f32(
-            o.isa,
-            input_nchw,
-            o.batch,
-            o.in_channels,
-            o.height,
-            o.width,
-            dst,
-        );
+        match r.elem {
+            Elem::F16 => {
+                // SAFETY: as below, f16-aligned.
+                let dst = unsafe { arena.slice_mut::<f16>(r.offset, r.view.min_len()) };
+                nchw_f32_to_nhwc_f16(
+                    plan.half,
+                    input_nchw,
+                    o.batch,
+                    o.in_channels,
+                    o.height,
+                    o.width,
+                    dst,
+                );
+            }
+            _ => {
+                // SAFETY: the input region is inside the arena (planned), f32-aligned,
+                // and nothing else holds a reference into the arena here (`&mut self`).
+                let dst = unsafe { arena.slice_mut::<f32>(r.offset, r.view.min_len()) };
+                nchw_to_nhwc_f32(
+                    o.isa,
+                    input_nchw,
+                    o.batch,
+                    o.in_channels,
+                    o.height,
+                    o.width,
+                    dst,
+                );
+            }
+        }
         let threads = self.threads;
-        let isa = o.isa;
+        let (isa, half) = (o.isa, plan.half);
+        let scratch = &mut self.scratch;
         self.pool.install(|| {
             for (i, step) in plan.steps.iter().enumerate() {
                 let t0 = times.as_ref().map(|_| std::time::Instant::now());
@@ -146,7 +200,7 @@ impl Executor {
                 // the arena and disjoint from its input spans; steps run one after
                 // another, so during a step nothing else touches these regions; the
                 // arena outlives this loop (it is `self.arena`, borrowed mutably).
-                unsafe { run_step(step, arena, threads, isa) };
+                unsafe { run_step(step, arena, threads, isa, half, scratch) };
                 if let (Some(t), Some(t0)) = (times.as_deref_mut(), t0) {
                     t[i] += t0.elapsed().as_secs_f64();
                 }
@@ -215,16 +269,32 @@ impl Executor {
 }
 
 /// Splits `0..total` into at most `threads * 4` chunks of at least
-/// [`MIN_PIXELS_PER_TASK`] (multiples of 8).
-fn chunks(total: usize, threads: usize) -> Vec<std::ops::Range<usize>> {
-    if threads <= 1 || total < 2 * MIN_PIXELS_PER_TASK {
+/// [`MIN_PIXELS_PER_TASK`] units, each a multiple of `grain` (a Winograd tile's rows,
+/// a microkernel's rows).
+fn chunks(total: usize, threads: usize, grain: usize) -> Vec<Range<usize>> {
+    if threads <= 1 || total < 2 * MIN_PIXELS_PER_TASK.min(2 * grain) {
         return std::iter::once(0..total).collect();
     }
-    let n = (threads * 4).min(total / MIN_PIXELS_PER_TASK).max(1);
-    let per = total.div_ceil(n).div_ceil(8) * 8;
+    let min = if grain > 1 && grain < 8 {
+        grain
+    } else {
+        MIN_PIXELS_PER_TASK
+    };
+    let n = (threads * 4).min(total / min).max(1);
+    let per = total.div_ceil(n).div_ceil(grain) * grain;
     (0..total)
         .step_by(per)
         .map(|s| s..(s + per).min(total))
+        .collect()
+}
+
+/// Output-row ranges of a Winograd step: at most one per thread (each owns one scratch
+/// slice), split on tile boundaries.
+fn winograd_parts(rows: usize, threads: usize) -> Vec<Range<usize>> {
+    let per = rows.div_ceil(threads.max(1)).div_ceil(WINOGRAD_TILE) * WINOGRAD_TILE;
+    (0..rows)
+        .step_by(per.max(1))
+        .map(|s| s..(s + per).min(rows))
         .collect()
 }
 
@@ -232,110 +302,239 @@ fn chunks(total: usize, threads: usize) -> Vec<std::ops::Range<usize>> {
 ///
 /// # Safety
 /// The step's output span is inside the arena behind `arena` and disjoint from every
-/// input span, and no other code accesses those spans while this runs.
-unsafe fn run_step(step: &Step, arena: ArenaPtr, threads: usize, isa: edgelpr_kernels::Isa) {
+/// input span, no other code accesses those spans while this runs, and `scratch`
+/// holds `threads` disjoint slices of at least the plan's Winograd scratch length.
+unsafe fn run_step(
+    step: &Step,
+    arena: ArenaPtr,
+    threads: usize,
+    isa: Isa,
+    half: HalfPath,
+    scratch: &mut [f32],
+) {
     let out = step.output;
     let ov = out.view;
-    // SAFETY (all `slice` calls below): input spans are inside the arena (checked by the
-    // planner) and only read during this step.
-    let input =
-        |i: usize| unsafe { arena.slice(step.inputs[i].offset, step.inputs[i].view.min_len()) };
-    let whole_out = || unsafe { arena.slice_mut(out.offset, ov.min_len()) };
+    let iv = |i: usize| step.inputs[i].view;
+    // SAFETY (all `slice` calls below): input spans are inside the arena, aligned for
+    // their element type (planned), and only read during this step; the output span is
+    // written by this step alone.
+    let input = |i: usize| unsafe {
+        arena.slice::<f32>(step.inputs[i].offset, step.inputs[i].view.min_len())
+    };
+    let input16 = |i: usize| unsafe {
+        arena.slice::<f16>(step.inputs[i].offset, step.inputs[i].view.min_len())
+    };
+    let whole_out = || unsafe { arena.slice_mut::<f32>(out.offset, ov.min_len()) };
+    let whole_out16 = || unsafe { arena.slice_mut::<f16>(out.offset, ov.min_len()) };
+    let f16 = out.elem == Elem::F16;
     match &step.kernel {
         Kernel::Conv { bias, act, .. }
         | Kernel::Pointwise { bias, act, .. }
         | Kernel::Depthwise { bias, act, .. } => {
-            let x = input(0);
-            let iv = step.inputs[0].view;
             let residual = step.inputs.get(1).copied();
-            let parts = chunks(ov.pixels(), threads);
-            let run = |range: std::ops::Range<usize>| {
+            let run = |range: Range<usize>| {
                 if range.is_empty() {
                     return;
                 }
                 let npix = range.len();
-                // SAFETY: each chunk's pixels are disjoint, so these output slices are
-                // disjoint sub-spans of the step's output span.
-                let o = unsafe {
-                    arena.slice_mut(out.skip_pixels(range.start), (npix - 1) * ov.stride + ov.c)
-                };
-                let res = residual.map(|r| {
-                    // SAFETY: a sub-span of an input span.
-                    let s = unsafe {
-                        arena.slice(
-                            r.skip_pixels(range.start),
-                            (npix - 1) * r.view.stride + r.view.c,
+                let (x_v, olen) = (iv(0), (npix - 1) * ov.stride + ov.c);
+                let res_len = |r: Region| (npix - 1) * r.view.stride + r.view.c;
+                let bias = bias.as_deref();
+                if f16 {
+                    // SAFETY: each chunk's pixels are disjoint, so these output slices
+                    // are disjoint sub-spans of the step's output span; the residual is
+                    // a sub-span of an input span.
+                    let o = unsafe { arena.slice_mut::<f16>(out.skip_pixels(range.start), olen) };
+                    let res = residual.map(|r| {
+                        (
+                            unsafe { arena.slice::<f16>(r.skip_pixels(range.start), res_len(r)) },
+                            r.view.stride,
                         )
+                    });
+                    let ep = EpilogueF16 {
+                        bias,
+                        act: *act,
+                        residual: res,
                     };
-                    (s, r.view.stride)
-                });
-                let ep = Epilogue {
-                    bias: bias.as_deref(),
-                    act: *act,
-                    residual: res,
-                };
-                match &step.kernel {
-                    Kernel::Conv { w, .. } => conv2d_igemm_f32(isa, x, iv, w, &ep, o, ov, range),
-                    Kernel::Depthwise { w, .. } => dwconv_f32(isa, x, iv, w, &ep, o, ov, range),
-                    Kernel::Pointwise { w, .. } => {
-                        let a = &x[range.start * iv.stride..];
-                        gemm_f32(isa, npix, a, iv.stride, w, &ep, o, ov.stride)
+                    let x = input16(0);
+                    match &step.kernel {
+                        Kernel::Conv {
+                            w: ConvW::F16(w), ..
+                        } => conv2d_igemm_f16(half, x, x_v, w, &ep, o, ov, range),
+                        Kernel::Depthwise { w: DwW::F16(w), .. } => {
+                            dwconv_f16(half, x, x_v, w, &ep, o, ov, range)
+                        }
+                        Kernel::Pointwise {
+                            w: GemmW::F16(w), ..
+                        } => gemm_f16(
+                            half,
+                            npix,
+                            &x[range.start * x_v.stride..],
+                            x_v.stride,
+                            w,
+                            &ep,
+                            o,
+                            ov.stride,
+                        ),
+                        _ => unreachable!("f16 step with f32 weights"),
                     }
-                    _ => unreachable!("conv kernels only"),
+                } else {
+                    // SAFETY: as above.
+                    let o = unsafe { arena.slice_mut::<f32>(out.skip_pixels(range.start), olen) };
+                    let res = residual.map(|r| {
+                        (
+                            unsafe { arena.slice::<f32>(r.skip_pixels(range.start), res_len(r)) },
+                            r.view.stride,
+                        )
+                    });
+                    let ep = Epilogue {
+                        bias,
+                        act: *act,
+                        residual: res,
+                    };
+                    let x = input(0);
+                    match &step.kernel {
+                        Kernel::Conv {
+                            w: ConvW::F32(w), ..
+                        } => conv2d_igemm_f32(isa, x, x_v, w, &ep, o, ov, range),
+                        Kernel::Depthwise { w: DwW::F32(w), .. } => {
+                            dwconv_f32(isa, x, x_v, w, &ep, o, ov, range)
+                        }
+                        Kernel::Pointwise {
+                            w: GemmW::F32(w), ..
+                        } => gemm_f32(
+                            isa,
+                            npix,
+                            &x[range.start * x_v.stride..],
+                            x_v.stride,
+                            w,
+                            &ep,
+                            o,
+                            ov.stride,
+                        ),
+                        _ => unreachable!("f32 step with f16 weights"),
+                    }
                 }
             };
+            let parts = chunks(ov.pixels(), threads, 8);
             if parts.len() == 1 {
                 run(0..ov.pixels());
             } else {
                 parts.into_par_iter().for_each(run);
             }
         }
-        Kernel::MaxPool(geom) => {
-            maxpool_f32(isa, input(0), step.inputs[0].view, *geom, whole_out(), ov)
+        Kernel::Winograd { w, bias, act } => {
+            let rows = ov.n * ov.h;
+            let parts = winograd_parts(rows, threads);
+            let per = scratch.len() / threads.max(1);
+            debug_assert!(parts.len() <= threads);
+            let residual = step.inputs.get(1).copied();
+            let x = input(0);
+            let run = |(range, scr): (Range<usize>, &mut [f32])| {
+                if range.is_empty() {
+                    return;
+                }
+                let p0 = range.start * ov.w;
+                let npix = range.len() * ov.w;
+                // SAFETY: row ranges are disjoint, so these are disjoint sub-spans of
+                // the output span; the residual is a sub-span of an input span.
+                let o = unsafe {
+                    arena.slice_mut::<f32>(out.skip_pixels(p0), (npix - 1) * ov.stride + ov.c)
+                };
+                let res = residual.map(|r| {
+                    (
+                        unsafe {
+                            arena.slice::<f32>(
+                                r.skip_pixels(p0),
+                                (npix - 1) * r.view.stride + r.view.c,
+                            )
+                        },
+                        r.view.stride,
+                    )
+                });
+                let ep = Epilogue {
+                    bias: bias.as_deref(),
+                    act: *act,
+                    residual: res,
+                };
+                conv2d_winograd_f32(isa, x, iv(0), w, &ep, o, ov, range, scr);
+            };
+            if parts.len() == 1 {
+                run((0..rows, &mut scratch[..per]));
+            } else {
+                parts
+                    .into_par_iter()
+                    .zip(scratch.par_chunks_mut(per))
+                    .for_each(run);
+            }
         }
-        Kernel::GlobalAvgPool => {
-            global_avgpool_f32(isa, input(0), step.inputs[0].view, whole_out(), ov.stride)
+        Kernel::MaxPool(geom) if f16 => {
+            maxpool_f16(half, input16(0), iv(0), *geom, whole_out16(), ov)
         }
-        Kernel::Add(act) => add_f32(
-            isa,
-            input(0),
-            step.inputs[0].view,
-            input(1),
-            step.inputs[1].view,
+        Kernel::MaxPool(geom) => maxpool_f32(isa, input(0), iv(0), *geom, whole_out(), ov),
+        Kernel::GlobalAvgPool if f16 => {
+            global_avgpool_f16(half, input16(0), iv(0), whole_out16(), ov.stride)
+        }
+        Kernel::GlobalAvgPool => global_avgpool_f32(isa, input(0), iv(0), whole_out(), ov.stride),
+        Kernel::Add(act) if f16 => add_f16(
+            half,
+            input16(0),
+            iv(0),
+            input16(1),
+            iv(1),
             *act,
-            whole_out(),
+            whole_out16(),
             ov,
         ),
-        Kernel::CopyChannels(ch0) => {
-            copy_channels_f32(input(0), step.inputs[0].view, whole_out(), ov, *ch0)
+        Kernel::Add(act) => add_f32(isa, input(0), iv(0), input(1), iv(1), *act, whole_out(), ov),
+        Kernel::CopyChannels(ch0) if f16 => {
+            copy_channels_f16(input16(0), iv(0), whole_out16(), ov, *ch0)
+        }
+        Kernel::CopyChannels(ch0) => copy_channels_f32(input(0), iv(0), whole_out(), ov, *ch0),
+        Kernel::Shuffle(groups) if f16 => {
+            channel_shuffle_f16(input16(0), iv(0), *groups, whole_out16(), ov)
         }
         Kernel::Shuffle(groups) => {
-            channel_shuffle_f32(isa, input(0), step.inputs[0].view, *groups, whole_out(), ov)
+            channel_shuffle_f32(isa, input(0), iv(0), *groups, whole_out(), ov)
         }
-        Kernel::Interleave => interleave2(
+        Kernel::Interleave if f16 => {
+            interleave2(input16(0), iv(0), input16(1), iv(1), whole_out16(), ov)
+        }
+        Kernel::Interleave => interleave2(input(0), iv(0), input(1), iv(1), whole_out(), ov),
+        Kernel::Scale if f16 => scale_channels_f16(
+            half,
+            input16(0),
+            iv(0),
+            input16(1),
+            iv(1).stride,
+            whole_out16(),
+            ov,
+        ),
+        Kernel::Scale => scale_channels_f32(
+            isa,
             input(0),
-            step.inputs[0].view,
+            iv(0),
             input(1),
-            step.inputs[1].view,
+            iv(1).stride,
             whole_out(),
             ov,
         ),
-        Kernel::Scale => {
-            let s = step.inputs[1];
-            scale_channels_f32(
-                isa,
-                input(0),
-                step.inputs[0].view,
-                input(1),
-                s.view.stride,
-                whole_out(),
-                ov,
-            )
-        }
         Kernel::L2Norm => {
-            let iv = step.inputs[0].view;
             let dst = whole_out();
-            copy_channels_f32(input(0), iv, dst, ov, 0);
+            let v = iv(0);
+            if step.inputs[0].elem == Elem::F16 {
+                let src = input16(0);
+                for p in 0..v.pixels() {
+                    for (d, s) in dst[p * ov.stride..p * ov.stride + v.c]
+                        .iter_mut()
+                        .zip(&src[p * v.stride..p * v.stride + v.c])
+                    {
+                        *d = s.to_f32();
+                    }
+                }
+            } else {
+                copy_channels_f32(input(0), v, dst, ov, 0);
+            }
             l2_normalize_rows_f32(isa, dst, ov.pixels(), ov.c, ov.stride);
         }
     }

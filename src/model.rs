@@ -298,12 +298,6 @@ pub struct Engine {
 impl Engine {
     /// Plans `model` for `opts`. The ISA is chosen here, once.
     pub fn new(model: &Model, opts: EngineOptions) -> Result<Engine> {
-        if opts.precision != Precision::F32 {
-            return Err(Error::input(format!(
-                "precision {} is not supported by this build yet (f32 is)",
-                opts.precision
-            )));
-        }
         let best = Isa::selected().map_err(Error::input)?;
         let isa = opts.isa.map_or(best, |cap| cap.min(best));
         let plan = build_plan(
@@ -316,6 +310,8 @@ impl Engine {
                 isa,
                 keep_taps: opts.keep_taps,
                 keep_all: false,
+                precision: opts.precision,
+                winograd: true,
             },
         )?;
         Ok(Engine {

@@ -18,9 +18,17 @@
 
 use crate::error::{Error, Result};
 use crate::ir::{Graph, Op, TensorId};
+use crate::model::Precision;
+use edgelpr_kernels::conv_igemm_f16::ConvWeightsF16;
 use edgelpr_kernels::conv_igemm_f32::ConvWeights;
+use edgelpr_kernels::conv_winograd_f32::{
+    winograd_applicable, winograd_variant_for, WinogradWeights,
+};
+use edgelpr_kernels::dwconv_f16::DwWeightsF16;
 use edgelpr_kernels::dwconv_f32::DwWeights;
+use edgelpr_kernels::gemm_f16::PackedBF16;
 use edgelpr_kernels::gemm_f32::PackedB;
+use edgelpr_kernels::isa_f16::HalfPath;
 use edgelpr_kernels::{Activation, ConvGeom, Isa, Nhwc};
 
 /// Arena offsets are multiples of this many bytes (one cache line, one zmm register).
@@ -68,6 +76,12 @@ pub struct PlanOptions {
     /// Keep every tensor readable after a run (no memory reuse): what calibration
     /// needs to see all activations of one run.
     pub keep_all: bool,
+    /// Weights and activations in f32 or f16 (int8 plans are built by
+    /// [`crate::quant`]).
+    pub precision: Precision,
+    /// Use Winograd F(4x4,3x3) / F(2x2,3x3) for 3x3 stride-1 convolutions where it
+    /// applies (f32 only).
+    pub winograd: bool,
 }
 
 /// Where a tensor lives: a byte offset in the arena, its NHWC view (in elements) and
@@ -97,13 +111,49 @@ impl Region {
     }
 }
 
+/// Packed weights of a dense (implicit-GEMM) convolution, per precision.
+#[derive(Clone, Debug)]
+pub enum ConvW {
+    /// f32.
+    F32(ConvWeights),
+    /// f16.
+    F16(ConvWeightsF16),
+}
+
+/// Packed weights of a GEMM (pointwise conv, linear), per precision.
+#[derive(Clone, Debug)]
+pub enum GemmW {
+    /// f32.
+    F32(PackedB),
+    /// f16.
+    F16(PackedBF16),
+}
+
+/// Packed weights of a depthwise convolution, per precision.
+#[derive(Clone, Debug)]
+pub enum DwW {
+    /// f32.
+    F32(DwWeights),
+    /// f16.
+    F16(DwWeightsF16),
+}
+
 /// The kernel a step runs, with its packed weights.
 #[derive(Clone, Debug)]
 pub enum Kernel {
     /// Dense KxK (or strided 1x1) convolution as an implicit GEMM.
     Conv {
         /// Packed weights.
-        w: ConvWeights,
+        w: ConvW,
+        /// Folded bias.
+        bias: Option<Vec<f32>>,
+        /// Fused activation.
+        act: Activation,
+    },
+    /// 3x3 stride-1 convolution by Winograd's minimal filtering (f32).
+    Winograd {
+        /// Transformed weights.
+        w: WinogradWeights,
         /// Folded bias.
         bias: Option<Vec<f32>>,
         /// Fused activation.
@@ -112,7 +162,7 @@ pub enum Kernel {
     /// 1x1 stride-1 convolution: a GEMM over pixels.
     Pointwise {
         /// Packed `[in][out]` weights.
-        w: PackedB,
+        w: GemmW,
         /// Folded bias.
         bias: Option<Vec<f32>>,
         /// Fused activation.
@@ -121,7 +171,7 @@ pub enum Kernel {
     /// Depthwise convolution.
     Depthwise {
         /// Packed weights.
-        w: DwWeights,
+        w: DwW,
         /// Folded bias.
         bias: Option<Vec<f32>>,
         /// Fused activation.
@@ -142,7 +192,7 @@ pub enum Kernel {
     Interleave,
     /// Squeeze-excitation scaling (`inputs = [x, s]`).
     Scale,
-    /// Copy then L2-normalise each image's vector.
+    /// Copy (converting to f32) then L2-normalise each image's vector.
     L2Norm,
 }
 
@@ -151,6 +201,7 @@ impl Kernel {
     pub fn name(&self) -> &'static str {
         match self {
             Kernel::Conv { .. } => "conv_igemm",
+            Kernel::Winograd { .. } => "winograd",
             Kernel::Pointwise { .. } => "gemm",
             Kernel::Depthwise { .. } => "dwconv",
             Kernel::MaxPool(_) => "maxpool",
@@ -185,6 +236,8 @@ pub struct Step {
 pub struct Plan {
     /// What it was built for.
     pub options: PlanOptions,
+    /// The f16 kernel path (meaningful for f16 plans).
+    pub half: HalfPath,
     /// Kernel calls in execution order.
     pub steps: Vec<Step>,
     /// Arena length in bytes.
@@ -273,6 +326,11 @@ struct Alias {
 pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
     if opts.batch == 0 {
         return Err(Error::input("batch size must be at least 1"));
+    }
+    if opts.precision == Precision::Int8 {
+        return Err(Error::input(
+            "int8 plans are built from a quantised model (see `edgelpr calibrate`)",
+        ));
     }
     let model_c = g.channels(g.input);
     if opts.in_channels != model_c && !(opts.in_channels == 1 && model_c == 3) {
@@ -365,7 +423,17 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
     }
 
     // Place roots: largest first, lowest non-colliding offset.
-    let elem = |_t: TensorId| Elem::F32;
+    let l2_outputs: Vec<TensorId> = g
+        .nodes
+        .iter()
+        .filter(|n| matches!(n.op, Op::L2Norm))
+        .map(|n| n.output)
+        .collect();
+    let elem = |t: TensorId| match opts.precision {
+        Precision::F16 if !l2_outputs.contains(&t) => Elem::F16,
+        Precision::F16 | Precision::F32 => Elem::F32,
+        Precision::Int8 => Elem::U8,
+    };
     let root_len = |t: TensorId| {
         let (h, w) = sizes[t];
         opts.batch * h * w * chans(t) * elem(t).size()
@@ -416,6 +484,7 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
     };
 
     // Kernels.
+    let half = HalfPath::best_for(opts.isa);
     let mut steps = Vec::new();
     for n in &g.nodes {
         let out = region(n.output);
@@ -434,20 +503,35 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
                 }
                 let macs = pixels * (c.oc * (ic / c.groups) * c.geom.kh * c.geom.kw) as u64;
                 let bias = c.bias.clone();
-                let g1 = c.geom;
+                let (g1, act, f16) = (c.geom, c.act, opts.precision == Precision::F16);
+                let (ih, iw) = sizes[n.inputs[0]];
+                let wino = opts.winograd && !f16 && winograd_applicable(&g1, c.groups) && c.groups == 1;
                 let kernel = if c.groups == ic && c.groups == c.oc && ic > 1 {
-                    Kernel::Depthwise { w: DwWeights::from_oihw(&weight, ic, g1), bias, act: c.act }
+                    let w = if f16 { DwW::F16(DwWeightsF16::from_oihw(&weight, ic, g1)) } else { DwW::F32(DwWeights::from_oihw(&weight, ic, g1)) };
+                    Kernel::Depthwise { w, bias, act }
                 } else if g1 == ConvGeom::square(1, 1, 0) && c.groups == 1 {
-                    Kernel::Pointwise { w: PackedB::from_out_in(&weight, c.oc, ic, opts.isa), bias, act: c.act }
+                    let w = if f16 { GemmW::F16(PackedBF16::from_out_in(&weight, c.oc, ic, half)) } else { GemmW::F32(PackedB::from_out_in(&weight, c.oc, ic, opts.isa)) };
+                    Kernel::Pointwise { w, bias, act }
+                } else if let Some(v) = winograd_variant_for(ic, c.oc, ih, iw).filter(|_| wino) {
+                    Kernel::Winograd { w: WinogradWeights::from_oihw_variant(&weight, c.oc, ic, v, opts.isa), bias, act }
                 } else {
-                    Kernel::Conv { w: ConvWeights::from_oihw(&weight, c.oc, ic, c.groups, g1, opts.isa), bias, act: c.act }
+                    let w = if f16 {
+                        ConvW::F16(ConvWeightsF16::from_oihw(&weight, c.oc, ic, c.groups, g1, half))
+                    } else {
+                        ConvW::F32(ConvWeights::from_oihw(&weight, c.oc, ic, c.groups, g1, opts.isa))
+                    };
+                    Kernel::Conv { w, bias, act }
                 };
                 (kernel, macs)
             }
             Op::Linear { weight, bias } => {
                 let k = g.channels(n.inputs[0]);
+                let w = match opts.precision {
+                    Precision::F16 => GemmW::F16(PackedBF16::from_out_in(weight, out.view.c, k, half)),
+                    _ => GemmW::F32(PackedB::from_out_in(weight, out.view.c, k, opts.isa)),
+                };
                 let kernel = Kernel::Pointwise {
-                    w: PackedB::from_out_in(weight, out.view.c, k, opts.isa),
+                    w,
                     bias: bias.clone(),
                     act: Activation::None,
                 };
@@ -519,6 +603,7 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
         |list: &[(String, TensorId)]| list.iter().map(|(k, t)| (k.clone(), region(*t))).collect();
     Ok(Plan {
         options: opts,
+        half,
         input: region(g.input),
         outputs: named(&g.outputs),
         taps: if opts.keep_taps {

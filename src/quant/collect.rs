@@ -62,6 +62,8 @@ pub fn collect_stats(
         isa: Isa::selected().map_err(Error::input)?,
         keep_taps: false,
         keep_all: true,
+        precision: crate::Precision::F32,
+        winograd: true,
     };
     let plan = Arc::new(build_plan(g, opts)?);
     let ids: Vec<TensorId> = plan.tensors.iter().map(|(t, _)| *t).collect();
