@@ -7,9 +7,12 @@
 //! No im2col buffer: for each tile of `MR` output pixels and each tap, the microkernel
 //! gets one A row per pixel pointing straight at the `icg` input channels under that
 //! tap, or at a shared zero row where the tap falls in the padding (XNNPACK's
-//! indirection idea, computed per tile instead of stored). The epilogue is fused.
+//! indirection idea, computed per tile instead of stored, once for all the output
+//! channels of the tile). The microkernels are the GEMM's ([`crate::ukernel_f32`]), with
+//! one tap per kernel position; the epilogue is fused.
 
-use crate::gemm_f32::{store_tile, ukernel_scalar_4x8, PackedB, MR};
+use crate::gemm_f32::{run_tiles, tile_out, PackedB};
+use crate::ukernel_f32::Family;
 use crate::{ConvGeom, Epilogue, Isa, Nhwc};
 use std::ops::Range;
 
@@ -83,7 +86,6 @@ pub fn conv2d_igemm_f32(
     out_view: Nhwc,
     pixels: Range<usize>,
 ) {
-    let _ = isa; // Portable microkernel on every path until the SIMD ones land.
     let g = w.geom;
     let (oh, ow) = g
         .output_size(in_view.h, in_view.w)
@@ -93,10 +95,15 @@ pub fn conv2d_igemm_f32(
         (in_view.n, oh, ow, w.oc())
     );
     assert_eq!(in_view.c, w.icg * w.groups);
+    assert_eq!(w.packed.len(), w.groups);
     assert!(pixels.end <= out_view.pixels());
+    assert!(
+        out_view.stride >= out_view.c,
+        "conv output stride < channels"
+    );
     in_view.check(input.len(), "conv input");
     let npix = pixels.len();
-    if npix == 0 {
+    if npix == 0 || w.oc() == 0 {
         return;
     }
     assert!(
@@ -104,63 +111,61 @@ pub fn conv2d_igemm_f32(
         "conv output too short"
     );
     let icg = w.icg;
-    let zero: &[f32] = &w.zeros;
+    let taps = g.kh * g.kw;
+    let nr = w.packed[0].nr;
+    let family = Family::for_panels(isa, nr);
+    let mr = family.mr();
+    let zero = w.zeros.as_ptr();
+    assert!(w.zeros.len() >= icg);
+    let out_all = tile_out(ep, npix, w.oc(), out.as_mut_ptr(), out_view.stride);
+    // One pointer per (tap, tile row): computed once per row tile, reused by every
+    // panel. Allocated once per call, not per tile.
+    let mut ptrs = vec![zero; taps * mr];
+    let hw = oh * ow;
     for (gi, packed) in w.packed.iter().enumerate() {
+        assert!(packed.nr == nr && packed.k == taps * icg && packed.n == w.ocg);
+        assert_eq!(packed.data.len(), packed.panels() * packed.k * nr);
         let ic0 = gi * icg;
-        for p in 0..packed.panels() {
-            let panel = packed.panel(p);
-            let ch0 = p * packed.nr;
-            let cols = (w.ocg - ch0).min(packed.nr);
-            let mut i = 0;
-            while i < npix {
-                let rows = (npix - i).min(MR);
-                let mut coords = [(0usize, 0isize, 0isize); MR];
-                for (m, c) in coords.iter_mut().enumerate().take(rows) {
-                    let q = pixels.start + i + m;
-                    let (b, rem) = (q / (oh * ow), q % (oh * ow));
-                    let (oy, ox) = (rem / ow, rem % ow);
-                    *c = (
-                        b,
-                        (oy * g.sh) as isize - g.ph as isize,
-                        (ox * g.sw) as isize - g.pw as isize,
-                    );
-                }
-                let mut acc = [[0.0f32; 8]; MR];
+        let ch = gi * w.ocg;
+        let nullable = |q: *const f32| if q.is_null() { q } else { q.wrapping_add(ch) };
+        let og = crate::gemm_f32::TileOut {
+            bias: nullable(out_all.bias),
+            res: nullable(out_all.res),
+            res_stride: out_all.res_stride,
+            act: out_all.act,
+            c: out_all.c.wrapping_add(ch),
+            ldc: out_all.ldc,
+        };
+        let fill = |i0: usize, rows: usize, ptrs: &mut [*const f32]| {
+            for r in 0..rows {
+                let q = pixels.start + i0 + r;
+                let (b, rem) = (q / hw, q % hw);
+                let (oy, ox) = (rem / ow, rem % ow);
+                let y0 = (oy * g.sh) as isize - g.ph as isize;
+                let x0 = (ox * g.sw) as isize - g.pw as isize;
                 for ky in 0..g.kh {
+                    let iy = y0 + (ky * g.dh) as isize;
+                    let row_ok = iy >= 0 && (iy as usize) < in_view.h;
                     for kx in 0..g.kw {
+                        let ix = x0 + (kx * g.dw) as isize;
                         let t = ky * g.kw + kx;
-                        let mut rows_a = [zero; MR];
-                        for (m, slot) in rows_a.iter_mut().enumerate().take(rows) {
-                            let (b, y0, x0) = coords[m];
-                            let iy = y0 + (ky * g.dh) as isize;
-                            let ix = x0 + (kx * g.dw) as isize;
-                            if iy >= 0
-                                && ix >= 0
-                                && (iy as usize) < in_view.h
-                                && (ix as usize) < in_view.w
-                            {
-                                let at = ((b * in_view.h + iy as usize) * in_view.w + ix as usize)
-                                    * in_view.stride
-                                    + ic0;
-                                *slot = &input[at..at + icg];
-                            }
-                        }
-                        ukernel_scalar_4x8(rows, icg, rows_a, &panel[t * icg * 8..], &mut acc);
+                        ptrs[t * mr + r] = if row_ok && ix >= 0 && (ix as usize) < in_view.w {
+                            let pix = (b * in_view.h + iy as usize) * in_view.w + ix as usize;
+                            input[pix * in_view.stride + ic0..][..icg].as_ptr()
+                        } else {
+                            zero
+                        };
                     }
                 }
-                store_tile(
-                    &mut acc,
-                    rows,
-                    cols,
-                    i,
-                    gi * w.ocg + ch0,
-                    ep,
-                    out,
-                    out_view.stride,
-                );
-                i += rows;
             }
-        }
+        };
+        // SAFETY: `family` was checked against the CPU and the panels; every row
+        // pointer is a bounds-checked slice of `icg` input values or the zero row of
+        // `icg`; `tile_out` checked bias and residual for `npix` rows of `oc`, and
+        // group `gi` offsets them (and `out`) by `gi * ocg` channels, so its `ocg`
+        // columns stay inside; `out` is a unique borrow of `npix` rows of `oc` at
+        // stride `out_view.stride`.
+        unsafe { run_tiles(family, npix, packed, taps, icg, &og, &mut ptrs, fill) };
     }
 }
 

@@ -5,15 +5,23 @@
 //! may be written into a channel slice of a concat buffer), B packed once at plan time
 //! into column panels of `nr` ([`PackedB`]), zero-padded to a whole panel.
 //!
-//! Tiling: an `MR x nr` register tile of accumulators walks K once per tile; the
-//! epilogue (bias, residual, activation) is applied to the tile before its only store.
-//! The same microkernel serves the implicit-GEMM convolution (`conv_igemm_f32`), which
-//! feeds it one A row pointer per output pixel and tap.
+//! Tiling: an `MR x NR` register tile of accumulators walks K once per tile (the
+//! microkernels and their shapes per ISA are in [`crate::ukernel_f32`]); the epilogue
+//! (bias, residual, activation) is applied to the tile in registers before its only
+//! store. The same microkernels serve the implicit-GEMM convolution
+//! (`conv_igemm_f32`), which feeds them one A row pointer per output pixel and tap.
+//!
+//! Cache blocking: panels are taken in blocks whose packed B fits a share of L2
+//! ([`L2_B_BYTES`]); within a block each MR-row tile of A (which stays in L1) is
+//! multiplied by every panel of the block. K is not blocked: for the layer shapes of
+//! the target networks a whole-K row tile fits L1 or streams well from L2 (measured in
+//! `benches/gemm.rs`), and an unblocked K keeps the epilogue a single pass.
 
-use crate::{Epilogue, Isa};
+use crate::ukernel_f32::{run_tile, Family, TileArgs, MAX_MR};
+use crate::{Activation, Epilogue, Isa};
 
-/// Rows of the register tile.
-pub const MR: usize = 4;
+/// Bytes of packed B a panel block may take (about half of a 2 MiB L2).
+pub const L2_B_BYTES: usize = 1 << 20;
 
 /// B (`k x n`) packed into `ceil(n / nr)` panels, each `k x nr`, row-major, zero-padded.
 #[derive(Clone, Debug)]
@@ -29,14 +37,15 @@ pub struct PackedB {
 }
 
 impl PackedB {
-    /// Panel width for an ISA's microkernel.
-    pub fn nr_for(_isa: Isa) -> usize {
-        8
+    /// Panel width for an ISA's microkernel (8 portable, 16 AVX2, 32 AVX-512).
+    pub fn nr_for(isa: Isa) -> usize {
+        Family::for_isa(isa).nr()
     }
 
     /// Packs a B given by a function `b(k, n)` (so callers can pack transposed or
     /// strided sources without a temporary).
     pub fn pack_with(k: usize, n: usize, nr: usize, b: impl Fn(usize, usize) -> f32) -> PackedB {
+        assert!(nr > 0, "panel width 0");
         let panels = n.div_ceil(nr);
         let mut data = vec![0.0f32; panels * k * nr];
         for p in 0..panels {
@@ -70,71 +79,89 @@ impl PackedB {
     }
 }
 
-/// Accumulates `acc[m][j] += sum_kk a_rows[m][kk] * panel[kk][j]` for `m < rows`.
-///
-/// `a_rows[m]` holds at least `kc` values; `panel` holds `kc * 8` values.
-#[inline(always)]
-pub fn ukernel_scalar_4x8(
-    rows: usize,
-    kc: usize,
-    a_rows: [&[f32]; MR],
-    panel: &[f32],
-    acc: &mut [[f32; 8]; MR],
-) {
-    let panel = &panel[..kc * 8];
-    if rows == MR {
-        let (a0, a1, a2, a3) = (
-            &a_rows[0][..kc],
-            &a_rows[1][..kc],
-            &a_rows[2][..kc],
-            &a_rows[3][..kc],
-        );
-        for (kk, bw) in panel.chunks_exact(8).enumerate() {
-            let (x0, x1, x2, x3) = (a0[kk], a1[kk], a2[kk], a3[kk]);
-            for j in 0..8 {
-                acc[0][j] += x0 * bw[j];
-                acc[1][j] += x1 * bw[j];
-                acc[2][j] += x2 * bw[j];
-                acc[3][j] += x3 * bw[j];
-            }
-        }
-    } else {
-        for m in 0..rows {
-            let a = &a_rows[m][..kc];
-            for (kk, bw) in panel.chunks_exact(8).enumerate() {
-                let x = a[kk];
-                for j in 0..8 {
-                    acc[m][j] += x * bw[j];
-                }
-            }
-        }
-    }
+/// The output side of a tiled product: where C, bias and residual start for column 0
+/// of `b` (a group's first channel in a grouped convolution).
+pub(crate) struct TileOut {
+    pub bias: *const f32,
+    pub res: *const f32,
+    pub res_stride: usize,
+    pub act: Activation,
+    pub c: *mut f32,
+    pub ldc: usize,
 }
 
-/// Stores a register tile through the epilogue: rows `m < rows` of the tile are output
-/// pixels `p0 + m`, columns are output channels `ch0..ch0 + cols`.
-#[inline(always)]
-pub fn store_tile<const W: usize>(
-    acc: &mut [[f32; W]; MR],
+/// Runs every `MR x NR` tile of a `rows x b.n` product.
+///
+/// `fill(i0, rows, ptrs)` writes the A row pointers of output rows `i0..i0 + rows`:
+/// `ptrs[t * MR + r]` for tap `t < taps`, row `r < rows`, each valid for `kc` reads;
+/// `b.k == taps * kc`.
+///
+/// # Safety
+/// `family` must run on this CPU and match `b.nr`; the pointers `fill` writes must be
+/// valid as stated; `out.c` (and `out.res`, `out.bias` when non-null) must be valid for
+/// rows `0..rows` (stride `ldc` / `res_stride`) of `b.n` values, C not aliasing inputs.
+pub(crate) unsafe fn run_tiles(
+    family: Family,
     rows: usize,
-    cols: usize,
-    p0: usize,
-    ch0: usize,
-    ep: &Epilogue,
-    c: &mut [f32],
-    ldc: usize,
+    b: &PackedB,
+    taps: usize,
+    kc: usize,
+    out: &TileOut,
+    ptrs: &mut [*const f32],
+    mut fill: impl FnMut(usize, usize, &mut [*const f32]),
 ) {
-    for (m, row) in acc.iter_mut().enumerate().take(rows) {
-        let r = &mut row[..cols];
-        ep.apply_row(r, p0 + m, ch0);
-        let at = (p0 + m) * ldc + ch0;
-        c[at..at + cols].copy_from_slice(r);
+    let (mr, nr) = (family.mr(), family.nr());
+    debug_assert_eq!(b.nr, nr);
+    debug_assert_eq!(b.k, taps * kc);
+    debug_assert!(ptrs.len() >= taps * mr);
+    let panels = b.panels();
+    let panel_bytes = (b.k * nr * std::mem::size_of::<f32>()).max(1);
+    let block = (L2_B_BYTES / panel_bytes).clamp(1, panels.max(1));
+    let mut p0 = 0;
+    while p0 < panels {
+        let p1 = (p0 + block).min(panels);
+        let mut i0 = 0;
+        while i0 < rows {
+            let tr = (rows - i0).min(mr);
+            fill(i0, tr, ptrs);
+            for p in p0..p1 {
+                let ch0 = p * nr;
+                let nullable = |q: *const f32, off: usize| {
+                    if q.is_null() {
+                        q
+                    } else {
+                        q.wrapping_add(off)
+                    }
+                };
+                let t = TileArgs {
+                    taps,
+                    kc,
+                    a: ptrs.as_ptr(),
+                    b: b.panel(p).as_ptr(),
+                    bias: nullable(out.bias, ch0),
+                    res: nullable(out.res, i0 * out.res_stride + ch0),
+                    res_stride: out.res_stride,
+                    act: out.act,
+                    c: out.c.wrapping_add(i0 * out.ldc + ch0),
+                    ldc: out.ldc,
+                    cols: (b.n - ch0).min(nr),
+                };
+                // SAFETY: rows `i0..i0 + tr` and columns `ch0..ch0 + cols` lie inside
+                // the extents the caller guarantees; `fill` set `tr` row pointers per
+                // tap; the panel holds `taps * kc * nr` values.
+                unsafe { run_tile(family, tr, &t) };
+            }
+            i0 += tr;
+        }
+        p0 = p1;
     }
 }
 
 /// `C = epilogue(A * B)` for `m` rows. A row `i` starts at `a[i * lda]` (`k` values);
 /// C row `i` at `c[i * ldc]` (`b.n` values); a residual, if any, is indexed like C with
 /// its own stride.
+///
+/// `b` must be packed with `PackedB::nr_for(isa)` (or for a narrower ISA's width).
 pub fn gemm_f32(
     isa: Isa,
     m: usize,
@@ -145,32 +172,63 @@ pub fn gemm_f32(
     c: &mut [f32],
     ldc: usize,
 ) {
-    let k = b.k;
-    assert!(lda >= k && ldc >= b.n);
-    if m == 0 {
+    let (k, n) = (b.k, b.n);
+    assert!(
+        lda >= k && ldc >= n,
+        "gemm: lda {lda} < k {k} or ldc {ldc} < n {n}"
+    );
+    assert_eq!(
+        b.data.len(),
+        b.panels() * k * b.nr,
+        "gemm: PackedB data length"
+    );
+    if m == 0 || n == 0 {
         return;
     }
     assert!(a.len() >= (m - 1) * lda + k, "gemm: A too short");
-    assert!(c.len() >= (m - 1) * ldc + b.n, "gemm: C too short");
-    let _ = isa; // Every ISA uses the portable microkernel until the SIMD ones land.
-    assert_eq!(b.nr, 8);
-    let zero: &[f32] = &[];
-    for p in 0..b.panels() {
-        let panel = b.panel(p);
-        let ch0 = p * 8;
-        let cols = (b.n - ch0).min(8);
-        let mut i = 0;
-        while i < m {
-            let rows = (m - i).min(MR);
-            let mut rows_a = [zero; MR];
-            for (r, slot) in rows_a.iter_mut().enumerate().take(rows) {
-                *slot = &a[(i + r) * lda..(i + r) * lda + k];
+    assert!(c.len() >= (m - 1) * ldc + n, "gemm: C too short");
+    let out = tile_out(ep, m, n, c.as_mut_ptr(), ldc);
+    let family = Family::for_panels(isa, b.nr);
+    let mut ptrs = [std::ptr::null::<f32>(); MAX_MR];
+    let a = a.as_ptr();
+    // SAFETY: `family` was checked against the CPU and `b.nr`; `fill` points row `i`
+    // at `a[i * lda..i * lda + k]`, in bounds by the asserts above; `tile_out` checked
+    // bias and residual; `c` is a unique borrow holding `m` rows of `n` at stride `ldc`.
+    unsafe {
+        run_tiles(family, m, b, 1, k, &out, &mut ptrs, |i0, rows, ptrs| {
+            for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
+                *p = a.wrapping_add((i0 + r) * lda);
             }
-            let mut acc = [[0.0f32; 8]; MR];
-            ukernel_scalar_4x8(rows, k, rows_a, panel, &mut acc);
-            store_tile(&mut acc, rows, cols, i, ch0, ep, c, ldc);
-            i += rows;
+        })
+    };
+}
+
+/// Checks an epilogue against a `rows x n` output and returns its raw form.
+pub(crate) fn tile_out(ep: &Epilogue, rows: usize, n: usize, c: *mut f32, ldc: usize) -> TileOut {
+    let bias = match ep.bias {
+        Some(b) => {
+            assert!(b.len() >= n, "epilogue: bias of {} < {n} channels", b.len());
+            b.as_ptr()
         }
+        None => std::ptr::null(),
+    };
+    let (res, res_stride) = match ep.residual {
+        Some((r, rs)) => {
+            assert!(
+                rows == 0 || r.len() >= (rows - 1) * rs + n,
+                "epilogue: residual too short"
+            );
+            (r.as_ptr(), rs)
+        }
+        None => (std::ptr::null(), 0),
+    };
+    TileOut {
+        bias,
+        res,
+        res_stride,
+        act: ep.act,
+        c,
+        ldc,
     }
 }
 

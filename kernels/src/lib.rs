@@ -20,7 +20,9 @@ pub mod eltwise_f32;
 pub mod gemm_f32;
 pub mod isa;
 pub mod layout;
+pub mod peak;
 pub mod pool_f32;
+pub mod ukernel_f32;
 
 pub use activation::Activation;
 pub use isa::Isa;

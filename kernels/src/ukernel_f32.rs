@@ -1,0 +1,445 @@
+//! f32 GEMM register-tile microkernels, one family per ISA, shared by [`gemm_f32`] and
+//! the implicit-GEMM convolution.
+//!
+//! A microkernel computes one `R x cols` tile of `C = epilogue(A * B)` (`R <= MR`,
+//! `cols <= NR`) in registers: it walks `taps` groups of `kc` reduction steps, each
+//! tap with its own `R` A row pointers (a GEMM has one tap; a KxK convolution has one
+//! per kernel position, pointing at input pixels or at a zero row in the padding), and
+//! one B panel of `taps * kc` rows of `NR` packed columns. Bias, residual and activation
+//! are applied to the accumulators before the tile's single store.
+//!
+//! | family  | ISA        | MR | NR | accumulators                  |
+//! |---------|------------|----|----|-------------------------------|
+//! | Avx512  | AVX-512F   | 12 | 32 | 12 x 2 zmm (24 of 32)         |
+//! | Avx2    | AVX2 + FMA | 6  | 16 | 6 x 2 ymm (12 of 16)          |
+//! | Scalar  | portable   | 4  | 8  | 4 x `wide::f32x8`             |
+//!
+//! Rows are a const generic, so an edge tile with fewer rows runs a kernel compiled for
+//! exactly that many rows (no wasted FMAs, no branch in the K loop). A right-edge tile
+//! with at most half a panel of columns uses the one-vector variant (`V = 1`), the rest
+//! use masked loads and stores in the epilogue only.
+//!
+//! [`gemm_f32`]: crate::gemm_f32::gemm_f32
+
+use crate::{Activation, Isa};
+
+/// Largest MR of any family (sizes the caller's row-pointer arrays).
+pub const MAX_MR: usize = 12;
+
+/// A microkernel family: an MR x NR tile shape and the ISA it needs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Family {
+    /// `wide::f32x8`, 4 x 8.
+    Scalar,
+    /// AVX2 + FMA, 6 x 16.
+    Avx2,
+    /// AVX-512F, 12 x 32.
+    Avx512,
+}
+
+impl Family {
+    /// The native family of an ISA.
+    pub fn for_isa(isa: Isa) -> Family {
+        match isa {
+            Isa::Scalar => Family::Scalar,
+            Isa::Avx2 => Family::Avx2,
+            Isa::Avx512 => Family::Avx512,
+        }
+    }
+
+    /// The family that consumes panels of `nr` columns, when `isa` can run it.
+    ///
+    /// Panics (an engine bug) on a panel width no family uses, or one packed for a
+    /// wider ISA than `isa`.
+    pub fn for_panels(isa: Isa, nr: usize) -> Family {
+        let f = match nr {
+            8 => Family::Scalar,
+            16 => Family::Avx2,
+            32 => Family::Avx512,
+            _ => panic!("gemm: no microkernel for panels of {nr} columns"),
+        };
+        assert!(
+            f.isa() <= isa,
+            "gemm: B packed for {} ({nr} columns) but running on {isa}",
+            f.isa()
+        );
+        assert!(
+            isa.is_supported(),
+            "gemm: {isa} is not supported by this CPU"
+        );
+        f
+    }
+
+    /// The ISA this family needs.
+    pub fn isa(self) -> Isa {
+        match self {
+            Family::Scalar => Isa::Scalar,
+            Family::Avx2 => Isa::Avx2,
+            Family::Avx512 => Isa::Avx512,
+        }
+    }
+
+    /// Rows of the register tile.
+    pub const fn mr(self) -> usize {
+        match self {
+            Family::Scalar => 4,
+            Family::Avx2 => 6,
+            Family::Avx512 => 12,
+        }
+    }
+
+    /// Columns of the register tile (the B panel width).
+    pub const fn nr(self) -> usize {
+        match self {
+            Family::Scalar => 8,
+            Family::Avx2 => 16,
+            Family::Avx512 => 32,
+        }
+    }
+}
+
+/// One tile's operands, as raw pointers (the safe drivers check every extent).
+#[derive(Clone, Copy, Debug)]
+pub struct TileArgs {
+    /// Taps (groups of `kc` reduction steps with their own A rows).
+    pub taps: usize,
+    /// Reduction steps per tap.
+    pub kc: usize,
+    /// `taps * MR` row pointers, tap-major (`a[t * MR + r]`), each valid for `kc` reads;
+    /// only rows `r < R` are read.
+    pub a: *const *const f32,
+    /// Start of the B panel: `taps * kc * NR` values.
+    pub b: *const f32,
+    /// Bias for this tile's columns (`cols` values), or null.
+    pub bias: *const f32,
+    /// Residual row 0 of this tile at its first column, or null; row `r` at
+    /// `res + r * res_stride`, `cols` values each.
+    pub res: *const f32,
+    /// Residual row stride.
+    pub res_stride: usize,
+    /// Activation applied last.
+    pub act: Activation,
+    /// C row 0 of this tile at its first column; row `r` at `c + r * ldc`.
+    pub c: *mut f32,
+    /// C row stride.
+    pub ldc: usize,
+    /// Valid columns, `1..=NR`.
+    pub cols: usize,
+}
+
+macro_rules! dispatch_rows {
+    ($rows:expr, $v:literal, $kern:ident, $t:expr, [$($r:literal)*]) => {
+        match $rows {
+            $($r => $kern::<$r, $v>($t),)*
+            _ => unreachable!("tile rows out of range"),
+        }
+    };
+}
+
+/// Runs the `family` microkernel on a `rows x t.cols` tile.
+///
+/// # Safety
+/// `family.isa()` must be supported by the CPU; `1 <= rows <= family.mr()`,
+/// `1 <= t.cols <= family.nr()`, and every pointer in `t` must be valid for the
+/// extents documented on [`TileArgs`] (reads for `a`, `b`, `bias`, `res`; writes of
+/// `cols` values on each of `rows` rows for `c`).
+#[inline]
+pub unsafe fn run_tile(family: Family, rows: usize, t: &TileArgs) {
+    match family {
+        Family::Scalar => {
+            // SAFETY: forwarded contract; the portable kernel needs no CPU feature.
+            unsafe { dispatch_rows!(rows, 1, scalar_tile, t, [1 2 3 4]) }
+        }
+        #[cfg(target_arch = "x86_64")]
+        Family::Avx2 => {
+            // SAFETY: forwarded contract, which includes AVX2 + FMA support.
+            unsafe {
+                if t.cols > 8 {
+                    dispatch_rows!(rows, 2, avx2_tile, t, [1 2 3 4 5 6])
+                } else {
+                    dispatch_rows!(rows, 1, avx2_tile, t, [1 2 3 4 5 6])
+                }
+            }
+        }
+        #[cfg(target_arch = "x86_64")]
+        Family::Avx512 => {
+            // SAFETY: forwarded contract, which includes AVX-512F support.
+            unsafe {
+                if t.cols > 16 {
+                    dispatch_rows!(rows, 2, avx512_tile, t, [1 2 3 4 5 6 7 8 9 10 11 12])
+                } else {
+                    dispatch_rows!(rows, 1, avx512_tile, t, [1 2 3 4 5 6 7 8 9 10 11 12])
+                }
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        _ => unreachable!("x86 family on a non-x86 target"),
+    }
+}
+
+/// Portable kernel: `R x 8` with `wide::f32x8` accumulators (SSE2 pairs on x86-64,
+/// NEON pairs on aarch64).
+///
+/// # Safety
+/// As [`run_tile`] with `R <= 4`, `t.cols <= 8`.
+#[inline(always)]
+unsafe fn scalar_tile<const R: usize, const V: usize>(t: &TileArgs) {
+    use wide::f32x8;
+    const MR: usize = Family::Scalar.mr();
+    const NR: usize = Family::Scalar.nr();
+    let mut acc = [f32x8::ZERO; R];
+    // SAFETY: `b` holds `taps * kc * NR` values (contract).
+    let panel = unsafe { std::slice::from_raw_parts(t.b, t.taps * t.kc * NR) };
+    for tap in 0..t.taps {
+        let mut a: [&[f32]; R] = [&[]; R];
+        for (r, row) in a.iter_mut().enumerate() {
+            // SAFETY: `a` holds `taps * MR` pointers, rows `r < R` valid for `kc` reads.
+            *row = unsafe { std::slice::from_raw_parts(*t.a.add(tap * MR + r), t.kc) };
+        }
+        let bt = &panel[tap * t.kc * NR..(tap + 1) * t.kc * NR];
+        for (kk, bw) in bt.chunks_exact(NR).enumerate() {
+            let bv = f32x8::new(bw.try_into().expect("chunk of 8"));
+            for (accr, ar) in acc.iter_mut().zip(&a) {
+                *accr = f32x8::splat(ar[kk]).mul_add(bv, *accr);
+            }
+        }
+    }
+    let cols = t.cols;
+    let bias: &[f32] = if t.bias.is_null() {
+        &[]
+    } else {
+        // SAFETY: a non-null bias holds `cols` values (contract).
+        unsafe { std::slice::from_raw_parts(t.bias, cols) }
+    };
+    for (r, accr) in acc.iter().enumerate() {
+        let mut v = accr.to_array();
+        let v = &mut v[..cols];
+        for (x, &b) in v.iter_mut().zip(bias) {
+            *x += b;
+        }
+        if !t.res.is_null() {
+            // SAFETY: residual row `r < R` holds `cols` values (contract).
+            let res = unsafe { std::slice::from_raw_parts(t.res.add(r * t.res_stride), cols) };
+            for (x, &y) in v.iter_mut().zip(res) {
+                *x += y;
+            }
+        }
+        t.act.apply_slice(v);
+        // SAFETY: C row `r < R` is valid for `cols` writes and aliases no input (contract).
+        let out = unsafe { std::slice::from_raw_parts_mut(t.c.add(r * t.ldc), cols) };
+        out.copy_from_slice(v);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+use x86::{avx2_tile, avx512_tile};
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    // Index loops over the const-size accumulator arrays are what LLVM fully unrolls
+    // into one register per element; iterator chains obscure that.
+    #![allow(clippy::needless_range_loop)]
+
+    use super::{Family, TileArgs};
+    use crate::Activation;
+    use std::arch::x86_64::*;
+
+    /// Activation on one zmm (hardswish as `x * clamp(x / 6 + 1 / 2, 0, 1)`, which
+    /// differs from PyTorch's `x * relu6(x + 3) / 6` by rounding only).
+    #[target_feature(enable = "avx512f,fma")]
+    #[inline]
+    fn act512(act: Activation, x: __m512) -> __m512 {
+        let (zero, one) = (_mm512_setzero_ps(), _mm512_set1_ps(1.0));
+        match act {
+            Activation::None => x,
+            Activation::Relu => _mm512_max_ps(x, zero),
+            Activation::Hardswish | Activation::Hardsigmoid => {
+                let s = _mm512_fmadd_ps(x, _mm512_set1_ps(1.0 / 6.0), _mm512_set1_ps(0.5));
+                let s = _mm512_min_ps(_mm512_max_ps(s, zero), one);
+                if act == Activation::Hardswish {
+                    _mm512_mul_ps(x, s)
+                } else {
+                    s
+                }
+            }
+        }
+    }
+
+    /// AVX-512 kernel: `R x 32` (`V = 2`) or `R x 16` (`V = 1`) accumulators.
+    ///
+    /// # Safety
+    /// As `run_tile` with `R <= 12`, `t.cols <= 16 * V`, and `t.cols > 16` when `V == 2`.
+    #[target_feature(enable = "avx512f,fma")]
+    pub unsafe fn avx512_tile<const R: usize, const V: usize>(t: &TileArgs) {
+        const MR: usize = Family::Avx512.mr();
+        const NR: usize = Family::Avx512.nr();
+        let mut acc = [[_mm512_setzero_ps(); V]; R];
+        let mut b = t.b;
+        for tap in 0..t.taps {
+            let mut a = [std::ptr::null::<f32>(); R];
+            for r in 0..R {
+                // SAFETY: `a` holds `taps * MR` pointers (contract).
+                a[r] = unsafe { *t.a.add(tap * MR + r) };
+            }
+            for kk in 0..t.kc {
+                let mut bv = [_mm512_setzero_ps(); V];
+                for v in 0..V {
+                    // SAFETY: the panel has `taps * kc` rows of NR values; `b` is at row
+                    // `tap * kc + kk`, and `16 * v + 16 <= NR`.
+                    bv[v] = unsafe { _mm512_loadu_ps(b.add(16 * v)) };
+                }
+                for r in 0..R {
+                    // SAFETY: row pointer `r < R` is valid for `kc` reads (contract).
+                    let x = _mm512_set1_ps(unsafe { *a[r].add(kk) });
+                    for v in 0..V {
+                        acc[r][v] = _mm512_fmadd_ps(x, bv[v], acc[r][v]);
+                    }
+                }
+                // SAFETY: stays within (or one past) the panel.
+                b = unsafe { b.add(NR) };
+            }
+        }
+        let mut mask = [0 as __mmask16; V];
+        for v in 0..V {
+            let n = t.cols.saturating_sub(16 * v).min(16);
+            mask[v] = ((1u32 << n) - 1) as __mmask16;
+        }
+        if !t.bias.is_null() {
+            for v in 0..V {
+                // SAFETY: bias holds `cols` values; masked-off lanes are not accessed, and
+                // `16 * v < cols` for every `v < V`.
+                let bias = unsafe { _mm512_maskz_loadu_ps(mask[v], t.bias.add(16 * v)) };
+                for r in 0..R {
+                    acc[r][v] = _mm512_add_ps(acc[r][v], bias);
+                }
+            }
+        }
+        for r in 0..R {
+            for v in 0..V {
+                let mut y = acc[r][v];
+                if !t.res.is_null() {
+                    // SAFETY: residual row `r` holds `cols` values; lanes past `cols` are
+                    // masked off (not accessed).
+                    let res = unsafe {
+                        _mm512_maskz_loadu_ps(mask[v], t.res.add(r * t.res_stride + 16 * v))
+                    };
+                    y = _mm512_add_ps(y, res);
+                }
+                y = act512(t.act, y);
+                // SAFETY: C row `r` is valid for `cols` writes; lanes past `cols` masked.
+                unsafe { _mm512_mask_storeu_ps(t.c.add(r * t.ldc + 16 * v), mask[v], y) };
+            }
+        }
+    }
+
+    /// Activation on one ymm (see [`act512`]).
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn act256(act: Activation, x: __m256) -> __m256 {
+        let (zero, one) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0));
+        match act {
+            Activation::None => x,
+            Activation::Relu => _mm256_max_ps(x, zero),
+            Activation::Hardswish | Activation::Hardsigmoid => {
+                let s = _mm256_fmadd_ps(x, _mm256_set1_ps(1.0 / 6.0), _mm256_set1_ps(0.5));
+                let s = _mm256_min_ps(_mm256_max_ps(s, zero), one);
+                if act == Activation::Hardswish {
+                    _mm256_mul_ps(x, s)
+                } else {
+                    s
+                }
+            }
+        }
+    }
+
+    /// Loads 8 values at `p`: plain for a full tile, masked (masked-off lanes are not
+    /// accessed) at the right edge.
+    ///
+    /// # Safety
+    /// `p` valid for reads of the lanes `mask` (or, when `full`, all 8) selects.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn load256(p: *const f32, full: bool, mask: __m256i) -> __m256 {
+        // SAFETY: forwarded contract.
+        unsafe {
+            if full {
+                _mm256_loadu_ps(p)
+            } else {
+                _mm256_maskload_ps(p, mask)
+            }
+        }
+    }
+
+    /// AVX2 kernel: `R x 16` (`V = 2`) or `R x 8` (`V = 1`) accumulators.
+    ///
+    /// # Safety
+    /// As `run_tile` with `R <= 6`, `t.cols <= 8 * V`, and `t.cols > 8` when `V == 2`.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn avx2_tile<const R: usize, const V: usize>(t: &TileArgs) {
+        const MR: usize = Family::Avx2.mr();
+        const NR: usize = Family::Avx2.nr();
+        let mut acc = [[_mm256_setzero_ps(); V]; R];
+        let mut b = t.b;
+        for tap in 0..t.taps {
+            let mut a = [std::ptr::null::<f32>(); R];
+            for r in 0..R {
+                // SAFETY: `a` holds `taps * MR` pointers (contract).
+                a[r] = unsafe { *t.a.add(tap * MR + r) };
+            }
+            for kk in 0..t.kc {
+                let mut bv = [_mm256_setzero_ps(); V];
+                for v in 0..V {
+                    // SAFETY: `b` is at panel row `tap * kc + kk`; `8 * v + 8 <= NR`.
+                    bv[v] = unsafe { _mm256_loadu_ps(b.add(8 * v)) };
+                }
+                for r in 0..R {
+                    // SAFETY: row pointer `r < R` is valid for `kc` reads (contract).
+                    let x = _mm256_set1_ps(unsafe { *a[r].add(kk) });
+                    for v in 0..V {
+                        acc[r][v] = _mm256_fmadd_ps(x, bv[v], acc[r][v]);
+                    }
+                }
+                // SAFETY: stays within (or one past) the panel.
+                b = unsafe { b.add(NR) };
+            }
+        }
+        let full = t.cols == 8 * V;
+        let mut mask = [_mm256_setzero_si256(); V];
+        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        for v in 0..V {
+            let n = t.cols.saturating_sub(8 * v).min(8) as i32;
+            mask[v] = _mm256_cmpgt_epi32(_mm256_set1_epi32(n), lane);
+        }
+        if !t.bias.is_null() {
+            for v in 0..V {
+                // SAFETY: bias holds `cols` values and `8 * v < cols` for `v < V`.
+                let bias = unsafe { load256(t.bias.add(8 * v), full, mask[v]) };
+                for r in 0..R {
+                    acc[r][v] = _mm256_add_ps(acc[r][v], bias);
+                }
+            }
+        }
+        for r in 0..R {
+            for v in 0..V {
+                let mut y = acc[r][v];
+                if !t.res.is_null() {
+                    // SAFETY: residual row `r` holds `cols` values, `8 * v < cols`.
+                    let res =
+                        unsafe { load256(t.res.add(r * t.res_stride + 8 * v), full, mask[v]) };
+                    y = _mm256_add_ps(y, res);
+                }
+                y = act256(t.act, y);
+                // SAFETY: C row `r` is valid for `cols` writes, `8 * v < cols`; the edge
+                // store is masked.
+                unsafe {
+                    let p = t.c.add(r * t.ldc + 8 * v);
+                    if full {
+                        _mm256_storeu_ps(p, y)
+                    } else {
+                        _mm256_maskstore_ps(p, mask[v], y)
+                    }
+                }
+            }
+        }
+    }
+}
