@@ -244,26 +244,10 @@ mod x86 {
     use crate::Activation;
     use std::arch::x86_64::*;
 
-    /// Activation on one zmm (hardswish as `x * clamp(x / 6 + 1 / 2, 0, 1)`, which
-    /// differs from PyTorch's `x * relu6(x + 3) / 6` by rounding only).
-    #[target_feature(enable = "avx512f,fma")]
-    #[inline]
-    fn act512(act: Activation, x: __m512) -> __m512 {
-        let (zero, one) = (_mm512_setzero_ps(), _mm512_set1_ps(1.0));
-        match act {
-            Activation::None => x,
-            Activation::Relu => _mm512_max_ps(x, zero),
-            Activation::Hardswish | Activation::Hardsigmoid => {
-                let s = _mm512_fmadd_ps(x, _mm512_set1_ps(1.0 / 6.0), _mm512_set1_ps(0.5));
-                let s = _mm512_min_ps(_mm512_max_ps(s, zero), one);
-                if act == Activation::Hardswish {
-                    _mm512_mul_ps(x, s)
-                } else {
-                    s
-                }
-            }
-        }
-    }
+    const ACT_NONE: u8 = 0;
+    const ACT_RELU: u8 = 1;
+    const ACT_HSWISH: u8 = 2;
+    const ACT_HSIGMOID: u8 = 3;
 
     /// AVX-512 kernel: `R x 32` (`V = 2`) or `R x 16` (`V = 1`) accumulators.
     ///
@@ -299,6 +283,30 @@ mod x86 {
                 b = unsafe { b.add(NR) };
             }
         }
+        // SAFETY: forwarded contract (C, bias and residual extents).
+        unsafe {
+            match t.act {
+                Activation::None => epilogue512::<R, V, ACT_NONE>(acc, t),
+                Activation::Relu => epilogue512::<R, V, ACT_RELU>(acc, t),
+                Activation::Hardswish => epilogue512::<R, V, ACT_HSWISH>(acc, t),
+                Activation::Hardsigmoid => epilogue512::<R, V, ACT_HSIGMOID>(acc, t),
+            }
+        }
+    }
+
+    /// Bias, residual, activation `ACT` and the masked store of an `R x 16V` tile. The
+    /// activation is a const so the loops have no branch and unroll fully, keeping every
+    /// accumulator in its register (a dynamically indexed tile would live in memory,
+    /// and so would the K loop's accumulators).
+    ///
+    /// # Safety
+    /// As [`avx512_tile`].
+    #[target_feature(enable = "avx512f,fma")]
+    #[inline]
+    unsafe fn epilogue512<const R: usize, const V: usize, const ACT: u8>(
+        mut acc: [[__m512; V]; R],
+        t: &TileArgs,
+    ) {
         let mut mask = [0 as __mmask16; V];
         for v in 0..V {
             let n = t.cols.saturating_sub(16 * v).min(16);
@@ -314,40 +322,42 @@ mod x86 {
                 }
             }
         }
-        for r in 0..R {
-            for v in 0..V {
-                let mut y = acc[r][v];
-                if !t.res.is_null() {
+        if !t.res.is_null() {
+            for r in 0..R {
+                for v in 0..V {
                     // SAFETY: residual row `r` holds `cols` values; lanes past `cols` are
                     // masked off (not accessed).
                     let res = unsafe {
                         _mm512_maskz_loadu_ps(mask[v], t.res.add(r * t.res_stride + 16 * v))
                     };
-                    y = _mm512_add_ps(y, res);
+                    acc[r][v] = _mm512_add_ps(acc[r][v], res);
                 }
-                y = act512(t.act, y);
-                // SAFETY: C row `r` is valid for `cols` writes; lanes past `cols` masked.
-                unsafe { _mm512_mask_storeu_ps(t.c.add(r * t.ldc + 16 * v), mask[v], y) };
             }
         }
-    }
-
-    /// Activation on one ymm (see [`act512`]).
-    #[target_feature(enable = "avx2,fma")]
-    #[inline]
-    fn act256(act: Activation, x: __m256) -> __m256 {
-        let (zero, one) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0));
-        match act {
-            Activation::None => x,
-            Activation::Relu => _mm256_max_ps(x, zero),
-            Activation::Hardswish | Activation::Hardsigmoid => {
-                let s = _mm256_fmadd_ps(x, _mm256_set1_ps(1.0 / 6.0), _mm256_set1_ps(0.5));
-                let s = _mm256_min_ps(_mm256_max_ps(s, zero), one);
-                if act == Activation::Hardswish {
-                    _mm256_mul_ps(x, s)
-                } else {
-                    s
-                }
+        let (zero, one) = (_mm512_setzero_ps(), _mm512_set1_ps(1.0));
+        let (sixth, half) = (_mm512_set1_ps(1.0 / 6.0), _mm512_set1_ps(0.5));
+        for r in 0..R {
+            for v in 0..V {
+                let x = acc[r][v];
+                // Hard-swish as `x * clamp(x / 6 + 1 / 2, 0, 1)`: PyTorch's
+                // `x * relu6(x + 3) / 6` up to rounding.
+                let y = match ACT {
+                    ACT_RELU => _mm512_max_ps(x, zero),
+                    ACT_HSWISH | ACT_HSIGMOID => {
+                        let s = _mm512_min_ps(
+                            _mm512_max_ps(_mm512_fmadd_ps(x, sixth, half), zero),
+                            one,
+                        );
+                        if ACT == ACT_HSWISH {
+                            _mm512_mul_ps(x, s)
+                        } else {
+                            s
+                        }
+                    }
+                    _ => x,
+                };
+                // SAFETY: C row `r` is valid for `cols` writes; lanes past `cols` masked.
+                unsafe { _mm512_mask_storeu_ps(t.c.add(r * t.ldc + 16 * v), mask[v], y) };
             }
         }
     }
@@ -403,6 +413,28 @@ mod x86 {
                 b = unsafe { b.add(NR) };
             }
         }
+        // SAFETY: forwarded contract (C, bias and residual extents).
+        unsafe {
+            match t.act {
+                Activation::None => epilogue256::<R, V, ACT_NONE>(acc, t),
+                Activation::Relu => epilogue256::<R, V, ACT_RELU>(acc, t),
+                Activation::Hardswish => epilogue256::<R, V, ACT_HSWISH>(acc, t),
+                Activation::Hardsigmoid => epilogue256::<R, V, ACT_HSIGMOID>(acc, t),
+            }
+        }
+    }
+
+    /// The AVX2 epilogue (see [`epilogue512`]); full tiles use plain loads and stores,
+    /// right-edge tiles masked ones.
+    ///
+    /// # Safety
+    /// As [`avx2_tile`].
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn epilogue256<const R: usize, const V: usize, const ACT: u8>(
+        mut acc: [[__m256; V]; R],
+        t: &TileArgs,
+    ) {
         let full = t.cols == 8 * V;
         let mut mask = [_mm256_setzero_si256(); V];
         let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
@@ -419,16 +451,36 @@ mod x86 {
                 }
             }
         }
-        for r in 0..R {
-            for v in 0..V {
-                let mut y = acc[r][v];
-                if !t.res.is_null() {
+        if !t.res.is_null() {
+            for r in 0..R {
+                for v in 0..V {
                     // SAFETY: residual row `r` holds `cols` values, `8 * v < cols`.
                     let res =
                         unsafe { load256(t.res.add(r * t.res_stride + 8 * v), full, mask[v]) };
-                    y = _mm256_add_ps(y, res);
+                    acc[r][v] = _mm256_add_ps(acc[r][v], res);
                 }
-                y = act256(t.act, y);
+            }
+        }
+        let (zero, one) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0));
+        let (sixth, half) = (_mm256_set1_ps(1.0 / 6.0), _mm256_set1_ps(0.5));
+        for r in 0..R {
+            for v in 0..V {
+                let x = acc[r][v];
+                let y = match ACT {
+                    ACT_RELU => _mm256_max_ps(x, zero),
+                    ACT_HSWISH | ACT_HSIGMOID => {
+                        let s = _mm256_min_ps(
+                            _mm256_max_ps(_mm256_fmadd_ps(x, sixth, half), zero),
+                            one,
+                        );
+                        if ACT == ACT_HSWISH {
+                            _mm256_mul_ps(x, s)
+                        } else {
+                            s
+                        }
+                    }
+                    _ => x,
+                };
                 // SAFETY: C row `r` is valid for `cols` writes, `8 * v < cols`; the edge
                 // store is masked.
                 unsafe {
