@@ -175,11 +175,105 @@ mod tests {
     use crate::conv_ref::{conv2d_ref, max_rel_err, test_values};
     use crate::Activation;
 
+    const ACTS: [Activation; 4] = [
+        Activation::None,
+        Activation::Relu,
+        Activation::Hardswish,
+        Activation::Hardsigmoid,
+    ];
+
+    /// As the GEMM tests: 1e-5 of `max(1, |ref|)`, widened for long reductions.
+    fn tol(k: usize) -> f32 {
+        1e-5 * (k as f32 / 256.0).sqrt().max(1.0)
+    }
+
+    /// `(h, w, ic, oc, k, stride, pad, groups, dil)`.
+    type Shape = (
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+    );
+
+    /// One conv case against the reference on every supported path, with the output
+    /// pixels computed in several range splits (as threads would), strided input,
+    /// output and residual views, and the given epilogue.
+    fn check(shape: Shape, n: usize, case: u32, act: Activation, bias: bool, res: bool) {
+        let (h, w, ic, oc, k, s, p, groups, dil) = shape;
+        let mut geom = ConvGeom::square(k, s, p);
+        geom.dh = dil;
+        geom.dw = dil;
+        let (oh, ow) = geom.output_size(h, w).unwrap();
+        let in_stride = ic + (case as usize % 3);
+        let out_stride = oc + (case as usize % 2) * 3;
+        let res_stride = oc + (case as usize % 4);
+        let iv = Nhwc {
+            n,
+            h,
+            w,
+            c: ic,
+            stride: in_stride,
+        };
+        let ov = Nhwc {
+            n,
+            h: oh,
+            w: ow,
+            c: oc,
+            stride: out_stride,
+        };
+        let total = ov.pixels();
+        let x = test_values(iv.min_len(), case, 1.0);
+        let wt = test_values(oc * (ic / groups) * k * k, case + 7, 0.5);
+        let bias_v = test_values(oc, case + 9, 0.5);
+        let res_v = test_values((total - 1) * res_stride + oc, case + 11, 1.0);
+        let ep = Epilogue {
+            bias: bias.then_some(&bias_v[..]),
+            act,
+            residual: res.then_some((&res_v[..], res_stride)),
+        };
+        let mut want = vec![0.25; ov.min_len()];
+        conv2d_ref(&x, iv, &wt, oc, groups, geom, &ep, &mut want, ov);
+        let kdim = k * k * ic / groups;
+        // Whole range; halves; pieces of 1, 5 and 13 pixels (none MR-aligned).
+        let mut splits: Vec<Vec<usize>> = vec![vec![0, total], vec![0, total / 2, total]];
+        for piece in [1usize, 5, 13] {
+            let mut cuts: Vec<usize> = (0..total).step_by(piece).collect();
+            cuts.push(total);
+            splits.push(cuts);
+        }
+        for isa in Isa::supported() {
+            let cw = ConvWeights::from_oihw(&wt, oc, ic, groups, geom, isa);
+            assert_eq!(cw.oc(), oc);
+            for cuts in &splits {
+                let mut got = vec![0.25; ov.min_len()];
+                for win in cuts.windows(2) {
+                    let (lo, hi) = (win[0], win[1]);
+                    let ep_part = Epilogue {
+                        residual: ep.residual.map(|(r, rs)| (&r[lo * rs..], rs)),
+                        ..ep
+                    };
+                    let out = &mut got[lo * out_stride..];
+                    conv2d_igemm_f32(isa, &x, iv, &cw, &ep_part, out, ov, lo..hi);
+                }
+                let e = max_rel_err(&got, &want);
+                assert!(
+                    e <= tol(kdim),
+                    "case {case} {shape:?} n={n} {act:?} bias={bias} res={res} isa {isa} \
+                     {} pieces: err {e}",
+                    cuts.len() - 1
+                );
+            }
+        }
+    }
+
     #[test]
     fn igemm_matches_reference() {
-        let mut case = 0u32;
-        // (h, w, ic, oc, k, stride, pad, groups, dil)
-        let shapes = [
+        let shapes: [Shape; 17] = [
             (5, 7, 3, 8, 3, 2, 1, 1, 1),
             (9, 9, 3, 24, 3, 2, 1, 1, 1),
             (8, 6, 4, 9, 7, 2, 3, 1, 1),
@@ -189,63 +283,50 @@ mod tests {
             (10, 3, 8, 8, 5, 1, 2, 4, 1),
             (1, 1, 5, 3, 3, 1, 1, 1, 1),
             (3, 3, 2, 5, 3, 1, 0, 1, 1),
+            // Output channels around every panel width and its half.
+            (6, 5, 7, 31, 3, 1, 1, 1, 1),
+            (6, 5, 7, 32, 3, 1, 1, 1, 1),
+            (5, 6, 9, 33, 3, 2, 1, 1, 1),
+            (4, 7, 12, 65, 3, 1, 1, 1, 1),
+            // Grouped with panel-edge groups; 1x1 strided; large channel counts.
+            (5, 5, 34, 66, 3, 1, 1, 2, 1),
+            (7, 7, 20, 40, 1, 2, 0, 1, 1),
+            (4, 4, 130, 70, 3, 1, 1, 1, 1),
+            // The ResNet stem shape, small: 7x7 stride 2, 3 input channels.
+            (19, 17, 3, 64, 7, 2, 3, 1, 1),
         ];
-        for &(h, w, ic, oc, k, s, p, groups, dil) in &shapes {
+        let mut case = 0u32;
+        for &shape in &shapes {
             for &n in &[1usize, 2] {
                 case += 1;
-                let mut geom = ConvGeom::square(k, s, p);
-                geom.dh = dil;
-                geom.dw = dil;
-                let (oh, ow) = geom.output_size(h, w).unwrap();
-                let in_stride = ic + (case as usize % 3);
-                let out_stride = oc + (case as usize % 2) * 3;
-                let iv = Nhwc {
-                    n,
-                    h,
-                    w,
-                    c: ic,
-                    stride: in_stride,
-                };
-                let ov = Nhwc {
-                    n,
-                    h: oh,
-                    w: ow,
-                    c: oc,
-                    stride: out_stride,
-                };
-                let x = test_values(iv.min_len(), case, 1.0);
-                let wt = test_values(oc * (ic / groups) * k * k, case + 7, 0.5);
-                let bias = test_values(oc, case + 9, 0.5);
-                let res = test_values(ov.min_len(), case + 11, 1.0);
-                let ep = Epilogue {
-                    bias: Some(&bias),
-                    act: Activation::Relu,
-                    residual: Some((&res, out_stride)),
-                };
-                let mut want = vec![0.0; ov.min_len()];
-                conv2d_ref(&x, iv, &wt, oc, groups, geom, &ep, &mut want, ov);
-                for isa in Isa::supported() {
-                    let cw = ConvWeights::from_oihw(&wt, oc, ic, groups, geom, isa);
-                    let mut got = vec![0.0; ov.min_len()];
-                    // Two halves, as two threads would run them.
-                    let total = ov.pixels();
-                    let mid = total / 2;
-                    let (lo, hi) = got.split_at_mut(mid * out_stride);
-                    let ep_lo = ep;
-                    let ep_hi = Epilogue {
-                        residual: Some((&res[mid * out_stride..], out_stride)),
-                        ..ep
-                    };
-                    conv2d_igemm_f32(isa, &x, iv, &cw, &ep_lo, lo, ov, 0..mid);
-                    conv2d_igemm_f32(isa, &x, iv, &cw, &ep_hi, hi, ov, mid..total);
-                    let e = max_rel_err(&got, &want);
-                    assert!(
-                        e < 1e-5,
-                        "case {case} {:?} isa {isa}: err {e}",
-                        (h, w, ic, oc, k, s, p, groups)
-                    );
-                }
+                let act = ACTS[case as usize % 4];
+                check(shape, n, case, act, case % 3 != 1, case % 2 == 0);
             }
+        }
+    }
+
+    /// Every activation, with and without bias and residual, on one 3x3 shape.
+    #[test]
+    fn igemm_every_epilogue() {
+        let mut case = 100u32;
+        for act in ACTS {
+            for (bias, res) in [(false, false), (true, false), (false, true), (true, true)] {
+                case += 1;
+                check((6, 7, 10, 37, 3, 1, 1, 1, 1), 1, case, act, bias, res);
+            }
+        }
+    }
+
+    #[test]
+    fn empty_range_writes_nothing() {
+        let geom = ConvGeom::square(3, 1, 1);
+        let iv = Nhwc::dense(1, 4, 4, 2);
+        let ov = Nhwc::dense(1, 4, 4, 3);
+        let cw = ConvWeights::from_oihw(&[1.0; 54], 3, 2, 1, geom, Isa::Scalar);
+        let x = vec![1.0; iv.min_len()];
+        for isa in Isa::supported() {
+            let mut out: Vec<f32> = vec![];
+            conv2d_igemm_f32(isa, &x, iv, &cw, &Epilogue::none(), &mut out, ov, 5..5);
         }
     }
 }

@@ -262,40 +262,91 @@ pub fn gemm_f32_ref(
 mod tests {
     use super::*;
     use crate::conv_ref::{max_rel_err, test_values};
-    use crate::Activation;
 
+    const ACTS: [Activation; 4] = [
+        Activation::None,
+        Activation::Relu,
+        Activation::Hardswish,
+        Activation::Hardsigmoid,
+    ];
+
+    /// Tolerance of the `max(1, |ref|)`-relative error: 1e-5, widened for long K by
+    /// the growth of f32 dot-product rounding (the kernels use FMA and a different
+    /// summation split than the plain reference; both round).
+    fn tol(k: usize) -> f32 {
+        1e-5 * (k as f32 / 256.0).sqrt().max(1.0)
+    }
+
+    /// One GEMM case against the reference on every supported path (and, on each path,
+    /// with B packed for every narrower path too): strided A, C and residual, bias,
+    /// residual and activation as given. C's gap columns must stay untouched.
+    fn check(m: usize, k: usize, n: usize, case: u32, act: Activation, bias: bool, res: bool) {
+        let lda = k + (case as usize % 3);
+        let ldc = n + (case as usize % 2) * 5;
+        let rs = n + (case as usize % 4);
+        let a = test_values(m * lda, case, 1.0);
+        let b = test_values(k * n, case + 1000, 1.0);
+        let bias_v = test_values(n, case + 2000, 1.0);
+        let res_v = test_values(m * rs, case + 3000, 2.0);
+        let ep = Epilogue {
+            bias: bias.then_some(&bias_v[..]),
+            act,
+            residual: res.then_some((&res_v[..], rs)),
+        };
+        let mut want = vec![0.5f32; m * ldc];
+        gemm_f32_ref(m, k, n, &a, lda, &b, &ep, &mut want, ldc);
+        for isa in Isa::supported() {
+            for pack_isa in Isa::supported().into_iter().filter(|&p| p <= isa) {
+                let packed =
+                    PackedB::pack_with(k, n, PackedB::nr_for(pack_isa), |kk, j| b[kk * n + j]);
+                let mut got = vec![0.5f32; m * ldc];
+                gemm_f32(isa, m, &a, lda, &packed, &ep, &mut got, ldc);
+                let e = max_rel_err(&got, &want);
+                assert!(
+                    e <= tol(k),
+                    "m={m} k={k} n={n} lda={lda} ldc={ldc} rs={rs} {act:?} bias={bias} \
+                     res={res} isa={isa} packed for {pack_isa}: err {e}"
+                );
+            }
+        }
+    }
+
+    /// Every tile edge of every family: rows around MR (4, 6, 12), columns around NR
+    /// (8, 16, 32) and its half (the one-vector kernels), short and odd K.
     #[test]
-    fn gemm_matches_reference_over_shapes() {
-        let acts = [Activation::None, Activation::Relu, Activation::Hardswish];
+    fn gemm_matches_reference_at_tile_edges() {
+        let ms = [1usize, 2, 3, 4, 5, 6, 7, 11, 12, 13, 25];
+        let ns = [1usize, 2, 3, 7, 8, 9, 15, 16, 17, 31, 32, 33, 65];
+        let ks = [0usize, 1, 2, 3, 17, 64];
         let mut case = 0u32;
-        for &m in &[1usize, 3, 4, 5, 17, 64] {
-            for &k in &[1usize, 3, 8, 13, 64, 100] {
-                for &n in &[1usize, 7, 8, 9, 24, 33] {
+        for &m in &ms {
+            for &n in &ns {
+                for &k in &ks {
                     case += 1;
-                    let lda = k + (case as usize % 3);
-                    let ldc = n + (case as usize % 2) * 5;
-                    let a = test_values(m * lda, case, 1.0);
-                    let b = test_values(k * n, case + 1000, 1.0);
-                    let bias = test_values(n, case + 2000, 1.0);
-                    let res = test_values(m * ldc, case + 3000, 1.0);
-                    let act = acts[case as usize % 3];
-                    let with_res = case % 2 == 0;
-                    let ep = Epilogue {
-                        bias: Some(&bias),
-                        act,
-                        residual: if with_res { Some((&res, ldc)) } else { None },
-                    };
-                    let mut want = vec![0.5f32; m * ldc];
-                    gemm_f32_ref(m, k, n, &a, lda, &b, &ep, &mut want, ldc);
-                    for isa in Isa::supported() {
-                        let packed =
-                            PackedB::pack_with(k, n, PackedB::nr_for(isa), |kk, j| b[kk * n + j]);
-                        let mut got = vec![0.5f32; m * ldc];
-                        gemm_f32(isa, m, &a, lda, &packed, &ep, &mut got, ldc);
-                        let e = max_rel_err(&got, &want);
-                        assert!(e < 1e-5, "m={m} k={k} n={n} isa={isa}: err {e}");
-                    }
+                    let act = ACTS[case as usize % 4];
+                    check(m, k, n, case, act, case % 3 != 0, case % 2 == 0);
                 }
+            }
+        }
+    }
+
+    /// Large dimensions (many row tiles, many panels, long K, panel blocking) with
+    /// every activation.
+    #[test]
+    fn gemm_matches_reference_large() {
+        let shapes = [
+            (1000, 37, 100),
+            (1000, 3, 33),
+            (37, 1000, 65),
+            (13, 1000, 1000),
+            (64, 464, 1024),
+            (100, 4608, 40),
+        ];
+        let mut case = 5000u32;
+        for &(m, k, n) in &shapes {
+            for act in ACTS {
+                case += 1;
+                check(m, k, n, case, act, true, case % 2 == 0);
             }
         }
     }
@@ -303,9 +354,39 @@ mod tests {
     #[test]
     fn from_out_in_is_transpose() {
         let w = test_values(6, 1, 1.0); // n=2, k=3
-        let p = PackedB::from_out_in(&w, 2, 3, Isa::Scalar);
-        assert_eq!(p.panel(0)[0], w[0]);
-        assert_eq!(p.panel(0)[1], w[3]);
-        assert_eq!(p.panel(0)[8], w[1]);
+        for isa in Isa::ALL {
+            let p = PackedB::from_out_in(&w, 2, 3, isa);
+            let nr = PackedB::nr_for(isa);
+            assert_eq!(p.nr, nr);
+            assert_eq!(p.data.len(), 3 * nr);
+            assert_eq!(p.panel(0)[0], w[0]);
+            assert_eq!(p.panel(0)[1], w[3]);
+            assert_eq!(p.panel(0)[nr], w[1]);
+            assert_eq!(p.panel(0)[2], 0.0, "padding columns are zero");
+        }
+    }
+
+    #[test]
+    fn panel_widths_per_isa() {
+        assert_eq!(PackedB::nr_for(Isa::Scalar), 8);
+        assert_eq!(PackedB::nr_for(Isa::Avx2), 16);
+        assert_eq!(PackedB::nr_for(Isa::Avx512), 32);
+    }
+
+    #[test]
+    #[should_panic(expected = "packed for")]
+    fn wider_packing_than_isa_is_rejected() {
+        let p = PackedB::pack_with(2, 2, 32, |_, _| 1.0);
+        let mut c = vec![0.0; 2];
+        gemm_f32(
+            Isa::Scalar,
+            1,
+            &[1.0, 1.0],
+            2,
+            &p,
+            &Epilogue::none(),
+            &mut c,
+            2,
+        );
     }
 }
