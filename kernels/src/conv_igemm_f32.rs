@@ -124,7 +124,10 @@ pub fn conv2d_igemm_f32(
     let hw = oh * ow;
     for (gi, packed) in w.packed.iter().enumerate() {
         assert!(packed.nr == nr && packed.k == taps * icg && packed.n == w.ocg);
-        assert_eq!(packed.data.len(), packed.panels() * packed.k * nr);
+        assert_eq!(
+            packed.data.len(),
+            packed.offset + packed.panels() * packed.k * nr
+        );
         let ic0 = gi * icg;
         let ch = gi * w.ocg;
         let nullable = |q: *const f32| if q.is_null() { q } else { q.wrapping_add(ch) };

@@ -24,7 +24,12 @@ use crate::{Activation, Epilogue, Isa};
 pub const L2_B_BYTES: usize = 1 << 20;
 
 /// B (`k x n`) packed into `ceil(n / nr)` panels, each `k x nr`, row-major, zero-padded.
-#[derive(Clone, Debug)]
+///
+/// Panel 0 starts at `data[offset]`, on a 64-byte boundary (`offset < 16` leading zeros):
+/// an AVX-512 microkernel loads each B row of a 32-wide panel as two whole cache lines
+/// instead of two line-splitting loads (measured 7-15% on the layer shapes). `Clone`
+/// re-aligns the copy.
+#[derive(Debug)]
 pub struct PackedB {
     /// Reduction length.
     pub k: usize,
@@ -32,8 +37,33 @@ pub struct PackedB {
     pub n: usize,
     /// Panel width (columns per panel).
     pub nr: usize,
-    /// `panels * k * nr` values.
+    /// `offset` padding values, then `panels * k * nr` packed values.
     pub data: Vec<f32>,
+    /// Index of panel 0 in `data`.
+    pub offset: usize,
+}
+
+/// A zeroed buffer of `len` values whose element `offset` is 64-byte aligned.
+fn aligned_zeros(len: usize) -> (Vec<f32>, usize) {
+    let mut data = vec![0.0f32; len + 15];
+    let offset = data.as_ptr().align_offset(64).min(15);
+    data.truncate(offset + len);
+    (data, offset)
+}
+
+impl Clone for PackedB {
+    fn clone(&self) -> PackedB {
+        let len = self.data.len() - self.offset;
+        let (mut data, offset) = aligned_zeros(len);
+        data[offset..].copy_from_slice(&self.data[self.offset..]);
+        PackedB {
+            k: self.k,
+            n: self.n,
+            nr: self.nr,
+            data,
+            offset,
+        }
+    }
 }
 
 impl PackedB {
@@ -47,18 +77,25 @@ impl PackedB {
     pub fn pack_with(k: usize, n: usize, nr: usize, b: impl Fn(usize, usize) -> f32) -> PackedB {
         assert!(nr > 0, "panel width 0");
         let panels = n.div_ceil(nr);
-        let mut data = vec![0.0f32; panels * k * nr];
+        let (mut data, offset) = aligned_zeros(panels * k * nr);
+        let packed = &mut data[offset..];
         for p in 0..panels {
             for kk in 0..k {
                 for j in 0..nr {
                     let col = p * nr + j;
                     if col < n {
-                        data[(p * k + kk) * nr + j] = b(kk, col);
+                        packed[(p * k + kk) * nr + j] = b(kk, col);
                     }
                 }
             }
         }
-        PackedB { k, n, nr, data }
+        PackedB {
+            k,
+            n,
+            nr,
+            data,
+            offset,
+        }
     }
 
     /// Packs PyTorch-layout weights `w[n][k]` (a Linear's or 1x1 conv's `[out][in]`).
@@ -75,7 +112,8 @@ impl PackedB {
     /// Panel `p` (`k * nr` values).
     #[inline]
     pub fn panel(&self, p: usize) -> &[f32] {
-        &self.data[p * self.k * self.nr..(p + 1) * self.k * self.nr]
+        let len = self.k * self.nr;
+        &self.data[self.offset + p * len..self.offset + (p + 1) * len]
     }
 }
 
@@ -179,7 +217,7 @@ pub fn gemm_f32(
     );
     assert_eq!(
         b.data.len(),
-        b.panels() * k * b.nr,
+        b.offset + b.panels() * k * b.nr,
         "gemm: PackedB data length"
     );
     if m == 0 || n == 0 {
@@ -311,11 +349,11 @@ mod tests {
         }
     }
 
-    /// Every tile edge of every family: rows around MR (4, 6, 12), columns around NR
+    /// Every tile edge of every family: rows around MR (4, 6, 14), columns around NR
     /// (8, 16, 32) and its half (the one-vector kernels), short and odd K.
     #[test]
     fn gemm_matches_reference_at_tile_edges() {
-        let ms = [1usize, 2, 3, 4, 5, 6, 7, 11, 12, 13, 25];
+        let ms = [1usize, 2, 3, 4, 5, 6, 7, 11, 13, 14, 15, 29];
         let ns = [1usize, 2, 3, 7, 8, 9, 15, 16, 17, 31, 32, 33, 65];
         let ks = [0usize, 1, 2, 3, 17, 64];
         let mut case = 0u32;
@@ -358,11 +396,27 @@ mod tests {
             let p = PackedB::from_out_in(&w, 2, 3, isa);
             let nr = PackedB::nr_for(isa);
             assert_eq!(p.nr, nr);
-            assert_eq!(p.data.len(), 3 * nr);
+            assert_eq!(p.data.len(), p.offset + 3 * nr);
+            assert_eq!(
+                p.panel(0).as_ptr() as usize % 64,
+                0,
+                "panels are line-aligned"
+            );
             assert_eq!(p.panel(0)[0], w[0]);
             assert_eq!(p.panel(0)[1], w[3]);
             assert_eq!(p.panel(0)[nr], w[1]);
             assert_eq!(p.panel(0)[2], 0.0, "padding columns are zero");
+        }
+    }
+
+    #[test]
+    fn clone_realigns_and_keeps_panels() {
+        let p = PackedB::pack_with(5, 40, 32, |k, n| (k * 100 + n) as f32);
+        let copies: Vec<PackedB> = (0..8).map(|_| p.clone()).collect();
+        for q in &copies {
+            assert_eq!(q.panel(0).as_ptr() as usize % 64, 0);
+            assert_eq!(q.panel(1), p.panel(1));
+            assert_eq!(q.panel(0), p.panel(0));
         }
     }
 

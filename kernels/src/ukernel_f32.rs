@@ -10,7 +10,7 @@
 //!
 //! | family  | ISA        | MR | NR | accumulators                  |
 //! |---------|------------|----|----|-------------------------------|
-//! | Avx512  | AVX-512F   | 12 | 32 | 12 x 2 zmm (24 of 32)         |
+//! | Avx512  | AVX-512F   | 14 | 32 | 14 x 2 zmm (28 of 32)         |
 //! | Avx2    | AVX2 + FMA | 6  | 16 | 6 x 2 ymm (12 of 16)          |
 //! | Scalar  | portable   | 4  | 8  | 4 x `wide::f32x8`             |
 //!
@@ -24,7 +24,7 @@
 use crate::{Activation, Isa};
 
 /// Largest MR of any family (sizes the caller's row-pointer arrays).
-pub const MAX_MR: usize = 12;
+pub const MAX_MR: usize = 14;
 
 /// A microkernel family: an MR x NR tile shape and the ISA it needs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -33,7 +33,7 @@ pub enum Family {
     Scalar,
     /// AVX2 + FMA, 6 x 16.
     Avx2,
-    /// AVX-512F, 12 x 32.
+    /// AVX-512F, 14 x 32.
     Avx512,
 }
 
@@ -84,7 +84,7 @@ impl Family {
         match self {
             Family::Scalar => 4,
             Family::Avx2 => 6,
-            Family::Avx512 => 12,
+            Family::Avx512 => 14,
         }
     }
 
@@ -166,9 +166,9 @@ pub unsafe fn run_tile(family: Family, rows: usize, t: &TileArgs) {
             // SAFETY: forwarded contract, which includes AVX-512F support.
             unsafe {
                 if t.cols > 16 {
-                    dispatch_rows!(rows, 2, avx512_tile, t, [1 2 3 4 5 6 7 8 9 10 11 12])
+                    dispatch_rows!(rows, 2, avx512_tile, t, [1 2 3 4 5 6 7 8 9 10 11 12 13 14])
                 } else {
-                    dispatch_rows!(rows, 1, avx512_tile, t, [1 2 3 4 5 6 7 8 9 10 11 12])
+                    dispatch_rows!(rows, 1, avx512_tile, t, [1 2 3 4 5 6 7 8 9 10 11 12 13 14])
                 }
             }
         }
@@ -252,7 +252,7 @@ mod x86 {
     /// AVX-512 kernel: `R x 32` (`V = 2`) or `R x 16` (`V = 1`) accumulators.
     ///
     /// # Safety
-    /// As `run_tile` with `R <= 12`, `t.cols <= 16 * V`, and `t.cols > 16` when `V == 2`.
+    /// As `run_tile` with `R <= 14`, `t.cols <= 16 * V`, and `t.cols > 16` when `V == 2`.
     #[target_feature(enable = "avx512f,fma")]
     pub unsafe fn avx512_tile<const R: usize, const V: usize>(t: &TileArgs) {
         const MR: usize = Family::Avx512.mr();
