@@ -43,7 +43,7 @@ impl ConvWeights {
         geom: ConvGeom,
         isa: Isa,
     ) -> ConvWeights {
-        assert!(groups > 0 && ic % groups == 0 && oc % groups == 0);
+        assert!(groups > 0 && ic.is_multiple_of(groups) && oc.is_multiple_of(groups));
         let (icg, ocg) = (ic / groups, oc / groups);
         let taps = geom.kh * geom.kw;
         assert_eq!(w.len(), oc * icg * taps);
@@ -357,7 +357,7 @@ mod tests {
             for &n in &[1usize, 2] {
                 case += 1;
                 let act = ACTS[case as usize % 4];
-                check(shape, n, case, act, case % 3 != 1, case % 2 == 0);
+                check(shape, n, case, act, case % 3 != 1, case.is_multiple_of(2));
             }
         }
     }

@@ -29,7 +29,7 @@ pub fn conv2d_ref(
         (out_view.n, out_view.h, out_view.w, out_view.c),
         (in_view.n, oh, ow, oc)
     );
-    assert!(groups > 0 && in_view.c % groups == 0 && oc % groups == 0);
+    assert!(groups > 0 && in_view.c.is_multiple_of(groups) && oc.is_multiple_of(groups));
     in_view.check(input.len(), "conv2d_ref input");
     out_view.check(out.len(), "conv2d_ref output");
     let icg = in_view.c / groups;

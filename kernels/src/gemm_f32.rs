@@ -362,7 +362,15 @@ mod tests {
                 for &k in &ks {
                     case += 1;
                     let act = ACTS[case as usize % 4];
-                    check(m, k, n, case, act, case % 3 != 0, case % 2 == 0);
+                    check(
+                        m,
+                        k,
+                        n,
+                        case,
+                        act,
+                        !case.is_multiple_of(3),
+                        case.is_multiple_of(2),
+                    );
                 }
             }
         }

@@ -12,6 +12,14 @@
 //! Every optimised kernel has a plain scalar reference beside it (`*_ref`), and the
 //! tests compare the two over many shapes.
 
+// Kernel entry points take raw slices plus their shapes, strides and epilogue (no
+// descriptor structs in the hot call path), so argument lists are long by design.
+#![allow(clippy::too_many_arguments)]
+// The crate's MSRV is 1.89 (AVX-512 intrinsics), where clippy asks for
+// `is_multiple_of`; eltwise_f32.rs (being reworked on another branch) still uses `%`.
+// Drop this once it is converted.
+#![allow(clippy::manual_is_multiple_of)]
+
 pub mod activation;
 pub mod conv_igemm_f32;
 pub mod conv_ref;

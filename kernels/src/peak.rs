@@ -9,24 +9,34 @@ use crate::Isa;
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
-/// FMAs per accumulator per inner call (long enough to amortise the clock reads).
-const STEPS: usize = 1 << 16;
+/// FMAs per accumulator per inner call (~50 us: amortises the clock reads).
+const STEPS: usize = 1 << 12;
 
 /// Measures the peak single-thread f32 GFLOP/s of `isa`'s vector FMA for about
-/// `millis` milliseconds (on the calling thread, so pin it for a stable number).
+/// `millis` milliseconds (on the calling thread).
+///
+/// The time is cut into windows of about 10 ms and the best window counts: on a shared
+/// or virtualised machine a neighbour (or an SMT sibling using the same FMA ports) only
+/// ever lowers a window's rate, so the best one is the closest to the core's peak.
 ///
 /// Panics when the CPU does not support `isa`.
 pub fn measure_fma_peak_gflops(isa: Isa, millis: u64) -> f64 {
     assert!(isa.is_supported(), "{isa} is not supported by this CPU");
     let budget = Duration::from_millis(millis.max(1));
+    let window = budget.min(Duration::from_millis(10));
     // One untimed call to reach the steady clock and wake the wide units.
     black_box(run(isa));
     let start = Instant::now();
-    let mut flops = 0u64;
+    let mut best = 0.0f64;
     while start.elapsed() < budget {
-        flops += run(isa);
+        let w0 = Instant::now();
+        let mut flops = 0u64;
+        while w0.elapsed() < window {
+            flops += run(isa);
+        }
+        best = best.max(flops as f64 / w0.elapsed().as_secs_f64() / 1e9);
     }
-    flops as f64 / start.elapsed().as_secs_f64() / 1e9
+    best
 }
 
 /// One timed block; returns the FLOPs it did.
