@@ -272,6 +272,13 @@ mod x86 {
                     // `tap * kc + kk`, and `16 * v + 16 <= NR`.
                     bv[v] = unsafe { _mm512_loadu_ps(b.add(16 * v)) };
                 }
+                // Prefetch the B row 8 steps ahead (both lines): when the panel comes from
+                // L3 (the 4608-deep ResNet 3x3 at 512 channels) this measured +10-20%; no
+                // change on L2-resident panels. A prefetch never faults, so running past
+                // the panel's end is harmless (and the address is never dereferenced).
+                let ahead = b.wrapping_add(8 * NR);
+                _mm_prefetch::<_MM_HINT_T0>(ahead as *const i8);
+                _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(16) as *const i8);
                 for r in 0..R {
                     // SAFETY: row pointer `r < R` is valid for `kc` reads (contract).
                     let x = _mm512_set1_ps(unsafe { *a[r].add(kk) });
