@@ -7,9 +7,12 @@
 //! No im2col buffer: for each tile of `MR` output pixels and each tap, the microkernel
 //! gets one A row per pixel pointing straight at the `icg` input channels under that
 //! tap, or at a shared zero row where the tap falls in the padding (XNNPACK's
-//! indirection idea, computed per tile instead of stored). The epilogue is fused.
+//! indirection idea, computed per tile instead of stored, once for all the output
+//! channels of the tile). The microkernels are the GEMM's ([`crate::ukernel_f32`]), with
+//! one tap per kernel position; the epilogue is fused.
 
-use crate::gemm_f32::{store_tile, ukernel_scalar_4x8, PackedB, MR};
+use crate::gemm_f32::{run_tiles, tile_out, PackedB};
+use crate::ukernel_f32::Family;
 use crate::{ConvGeom, Epilogue, Isa, Nhwc};
 use std::ops::Range;
 
@@ -26,6 +29,7 @@ pub struct ConvWeights {
     pub ocg: usize,
     /// One packed B per group.
     pub packed: Vec<PackedB>,
+    /// `kw * icg` zeros: the A row of a tap (or a merged kernel row) in the padding.
     zeros: Vec<f32>,
 }
 
@@ -39,7 +43,7 @@ impl ConvWeights {
         geom: ConvGeom,
         isa: Isa,
     ) -> ConvWeights {
-        assert!(groups > 0 && ic % groups == 0 && oc % groups == 0);
+        assert!(groups > 0 && ic.is_multiple_of(groups) && oc.is_multiple_of(groups));
         let (icg, ocg) = (ic / groups, oc / groups);
         let taps = geom.kh * geom.kw;
         assert_eq!(w.len(), oc * icg * taps);
@@ -58,7 +62,7 @@ impl ConvWeights {
             icg,
             ocg,
             packed,
-            zeros: vec![0.0; icg],
+            zeros: vec![0.0; icg * geom.kw],
         }
     }
 
@@ -83,7 +87,6 @@ pub fn conv2d_igemm_f32(
     out_view: Nhwc,
     pixels: Range<usize>,
 ) {
-    let _ = isa; // Portable microkernel on every path until the SIMD ones land.
     let g = w.geom;
     let (oh, ow) = g
         .output_size(in_view.h, in_view.w)
@@ -93,10 +96,15 @@ pub fn conv2d_igemm_f32(
         (in_view.n, oh, ow, w.oc())
     );
     assert_eq!(in_view.c, w.icg * w.groups);
+    assert_eq!(w.packed.len(), w.groups);
     assert!(pixels.end <= out_view.pixels());
+    assert!(
+        out_view.stride >= out_view.c,
+        "conv output stride < channels"
+    );
     in_view.check(input.len(), "conv input");
     let npix = pixels.len();
-    if npix == 0 {
+    if npix == 0 || w.oc() == 0 {
         return;
     }
     assert!(
@@ -104,62 +112,116 @@ pub fn conv2d_igemm_f32(
         "conv output too short"
     );
     let icg = w.icg;
-    let zero: &[f32] = &w.zeros;
+    let nr = w.packed[0].nr;
+    let family = Family::for_panels(isa, nr);
+    let mr = family.mr();
+    assert!(w.zeros.len() >= icg * g.kw);
+    let zero = w.zeros.as_ptr();
+    let out_all = tile_out(ep, npix, w.oc(), out.as_mut_ptr(), out_view.stride);
+    let hw = oh * ow;
+    // Row merging: when the input is dense (pixel stride == channels, so one group) and
+    // the kernel undilated in x, the `kw` taps of kernel row `ky` read `kw * icg`
+    // consecutive input values, which are also consecutive in K (`k = tap * icg + ic`).
+    // They become one tap of `kc = kw * icg`: a 7x7 stem over 3 channels runs 7 taps of
+    // 21 instead of 49 taps of 3. Pixels whose row window crosses the left or right
+    // padding get a copy of the window with zeros, in `scratch`. Only for few input
+    // channels, where the per-tap pointer reloads dominate (measured: the 7x7x3 stem
+    // 43 -> 127 GFLOP/s on AVX-512; no gain at 64+ channels, which pay the copies).
+    let merge = g.dw == 1 && g.kw > 1 && in_view.stride == icg && w.groups == 1 && icg < 32;
+    let (taps, kc) = if merge {
+        (g.kh, g.kw * icg)
+    } else {
+        (g.kh * g.kw, icg)
+    };
+    // One pointer per (tap, tile row): computed once per row tile, reused by every
+    // panel. Allocated once per call, not per tile.
+    let mut ptrs = vec![zero; taps * mr];
+    let mut scratch = vec![0.0f32; if merge { mr * g.kh * kc } else { 0 }];
     for (gi, packed) in w.packed.iter().enumerate() {
+        assert!(packed.nr == nr && packed.k == taps * kc && packed.n == w.ocg);
+        assert_eq!(
+            packed.data.len(),
+            packed.offset + packed.panels() * packed.k * nr
+        );
         let ic0 = gi * icg;
-        for p in 0..packed.panels() {
-            let panel = packed.panel(p);
-            let ch0 = p * packed.nr;
-            let cols = (w.ocg - ch0).min(packed.nr);
-            let mut i = 0;
-            while i < npix {
-                let rows = (npix - i).min(MR);
-                let mut coords = [(0usize, 0isize, 0isize); MR];
-                for (m, c) in coords.iter_mut().enumerate().take(rows) {
-                    let q = pixels.start + i + m;
-                    let (b, rem) = (q / (oh * ow), q % (oh * ow));
-                    let (oy, ox) = (rem / ow, rem % ow);
-                    *c = (
-                        b,
-                        (oy * g.sh) as isize - g.ph as isize,
-                        (ox * g.sw) as isize - g.pw as isize,
-                    );
-                }
-                let mut acc = [[0.0f32; 8]; MR];
-                for ky in 0..g.kh {
-                    for kx in 0..g.kw {
-                        let t = ky * g.kw + kx;
-                        let mut rows_a = [zero; MR];
-                        for (m, slot) in rows_a.iter_mut().enumerate().take(rows) {
-                            let (b, y0, x0) = coords[m];
-                            let iy = y0 + (ky * g.dh) as isize;
-                            let ix = x0 + (kx * g.dw) as isize;
-                            if iy >= 0
-                                && ix >= 0
-                                && (iy as usize) < in_view.h
-                                && (ix as usize) < in_view.w
-                            {
-                                let at = ((b * in_view.h + iy as usize) * in_view.w + ix as usize)
-                                    * in_view.stride
-                                    + ic0;
-                                *slot = &input[at..at + icg];
+        let ch = gi * w.ocg;
+        let nullable = |q: *const f32| if q.is_null() { q } else { q.wrapping_add(ch) };
+        let og = crate::gemm_f32::TileOut {
+            bias: nullable(out_all.bias),
+            res: nullable(out_all.res),
+            res_stride: out_all.res_stride,
+            act: out_all.act,
+            c: out_all.c.wrapping_add(ch),
+            ldc: out_all.ldc,
+        };
+        // Output pixel `q` -> (image, top-left input row, top-left input column).
+        let origin = |q: usize| {
+            let (b, rem) = (q / hw, q % hw);
+            let (oy, ox) = (rem / ow, rem % ow);
+            (
+                b,
+                (oy * g.sh) as isize - g.ph as isize,
+                (ox * g.sw) as isize - g.pw as isize,
+            )
+        };
+        let inside = |iy: isize, ix: isize| {
+            iy >= 0 && ix >= 0 && (iy as usize) < in_view.h && (ix as usize) < in_view.w
+        };
+        let pix = |b: usize, iy: isize, ix: isize| {
+            ((b * in_view.h + iy as usize) * in_view.w + ix as usize) * in_view.stride + ic0
+        };
+        // SAFETY (both calls): `family` was checked against the CPU and the panels;
+        // every row pointer is a bounds-checked slice of `kc` input values, of the
+        // `kc` zeros, or of `scratch` (`kc` values, rewritten only by the next `fill`
+        // of the same slot, after the tile that reads it); `tile_out` checked bias and
+        // residual for `npix` rows of `oc`, and group `gi` offsets them (and `out`) by
+        // `gi * ocg` channels, so its `ocg` columns stay inside; `out` is a unique
+        // borrow of `npix` rows of `oc` at stride `out_view.stride`.
+        if merge {
+            let fill = |i0: usize, rows: usize, ptrs: &mut [*const f32]| {
+                for r in 0..rows {
+                    let (b, y0, x0) = origin(pixels.start + i0 + r);
+                    let x_in = x0 >= 0 && x0 as usize + g.kw <= in_view.w;
+                    for ky in 0..g.kh {
+                        let iy = y0 + (ky * g.dh) as isize;
+                        ptrs[ky * mr + r] = if !inside(iy, 0) {
+                            zero
+                        } else if x_in {
+                            input[pix(b, iy, x0)..][..kc].as_ptr()
+                        } else {
+                            let s = &mut scratch[(r * g.kh + ky) * kc..][..kc];
+                            for (kx, sv) in s.chunks_exact_mut(icg).enumerate() {
+                                let ix = x0 + kx as isize;
+                                if inside(iy, ix) {
+                                    sv.copy_from_slice(&input[pix(b, iy, ix)..][..icg]);
+                                } else {
+                                    sv.fill(0.0);
+                                }
                             }
-                        }
-                        ukernel_scalar_4x8(rows, icg, rows_a, &panel[t * icg * 8..], &mut acc);
+                            s.as_ptr()
+                        };
                     }
                 }
-                store_tile(
-                    &mut acc,
-                    rows,
-                    cols,
-                    i,
-                    gi * w.ocg + ch0,
-                    ep,
-                    out,
-                    out_view.stride,
-                );
-                i += rows;
-            }
+            };
+            unsafe { run_tiles(family, npix, packed, taps, kc, &og, &mut ptrs, fill) };
+        } else {
+            let fill = |i0: usize, rows: usize, ptrs: &mut [*const f32]| {
+                for r in 0..rows {
+                    let (b, y0, x0) = origin(pixels.start + i0 + r);
+                    for ky in 0..g.kh {
+                        let iy = y0 + (ky * g.dh) as isize;
+                        for kx in 0..g.kw {
+                            let ix = x0 + (kx * g.dw) as isize;
+                            ptrs[(ky * g.kw + kx) * mr + r] = if inside(iy, ix) {
+                                input[pix(b, iy, ix)..][..icg].as_ptr()
+                            } else {
+                                zero
+                            };
+                        }
+                    }
+                }
+            };
+            unsafe { run_tiles(family, npix, packed, taps, kc, &og, &mut ptrs, fill) };
         }
     }
 }
@@ -170,11 +232,105 @@ mod tests {
     use crate::conv_ref::{conv2d_ref, max_rel_err, test_values};
     use crate::Activation;
 
+    const ACTS: [Activation; 4] = [
+        Activation::None,
+        Activation::Relu,
+        Activation::Hardswish,
+        Activation::Hardsigmoid,
+    ];
+
+    /// As the GEMM tests: 1e-5 of `max(1, |ref|)`, widened for long reductions.
+    fn tol(k: usize) -> f32 {
+        1e-5 * (k as f32 / 256.0).sqrt().max(1.0)
+    }
+
+    /// `(h, w, ic, oc, k, stride, pad, groups, dil)`.
+    type Shape = (
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+    );
+
+    /// One conv case against the reference on every supported path, with the output
+    /// pixels computed in several range splits (as threads would), strided input,
+    /// output and residual views, and the given epilogue.
+    fn check(shape: Shape, n: usize, case: u32, act: Activation, bias: bool, res: bool) {
+        let (h, w, ic, oc, k, s, p, groups, dil) = shape;
+        let mut geom = ConvGeom::square(k, s, p);
+        geom.dh = dil;
+        geom.dw = dil;
+        let (oh, ow) = geom.output_size(h, w).unwrap();
+        let in_stride = ic + (case as usize % 3);
+        let out_stride = oc + (case as usize % 2) * 3;
+        let res_stride = oc + (case as usize % 4);
+        let iv = Nhwc {
+            n,
+            h,
+            w,
+            c: ic,
+            stride: in_stride,
+        };
+        let ov = Nhwc {
+            n,
+            h: oh,
+            w: ow,
+            c: oc,
+            stride: out_stride,
+        };
+        let total = ov.pixels();
+        let x = test_values(iv.min_len(), case, 1.0);
+        let wt = test_values(oc * (ic / groups) * k * k, case + 7, 0.5);
+        let bias_v = test_values(oc, case + 9, 0.5);
+        let res_v = test_values((total - 1) * res_stride + oc, case + 11, 1.0);
+        let ep = Epilogue {
+            bias: bias.then_some(&bias_v[..]),
+            act,
+            residual: res.then_some((&res_v[..], res_stride)),
+        };
+        let mut want = vec![0.25; ov.min_len()];
+        conv2d_ref(&x, iv, &wt, oc, groups, geom, &ep, &mut want, ov);
+        let kdim = k * k * ic / groups;
+        // Whole range; halves; pieces of 1, 5 and 13 pixels (none MR-aligned).
+        let mut splits: Vec<Vec<usize>> = vec![vec![0, total], vec![0, total / 2, total]];
+        for piece in [1usize, 5, 13] {
+            let mut cuts: Vec<usize> = (0..total).step_by(piece).collect();
+            cuts.push(total);
+            splits.push(cuts);
+        }
+        for isa in Isa::supported() {
+            let cw = ConvWeights::from_oihw(&wt, oc, ic, groups, geom, isa);
+            assert_eq!(cw.oc(), oc);
+            for cuts in &splits {
+                let mut got = vec![0.25; ov.min_len()];
+                for win in cuts.windows(2) {
+                    let (lo, hi) = (win[0], win[1]);
+                    let ep_part = Epilogue {
+                        residual: ep.residual.map(|(r, rs)| (&r[lo * rs..], rs)),
+                        ..ep
+                    };
+                    let out = &mut got[lo * out_stride..];
+                    conv2d_igemm_f32(isa, &x, iv, &cw, &ep_part, out, ov, lo..hi);
+                }
+                let e = max_rel_err(&got, &want);
+                assert!(
+                    e <= tol(kdim),
+                    "case {case} {shape:?} n={n} {act:?} bias={bias} res={res} isa {isa} \
+                     {} pieces: err {e}",
+                    cuts.len() - 1
+                );
+            }
+        }
+    }
+
     #[test]
     fn igemm_matches_reference() {
-        let mut case = 0u32;
-        // (h, w, ic, oc, k, stride, pad, groups, dil)
-        let shapes = [
+        let shapes: [Shape; 17] = [
             (5, 7, 3, 8, 3, 2, 1, 1, 1),
             (9, 9, 3, 24, 3, 2, 1, 1, 1),
             (8, 6, 4, 9, 7, 2, 3, 1, 1),
@@ -184,63 +340,71 @@ mod tests {
             (10, 3, 8, 8, 5, 1, 2, 4, 1),
             (1, 1, 5, 3, 3, 1, 1, 1, 1),
             (3, 3, 2, 5, 3, 1, 0, 1, 1),
+            // Output channels around every panel width and its half.
+            (6, 5, 7, 31, 3, 1, 1, 1, 1),
+            (6, 5, 7, 32, 3, 1, 1, 1, 1),
+            (5, 6, 9, 33, 3, 2, 1, 1, 1),
+            (4, 7, 12, 65, 3, 1, 1, 1, 1),
+            // Grouped with panel-edge groups; 1x1 strided; large channel counts.
+            (5, 5, 34, 66, 3, 1, 1, 2, 1),
+            (7, 7, 20, 40, 1, 2, 0, 1, 1),
+            (4, 4, 130, 70, 3, 1, 1, 1, 1),
+            // The ResNet stem shape, small: 7x7 stride 2, 3 input channels.
+            (19, 17, 3, 64, 7, 2, 3, 1, 1),
         ];
-        for &(h, w, ic, oc, k, s, p, groups, dil) in &shapes {
+        let mut case = 0u32;
+        for &shape in &shapes {
             for &n in &[1usize, 2] {
                 case += 1;
-                let mut geom = ConvGeom::square(k, s, p);
-                geom.dh = dil;
-                geom.dw = dil;
-                let (oh, ow) = geom.output_size(h, w).unwrap();
-                let in_stride = ic + (case as usize % 3);
-                let out_stride = oc + (case as usize % 2) * 3;
-                let iv = Nhwc {
-                    n,
-                    h,
-                    w,
-                    c: ic,
-                    stride: in_stride,
-                };
-                let ov = Nhwc {
-                    n,
-                    h: oh,
-                    w: ow,
-                    c: oc,
-                    stride: out_stride,
-                };
-                let x = test_values(iv.min_len(), case, 1.0);
-                let wt = test_values(oc * (ic / groups) * k * k, case + 7, 0.5);
-                let bias = test_values(oc, case + 9, 0.5);
-                let res = test_values(ov.min_len(), case + 11, 1.0);
-                let ep = Epilogue {
-                    bias: Some(&bias),
-                    act: Activation::Relu,
-                    residual: Some((&res, out_stride)),
-                };
-                let mut want = vec![0.0; ov.min_len()];
-                conv2d_ref(&x, iv, &wt, oc, groups, geom, &ep, &mut want, ov);
-                for isa in Isa::supported() {
-                    let cw = ConvWeights::from_oihw(&wt, oc, ic, groups, geom, isa);
-                    let mut got = vec![0.0; ov.min_len()];
-                    // Two halves, as two threads would run them.
-                    let total = ov.pixels();
-                    let mid = total / 2;
-                    let (lo, hi) = got.split_at_mut(mid * out_stride);
-                    let ep_lo = ep;
-                    let ep_hi = Epilogue {
-                        residual: Some((&res[mid * out_stride..], out_stride)),
-                        ..ep
-                    };
-                    conv2d_igemm_f32(isa, &x, iv, &cw, &ep_lo, lo, ov, 0..mid);
-                    conv2d_igemm_f32(isa, &x, iv, &cw, &ep_hi, hi, ov, mid..total);
-                    let e = max_rel_err(&got, &want);
-                    assert!(
-                        e < 1e-5,
-                        "case {case} {:?} isa {isa}: err {e}",
-                        (h, w, ic, oc, k, s, p, groups)
-                    );
-                }
+                let act = ACTS[case as usize % 4];
+                check(shape, n, case, act, case % 3 != 1, case.is_multiple_of(2));
             }
+        }
+    }
+
+    /// Dense inputs (pixel stride == channels: `case % 3 == 0`), where kernel rows are
+    /// merged into one tap: windows crossing the left, right or both paddings, strides,
+    /// and (not merged) a dilated kernel.
+    #[test]
+    fn igemm_row_merge_dense_input() {
+        let shapes: [Shape; 5] = [
+            (19, 17, 3, 64, 7, 2, 3, 1, 1),
+            (6, 6, 5, 20, 3, 1, 1, 1, 1),
+            (4, 3, 2, 9, 5, 1, 2, 1, 1),
+            (9, 8, 16, 33, 3, 2, 1, 1, 1),
+            (5, 9, 4, 17, 3, 1, 2, 1, 2),
+        ];
+        let mut case = 300u32;
+        for &shape in &shapes {
+            for act in [Activation::Relu, Activation::Hardswish] {
+                case += 3;
+                check(shape, 2, case, act, true, true);
+            }
+        }
+    }
+
+    /// Every activation, with and without bias and residual, on one 3x3 shape.
+    #[test]
+    fn igemm_every_epilogue() {
+        let mut case = 100u32;
+        for act in ACTS {
+            for (bias, res) in [(false, false), (true, false), (false, true), (true, true)] {
+                case += 1;
+                check((6, 7, 10, 37, 3, 1, 1, 1, 1), 1, case, act, bias, res);
+            }
+        }
+    }
+
+    #[test]
+    fn empty_range_writes_nothing() {
+        let geom = ConvGeom::square(3, 1, 1);
+        let iv = Nhwc::dense(1, 4, 4, 2);
+        let ov = Nhwc::dense(1, 4, 4, 3);
+        let cw = ConvWeights::from_oihw(&[1.0; 54], 3, 2, 1, geom, Isa::Scalar);
+        let x = vec![1.0; iv.min_len()];
+        for isa in Isa::supported() {
+            let mut out: Vec<f32> = vec![];
+            conv2d_igemm_f32(isa, &x, iv, &cw, &Epilogue::none(), &mut out, ov, 5..5);
         }
     }
 }

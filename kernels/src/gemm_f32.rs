@@ -5,18 +5,31 @@
 //! may be written into a channel slice of a concat buffer), B packed once at plan time
 //! into column panels of `nr` ([`PackedB`]), zero-padded to a whole panel.
 //!
-//! Tiling: an `MR x nr` register tile of accumulators walks K once per tile; the
-//! epilogue (bias, residual, activation) is applied to the tile before its only store.
-//! The same microkernel serves the implicit-GEMM convolution (`conv_igemm_f32`), which
-//! feeds it one A row pointer per output pixel and tap.
+//! Tiling: an `MR x NR` register tile of accumulators walks K once per tile (the
+//! microkernels and their shapes per ISA are in [`crate::ukernel_f32`]); the epilogue
+//! (bias, residual, activation) is applied to the tile in registers before its only
+//! store. The same microkernels serve the implicit-GEMM convolution
+//! (`conv_igemm_f32`), which feeds them one A row pointer per output pixel and tap.
+//!
+//! Cache blocking: panels are taken in blocks whose packed B fits a share of L2
+//! ([`L2_B_BYTES`]); within a block each MR-row tile of A (which stays in L1) is
+//! multiplied by every panel of the block. K is not blocked: for the layer shapes of
+//! the target networks a whole-K row tile fits L1 or streams well from L2 (measured in
+//! `benches/gemm.rs`), and an unblocked K keeps the epilogue a single pass.
 
-use crate::{Epilogue, Isa};
+use crate::ukernel_f32::{run_tile, Family, TileArgs, MAX_MR};
+use crate::{Activation, Epilogue, Isa};
 
-/// Rows of the register tile.
-pub const MR: usize = 4;
+/// Bytes of packed B a panel block may take (about half of a 2 MiB L2).
+pub const L2_B_BYTES: usize = 1 << 20;
 
 /// B (`k x n`) packed into `ceil(n / nr)` panels, each `k x nr`, row-major, zero-padded.
-#[derive(Clone, Debug)]
+///
+/// Panel 0 starts at `data[offset]`, on a 64-byte boundary (`offset < 16` leading zeros):
+/// an AVX-512 microkernel loads each B row of a 32-wide panel as two whole cache lines
+/// instead of two line-splitting loads (measured 7-15% on the layer shapes). `Clone`
+/// re-aligns the copy.
+#[derive(Debug)]
 pub struct PackedB {
     /// Reduction length.
     pub k: usize,
@@ -24,32 +37,65 @@ pub struct PackedB {
     pub n: usize,
     /// Panel width (columns per panel).
     pub nr: usize,
-    /// `panels * k * nr` values.
+    /// `offset` padding values, then `panels * k * nr` packed values.
     pub data: Vec<f32>,
+    /// Index of panel 0 in `data`.
+    pub offset: usize,
+}
+
+/// A zeroed buffer of `len` values whose element `offset` is 64-byte aligned.
+fn aligned_zeros(len: usize) -> (Vec<f32>, usize) {
+    let mut data = vec![0.0f32; len + 15];
+    let offset = data.as_ptr().align_offset(64).min(15);
+    data.truncate(offset + len);
+    (data, offset)
+}
+
+impl Clone for PackedB {
+    fn clone(&self) -> PackedB {
+        let len = self.data.len() - self.offset;
+        let (mut data, offset) = aligned_zeros(len);
+        data[offset..].copy_from_slice(&self.data[self.offset..]);
+        PackedB {
+            k: self.k,
+            n: self.n,
+            nr: self.nr,
+            data,
+            offset,
+        }
+    }
 }
 
 impl PackedB {
-    /// Panel width for an ISA's microkernel.
-    pub fn nr_for(_isa: Isa) -> usize {
-        8
+    /// Panel width for an ISA's microkernel (8 portable, 16 AVX2, 32 AVX-512).
+    pub fn nr_for(isa: Isa) -> usize {
+        Family::for_isa(isa).nr()
     }
 
     /// Packs a B given by a function `b(k, n)` (so callers can pack transposed or
     /// strided sources without a temporary).
     pub fn pack_with(k: usize, n: usize, nr: usize, b: impl Fn(usize, usize) -> f32) -> PackedB {
+        assert!(nr > 0, "panel width 0");
         let panels = n.div_ceil(nr);
-        let mut data = vec![0.0f32; panels * k * nr];
+        let (mut data, offset) = aligned_zeros(panels * k * nr);
+        let packed = &mut data[offset..];
         for p in 0..panels {
             for kk in 0..k {
                 for j in 0..nr {
                     let col = p * nr + j;
                     if col < n {
-                        data[(p * k + kk) * nr + j] = b(kk, col);
+                        packed[(p * k + kk) * nr + j] = b(kk, col);
                     }
                 }
             }
         }
-        PackedB { k, n, nr, data }
+        PackedB {
+            k,
+            n,
+            nr,
+            data,
+            offset,
+        }
     }
 
     /// Packs PyTorch-layout weights `w[n][k]` (a Linear's or 1x1 conv's `[out][in]`).
@@ -66,75 +112,94 @@ impl PackedB {
     /// Panel `p` (`k * nr` values).
     #[inline]
     pub fn panel(&self, p: usize) -> &[f32] {
-        &self.data[p * self.k * self.nr..(p + 1) * self.k * self.nr]
+        let len = self.k * self.nr;
+        &self.data[self.offset + p * len..self.offset + (p + 1) * len]
     }
 }
 
-/// Accumulates `acc[m][j] += sum_kk a_rows[m][kk] * panel[kk][j]` for `m < rows`.
+/// The output side of a tiled product: where C, bias and residual start for column 0
+/// of `b` (a group's first channel in a grouped convolution).
+pub(crate) struct TileOut {
+    pub bias: *const f32,
+    pub res: *const f32,
+    pub res_stride: usize,
+    pub act: Activation,
+    pub c: *mut f32,
+    pub ldc: usize,
+}
+
+/// Runs every `MR x NR` tile of a `rows x b.n` product.
 ///
-/// `a_rows[m]` holds at least `kc` values; `panel` holds `kc * 8` values.
-#[inline(always)]
-pub fn ukernel_scalar_4x8(
+/// `fill(i0, rows, ptrs)` writes the A row pointers of output rows `i0..i0 + rows`:
+/// `ptrs[t * MR + r]` for tap `t < taps`, row `r < rows`, each valid for `kc` reads;
+/// `b.k == taps * kc`.
+///
+/// # Safety
+/// `family` must run on this CPU and match `b.nr`; the pointers `fill` writes must be
+/// valid as stated; `out.c` (and `out.res`, `out.bias` when non-null) must be valid for
+/// rows `0..rows` (stride `ldc` / `res_stride`) of `b.n` values, C not aliasing inputs.
+pub(crate) unsafe fn run_tiles(
+    family: Family,
     rows: usize,
+    b: &PackedB,
+    taps: usize,
     kc: usize,
-    a_rows: [&[f32]; MR],
-    panel: &[f32],
-    acc: &mut [[f32; 8]; MR],
+    out: &TileOut,
+    ptrs: &mut [*const f32],
+    mut fill: impl FnMut(usize, usize, &mut [*const f32]),
 ) {
-    let panel = &panel[..kc * 8];
-    if rows == MR {
-        let (a0, a1, a2, a3) = (
-            &a_rows[0][..kc],
-            &a_rows[1][..kc],
-            &a_rows[2][..kc],
-            &a_rows[3][..kc],
-        );
-        for (kk, bw) in panel.chunks_exact(8).enumerate() {
-            let (x0, x1, x2, x3) = (a0[kk], a1[kk], a2[kk], a3[kk]);
-            for j in 0..8 {
-                acc[0][j] += x0 * bw[j];
-                acc[1][j] += x1 * bw[j];
-                acc[2][j] += x2 * bw[j];
-                acc[3][j] += x3 * bw[j];
+    let (mr, nr) = (family.mr(), family.nr());
+    debug_assert_eq!(b.nr, nr);
+    debug_assert_eq!(b.k, taps * kc);
+    debug_assert!(ptrs.len() >= taps * mr);
+    let panels = b.panels();
+    let panel_bytes = (b.k * nr * std::mem::size_of::<f32>()).max(1);
+    let block = (L2_B_BYTES / panel_bytes).clamp(1, panels.max(1));
+    let mut p0 = 0;
+    while p0 < panels {
+        let p1 = (p0 + block).min(panels);
+        let mut i0 = 0;
+        while i0 < rows {
+            let tr = (rows - i0).min(mr);
+            fill(i0, tr, ptrs);
+            for p in p0..p1 {
+                let ch0 = p * nr;
+                let nullable = |q: *const f32, off: usize| {
+                    if q.is_null() {
+                        q
+                    } else {
+                        q.wrapping_add(off)
+                    }
+                };
+                let t = TileArgs {
+                    taps,
+                    kc,
+                    a: ptrs.as_ptr(),
+                    b: b.panel(p).as_ptr(),
+                    bias: nullable(out.bias, ch0),
+                    res: nullable(out.res, i0 * out.res_stride + ch0),
+                    res_stride: out.res_stride,
+                    act: out.act,
+                    c: out.c.wrapping_add(i0 * out.ldc + ch0),
+                    ldc: out.ldc,
+                    cols: (b.n - ch0).min(nr),
+                };
+                // SAFETY: rows `i0..i0 + tr` and columns `ch0..ch0 + cols` lie inside
+                // the extents the caller guarantees; `fill` set `tr` row pointers per
+                // tap; the panel holds `taps * kc * nr` values.
+                unsafe { run_tile(family, tr, &t) };
             }
+            i0 += tr;
         }
-    } else {
-        for m in 0..rows {
-            let a = &a_rows[m][..kc];
-            for (kk, bw) in panel.chunks_exact(8).enumerate() {
-                let x = a[kk];
-                for j in 0..8 {
-                    acc[m][j] += x * bw[j];
-                }
-            }
-        }
-    }
-}
-
-/// Stores a register tile through the epilogue: rows `m < rows` of the tile are output
-/// pixels `p0 + m`, columns are output channels `ch0..ch0 + cols`.
-#[inline(always)]
-pub fn store_tile<const W: usize>(
-    acc: &mut [[f32; W]; MR],
-    rows: usize,
-    cols: usize,
-    p0: usize,
-    ch0: usize,
-    ep: &Epilogue,
-    c: &mut [f32],
-    ldc: usize,
-) {
-    for (m, row) in acc.iter_mut().enumerate().take(rows) {
-        let r = &mut row[..cols];
-        ep.apply_row(r, p0 + m, ch0);
-        let at = (p0 + m) * ldc + ch0;
-        c[at..at + cols].copy_from_slice(r);
+        p0 = p1;
     }
 }
 
 /// `C = epilogue(A * B)` for `m` rows. A row `i` starts at `a[i * lda]` (`k` values);
 /// C row `i` at `c[i * ldc]` (`b.n` values); a residual, if any, is indexed like C with
 /// its own stride.
+///
+/// `b` must be packed with `PackedB::nr_for(isa)` (or for a narrower ISA's width).
 pub fn gemm_f32(
     isa: Isa,
     m: usize,
@@ -145,32 +210,63 @@ pub fn gemm_f32(
     c: &mut [f32],
     ldc: usize,
 ) {
-    let k = b.k;
-    assert!(lda >= k && ldc >= b.n);
-    if m == 0 {
+    let (k, n) = (b.k, b.n);
+    assert!(
+        lda >= k && ldc >= n,
+        "gemm: lda {lda} < k {k} or ldc {ldc} < n {n}"
+    );
+    assert_eq!(
+        b.data.len(),
+        b.offset + b.panels() * k * b.nr,
+        "gemm: PackedB data length"
+    );
+    if m == 0 || n == 0 {
         return;
     }
     assert!(a.len() >= (m - 1) * lda + k, "gemm: A too short");
-    assert!(c.len() >= (m - 1) * ldc + b.n, "gemm: C too short");
-    let _ = isa; // Every ISA uses the portable microkernel until the SIMD ones land.
-    assert_eq!(b.nr, 8);
-    let zero: &[f32] = &[];
-    for p in 0..b.panels() {
-        let panel = b.panel(p);
-        let ch0 = p * 8;
-        let cols = (b.n - ch0).min(8);
-        let mut i = 0;
-        while i < m {
-            let rows = (m - i).min(MR);
-            let mut rows_a = [zero; MR];
-            for (r, slot) in rows_a.iter_mut().enumerate().take(rows) {
-                *slot = &a[(i + r) * lda..(i + r) * lda + k];
+    assert!(c.len() >= (m - 1) * ldc + n, "gemm: C too short");
+    let out = tile_out(ep, m, n, c.as_mut_ptr(), ldc);
+    let family = Family::for_panels(isa, b.nr);
+    let mut ptrs = [std::ptr::null::<f32>(); MAX_MR];
+    let a = a.as_ptr();
+    // SAFETY: `family` was checked against the CPU and `b.nr`; `fill` points row `i`
+    // at `a[i * lda..i * lda + k]`, in bounds by the asserts above; `tile_out` checked
+    // bias and residual; `c` is a unique borrow holding `m` rows of `n` at stride `ldc`.
+    unsafe {
+        run_tiles(family, m, b, 1, k, &out, &mut ptrs, |i0, rows, ptrs| {
+            for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
+                *p = a.wrapping_add((i0 + r) * lda);
             }
-            let mut acc = [[0.0f32; 8]; MR];
-            ukernel_scalar_4x8(rows, k, rows_a, panel, &mut acc);
-            store_tile(&mut acc, rows, cols, i, ch0, ep, c, ldc);
-            i += rows;
+        })
+    };
+}
+
+/// Checks an epilogue against a `rows x n` output and returns its raw form.
+pub(crate) fn tile_out(ep: &Epilogue, rows: usize, n: usize, c: *mut f32, ldc: usize) -> TileOut {
+    let bias = match ep.bias {
+        Some(b) => {
+            assert!(b.len() >= n, "epilogue: bias of {} < {n} channels", b.len());
+            b.as_ptr()
         }
+        None => std::ptr::null(),
+    };
+    let (res, res_stride) = match ep.residual {
+        Some((r, rs)) => {
+            assert!(
+                rows == 0 || r.len() >= (rows - 1) * rs + n,
+                "epilogue: residual too short"
+            );
+            (r.as_ptr(), rs)
+        }
+        None => (std::ptr::null(), 0),
+    };
+    TileOut {
+        bias,
+        res,
+        res_stride,
+        act: ep.act,
+        c,
+        ldc,
     }
 }
 
@@ -204,40 +300,99 @@ pub fn gemm_f32_ref(
 mod tests {
     use super::*;
     use crate::conv_ref::{max_rel_err, test_values};
-    use crate::Activation;
 
+    const ACTS: [Activation; 4] = [
+        Activation::None,
+        Activation::Relu,
+        Activation::Hardswish,
+        Activation::Hardsigmoid,
+    ];
+
+    /// Tolerance of the `max(1, |ref|)`-relative error: 1e-5, widened for long K by
+    /// the growth of f32 dot-product rounding (the kernels use FMA and a different
+    /// summation split than the plain reference; both round).
+    fn tol(k: usize) -> f32 {
+        1e-5 * (k as f32 / 256.0).sqrt().max(1.0)
+    }
+
+    /// One GEMM case against the reference on every supported path (and, on each path,
+    /// with B packed for every narrower path too): strided A, C and residual, bias,
+    /// residual and activation as given. C's gap columns must stay untouched.
+    fn check(m: usize, k: usize, n: usize, case: u32, act: Activation, bias: bool, res: bool) {
+        let lda = k + (case as usize % 3);
+        let ldc = n + (case as usize % 2) * 5;
+        let rs = n + (case as usize % 4);
+        let a = test_values(m * lda, case, 1.0);
+        let b = test_values(k * n, case + 1000, 1.0);
+        let bias_v = test_values(n, case + 2000, 1.0);
+        let res_v = test_values(m * rs, case + 3000, 2.0);
+        let ep = Epilogue {
+            bias: bias.then_some(&bias_v[..]),
+            act,
+            residual: res.then_some((&res_v[..], rs)),
+        };
+        let mut want = vec![0.5f32; m * ldc];
+        gemm_f32_ref(m, k, n, &a, lda, &b, &ep, &mut want, ldc);
+        for isa in Isa::supported() {
+            for pack_isa in Isa::supported().into_iter().filter(|&p| p <= isa) {
+                let packed =
+                    PackedB::pack_with(k, n, PackedB::nr_for(pack_isa), |kk, j| b[kk * n + j]);
+                let mut got = vec![0.5f32; m * ldc];
+                gemm_f32(isa, m, &a, lda, &packed, &ep, &mut got, ldc);
+                let e = max_rel_err(&got, &want);
+                assert!(
+                    e <= tol(k),
+                    "m={m} k={k} n={n} lda={lda} ldc={ldc} rs={rs} {act:?} bias={bias} \
+                     res={res} isa={isa} packed for {pack_isa}: err {e}"
+                );
+            }
+        }
+    }
+
+    /// Every tile edge of every family: rows around MR (4, 6, 14), columns around NR
+    /// (8, 16, 32) and its half (the one-vector kernels), short and odd K.
     #[test]
-    fn gemm_matches_reference_over_shapes() {
-        let acts = [Activation::None, Activation::Relu, Activation::Hardswish];
+    fn gemm_matches_reference_at_tile_edges() {
+        let ms = [1usize, 2, 3, 4, 5, 6, 7, 11, 13, 14, 15, 29];
+        let ns = [1usize, 2, 3, 7, 8, 9, 15, 16, 17, 31, 32, 33, 65];
+        let ks = [0usize, 1, 2, 3, 17, 64];
         let mut case = 0u32;
-        for &m in &[1usize, 3, 4, 5, 17, 64] {
-            for &k in &[1usize, 3, 8, 13, 64, 100] {
-                for &n in &[1usize, 7, 8, 9, 24, 33] {
+        for &m in &ms {
+            for &n in &ns {
+                for &k in &ks {
                     case += 1;
-                    let lda = k + (case as usize % 3);
-                    let ldc = n + (case as usize % 2) * 5;
-                    let a = test_values(m * lda, case, 1.0);
-                    let b = test_values(k * n, case + 1000, 1.0);
-                    let bias = test_values(n, case + 2000, 1.0);
-                    let res = test_values(m * ldc, case + 3000, 1.0);
-                    let act = acts[case as usize % 3];
-                    let with_res = case % 2 == 0;
-                    let ep = Epilogue {
-                        bias: Some(&bias),
+                    let act = ACTS[case as usize % 4];
+                    check(
+                        m,
+                        k,
+                        n,
+                        case,
                         act,
-                        residual: if with_res { Some((&res, ldc)) } else { None },
-                    };
-                    let mut want = vec![0.5f32; m * ldc];
-                    gemm_f32_ref(m, k, n, &a, lda, &b, &ep, &mut want, ldc);
-                    for isa in Isa::supported() {
-                        let packed =
-                            PackedB::pack_with(k, n, PackedB::nr_for(isa), |kk, j| b[kk * n + j]);
-                        let mut got = vec![0.5f32; m * ldc];
-                        gemm_f32(isa, m, &a, lda, &packed, &ep, &mut got, ldc);
-                        let e = max_rel_err(&got, &want);
-                        assert!(e < 1e-5, "m={m} k={k} n={n} isa={isa}: err {e}");
-                    }
+                        !case.is_multiple_of(3),
+                        case.is_multiple_of(2),
+                    );
                 }
+            }
+        }
+    }
+
+    /// Large dimensions (many row tiles, many panels, long K, panel blocking) with
+    /// every activation.
+    #[test]
+    fn gemm_matches_reference_large() {
+        let shapes = [
+            (1000, 37, 100),
+            (1000, 3, 33),
+            (37, 1000, 65),
+            (13, 1000, 1000),
+            (64, 464, 1024),
+            (100, 4608, 40),
+        ];
+        let mut case = 5000u32;
+        for &(m, k, n) in &shapes {
+            for act in ACTS {
+                case += 1;
+                check(m, k, n, case, act, true, case % 2 == 0);
             }
         }
     }
@@ -245,9 +400,55 @@ mod tests {
     #[test]
     fn from_out_in_is_transpose() {
         let w = test_values(6, 1, 1.0); // n=2, k=3
-        let p = PackedB::from_out_in(&w, 2, 3, Isa::Scalar);
-        assert_eq!(p.panel(0)[0], w[0]);
-        assert_eq!(p.panel(0)[1], w[3]);
-        assert_eq!(p.panel(0)[8], w[1]);
+        for isa in Isa::ALL {
+            let p = PackedB::from_out_in(&w, 2, 3, isa);
+            let nr = PackedB::nr_for(isa);
+            assert_eq!(p.nr, nr);
+            assert_eq!(p.data.len(), p.offset + 3 * nr);
+            assert_eq!(
+                p.panel(0).as_ptr() as usize % 64,
+                0,
+                "panels are line-aligned"
+            );
+            assert_eq!(p.panel(0)[0], w[0]);
+            assert_eq!(p.panel(0)[1], w[3]);
+            assert_eq!(p.panel(0)[nr], w[1]);
+            assert_eq!(p.panel(0)[2], 0.0, "padding columns are zero");
+        }
+    }
+
+    #[test]
+    fn clone_realigns_and_keeps_panels() {
+        let p = PackedB::pack_with(5, 40, 32, |k, n| (k * 100 + n) as f32);
+        let copies: Vec<PackedB> = (0..8).map(|_| p.clone()).collect();
+        for q in &copies {
+            assert_eq!(q.panel(0).as_ptr() as usize % 64, 0);
+            assert_eq!(q.panel(1), p.panel(1));
+            assert_eq!(q.panel(0), p.panel(0));
+        }
+    }
+
+    #[test]
+    fn panel_widths_per_isa() {
+        assert_eq!(PackedB::nr_for(Isa::Scalar), 8);
+        assert_eq!(PackedB::nr_for(Isa::Avx2), 16);
+        assert_eq!(PackedB::nr_for(Isa::Avx512), 32);
+    }
+
+    #[test]
+    #[should_panic(expected = "packed for")]
+    fn wider_packing_than_isa_is_rejected() {
+        let p = PackedB::pack_with(2, 2, 32, |_, _| 1.0);
+        let mut c = vec![0.0; 2];
+        gemm_f32(
+            Isa::Scalar,
+            1,
+            &[1.0, 1.0],
+            2,
+            &p,
+            &Epilogue::none(),
+            &mut c,
+            2,
+        );
     }
 }

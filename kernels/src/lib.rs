@@ -12,6 +12,10 @@
 //! Every optimised kernel has a plain scalar reference beside it (`*_ref`), and the
 //! tests compare the two over many shapes.
 
+// Kernel entry points take raw slices plus their shapes, strides and epilogue (no
+// descriptor structs in the hot call path), so argument lists are long by design.
+#![allow(clippy::too_many_arguments)]
+
 pub mod activation;
 pub mod conv_igemm_f16;
 pub mod conv_igemm_f32;
@@ -29,6 +33,7 @@ pub mod interleave;
 pub mod isa;
 pub mod isa_f16;
 pub mod layout;
+pub mod peak;
 pub mod pool_f16;
 pub mod pool_f32;
 pub mod qconv_igemm_u8s8;
@@ -39,6 +44,7 @@ pub mod qpath;
 pub mod qpool_u8;
 pub mod requant;
 mod simd;
+pub mod ukernel_f32;
 
 pub use activation::Activation;
 pub use isa::Isa;
