@@ -18,6 +18,8 @@ pub struct BenchConfig {
     pub seconds: f64,
     /// Minimum timed runs, whatever the budget.
     pub min_runs: usize,
+    /// Numeric precision.
+    pub precision: crate::Precision,
 }
 
 /// One measurement.
@@ -61,6 +63,7 @@ pub fn bev_like_input(batch: usize, size: usize, seed: u64) -> Vec<f32> {
 /// Measures `model` under `cfg`.
 pub fn measure(model: &Model, cfg: &BenchConfig) -> Result<Measurement> {
     let opts = EngineOptions {
+        precision: cfg.precision,
         batch: cfg.batch,
         threads: cfg.threads,
         ..EngineOptions::new(cfg.size)
@@ -103,6 +106,7 @@ pub struct Profile {
 /// Profiles `model` under `cfg`: per-step wall times, median over `runs` runs.
 pub fn profile(model: &Model, cfg: &BenchConfig, runs: usize) -> Result<Profile> {
     let opts = EngineOptions {
+        precision: cfg.precision,
         batch: cfg.batch,
         threads: cfg.threads,
         ..EngineOptions::new(cfg.size)

@@ -206,15 +206,12 @@ fn default_threads() -> usize {
         .unwrap_or(1)
 }
 
-fn check_precision(p: &str) -> Result<()> {
-    match p {
-        "f32" => Ok(()),
-        "f16" | "int8" => Err(Error::input(format!(
-            "precision `{p}` is not available yet in this build (use f32)"
-        ))),
-        other => Err(Error::input(format!(
-            "unknown precision `{other}` (expected f32, f16 or int8)"
-        ))),
+fn check_precision(p: &str) -> Result<Precision> {
+    match p.parse::<Precision>()? {
+        Precision::Int8 => Err(Error::input(
+            "precision int8 runs a calibrated model: this build has no int8 plan yet (use f32 or f16)",
+        )),
+        other => Ok(other),
     }
 }
 
@@ -322,7 +319,7 @@ fn embed(a: EmbedArgs) -> Result<()> {
                 threads,
                 isa: None,
                 keep_taps: false,
-                precision: a.precision.parse()?,
+                precision: check_precision(&a.precision)?,
             };
             engine = Some((
                 b,
@@ -397,6 +394,7 @@ fn run_bench(a: BenchArgs) -> Result<()> {
         for precision in &a.precision {
             for &batch in &a.batch {
                 let cfg = BenchConfig {
+                    precision: check_precision(precision)?,
                     batch,
                     size,
                     threads,
@@ -551,7 +549,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     let norm = InputNorm::from_metadata(model.metadata())
         .map_err(|e| Error::model(format!("{}: {e}", a.model.display())))?;
     let threads = a.threads.unwrap_or_else(default_threads);
-    let precision: Precision = a.precision.parse()?;
+    let precision = check_precision(&a.precision)?;
     let embedder = ModelEmbedder::new(
         &model,
         EngineOptions {

@@ -484,7 +484,15 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
     };
 
     // Kernels.
-    let half = HalfPath::best_for(opts.isa);
+    // Native AVX512-FP16 GEMMs sum 16-product chunks in half precision; on the
+    // MobileNetV3 fixture that alone takes the descriptor to 1.7e-2 relative error,
+    // past the 1e-2 bound (4-product chunks: 1.0e-2, and 1.6x slower). The
+    // f32-accumulating AVX-512 path stays at 8.8e-3, the f16-storage floor, so f16
+    // plans use it on such CPUs too.
+    let half = match HalfPath::best_for(opts.isa) {
+        HalfPath::Avx512Fp16 => HalfPath::Avx512,
+        p => p,
+    };
     let mut steps = Vec::new();
     for n in &g.nodes {
         let out = region(n.output);

@@ -122,3 +122,68 @@ fn full_size_fixtures_match_pytorch() {
         check_fixture(&dir, &m, &g, best, 2, true);
     }
 }
+
+/// f16 plans: per-row cosine to the f32 descriptors >= 0.9995 and within 1e-2 relative
+/// (max-abs) of the golden, on every f16 path the CPU has (the ISA cap selects it:
+/// scalar -> portable, avx2 -> F16C, avx512 -> AVX512-FP16 where present).
+fn check_f16(dir: &Path, model_file: &str, golden_file: &str, isa: Isa) {
+    let model = Model::load(dir.join(model_file)).unwrap_or_else(|e| panic!("{e}"));
+    let g = WeightFile::open(dir.join(golden_file)).unwrap_or_else(|e| panic!("{e}"));
+    let (ishape, input) = golden(&g, "input");
+    let (n, c, h, w) = (ishape[0], ishape[1], ishape[2], ishape[3]);
+    let run = |precision| {
+        let opts = EngineOptions {
+            batch: n,
+            in_channels: c,
+            height: h,
+            width: w,
+            threads: 2,
+            isa: Some(isa),
+            keep_taps: false,
+            precision,
+        };
+        let mut e = Engine::new(&model, opts).unwrap_or_else(|e| panic!("{e}"));
+        let d = e.embed(&input).unwrap_or_else(|e| panic!("{e}"));
+        (d, e.plan().arena_bytes())
+    };
+    let (f32d, a32) = run(edgelpr::Precision::F32);
+    let (f16d, a16) = run(edgelpr::Precision::F16);
+    let (_, want) = golden(&g, "descriptor");
+    let cos = min_row_cosine(&f16d.raw, &f32d.raw, f16d.d);
+    let err = rel_max_abs(&f16d.raw, &want);
+    println!("{model_file} f16 [{isa}]: min cosine to f32 {cos:.6}, rel max-abs to golden {err:.2e}, arena {} -> {} KiB", a32 / 1024, a16 / 1024);
+    assert!(cos >= 0.9995, "{model_file} f16 [{isa}]: cosine {cos}");
+    assert!(err <= 1e-2, "{model_file} f16 [{isa}]: rel error {err:.3e}");
+    assert!(
+        a16 * 10 <= a32 * 6,
+        "{model_file}: f16 arena {a16} not about half of {a32}"
+    );
+}
+
+#[test]
+fn f16_within_bounds_on_tiny_fixtures_every_path() {
+    let dir = tiny_dir();
+    for isa in Isa::supported() {
+        for (m, g) in index_entries(&dir)
+            .into_iter()
+            .filter(|(f, _)| f.starts_with("tiny_"))
+        {
+            check_f16(&dir, &m, &g, isa);
+        }
+    }
+}
+
+#[test]
+fn f16_within_bounds_on_full_size_fixtures() {
+    let Some(dir) = full_dir("f16_within_bounds_on_full_size_fixtures") else {
+        return;
+    };
+    for isa in Isa::supported().into_iter().filter(|&i| i != Isa::Scalar) {
+        for (m, g) in index_entries(&dir)
+            .into_iter()
+            .filter(|(f, _)| !f.starts_with("tiny_"))
+        {
+            check_f16(&dir, &m, &g, isa);
+        }
+    }
+}
