@@ -58,5 +58,27 @@ impl From<edgelpr_weights::WeightError> for Error {
     }
 }
 
+impl From<crate::pointcloud::PointCloudError> for Error {
+    /// A scan that could not be read or parsed: [`ErrorKind::InvalidFile`], the message
+    /// naming the file and the reader's error kind.
+    fn from(e: crate::pointcloud::PointCloudError) -> Error {
+        Error::new(ErrorKind::InvalidFile, e.to_string())
+    }
+}
+
+impl From<crate::image::ImageError> for Error {
+    /// An image that could not be read, decoded or written: [`ErrorKind::InvalidFile`].
+    fn from(e: crate::image::ImageError) -> Error {
+        Error::new(ErrorKind::InvalidFile, e.to_string())
+    }
+}
+
+impl From<crate::dataset::DatasetError> for Error {
+    /// A dataset directory or frame that could not be opened: [`ErrorKind::InvalidFile`].
+    fn from(e: crate::dataset::DatasetError) -> Error {
+        Error::new(ErrorKind::InvalidFile, e.to_string())
+    }
+}
+
 /// Shorthand for results in this crate.
 pub type Result<T> = std::result::Result<T, Error>;
