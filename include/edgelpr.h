@@ -142,7 +142,8 @@ typedef struct EdgelprNeighbor {
 typedef struct EdgelprLoopDetectorOptions {
     /** Most recent frames not searched (default 100: 10 s at 10 Hz). */
     size_t exclude_recent;
-    /** Largest descriptor distance reported (default 0.6; INFINITY: no threshold). */
+    /** Largest descriptor distance reported (default 0.12, calibrated for the shared trained
+        ShuffleNetV2 on KITTI 05: calibrate for your model; INFINITY: no threshold). */
     float max_distance;
     /** At most this many candidates per frame (>= 1; default 1). */
     size_t top_k;
@@ -275,7 +276,7 @@ int edgelpr_index_search(const EdgelprIndex *index, const float *query, size_t q
 
 /**
  * Fills *out with the defaults for model: exclude 100 frames, max distance
- * 0.6, top 1, f32 storage, 1 thread, f32, best ISA, BEVPlace projection at the
+ * 0.12, top 1, f32 storage, 1 thread, f32, best ISA, BEVPlace projection at the
  * model's input size.
  */
 int edgelpr_loop_detector_options_default(const EdgelprModel *model,

@@ -73,8 +73,12 @@ use std::path::Path;
 pub struct LoopDetectorOptions {
     /// The most recent frames not to search (default 100: 10 s of a 10 Hz LiDAR).
     pub exclude_recent: usize,
-    /// Largest descriptor distance reported (default 0.6; unit descriptors are 0..2
-    /// apart; `f32::INFINITY` reports the `top_k` nearest whatever their distance).
+    /// Largest descriptor distance reported. Unit descriptors are 0..2 apart, and where
+    /// true and false matches separate depends on the model: calibrate it on a sequence
+    /// with ground truth (the `loop_detection` example prints precision and recall).
+    /// The default, 0.12, is that calibration for the shared trained ShuffleNetV2 on
+    /// KITTI 05 (precision 99%). `f32::INFINITY` reports the `top_k` nearest frames
+    /// whatever their distance.
     pub max_distance: f32,
     /// At most this many candidates per frame (default 1, at least 1).
     pub top_k: usize,
@@ -86,7 +90,7 @@ impl Default for LoopDetectorOptions {
     fn default() -> Self {
         LoopDetectorOptions {
             exclude_recent: 100,
-            max_distance: 0.6,
+            max_distance: 0.12,
             top_k: 1,
             storage: Storage::F32,
         }

@@ -771,7 +771,7 @@ pub unsafe extern "C" fn edgelpr_index_search(
 // ---------------------------------------------------------------------------------
 // Loop detector.
 
-/// Fills `out` with the defaults for `model`: exclude 100 frames, distance 0.6, top 1,
+/// Fills `out` with the defaults for `model`: exclude 100 frames, distance 0.12, top 1,
 /// f32 storage, 1 thread, f32, best ISA, the BEVPlace projection at the model's input
 /// size.
 #[no_mangle]

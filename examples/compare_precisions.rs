@@ -1,0 +1,124 @@
+//! Embeds a KITTI BEV sequence in f32 and in every other precision the engine offers,
+//! and compares each with f32: mean and worst cosine between the descriptors, the
+//! place-recognition Recall@1 (BEVPlace's split protocol), and the time per frame.
+//!
+//! ```sh
+//! cargo run --example compare_precisions --release -- [MODEL] [SEQUENCE_DIR] [INT8_MODEL]
+//! ```
+//!
+//! Defaults (run from the repository root): the trained ShuffleNetV2
+//! (`$EDGELPR_TRAINED` or `../shared/trained`) and KITTI 06 BEV images
+//! (`$EDGELPR_DATA` or `../shared/data`, `kitti_bev/06`, split protocol with database
+//! 600, gap 200, 5 m). `INT8_MODEL` is a calibrated model file for int8, if int8 needs
+//! one; otherwise `MODEL` is used for every precision. A precision this build cannot
+//! run yet is reported and skipped. Needs the `png` feature (default).
+
+use edgelpr::dataset::{Dataset, DatasetSpec};
+use edgelpr::eval::split_protocol;
+use edgelpr::image::GrayImage;
+use edgelpr::retrieval::Storage;
+use edgelpr::{Error, Model, Pipeline, PipelineOptions, Precision};
+use std::path::PathBuf;
+use std::time::Instant;
+
+fn shared(var: &str, sub: &str) -> PathBuf {
+    std::env::var_os(var)
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("../shared").join(sub))
+}
+
+/// BEVPlace's database size for the sequences it evaluates, from the directory name.
+fn db_size(seq: &std::path::Path, frames: usize) -> usize {
+    match seq.file_name().and_then(|n| n.to_str()) {
+        Some("00") => 3000,
+        Some("02") => 3400,
+        Some("05") => 1000,
+        Some("06") => 600,
+        _ => frames / 2,
+    }
+}
+
+fn main() {
+    if let Err(e) = run() {
+        eprintln!("compare_precisions: error: {e}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> Result<(), Error> {
+    let args: Vec<PathBuf> = std::env::args_os().skip(1).map(PathBuf::from).collect();
+    let model_path = args.first().cloned().unwrap_or_else(|| {
+        shared("EDGELPR_TRAINED", "trained").join("shufflenet_v2_kitti00.safetensors")
+    });
+    let seq = args
+        .get(1)
+        .cloned()
+        .unwrap_or_else(|| shared("EDGELPR_DATA", "data").join("kitti_bev/06"));
+    let int8_path = args.get(2).cloned();
+
+    let model = Model::load(&model_path)?;
+    let int8_model = int8_path.as_ref().map(Model::load).transpose()?;
+    let ds = Dataset::open(&DatasetSpec::KittiBev(seq.clone()))?;
+    let s = model.input_size();
+    let t = Instant::now();
+    let frames: Vec<GrayImage> = (0..ds.len())
+        .map(|i| ds.load_bev(i, &Default::default(), (s, s)))
+        .collect::<Result<_, _>>()?;
+    println!(
+        "{}: {} frames loaded in {:.1} s; model {} (d = {})",
+        seq.display(),
+        frames.len(),
+        t.elapsed().as_secs_f64(),
+        model_path.display(),
+        model.descriptor_dim()
+    );
+    let db = db_size(&seq, ds.len());
+    let d = model.descriptor_dim();
+
+    let mut reference: Option<Vec<f32>> = None;
+    for precision in [Precision::F32, Precision::F16, Precision::Int8] {
+        let m = match (precision, &int8_model) {
+            (Precision::Int8, Some(m)) => m,
+            _ => &model,
+        };
+        let opts = PipelineOptions {
+            threads: 2,
+            precision,
+            ..Default::default()
+        };
+        let mut pipeline = match Pipeline::new(m, opts) {
+            Ok(p) => p,
+            Err(e) => {
+                println!("{precision:>4}: skipped: {e}");
+                continue;
+            }
+        };
+        let t = Instant::now();
+        let mut desc = Vec::with_capacity(frames.len() * d);
+        for f in &frames {
+            desc.extend(pipeline.embed_image(f)?);
+        }
+        let ms = 1e3 * t.elapsed().as_secs_f64() / frames.len() as f64;
+        let r = split_protocol(&desc, d, ds.poses_xy(), db, 200, 5.0, Storage::F32)
+            .map_err(Error::input)?;
+        let mut line = format!(
+            "{precision:>4}: {ms:.2} ms/frame, R@1 {:.3} ({} queries with a match)",
+            r.recall_at[0].1, r.queries_with_match
+        );
+        match &reference {
+            None => reference = Some(desc),
+            Some(f32s) => {
+                let cos: Vec<f32> = f32s
+                    .chunks_exact(d)
+                    .zip(desc.chunks_exact(d))
+                    .map(|(a, b)| a.iter().zip(b).map(|(x, y)| x * y).sum())
+                    .collect();
+                let mean = cos.iter().sum::<f32>() / cos.len() as f32;
+                let worst = cos.iter().cloned().fold(f32::INFINITY, f32::min);
+                line += &format!(", cosine to f32: mean {mean:.4}, worst {worst:.4}");
+            }
+        }
+        println!("{line}");
+    }
+    Ok(())
+}
