@@ -153,7 +153,10 @@ fn check_f16(dir: &Path, model_file: &str, golden_file: &str, isa: Isa, golden_b
     let err = rel_max_abs(&f16d.raw, &want);
     println!("{model_file} f16 [{isa}]: min cosine to f32 {cos:.6}, rel max-abs to golden {err:.2e}, arena {} -> {} KiB", a32 / 1024, a16 / 1024);
     assert!(cos >= 0.9995, "{model_file} f16 [{isa}]: cosine {cos}");
-    assert!(err <= golden_bound, "{model_file} f16 [{isa}]: rel error {err:.3e} > {golden_bound:.0e}");
+    assert!(
+        err <= golden_bound,
+        "{model_file} f16 [{isa}]: rel error {err:.3e} > {golden_bound:.0e}"
+    );
     assert!(
         a16 * 10 <= a32 * 6,
         "{model_file}: f16 arena {a16} not about half of {a32}"

@@ -54,7 +54,7 @@ impl ConvWeightsF16 {
         geom: ConvGeom,
         path: HalfPath,
     ) -> ConvWeightsF16 {
-        assert!(groups > 0 && ic % groups == 0 && oc % groups == 0);
+        assert!(groups > 0 && ic.is_multiple_of(groups) && oc.is_multiple_of(groups));
         let (icg, ocg) = (ic / groups, oc / groups);
         let taps = geom.kh * geom.kw;
         assert_eq!(w.len(), oc * icg * taps);
@@ -293,7 +293,11 @@ mod tests {
                 let bias = test_values(oc, case + 9, 0.5);
                 let res = to_f16(&test_values(ov.min_len(), case + 11, 1.0));
                 let ep = EpilogueF16 {
-                    bias: if case % 3 != 0 { Some(&bias) } else { None },
+                    bias: if !case.is_multiple_of(3) {
+                        Some(&bias)
+                    } else {
+                        None
+                    },
                     act: ACTS[case as usize % 4],
                     residual: if case % 2 == 1 {
                         Some((&res, out_stride))

@@ -1149,7 +1149,7 @@ mod tests {
                     oc,
                     in_pad: seed as usize % 3,
                     out_pad: (seed as usize % 2) * 5,
-                    residual: seed % 2 == 0,
+                    residual: seed.is_multiple_of(2),
                     act: acts[seed as usize % 4],
                     seed,
                 };
@@ -1168,7 +1168,7 @@ mod tests {
                         oc,
                         in_pad: seed as usize % 4,
                         out_pad: (seed as usize % 3) * 2,
-                        residual: seed % 3 != 0,
+                        residual: !seed.is_multiple_of(3),
                         act: acts[seed as usize % 4],
                         seed,
                     };

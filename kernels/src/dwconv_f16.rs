@@ -312,9 +312,13 @@ mod tests {
                     let bias = test_values(c, case as u32 + 6, 0.5);
                     let res = to_f16(&test_values(ov.min_len(), case as u32 + 8, 1.0));
                     let ep = EpilogueF16 {
-                        bias: if case % 3 != 0 { Some(&bias) } else { None },
+                        bias: if !case.is_multiple_of(3) {
+                            Some(&bias)
+                        } else {
+                            None
+                        },
                         act: ACTS[case % 4],
-                        residual: if case % 2 == 0 {
+                        residual: if case.is_multiple_of(2) {
                             Some((&res, ov.stride))
                         } else {
                             None

@@ -109,7 +109,7 @@ pub fn dwconv_f32(
     );
     assert_eq!(in_view.c, w.c);
     assert_eq!(w.data.len(), g.kh * g.kw * w.cpad);
-    assert!(w.cpad >= w.c && w.cpad % DW_CHANNEL_PAD == 0);
+    assert!(w.cpad >= w.c && w.cpad.is_multiple_of(DW_CHANNEL_PAD));
     in_view.check(input.len(), "dwconv input");
     assert!(out_view.stride >= w.c, "dwconv output stride < channels");
     assert!(pixels.end <= out_view.pixels());
@@ -548,7 +548,7 @@ mod tests {
                         case += 1;
                         // The big images with many channels are slow in the reference:
                         // sample them.
-                        if h * w * c > 33 * 16 * 24 && case % 5 != 0 {
+                        if h * w * c > 33 * 16 * 24 && !case.is_multiple_of(5) {
                             continue;
                         }
                         let i = case as usize;
@@ -562,7 +562,7 @@ mod tests {
                                 in_extra: i % 3 * 5,
                                 out_extra: i % 2 * 3,
                                 act: ACTS[i % 4],
-                                bias: i % 5 != 0,
+                                bias: !i.is_multiple_of(5),
                                 residual: i % 3 == 1,
                                 splits: 1 + i % 4,
                             },
@@ -648,7 +648,7 @@ mod tests {
                             out_extra: i % 3,
                             act: ACTS[i % 4],
                             bias: true,
-                            residual: i % 2 == 0,
+                            residual: i.is_multiple_of(2),
                             splits: 1 + i % 3,
                         },
                         seed,

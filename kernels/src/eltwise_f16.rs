@@ -70,7 +70,7 @@ pub fn copy_channels_f16(src: &[f16], sv: Nhwc, dst: &mut [f16], dv: Nhwc, ch0: 
 /// is input channel `g * k + j` (PyTorch's view/transpose/flatten).
 pub fn channel_shuffle_f16(src: &[f16], sv: Nhwc, groups: usize, dst: &mut [f16], dv: Nhwc) {
     let c = sv.c;
-    assert!(groups > 0 && c % groups == 0 && dv.c == c && sv.pixels() == dv.pixels());
+    assert!(groups > 0 && c.is_multiple_of(groups) && dv.c == c && sv.pixels() == dv.pixels());
     sv.check(src.len(), "shuffle_f16 src");
     dv.check(dst.len(), "shuffle_f16 dst");
     let k = c / groups;

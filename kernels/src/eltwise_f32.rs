@@ -186,7 +186,7 @@ pub fn channel_shuffle_f32(
     dv: Nhwc,
 ) {
     let c = sv.c;
-    assert!(groups > 0 && c % groups == 0 && dv.c == c && sv.pixels() == dv.pixels());
+    assert!(groups > 0 && c.is_multiple_of(groups) && dv.c == c && sv.pixels() == dv.pixels());
     sv.check(src.len(), "shuffle src");
     dv.check(dst.len(), "shuffle dst");
     if groups != 2 || c == 0 {
@@ -224,7 +224,7 @@ unsafe fn shuffle2_impl<V: Vf, const P: usize>(s: *const f32, sv: Nhwc, d: *mut 
 /// Scalar reference for [`channel_shuffle_f32`].
 pub fn channel_shuffle_f32_ref(src: &[f32], sv: Nhwc, groups: usize, dst: &mut [f32], dv: Nhwc) {
     let c = sv.c;
-    assert!(groups > 0 && c % groups == 0 && dv.c == c && sv.pixels() == dv.pixels());
+    assert!(groups > 0 && c.is_multiple_of(groups) && dv.c == c && sv.pixels() == dv.pixels());
     sv.check(src.len(), "shuffle src");
     dv.check(dst.len(), "shuffle dst");
     let k = c / groups;

@@ -589,9 +589,13 @@ mod tests {
         let bias = test_values(n, case + 2000, 0.5);
         let res = to_f16(&test_values(m * ldc, case + 3000, 1.0));
         let ep = EpilogueF16 {
-            bias: if case % 3 != 0 { Some(&bias) } else { None },
+            bias: if !case.is_multiple_of(3) {
+                Some(&bias)
+            } else {
+                None
+            },
             act: ACTS[case as usize % 4],
-            residual: if case % 2 == 0 {
+            residual: if case.is_multiple_of(2) {
                 Some((&res, ldc))
             } else {
                 None

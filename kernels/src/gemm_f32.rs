@@ -392,7 +392,7 @@ mod tests {
         for &(m, k, n) in &shapes {
             for act in ACTS {
                 case += 1;
-                check(m, k, n, case, act, true, case % 2 == 0);
+                check(m, k, n, case, act, true, case.is_multiple_of(2));
             }
         }
     }

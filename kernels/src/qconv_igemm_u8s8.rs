@@ -178,7 +178,7 @@ pub fn qconv2d_u8s8_ref(
         (out_view.n, out_view.h, out_view.w, out_view.c),
         (in_view.n, oh, ow, oc)
     );
-    assert!(groups > 0 && in_view.c % groups == 0 && oc % groups == 0);
+    assert!(groups > 0 && in_view.c.is_multiple_of(groups) && oc.is_multiple_of(groups));
     in_view.check(input.len(), "qconv ref input");
     out_view.check(out.len(), "qconv ref output");
     let (icg, ocg) = (in_view.c / groups, oc / groups);
@@ -270,7 +270,11 @@ mod tests {
                     .map(|o| 0.4 / (ic * k * k) as f32 / 60.0 * (1.0 + o as f32 * 0.03))
                     .collect();
                 let ozp = zps[(case as usize + 1) % 4];
-                let (lo, hi) = if case % 3 == 0 { (ozp, 255) } else { (0, 255) };
+                let (lo, hi) = if case.is_multiple_of(3) {
+                    (ozp, 255)
+                } else {
+                    (0, 255)
+                };
                 let rq = QRequant::new(&mult, ozp, lo, hi);
                 let mut want = vec![0x5Au8; ov.min_len()];
                 qconv2d_u8s8_ref(&x, iv, a_zp, &wt, oc, 1, geom, &bias, &rq, &mut want, ov);

@@ -390,7 +390,11 @@ mod tests {
                     .map(|o| 0.5 / (k * k) as f32 / 50.0 * (1.0 + (o % 7) as f32 * 0.1))
                     .collect();
                 let ozp = zps[(case as usize + 2) % 4];
-                let (lo, hi) = if case % 2 == 0 { (ozp, 255) } else { (3, 250) };
+                let (lo, hi) = if case.is_multiple_of(2) {
+                    (ozp, 255)
+                } else {
+                    (3, 250)
+                };
                 let rq = QRequant::new(&mult, ozp.clamp(lo, hi), lo, hi);
                 let mut want = vec![0xC3u8; ov.min_len()];
                 qconv2d_u8s8_ref(&x, iv, a_zp, &wt, c, c, geom, &bias, &rq, &mut want, ov);

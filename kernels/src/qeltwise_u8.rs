@@ -454,7 +454,7 @@ pub fn copy_channels_u8(src: &[u8], sv: Nhwc, dst: &mut [u8], dv: Nhwc, ch0: usi
 /// `g * k + j` with `c = groups * k`.
 pub fn channel_shuffle_u8(src: &[u8], sv: Nhwc, groups: usize, dst: &mut [u8], dv: Nhwc) {
     let c = sv.c;
-    assert!(groups > 0 && c % groups == 0 && dv.c == c && sv.pixels() == dv.pixels());
+    assert!(groups > 0 && c.is_multiple_of(groups) && dv.c == c && sv.pixels() == dv.pixels());
     sv.check(src.len(), "shuffle src");
     dv.check(dst.len(), "shuffle dst");
     let k = c / groups;
@@ -483,7 +483,7 @@ mod tests {
         ] {
             for &(ma, mb) in &[(1.0f32, 1.0f32), (0.37, 1.9), (0.004, 0.003), (25.0, 0.5)] {
                 case += 1;
-                let (a, b) = if case % 9 == 0 {
+                let (a, b) = if case.is_multiple_of(9) {
                     (vec![255u8; len], vec![255u8; len])
                 } else if case % 9 == 1 {
                     (vec![0u8; len], vec![255u8; len])
@@ -497,8 +497,12 @@ mod tests {
                     b_zp: zps[(case as usize / 4) % 4],
                     b_mult: mb,
                     out_zp: ozp,
-                    qmin: if case % 2 == 0 { ozp } else { 0 },
-                    qmax: if case % 3 == 0 { 200.max(ozp) } else { 255 },
+                    qmin: if case.is_multiple_of(2) { ozp } else { 0 },
+                    qmax: if case.is_multiple_of(3) {
+                        200.max(ozp)
+                    } else {
+                        255
+                    },
                 };
                 let want: Vec<u8> = a
                     .iter()

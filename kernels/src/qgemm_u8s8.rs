@@ -724,7 +724,7 @@ mod tests {
             for &k in &SIZES {
                 for &n in &SIZES {
                     case += 1;
-                    if (m * k * n > 64 * 64 * 64) && case % 5 != 0 {
+                    if (m * k * n > 64 * 64 * 64) && !case.is_multiple_of(5) {
                         continue; // keep the big corner sampled, not exhaustive
                     }
                     let lda = k + (case as usize % 5);

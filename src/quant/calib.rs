@@ -24,22 +24,17 @@ use std::str::FromStr;
 pub const BINS: usize = 2048;
 
 /// How to pick a tensor's range.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
 pub enum Method {
     /// Observed min / max.
     MinMax,
     /// Clip each tail at this percentile (e.g. 99.99).
     Percentile(f64),
     /// Minimise the expected squared error (default).
+    #[default]
     Mse,
     /// Minimise the KL divergence (entropy calibration).
     Kl,
-}
-
-impl Default for Method {
-    fn default() -> Method {
-        Method::Mse
-    }
 }
 
 impl Method {
