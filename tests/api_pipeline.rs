@@ -165,18 +165,20 @@ fn errors_are_one_type_with_a_kind() {
     let model = tiny();
     let e = Model::load("/nonexistent/model.safetensors").unwrap_err();
     assert_eq!(e.kind, ErrorKind::InvalidFile);
-    for precision in [Precision::F16, Precision::Int8] {
-        let e = Pipeline::new(
-            &model,
-            PipelineOptions {
-                precision,
-                ..Default::default()
-            },
-        )
+    // f16 runs; int8 needs a calibrated model, which this one is not.
+    let f16 = PipelineOptions {
+        precision: Precision::F16,
+        ..Default::default()
+    };
+    assert!(Pipeline::new(&model, f16).is_ok());
+    let int8 = PipelineOptions {
+        precision: Precision::Int8,
+        ..Default::default()
+    };
+    let e = Pipeline::new(&model, int8)
         .err()
-        .expect("not supported yet");
-        assert!(e.message.contains("not supported"), "{}", e.message);
-    }
+        .expect("an f32 model has no int8 plan");
+    assert_eq!(e.kind, ErrorKind::InvalidInput, "{}", e.message);
     let e = Pipeline::new(
         &model,
         PipelineOptions {
