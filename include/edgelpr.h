@@ -42,7 +42,7 @@ extern "C" {
 #define EDGELPR_ERR_INVALID_FILE (-1)
 /** The weights describe no network this build can run. */
 #define EDGELPR_ERR_UNSUPPORTED_MODEL (-2)
-/** An argument, length or option does not fit (also: precision not supported by this build). */
+/** An argument, length or option does not fit (also: int8 asked of a model that is not quantised). */
 #define EDGELPR_ERR_INVALID_INPUT (-3)
 /** An I/O failure while writing. */
 #define EDGELPR_ERR_IO (-4)

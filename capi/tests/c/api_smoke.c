@@ -68,9 +68,14 @@ int main(int argc, char **argv) {
               EDGELPR_ERR_INVALID_INPUT, "precision");
     CHECK_ERR(edgelpr_engine_create(model, 2, 3, 64, 64, 1, EDGELPR_PRECISION_F32, 9, &engine),
               EDGELPR_ERR_INVALID_INPUT, "ISA");
-    CHECK_ERR(edgelpr_engine_create(model, 2, 3, 64, 64, 1, EDGELPR_PRECISION_F16,
+    /* f16 plans run; int8 needs a calibrated model, which this one is not. */
+    CHECK(edgelpr_engine_create(model, 2, 3, 64, 64, 1, EDGELPR_PRECISION_F16,
+                                EDGELPR_ISA_BEST, &engine) == EDGELPR_OK);
+    edgelpr_engine_free(engine);
+    engine = NULL;
+    CHECK_ERR(edgelpr_engine_create(model, 2, 3, 64, 64, 1, EDGELPR_PRECISION_INT8,
                                     EDGELPR_ISA_BEST, &engine),
-              EDGELPR_ERR_INVALID_INPUT, "not supported");
+              EDGELPR_ERR_INVALID_INPUT, "int8");
     CHECK_ERR(edgelpr_engine_create(model, 0, 3, 64, 64, 1, EDGELPR_PRECISION_F32,
                                     EDGELPR_ISA_BEST, &engine),
               EDGELPR_ERR_INVALID_INPUT, "batch");
