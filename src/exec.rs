@@ -6,6 +6,7 @@
 
 use crate::error::{Error, Result};
 use crate::plan::{ConvW, DwW, Elem, GemmW, Kernel, Plan, Region, Step};
+use edgelpr_kernels::channels::interleave2;
 use edgelpr_kernels::conv_igemm_f16::conv2d_igemm_f16;
 use edgelpr_kernels::conv_igemm_f32::conv2d_igemm_f32;
 use edgelpr_kernels::conv_winograd_f32::{
@@ -24,7 +25,6 @@ use edgelpr_kernels::eltwise_f32::{
 use edgelpr_kernels::epilogue_f16::EpilogueF16;
 use edgelpr_kernels::gemm_f16::gemm_f16;
 use edgelpr_kernels::gemm_f32::gemm_f32;
-use edgelpr_kernels::interleave::interleave2;
 use edgelpr_kernels::isa_f16::HalfPath;
 use edgelpr_kernels::pool_f16::{global_avgpool_f16, maxpool_f16};
 use edgelpr_kernels::pool_f32::{global_avgpool_f32, maxpool_f32};

@@ -57,32 +57,12 @@ pub fn add_f16(
 
 /// Copies all channels of `src` into channels `ch0..ch0 + src.c` of `dst` (concat).
 pub fn copy_channels_f16(src: &[f16], sv: Nhwc, dst: &mut [f16], dv: Nhwc, ch0: usize) {
-    assert!(sv.pixels() == dv.pixels() && ch0 + sv.c <= dv.c);
-    sv.check(src.len(), "copy_f16 src");
-    dv.check(dst.len(), "copy_f16 dst");
-    for p in 0..sv.pixels() {
-        dst[p * dv.stride + ch0..p * dv.stride + ch0 + sv.c]
-            .copy_from_slice(&src[p * sv.stride..p * sv.stride + sv.c]);
-    }
+    crate::channels::copy_channels(src, sv, dst, dv, ch0)
 }
 
-/// Channel shuffle (ShuffleNet): with `c = groups * k`, output channel `j * groups + g`
-/// is input channel `g * k + j` (PyTorch's view/transpose/flatten).
+/// Channel shuffle (ShuffleNet): see [`crate::channels::channel_shuffle`].
 pub fn channel_shuffle_f16(src: &[f16], sv: Nhwc, groups: usize, dst: &mut [f16], dv: Nhwc) {
-    let c = sv.c;
-    assert!(groups > 0 && c.is_multiple_of(groups) && dv.c == c && sv.pixels() == dv.pixels());
-    sv.check(src.len(), "shuffle_f16 src");
-    dv.check(dst.len(), "shuffle_f16 dst");
-    let k = c / groups;
-    for p in 0..sv.pixels() {
-        let s = &src[p * sv.stride..p * sv.stride + c];
-        let d = &mut dst[p * dv.stride..p * dv.stride + c];
-        for g in 0..groups {
-            for j in 0..k {
-                d[j * groups + g] = s[g * k + j];
-            }
-        }
-    }
+    crate::channels::channel_shuffle(src, sv, groups, dst, dv)
 }
 
 /// Squeeze-excitation scaling: `out[b, p, ch] = f16(x[b, p, ch] * scale[b * lds + ch])`

@@ -17,6 +17,7 @@
 #![allow(clippy::too_many_arguments)]
 
 pub mod activation;
+pub mod channels;
 pub mod conv_igemm_f16;
 pub mod conv_igemm_f32;
 pub mod conv_ref;
@@ -29,7 +30,6 @@ pub mod eltwise_f32;
 pub mod epilogue_f16;
 pub mod gemm_f16;
 pub mod gemm_f32;
-pub mod interleave;
 pub mod isa;
 pub mod isa_f16;
 pub mod layout;

@@ -441,32 +441,12 @@ pub fn qscale_channels_u8(
 
 /// Copies all channels of `src` into channels `ch0..ch0 + src.c` of `dst` (concat).
 pub fn copy_channels_u8(src: &[u8], sv: Nhwc, dst: &mut [u8], dv: Nhwc, ch0: usize) {
-    assert!(sv.pixels() == dv.pixels() && ch0 + sv.c <= dv.c);
-    sv.check(src.len(), "copy src");
-    dv.check(dst.len(), "copy dst");
-    for p in 0..sv.pixels() {
-        dst[p * dv.stride + ch0..p * dv.stride + ch0 + sv.c]
-            .copy_from_slice(&src[p * sv.stride..p * sv.stride + sv.c]);
-    }
+    crate::channels::copy_channels(src, sv, dst, dv, ch0)
 }
 
-/// Channel shuffle (ShuffleNet): output channel `j * groups + g` is input channel
-/// `g * k + j` with `c = groups * k`.
+/// Channel shuffle (ShuffleNet): see [`crate::channels::channel_shuffle`].
 pub fn channel_shuffle_u8(src: &[u8], sv: Nhwc, groups: usize, dst: &mut [u8], dv: Nhwc) {
-    let c = sv.c;
-    assert!(groups > 0 && c.is_multiple_of(groups) && dv.c == c && sv.pixels() == dv.pixels());
-    sv.check(src.len(), "shuffle src");
-    dv.check(dst.len(), "shuffle dst");
-    let k = c / groups;
-    for p in 0..sv.pixels() {
-        let s = &src[p * sv.stride..p * sv.stride + c];
-        let d = &mut dst[p * dv.stride..p * dv.stride + c];
-        for g in 0..groups {
-            for j in 0..k {
-                d[j * groups + g] = s[g * k + j];
-            }
-        }
-    }
+    crate::channels::channel_shuffle(src, sv, groups, dst, dv)
 }
 
 #[cfg(test)]

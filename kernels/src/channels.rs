@@ -1,10 +1,43 @@
-//! Channel interleave of two NHWC views: `out[2j] = a[j]`, `out[2j + 1] = b[j]`.
+//! Channel data movement over NHWC views, generic over the element type so the f16 and
+//! uint8 paths share one implementation (the f32 shuffle has its own SIMD version in
+//! `eltwise_f32`):
 //!
-//! This is ShuffleNet's `channel_shuffle(cat(a, b), groups = 2)` in one pass: the concat
-//! buffer is never written. Pure data movement, generic over the element type, so the
-//! f32, f16 and uint8 plans share it.
+//! * [`copy_channels`]: a tensor into a channel slice of another (concat),
+//! * [`channel_shuffle`]: ShuffleNet's view/transpose/flatten,
+//! * [`interleave2`]: `channel_shuffle(cat(a, b), 2)` in one pass, so the concat buffer
+//!   is never written: `out[2j] = a[j]`, `out[2j + 1] = b[j]`.
 
 use crate::Nhwc;
+
+/// Copies all channels of `src` into channels `ch0..ch0 + src.c` of `dst` (concat).
+pub fn copy_channels<T: Copy>(src: &[T], sv: Nhwc, dst: &mut [T], dv: Nhwc, ch0: usize) {
+    assert!(sv.pixels() == dv.pixels() && ch0 + sv.c <= dv.c);
+    sv.check(src.len(), "copy src");
+    dv.check(dst.len(), "copy dst");
+    for p in 0..sv.pixels() {
+        dst[p * dv.stride + ch0..p * dv.stride + ch0 + sv.c]
+            .copy_from_slice(&src[p * sv.stride..p * sv.stride + sv.c]);
+    }
+}
+
+/// Channel shuffle: with `c = groups * k`, output channel `j * groups + g` is input
+/// channel `g * k + j` (PyTorch's view/transpose/flatten).
+pub fn channel_shuffle<T: Copy>(src: &[T], sv: Nhwc, groups: usize, dst: &mut [T], dv: Nhwc) {
+    let c = sv.c;
+    assert!(groups > 0 && c.is_multiple_of(groups) && dv.c == c && sv.pixels() == dv.pixels());
+    sv.check(src.len(), "shuffle src");
+    dv.check(dst.len(), "shuffle dst");
+    let k = c / groups;
+    for p in 0..sv.pixels() {
+        let s = &src[p * sv.stride..p * sv.stride + c];
+        let d = &mut dst[p * dv.stride..p * dv.stride + c];
+        for g in 0..groups {
+            for j in 0..k {
+                d[j * groups + g] = s[g * k + j];
+            }
+        }
+    }
+}
 
 /// Interleaves the channels of `a` and `b` (same shape) into `out` (twice the channels).
 pub fn interleave2<T: Copy>(a: &[T], av: Nhwc, b: &[T], bv: Nhwc, out: &mut [T], ov: Nhwc) {
