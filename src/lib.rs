@@ -27,6 +27,10 @@ pub mod models;
 pub mod passes;
 pub mod plan;
 
+/// Fuzz-target bodies shared by `fuzz/` and `tests/fuzz_replay.rs` (see FUZZING.md).
+#[doc(hidden)]
+pub mod fuzzing;
+
 pub use edgelpr_kernels::Isa;
 pub use error::{Error, ErrorKind, Result};
 pub use model::{Descriptors, Engine, EngineOptions, LoadOptions, Model, ParamCounts};
