@@ -59,7 +59,12 @@ impl Model {
     }
 
     /// Builds a model from an opened weight file.
+    ///
+    /// Every float tensor of the file must be finite: a NaN or an infinity anywhere is
+    /// an [`ErrorKind::InvalidFile`] error naming the tensor and the element, reported
+    /// here rather than as NaN descriptors later.
     pub fn from_weights(file: &WeightFile, opts: &LoadOptions) -> Result<Model> {
+        file.check_finite()?;
         let keys = KeyMap::new(file);
         let family = match (opts.family, file.metadata().get("arch")) {
             (Some(f), _) => f,
