@@ -202,18 +202,19 @@ pub fn infer_sizes(g: &Graph, h: usize, w: usize) -> Result<Vec<(usize, usize)>>
             Op::GlobalAvgPool | Op::Linear { .. } | Op::L2Norm => (1, 1),
             _ => (ih, iw),
         };
+        // Extra inputs must match the output: a fused residual is added to the conv's
+        // output, which an even kernel or a stride makes smaller than its input.
+        let out = sizes[n.output];
         for &i in &n.inputs[1..] {
             let s = sizes[i];
             let ok = match n.op {
                 Op::ScaleChannels => s == (1, 1),
-                _ => s == (ih, iw),
+                _ => s == out,
             };
             if !ok {
                 return Err(Error::model(format!(
                     "layer `{}`: inputs have different sizes {:?} and {:?}",
-                    n.name,
-                    (ih, iw),
-                    s
+                    n.name, out, s
                 )));
             }
         }
