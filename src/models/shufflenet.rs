@@ -117,6 +117,14 @@ fn unit_forward(b: &mut Builder, x: TensorId, p: &str) -> Result<TensorId> {
         (x1, branch2(b, x2, p, 1)?)
     };
     let c = b.g.channels(a) + b.g.channels(c2);
+    if c % 2 != 0 {
+        // The 2-group shuffle needs an even count (found by fuzzing: it was a kernel panic).
+        return Err(Error::model(format!(
+            "`{p}`: branches give {} + {} = {c} channels, which a 2-group channel shuffle cannot split",
+            b.g.channels(a),
+            b.g.channels(c2)
+        )));
+    }
     let cat = b.node(format!("{p}.concat"), Op::Concat, vec![a, c2], c);
     Ok(b.node(p, Op::Shuffle(2), vec![cat], c))
 }
