@@ -27,7 +27,8 @@ pub const FUZZ_INPUT: usize = 32;
 /// odd-length inputs, a 1-channel 1x1x24x40 one, the plan-time channel-summing path),
 /// one thread, and one inference.
 pub fn fuzz_load_model(data: &[u8]) {
-    let Ok(file) = WeightFile::from_bytes_with_limits("fuzz.safetensors", data.to_vec(), &FUZZ_LIMITS)
+    let Ok(file) =
+        WeightFile::from_bytes_with_limits("fuzz.safetensors", data.to_vec(), &FUZZ_LIMITS)
     else {
         return;
     };
@@ -77,16 +78,22 @@ pub fn fuzz_weight_file(data: &[u8]) {
             t.name
         );
         covered += t.data.len();
-        let got = file.get(t.name).expect("every listed tensor can be looked up");
+        let got = file
+            .get(t.name)
+            .expect("every listed tensor can be looked up");
         assert_eq!(got, t);
         match t.to_f32_vec() {
             Ok(v) => {
                 assert!(t.dtype.is_float());
                 assert_eq!(v.len(), numel);
                 // Bit patterns: NaN != NaN.
-                let again = file.f32_tensor(t.name, t.shape).expect("same tensor, same shape");
+                let again = file
+                    .f32_tensor(t.name, t.shape)
+                    .expect("same tensor, same shape");
                 assert!(
-                    v.iter().map(|x| x.to_bits()).eq(again.iter().map(|x| x.to_bits())),
+                    v.iter()
+                        .map(|x| x.to_bits())
+                        .eq(again.iter().map(|x| x.to_bits())),
                     "tensor {:?}: f32_tensor and to_f32_vec disagree",
                     t.name
                 );
@@ -99,7 +106,11 @@ pub fn fuzz_weight_file(data: &[u8]) {
     let keys = KeyMap::new(&file);
     for name in file.names() {
         let key = name.strip_prefix(keys.prefix()).unwrap_or(name);
-        assert!(keys.contains(key), "{name:?} without prefix {:?}", keys.prefix());
+        assert!(
+            keys.contains(key),
+            "{name:?} without prefix {:?}",
+            keys.prefix()
+        );
     }
     let _ = keys.unused();
 }
