@@ -66,7 +66,7 @@ impl Executor {
             .thread_name(|i| format!("edgelpr-{i}"))
             .build()
             .map_err(|e| Error::input(format!("cannot start {threads} threads: {e}")))?;
-        let arena = vec![0.0f32; plan.arena_len];
+        let arena = zeroed_arena(plan.arena_len)?;
         Ok(Executor {
             plan,
             arena,
@@ -153,6 +153,30 @@ impl Executor {
         }
         Ok(())
     }
+}
+
+/// A zeroed arena of `len` f32s, or an error when the allocator refuses it: a model
+/// with huge channel counts must not abort the process (`vec!` would, via
+/// `handle_alloc_error`). Zeroed pages come from the OS lazily, as with `vec!`.
+fn zeroed_arena(len: usize) -> Result<Vec<f32>> {
+    if len == 0 {
+        return Ok(Vec::new());
+    }
+    let refuse = || {
+        Error::input(format!(
+            "cannot allocate the {} MiB activation arena: the model is too wide for this input size",
+            (len as u128 * 4) >> 20
+        ))
+    };
+    let layout = std::alloc::Layout::array::<f32>(len).map_err(|_| refuse())?;
+    // SAFETY: `layout` has a non-zero size (len > 0).
+    let p = unsafe { std::alloc::alloc_zeroed(layout) }.cast::<f32>();
+    if p.is_null() {
+        return Err(refuse());
+    }
+    // SAFETY: `p` was allocated by the global allocator with the layout of `[f32; len]`
+    // (what `Vec<f32>` with capacity `len` uses), and all-zero bytes are `len` valid f32s.
+    Ok(unsafe { Vec::from_raw_parts(p, len, len) })
 }
 
 fn gather(arena: &[f32], r: Region) -> Vec<f32> {

@@ -26,6 +26,9 @@ use edgelpr_kernels::{Activation, ConvGeom, Isa, Nhwc};
 /// Arena offsets are multiples of this many f32s (64 bytes: one cache line, one zmm).
 const ALIGN: usize = 16;
 
+/// Largest activation buffer, in f32s (4 TiB): far beyond any real plan.
+const MAX_BUFFER: usize = 1 << 40;
+
 /// What a plan is built for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct PlanOptions {
@@ -322,13 +325,27 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
     }
 
     // Place roots: largest first, lowest non-colliding offset.
-    let root_len = |t: TensorId| {
-        let (h, w) = sizes[t];
-        opts.batch * h * w * chans(t)
-    };
     let mut roots: Vec<TensorId> = (0..nt)
         .filter(|&t| alias[t].root == t && first[t] != forever)
         .collect();
+    // Buffer sizes, checked: a huge input size or channel count is an error, not a
+    // wrapped (release) or panicking (debug) product. Capping each buffer at 2^40 f32s
+    // also keeps every offset sum below usize::MAX.
+    let mut lens = vec![0usize; nt];
+    for &t in &roots {
+        let (h, w) = sizes[t];
+        lens[t] = [h, w, chans(t)]
+            .iter()
+            .try_fold(opts.batch, |a, &b| a.checked_mul(b))
+            .filter(|&n| n <= MAX_BUFFER)
+            .ok_or_else(|| {
+                Error::input(format!(
+                    "input {}x{} x batch {} is too large: `{}` would need {} x {h} x {w} x {} values",
+                    opts.height, opts.width, opts.batch, g.tensors[t].name, opts.batch, chans(t)
+                ))
+            })?;
+    }
+    let root_len = |t: TensorId| lens[t];
     roots.sort_by_key(|&t| std::cmp::Reverse(root_len(t)));
     let mut placed: Vec<(usize, usize, usize, usize)> = Vec::new(); // (offset, len, first, last)
     let mut offset_of = vec![0usize; nt];
