@@ -5,7 +5,7 @@
 mod common;
 
 use common::tiny_dir;
-use edgelpr::models::synth::{weight_file, SynthArch};
+use edgelpr::models::synth::{state_dict, SynthArch};
 use edgelpr::{Descriptors, Engine, EngineOptions, ErrorKind, LoadOptions, Model};
 use edgelpr_weights::{
     serialize_safetensors, Dtype, Limits, OwnedTensor, WeightErrorKind, WeightFile,
@@ -465,17 +465,40 @@ fn random_architectures_and_sizes_are_ok_or_err_never_a_panic() {
     let cases = std::env::var("EDGELPR_PROPTEST_CASES")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or(48u64);
+        .unwrap_or(64u64);
     let (mut ok, mut err) = (0, 0);
     for case in 0..cases {
         let seed = base.wrapping_mul(1_000_003).wrapping_add(case);
         let mut r = Rng(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
         let arch = random_arch(&mut r);
         let d = r.range(1, 40);
-        let what =
-            format!("seed {seed} (EDGELPR_PROPTEST_SEED={base}, case {case}): {arch:?} d={d}");
+        // Half the cases: one conv gets another (possibly even, non-square) window, which
+        // shapes alone decide; a window that changes the size of a residual branch must
+        // be refused, not run misaligned.
+        let mut tensors = state_dict(&arch, d, seed);
+        let mut edited = String::new();
+        if r.range(0, 1) == 1 {
+            let convs: Vec<usize> = (0..tensors.len())
+                .filter(|&i| tensors[i].shape.len() == 4)
+                .collect();
+            let t = &mut tensors[convs[r.range(0, convs.len() - 1)]];
+            let (kh, kw) = (r.range(1, 4), r.range(1, 4));
+            t.shape[2] = kh;
+            t.shape[3] = kw;
+            let n: usize = t.shape.iter().product();
+            t.data = (0..n)
+                .flat_map(|i| (0.1 - (i % 7) as f32 * 0.03).to_le_bytes())
+                .collect();
+            edited = format!(" with {} {:?}", t.name, t.shape);
+        }
+        let what = format!(
+            "seed {seed} (EDGELPR_PROPTEST_SEED={base}, case {case}): {arch:?} d={d}{edited}"
+        );
         let model = no_panic(&what, || {
-            weight_file(&arch, d, seed)
+            let meta = BTreeMap::from([("arch".to_string(), arch.family().name().to_string())]);
+            let bytes = serialize_safetensors(&tensors, &meta).unwrap();
+            WeightFile::from_bytes("synthetic", bytes)
+                .map_err(edgelpr::Error::from)
                 .and_then(|f| Model::from_weights(&f, &LoadOptions::default()))
         });
         let Ok(model) = model else {

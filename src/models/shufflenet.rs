@@ -118,7 +118,7 @@ fn unit_forward(b: &mut Builder, x: TensorId, p: &str) -> Result<TensorId> {
     };
     let c = b.g.channels(a) + b.g.channels(c2);
     if c % 2 != 0 {
-        // The 2-group shuffle needs an even count (found by fuzzing: it was a kernel panic).
+        // The 2-group shuffle needs an even count (an odd one was a kernel panic).
         return Err(Error::model(format!(
             "`{p}`: branches give {} + {} = {c} channels, which a 2-group channel shuffle cannot split",
             b.g.channels(a),
