@@ -94,7 +94,7 @@ impl Executor {
             .thread_name(|i| format!("edgelpr-{i}"))
             .build()
             .map_err(|e| Error::input(format!("cannot start {threads} threads: {e}")))?;
-        let arena = vec![Line([0; 64]); plan.arena_len.div_ceil(64)];
+        let arena = zeroed_arena(plan.arena_len.div_ceil(64))?;
         let per_thread = plan
             .steps
             .iter()
@@ -266,6 +266,31 @@ impl Executor {
         }
         out
     }
+}
+
+/// A zeroed arena of `lines` cache lines, or an error when the allocator refuses it: a
+/// model with huge channel counts must not abort the process (`vec!` would, via
+/// `handle_alloc_error`). Zeroed pages come from the OS lazily, as with `vec!`.
+fn zeroed_arena(lines: usize) -> Result<Vec<Line>> {
+    if lines == 0 {
+        return Ok(Vec::new());
+    }
+    let refuse = || {
+        Error::input(format!(
+            "cannot allocate the {} MiB activation arena: the model is too wide for this input size",
+            (lines as u128 * 64) >> 20
+        ))
+    };
+    let layout = std::alloc::Layout::array::<Line>(lines).map_err(|_| refuse())?;
+    // SAFETY: `layout` has a non-zero size (lines > 0).
+    let p = unsafe { std::alloc::alloc_zeroed(layout) }.cast::<Line>();
+    if p.is_null() {
+        return Err(refuse());
+    }
+    // SAFETY: `p` was allocated by the global allocator with the layout of
+    // `[Line; lines]` (what `Vec<Line>` with capacity `lines` uses), and all-zero bytes
+    // are valid `Line`s.
+    Ok(unsafe { Vec::from_raw_parts(p, lines, lines) })
 }
 
 /// Splits `0..total` into at most `threads * 4` chunks of at least

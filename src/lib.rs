@@ -115,6 +115,10 @@ pub mod pointcloud;
 pub mod quant;
 pub mod retrieval;
 
+/// Fuzz-target bodies shared by `fuzz/` and `tests/fuzz_replay.rs` (see FUZZING.md).
+#[doc(hidden)]
+pub mod fuzzing;
+
 pub use edgelpr_kernels::Isa;
 pub use error::{Error, ErrorKind, Result};
 pub use loop_detector::{LoopCandidate, LoopDetector, LoopDetectorOptions};

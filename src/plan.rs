@@ -56,6 +56,9 @@ impl Elem {
     }
 }
 
+/// Largest activation buffer, in bytes (1 TiB): far beyond any real plan.
+const MAX_BUFFER: usize = 1 << 40;
+
 /// What a plan is built for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct PlanOptions {
@@ -296,18 +299,19 @@ pub fn infer_sizes(g: &Graph, h: usize, w: usize) -> Result<Vec<(usize, usize)>>
             Op::GlobalAvgPool | Op::Linear { .. } | Op::L2Norm => (1, 1),
             _ => (ih, iw),
         };
+        // Extra inputs must match the output: a fused residual is added to the conv's
+        // output, which an even kernel or a stride makes smaller than its input.
+        let out = sizes[n.output];
         for &i in &n.inputs[1..] {
             let s = sizes[i];
             let ok = match n.op {
                 Op::ScaleChannels => s == (1, 1),
-                _ => s == (ih, iw),
+                _ => s == out,
             };
             if !ok {
                 return Err(Error::model(format!(
                     "layer `{}`: inputs have different sizes {:?} and {:?}",
-                    n.name,
-                    (ih, iw),
-                    s
+                    n.name, out, s
                 )));
             }
         }
@@ -434,13 +438,27 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
         Precision::F16 | Precision::F32 => Elem::F32,
         Precision::Int8 => Elem::U8,
     };
-    let root_len = |t: TensorId| {
-        let (h, w) = sizes[t];
-        opts.batch * h * w * chans(t) * elem(t).size()
-    };
     let mut roots: Vec<TensorId> = (0..nt)
         .filter(|&t| alias[t].root == t && first[t] != forever)
         .collect();
+    // Buffer sizes, checked: a huge input size or channel count is an error, not a
+    // wrapped (release) or panicking (debug) product. Capping each buffer at 2^40 bytes
+    // also keeps every offset sum below usize::MAX.
+    let mut lens = vec![0usize; nt];
+    for &t in &roots {
+        let (h, w) = sizes[t];
+        lens[t] = [h, w, chans(t), elem(t).size()]
+            .iter()
+            .try_fold(opts.batch, |a, &b| a.checked_mul(b))
+            .filter(|&n| n <= MAX_BUFFER)
+            .ok_or_else(|| {
+                Error::input(format!(
+                    "input {}x{} x batch {} is too large: `{}` would need {} x {h} x {w} x {} values",
+                    opts.height, opts.width, opts.batch, g.tensors[t].name, opts.batch, chans(t)
+                ))
+            })?;
+    }
+    let root_len = |t: TensorId| lens[t];
     roots.sort_by_key(|&t| std::cmp::Reverse(root_len(t)));
     let mut placed: Vec<(usize, usize, usize, usize)> = Vec::new(); // (offset, len, first, last)
     let mut offset_of = vec![0usize; nt];
