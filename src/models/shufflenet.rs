@@ -117,7 +117,7 @@ fn unit_forward(b: &mut Builder, x: TensorId, p: &str) -> Result<TensorId> {
         (x1, branch2(b, x2, p, 1)?)
     };
     let c = b.g.channels(a) + b.g.channels(c2);
-    if c % 2 != 0 {
+    if !c.is_multiple_of(2) {
         // The 2-group shuffle needs an even count (an odd one was a kernel panic).
         return Err(Error::model(format!(
             "`{p}`: branches give {} + {} = {c} channels, which a 2-group channel shuffle cannot split",
