@@ -378,9 +378,12 @@ fn run_bench(a: BenchArgs) -> Result<()> {
         }
     }
     let isa = Isa::selected().map_err(Error::input)?;
+    // One core's f32 FMA peak on the selected path (best 10 ms window of 300 ms), so
+    // each model's arithmetic rate reads as a fraction of what the machine can do.
+    let peak = edgelpr_kernels::peak::measure_fma_peak_gflops(isa, 300);
     if !a.json {
         println!(
-            "EdgeLPR bench: {threads} thread(s), ISA {isa}, {}s per measurement",
+            "EdgeLPR bench: {threads} thread(s), ISA {isa}, {}s per measurement; measured FMA peak {peak:.0} GFLOP/s per core",
             a.seconds
         );
     }
@@ -404,13 +407,14 @@ fn run_bench(a: BenchArgs) -> Result<()> {
                 let m = bench::measure(model, &cfg)?;
                 if a.json {
                     println!(
-                        "{{\"model\":\"{}\",\"precision\":\"{precision}\",\"batch\":{batch},\"threads\":{threads},\"latency_ms\":{:.4},\"throughput_img_s\":{:.3},\"size\":{size},\"isa\":\"{isa}\",\"runs\":{},\"gmac_per_s\":{:.3},\"arena_bytes\":{}}}",
+                        "{{\"model\":\"{}\",\"precision\":\"{precision}\",\"batch\":{batch},\"threads\":{threads},\"latency_ms\":{:.4},\"throughput_img_s\":{:.3},\"size\":{size},\"isa\":\"{isa}\",\"runs\":{},\"gmac_per_s\":{:.3},\"arena_bytes\":{},\"peak_gflops_per_core\":{peak:.1},\"peak_fraction\":{:.3}}}",
                         json_escape(label),
                         m.latency_ms,
                         m.throughput,
                         m.runs,
                         m.gmacs,
-                        m.arena_bytes
+                        m.arena_bytes,
+                        2.0 * m.gmacs / (peak * threads as f64)
                     );
                 } else {
                     eprintln!(
@@ -428,15 +432,16 @@ fn run_bench(a: BenchArgs) -> Result<()> {
     if !a.json {
         println!();
         println!(
-            "{:<22} {:>5} {:>6} {:>12} {:>14} {:>9} {:>10}",
-            "model", "prec", "batch", "latency ms", "throughput/s", "GMAC/s", "arena MB"
+            "{:<22} {:>5} {:>6} {:>12} {:>14} {:>9} {:>7} {:>10}",
+            "model", "prec", "batch", "latency ms", "throughput/s", "GMAC/s", "% peak", "arena MB"
         );
         for (label, p, b, m) in &rows {
             println!(
-                "{label:<22} {p:>5} {b:>6} {:>12.2} {:>14.1} {:>9.1} {:>10.2}",
+                "{label:<22} {p:>5} {b:>6} {:>12.2} {:>14.1} {:>9.1} {:>6.1}% {:>10.2}",
                 m.latency_ms,
                 m.throughput,
                 m.gmacs,
+                100.0 * 2.0 * m.gmacs / (peak * threads as f64),
                 mib(m.arena_bytes)
             );
         }

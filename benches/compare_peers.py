@@ -1,0 +1,65 @@
+#!/usr/bin/env python3
+"""Side-by-side latency of EdgeLPR and its peers (../shared/bench/peers.py: PyTorch,
+ONNX Runtime, ncnn) on the same fixture weights, input size and thread count.
+
+The runtimes are run interleaved, round after round; each configuration keeps its best
+median over the rounds (on a shared machine interference only ever slows a run down,
+so the best median is the least disturbed), and ratios are taken between those.
+
+Usage (peers need the venv described in peers.py's header):
+  python3 benches/compare_peers.py --venv /path/to/peers-venv [--rounds 3] [--threads 1,2]
+Prints a Markdown table (and the raw JSON lines to stderr).
+"""
+import argparse, json, os, subprocess, sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SHARED = os.path.join(ROOT, "..", "shared")
+MODELS = ["shufflenet_v2_x1_0", "mobilenet_v3_large", "resnet18"]
+
+
+def run_json(cmd):
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    rows = [json.loads(l) for l in out.splitlines() if l.startswith("{")]
+    for r in rows:
+        print(json.dumps(r), file=sys.stderr)
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--venv", required=True)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--threads", default="1,2")
+    ap.add_argument("--batches", default="1,32")
+    ap.add_argument("--peers", default="ort-f32,torch-f32,ncnn-f32")
+    ap.add_argument("--precisions", default="f32,f16")
+    ap.add_argument("--edgelpr", default=os.path.join(ROOT, "target", "release", "edgelpr"))
+    a = ap.parse_args()
+    best = {}
+    def keep(key, ms):
+        best[key] = min(best.get(key, float("inf")), ms)
+    for _ in range(a.rounds):
+        for t in a.threads.split(","):
+            for m in MODELS:
+                w = os.path.join(SHARED, "fixtures", m + ".safetensors")
+                for r in run_json([a.edgelpr, "bench", "--model", w, "--threads", t, "--batch", a.batches,
+                                   "--precision", a.precisions, "--seconds", "2", "--json"]):
+                    keep((m, "edgelpr-" + r["precision"], r["batch"], int(t)), r["latency_ms"])
+                for r in run_json([os.path.join(a.venv, "bin", "python"), os.path.join(SHARED, "bench", "peers.py"),
+                                   "--weights", w, "--threads", t, "--batches", a.batches, "--only", a.peers]):
+                    keep((m, r["runtime"], r["batch"], int(t)), r["latency_ms"])
+    runtimes = ["edgelpr-" + p for p in a.precisions.split(",")] + a.peers.split(",")
+    print("| model | threads | batch | " + " | ".join(f"{r} ms" for r in runtimes) + " | edgelpr-f32 / ort-f32 |")
+    print("|---" * (4 + len(runtimes)) + "|")
+    for m in MODELS:
+        for t in [int(x) for x in a.threads.split(",")]:
+            for b in [int(x) for x in a.batches.split(",")]:
+                vals = [best.get((m, r, b, t)) for r in runtimes]
+                ours, ort = best.get((m, "edgelpr-f32", b, t)), best.get((m, "ort-f32", b, t))
+                ratio = f"{ours / ort:.2f}" if ours and ort else "-"
+                cells = " | ".join(f"{v:.2f}" if v else "-" for v in vals)
+                print(f"| {m} | {t} | {b} | {cells} | {ratio} |")
+
+
+if __name__ == "__main__":
+    main()
