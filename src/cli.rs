@@ -6,7 +6,9 @@ use edgelpr::bench::{self, BenchConfig};
 use edgelpr::bev::{BevConfig, BevMode};
 use edgelpr::dataset::{Dataset, DatasetSpec};
 use edgelpr::embedder::ModelEmbedder;
-use edgelpr::eval::{evaluate, write_pr_curve_csv, EvalOptions, Protocol, ProtocolResult};
+use edgelpr::eval::{
+    evaluate, write_pr_curve_csv, write_pr_curve_svg, EvalOptions, Protocol, ProtocolResult,
+};
 use edgelpr::image::InputNorm;
 use edgelpr::pointcloud::PointFormat;
 use edgelpr::retrieval::Storage;
@@ -119,7 +121,8 @@ struct EvalArgs {
     /// Print the report as one JSON object.
     #[arg(long)]
     json: bool,
-    /// Write the top-1 precision-recall curve as CSV (threshold, precision, recall).
+    /// Write the top-1 precision-recall curve: an SVG plot, or CSV (threshold,
+    /// precision, recall) when the file name ends in .csv.
     #[arg(long)]
     pr_curve: Option<PathBuf>,
 }
@@ -581,11 +584,40 @@ fn eval(a: EvalArgs) -> Result<()> {
     let report = evaluate(&embedder, &dataset, &protocol, &opts, &mut progress)
         .map_err(|e| Error::new(ErrorKind::InvalidFile, e.to_string()))?;
     if let Some(path) = &a.pr_curve {
-        write_pr_curve_csv(path, report.result.pr_curve())
-            .map_err(|e| Error::new(ErrorKind::Io, format!("{}: {e}", path.display())))?;
+        let (max_f1, pr_auc) = match &report.result {
+            ProtocolResult::Retrieval(r) => (r.max_f1, r.pr_auc),
+            ProtocolResult::Online(r) => (r.max_f1, r.pr_auc),
+        };
+        let title = format!("{} on {} ({})", model.family(), a.dataset, report.protocol);
+        let csv = path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("csv"));
+        let written = if csv {
+            write_pr_curve_csv(path, report.result.pr_curve())
+        } else {
+            write_pr_curve_svg(path, report.result.pr_curve(), &title, max_f1, pr_auc)
+        };
+        written.map_err(|e| Error::new(ErrorKind::Io, format!("{}: {e}", path.display())))?;
     }
     if a.json {
-        println!("{}", report.to_json());
+        let settings = match &protocol {
+            Protocol::Split {
+                db_size,
+                gap,
+                pos_dist,
+            } => format!("\"db_size\":{db_size},\"gap\":{gap},\"pos_dist\":{pos_dist}"),
+            Protocol::Online {
+                exclusion,
+                pos_dist,
+            } => format!("\"exclusion\":{exclusion},\"pos_dist\":{pos_dist}"),
+            Protocol::Inter { pos_dist, .. } => format!("\"pos_dist\":{pos_dist}"),
+        };
+        let extra = format!(
+            "\"model\":\"{}\",\"precision\":\"{}\",\"input_size\":{size},{settings}",
+            json_escape(&a.model.display().to_string()),
+            precision
+        );
+        println!("{}", report.to_json_with(&extra));
         return Ok(());
     }
     println!(

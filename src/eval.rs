@@ -329,6 +329,97 @@ pub fn write_pr_curve_csv(path: &Path, curve: &[PrPoint]) -> std::io::Result<()>
     std::fs::write(path, s)
 }
 
+/// Writes the precision-recall curve as an SVG plot a person can open in a browser:
+/// recall on x, precision on y, both 0..1, with axes, a grid, the curve, and `title`
+/// plus the max F1 / PR-AUC in the caption.
+pub fn write_pr_curve_svg(
+    path: &Path,
+    curve: &[PrPoint],
+    title: &str,
+    max_f1: f64,
+    pr_auc: f64,
+) -> std::io::Result<()> {
+    let (w, h, m) = (640.0, 480.0, 60.0);
+    let x = |r: f64| m + r.clamp(0.0, 1.0) * (w - 2.0 * m);
+    let y = |p: f64| h - m - p.clamp(0.0, 1.0) * (h - 2.0 * m);
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="13">"#
+    );
+    let _ = writeln!(s, r#"<rect width="{w}" height="{h}" fill="white"/>"#);
+    for i in 0..=10 {
+        let v = i as f64 / 10.0;
+        let _ = writeln!(
+            s,
+            r##"<line x1="{}" y1="{}" x2="{}" y2="{}" stroke="#ddd"/><line x1="{}" y1="{}" x2="{}" y2="{}" stroke="#ddd"/>"##,
+            x(v),
+            y(0.0),
+            x(v),
+            y(1.0),
+            x(0.0),
+            y(v),
+            x(1.0),
+            y(v)
+        );
+        let _ = writeln!(
+            s,
+            r#"<text x="{}" y="{}" text-anchor="middle">{v:.1}</text><text x="{}" y="{}" text-anchor="end">{v:.1}</text>"#,
+            x(v),
+            y(0.0) + 18.0,
+            x(0.0) - 6.0,
+            y(v) + 4.0
+        );
+    }
+    let _ = writeln!(
+        s,
+        r#"<rect x="{}" y="{}" width="{}" height="{}" fill="none" stroke="black"/>"#,
+        x(0.0),
+        y(1.0),
+        x(1.0) - x(0.0),
+        y(0.0) - y(1.0)
+    );
+    let mut pts: Vec<(f64, f64)> = curve.iter().map(|&(_, p, r)| (r, p)).collect();
+    pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(b.1.total_cmp(&a.1)));
+    let poly: Vec<String> = pts
+        .iter()
+        .map(|&(r, p)| format!("{:.2},{:.2}", x(r), y(p)))
+        .collect();
+    let _ = writeln!(
+        s,
+        r##"<polyline points="{}" fill="none" stroke="#1f77b4" stroke-width="2"/>"##,
+        poly.join(" ")
+    );
+    let esc = title
+        .replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;");
+    let _ = writeln!(
+        s,
+        r#"<text x="{}" y="24" text-anchor="middle" font-size="15">{esc}</text>"#,
+        w / 2.0
+    );
+    let _ = writeln!(
+        s,
+        r#"<text x="{}" y="42" text-anchor="middle">max F1 {max_f1:.3}, PR-AUC {pr_auc:.3}</text>"#,
+        w / 2.0
+    );
+    let _ = writeln!(
+        s,
+        r#"<text x="{}" y="{}" text-anchor="middle">recall</text>"#,
+        w / 2.0,
+        h - 16.0
+    );
+    let _ = writeln!(
+        s,
+        r#"<text x="16" y="{}" text-anchor="middle" transform="rotate(-90 16 {})">precision</text>"#,
+        h / 2.0,
+        h / 2.0
+    );
+    s.push_str("</svg>\n");
+    std::fs::write(path, s)
+}
+
 /// JSON number (non-finite values become `null`).
 fn jnum(v: f64) -> String {
     if v.is_finite() {
@@ -365,36 +456,45 @@ impl SplitResult {
         self.recall_at.iter().find(|r| r.0 == k).map(|r| r.1)
     }
 
-    /// Hand-written JSON object (without the PR curve, which goes to CSV).
-    pub fn to_json(&self) -> String {
-        let recall: Vec<String> = self
+    /// Hand-written JSON members (no braces, no PR curve): `recall_at_1` ..
+    /// `recall_at_20`, `mrr`, `max_f1`, `pr_auc`, `queries` (with a true match) and
+    /// `queries_total`.
+    pub fn json_fields(&self) -> String {
+        let mut f: Vec<String> = self
             .recall_at
             .iter()
-            .map(|(k, r)| format!("\"{k}\":{}", jnum(*r)))
+            .map(|(k, r)| format!("\"recall_at_{k}\":{}", jnum(*r)))
             .collect();
-        format!(
-            "{{\"queries_total\":{},\"queries_with_match\":{},\"recall_at\":{{{}}},\"mrr\":{},\"max_f1\":{},\"pr_auc\":{}}}",
-            self.queries_total,
-            self.queries_with_match,
-            recall.join(","),
-            jnum(self.mrr),
-            jnum(self.max_f1),
-            jnum(self.pr_auc)
-        )
+        f.push(format!("\"mrr\":{}", jnum(self.mrr)));
+        f.push(format!("\"max_f1\":{}", jnum(self.max_f1)));
+        f.push(format!("\"pr_auc\":{}", jnum(self.pr_auc)));
+        f.push(format!("\"queries\":{}", self.queries_with_match));
+        f.push(format!("\"queries_total\":{}", self.queries_total));
+        f.join(",")
+    }
+
+    /// [`SplitResult::json_fields`] as one JSON object.
+    pub fn to_json(&self) -> String {
+        format!("{{{}}}", self.json_fields())
     }
 }
-
 impl OnlineResult {
-    /// Hand-written JSON object (without the PR curve, which goes to CSV).
-    pub fn to_json(&self) -> String {
+    /// Hand-written JSON members (no braces, no PR curve): `recall_at_1`, `max_f1`,
+    /// `pr_auc`, `queries` (revisits) and `queries_total`.
+    pub fn json_fields(&self) -> String {
         format!(
-            "{{\"queries_total\":{},\"queries_with_match\":{},\"recall_at_1\":{},\"max_f1\":{},\"pr_auc\":{}}}",
-            self.queries_total,
-            self.queries_with_match,
+            "\"recall_at_1\":{},\"max_f1\":{},\"pr_auc\":{},\"queries\":{},\"queries_total\":{}",
             jnum(self.recall_at_1),
             jnum(self.max_f1),
-            jnum(self.pr_auc)
+            jnum(self.pr_auc),
+            self.queries_with_match,
+            self.queries_total
         )
+    }
+
+    /// [`OnlineResult::json_fields`] as one JSON object.
+    pub fn to_json(&self) -> String {
+        format!("{{{}}}", self.json_fields())
     }
 }
 
@@ -510,9 +610,14 @@ impl ProtocolResult {
     }
     /// JSON of the metrics.
     pub fn to_json(&self) -> String {
+        format!("{{{}}}", self.json_fields())
+    }
+
+    /// The metrics as JSON members (no braces).
+    pub fn json_fields(&self) -> String {
         match self {
-            ProtocolResult::Retrieval(r) => r.to_json(),
-            ProtocolResult::Online(r) => r.to_json(),
+            ProtocolResult::Retrieval(r) => r.json_fields(),
+            ProtocolResult::Online(r) => r.json_fields(),
         }
     }
 }
@@ -541,10 +646,14 @@ pub struct EvalReport {
 }
 
 impl EvalReport {
-    /// Hand-written JSON object of the report (no PR curve).
-    pub fn to_json(&self) -> String {
+    /// One flat JSON object: the metrics (`recall_at_1` .. `recall_at_20`, `mrr`,
+    /// `max_f1`, `pr_auc`, `queries`, `queries_total`) beside the run's settings and
+    /// timings; `extra` (JSON members without braces, e.g. the protocol's parameters)
+    /// is appended when non-empty.
+    pub fn to_json_with(&self, extra: &str) -> String {
         format!(
-            "{{\"protocol\":{},\"dataset\":{},\"query_dataset\":{},\"frames\":{},\"dim\":{},\"storage\":{},\"embed_seconds\":{},\"search_seconds\":{},\"frames_per_second\":{},\"metrics\":{}}}",
+            "{{{},\"protocol\":{},\"dataset\":{},\"query_dataset\":{},\"frames\":{},\"dim\":{},\"storage\":{},\"embed_seconds\":{},\"search_seconds\":{},\"frames_per_second\":{}{}{}}}",
+            self.result.json_fields(),
             jstr(&self.protocol),
             jstr(&self.dataset),
             self.query_dataset.as_deref().map(jstr).unwrap_or_else(|| "null".into()),
@@ -554,8 +663,14 @@ impl EvalReport {
             jnum(self.embed_seconds),
             jnum(self.search_seconds),
             jnum(self.frames as f64 / self.embed_seconds),
-            self.result.to_json()
+            if extra.is_empty() { "" } else { "," },
+            extra
         )
+    }
+
+    /// [`EvalReport::to_json_with`] without extra members.
+    pub fn to_json(&self) -> String {
+        self.to_json_with("")
     }
 }
 
@@ -792,7 +907,8 @@ mod tests {
             .unwrap()
             .to_json();
         assert!(
-            j.starts_with("{\"queries_total\":2,\"queries_with_match\":1,\"recall_at\":{\"1\":1,"),
+            j.starts_with("{\"recall_at_1\":1,\"recall_at_5\":1,")
+                && j.contains("\"queries\":1,\"queries_total\":2"),
             "{j}"
         );
     }

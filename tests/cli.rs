@@ -132,3 +132,54 @@ fn bench_json_has_the_documented_keys() {
         assert!(s.contains(key), "missing {key} in {s}");
     }
 }
+
+#[test]
+fn eval_on_real_sequence_prints_the_documented_json_and_an_svg_curve() {
+    let ci = std::env::var("CI").map(|v| v == "true").unwrap_or(false);
+    let data = std::env::var_os("EDGELPR_DATA")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| {
+            std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data")
+        });
+    let seq = data.join("kitti_bev/06");
+    if !seq.exists() {
+        assert!(!ci, "{} missing (CI=true)", seq.display());
+        println!(
+            "eval CLI test skipped: {} not found (set EDGELPR_DATA)",
+            seq.display()
+        );
+        return;
+    }
+    let svg = std::env::temp_dir().join(format!("edgelpr-pr-{}.svg", std::process::id()));
+    let o = edgelpr()
+        .args(["eval", "--json", "--threads", "2", "--model"])
+        .arg(tiny_dir().join("tiny_shufflenet_v2.safetensors"))
+        .arg("--dataset")
+        .arg(format!("kitti-bev:{}", seq.display()))
+        .arg("--pr-curve")
+        .arg(&svg)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = String::from_utf8_lossy(&o.stdout);
+    for key in [
+        "recall_at_1",
+        "recall_at_5",
+        "recall_at_10",
+        "recall_at_20",
+        "mrr",
+        "max_f1",
+        "pr_auc",
+        "\"queries\":270",
+        "\"db_size\":600",
+        "\"gap\":200",
+    ] {
+        assert!(s.contains(key), "missing {key} in {s}");
+    }
+    let plot = std::fs::read_to_string(&svg).unwrap();
+    assert!(
+        plot.starts_with("<svg") && plot.contains("<polyline"),
+        "not an SVG plot"
+    );
+    let _ = std::fs::remove_file(&svg);
+}
