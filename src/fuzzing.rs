@@ -114,3 +114,73 @@ pub fn fuzz_weight_file(data: &[u8]) {
     }
     let _ = keys.unused();
 }
+
+/// bytes -> each point-cloud reader (KITTI, NCLT, PCD) -> if one succeeds, the cloud's
+/// invariants (equal column lengths, finite coordinates, intensity in 0..1) and a
+/// 64x64 BEV projection whose pixels are in 0..1.
+pub fn fuzz_point_cloud(data: &[u8]) {
+    use crate::bev::{project, BevConfig, BevMode};
+    use crate::pointcloud::{read_kitti_bin, read_nclt_bin, read_pcd};
+    for cloud in [read_kitti_bin(data), read_nclt_bin(data), read_pcd(data)]
+        .into_iter()
+        .flatten()
+    {
+        let n = cloud.len();
+        assert!(
+            cloud.x.len() == n
+                && cloud.y.len() == n
+                && cloud.z.len() == n
+                && cloud.intensity.len() == n
+        );
+        assert!(
+            cloud
+                .x
+                .iter()
+                .chain(&cloud.y)
+                .chain(&cloud.z)
+                .all(|v| v.is_finite()),
+            "non-finite point kept"
+        );
+        assert!(
+            cloud.intensity.iter().all(|v| (0.0..=1.0).contains(v)),
+            "intensity outside 0..1"
+        );
+        for mode in [BevMode::Intensity, BevMode::Density { cap: 10.0 }] {
+            let img = project(
+                &cloud,
+                &BevConfig {
+                    size: 64,
+                    mode,
+                    ..BevConfig::default()
+                },
+            );
+            assert_eq!((img.width, img.height, img.data.len()), (64, 64, 64 * 64));
+            assert!(
+                img.data.iter().all(|v| (0.0..=1.0).contains(v)),
+                "BEV pixel outside 0..1"
+            );
+        }
+    }
+}
+
+/// bytes -> [`crate::image::decode_png`] -> if it succeeds, the image's invariants
+/// (size matches the data, values in 0..1) and a bilinear resize to the 151x151 input of
+/// the trained models, as `eval` does.
+#[cfg(feature = "png")]
+pub fn fuzz_png(data: &[u8]) {
+    use crate::image::{decode_png, resize_bilinear};
+    let Ok(img) = decode_png(data) else {
+        return;
+    };
+    assert!(img.w > 0 && img.h > 0 && img.data.len() == img.w * img.h);
+    assert!(
+        img.data.iter().all(|v| (0.0..=1.0).contains(v)),
+        "pixel outside 0..1"
+    );
+    let r = resize_bilinear(&img, 151, 151);
+    assert_eq!(r.data.len(), 151 * 151);
+    assert!(
+        r.data.iter().all(|v| (0.0..=1.0).contains(v)),
+        "resized pixel outside 0..1"
+    );
+}

@@ -75,6 +75,13 @@ impl GrayImage {
     }
 }
 
+/// Largest PNG [`decode_png`] accepts, in pixels (64 Mpixel: 8192 x 8192).
+pub const MAX_PNG_PIXELS: u64 = 64 << 20;
+
+/// Largest decoded frame [`decode_png`] allocates, in bytes.
+#[cfg(feature = "png")]
+const MAX_PNG_BYTES: u64 = 256 << 20;
+
 /// Decode a PNG into a [`GrayImage`].
 ///
 /// Accepted: greyscale of any bit depth (1/2/4/8 bits are scaled to 8, 16 bits
@@ -92,6 +99,14 @@ pub fn decode_png(bytes: &[u8]) -> Result<GrayImage, ImageError> {
     let mut reader = dec
         .read_info()
         .map_err(|e| ImageError::new(format!("not a readable PNG: {e}")))?;
+    // The decoder's limit does not cover the frame buffer we allocate: check the
+    // header's claim first, so a tiny file cannot ask for gigabytes.
+    let (hw, hh) = (reader.info().width as u64, reader.info().height as u64);
+    if hw * hh > MAX_PNG_PIXELS || reader.output_buffer_size() as u64 > MAX_PNG_BYTES {
+        return Err(ImageError::new(format!(
+            "PNG of {hw}x{hh} pixels is larger than the {MAX_PNG_PIXELS}-pixel limit for BEV images"
+        )));
+    }
     let mut buf = vec![0u8; reader.output_buffer_size()];
     let info = reader
         .next_frame(&mut buf)

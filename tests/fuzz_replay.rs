@@ -8,7 +8,7 @@
 mod common;
 
 use common::tiny_dir;
-use edgelpr::fuzzing::{fuzz_load_model, fuzz_weight_file};
+use edgelpr::fuzzing::{fuzz_load_model, fuzz_point_cloud, fuzz_weight_file};
 use edgelpr::models::synth::{state_dict, SynthArch};
 use edgelpr_weights::{serialize_safetensors, Dtype, OwnedTensor};
 use std::collections::BTreeMap;
@@ -43,13 +43,32 @@ fn files_under(dir: &Path) -> Vec<PathBuf> {
     out
 }
 
-/// Runs `data` through both entry functions; a panic is reported with the file name.
+/// The entry functions for an input, by the target directory it sits in
+/// (`.../<target>/<file>`): the weight-file targets for `load_model` and
+/// `safetensors_header` (both run each other's inputs too), the reader targets for
+/// theirs.
+fn targets_for(path: &Path) -> Vec<(&'static str, fn(&[u8]))> {
+    let dir = path
+        .parent()
+        .and_then(|d| d.file_name())
+        .and_then(|d| d.to_str())
+        .unwrap_or("");
+    match dir {
+        "point_cloud" => vec![("fuzz_point_cloud", fuzz_point_cloud as fn(&[u8]))],
+        #[cfg(feature = "png")]
+        "png" => vec![("fuzz_png", edgelpr::fuzzing::fuzz_png as fn(&[u8]))],
+        _ => vec![
+            ("fuzz_weight_file", fuzz_weight_file as fn(&[u8])),
+            ("fuzz_load_model", fuzz_load_model),
+        ],
+    }
+}
+
+/// Runs `data` through its target's entry functions; a panic is reported with the file
+/// name.
 fn replay(path: &Path) -> Result<(), String> {
     let data = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    for (name, f) in [
-        ("fuzz_weight_file", fuzz_weight_file as fn(&[u8])),
-        ("fuzz_load_model", fuzz_load_model),
-    ] {
+    for (name, f) in targets_for(path) {
         if let Err(p) = catch_unwind(AssertUnwindSafe(|| f(&data))) {
             let msg = p
                 .downcast_ref::<String>()
@@ -403,4 +422,17 @@ fn write_seed_corpus() {
             std::fs::write(dir.join(format!("seed_{name}")), bytes).unwrap();
         }
     }
+}
+
+/// A 66-byte PNG whose header claims 100000 x 100000 16-bit RGBA pixels made the
+/// decoder allocate an 80 GB frame buffer and abort the process (the png crate's byte
+/// limit does not cover the caller's buffer). Found by the `png` corpus replay.
+#[cfg(feature = "png")]
+#[test]
+fn regression_png_huge_dimension_claim_is_refused_before_allocating() {
+    let bytes =
+        std::fs::read(root().join("tests/fuzz_regressions/png/huge_claim_100000x100000.png"))
+            .unwrap();
+    let e = edgelpr::image::decode_png(&bytes).unwrap_err();
+    assert!(e.to_string().contains("100000x100000"), "{e}");
 }
