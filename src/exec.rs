@@ -5,7 +5,16 @@
 //! and every activation lives in it at the offset the planner chose.
 
 use crate::error::{Error, Result};
-use crate::plan::{ConvW, DwW, Elem, GemmW, Kernel, Plan, Region, Step};
+use crate::plan::{ConvW, DwW, Elem, GemmW, Kernel, Plan, QConvW, Region, Step};
+use crate::quant::qplan::{dequantize, quantize};
+use edgelpr_kernels::qconv_igemm_u8s8::qconv2d_igemm_u8s8;
+use edgelpr_kernels::qdwconv_u8s8::qdwconv_u8s8;
+use edgelpr_kernels::qeltwise_u8::{
+    channel_shuffle_u8, copy_channels_u8, lut_u8_inplace, qadd_u8, qscale_channels_u8,
+};
+use edgelpr_kernels::qgemm_u8s8::qgemm_u8s8;
+use edgelpr_kernels::qpath::{LutPath, QPath};
+use edgelpr_kernels::qpool_u8::{qglobal_avgpool_u8, qmaxpool_u8};
 use edgelpr_kernels::conv_igemm_f16::conv2d_igemm_f16;
 use edgelpr_kernels::conv_igemm_f32::conv2d_igemm_f32;
 use edgelpr_kernels::conv_winograd_f32::{
@@ -162,6 +171,22 @@ impl Executor {
         let r = plan.input;
         let arena = ArenaPtr(self.arena.as_mut_ptr() as *mut u8);
         match r.elem {
+            Elem::U8 => {
+                let q = plan.input_q.expect("u8 input has quantisation parameters");
+                // SAFETY: as below, u8 needs no alignment.
+                let dst = unsafe { arena.slice_mut::<u8>(r.offset, r.view.min_len()) };
+                let (c, plane) = (o.in_channels, o.height * o.width);
+                let v = r.view;
+                for b in 0..o.batch {
+                    for p in 0..plane {
+                        let px = &mut dst[(b * plane + p) * v.stride..][..v.c];
+                        for (ch, d) in px.iter_mut().enumerate() {
+                            let src = if c == 1 { 0 } else { ch };
+                            *d = quantize(input_nchw[(b * c + src) * plane + p], q);
+                        }
+                    }
+                }
+            }
             Elem::F16 => {
                 // SAFETY: as below, f16-aligned.
                 let dst = unsafe { arena.slice_mut::<f16>(r.offset, r.view.min_len()) };
@@ -191,7 +216,7 @@ impl Executor {
             }
         }
         let threads = self.threads;
-        let (isa, half) = (o.isa, plan.half);
+        let (isa, half, qpath, lut) = (o.isa, plan.half, plan.qpath, plan.lut);
         let scratch = &mut self.scratch;
         self.pool.install(|| {
             for (i, step) in plan.steps.iter().enumerate() {
@@ -200,7 +225,7 @@ impl Executor {
                 // the arena and disjoint from its input spans; steps run one after
                 // another, so during a step nothing else touches these regions; the
                 // arena outlives this loop (it is `self.arena`, borrowed mutably).
-                unsafe { run_step(step, arena, threads, isa, half, scratch) };
+                unsafe { run_step(step, arena, threads, isa, half, qpath, lut, scratch) };
                 if let (Some(t), Some(t0)) = (times.as_deref_mut(), t0) {
                     t[i] += t0.elapsed().as_secs_f64();
                 }
@@ -304,12 +329,15 @@ fn winograd_parts(rows: usize, threads: usize) -> Vec<Range<usize>> {
 /// The step's output span is inside the arena behind `arena` and disjoint from every
 /// input span, no other code accesses those spans while this runs, and `scratch`
 /// holds `threads` disjoint slices of at least the plan's Winograd scratch length.
+#[allow(clippy::too_many_arguments)]
 unsafe fn run_step(
     step: &Step,
     arena: ArenaPtr,
     threads: usize,
     isa: Isa,
     half: HalfPath,
+    qpath: QPath,
+    lut: LutPath,
     scratch: &mut [f32],
 ) {
     let out = step.output;
@@ -327,7 +355,112 @@ unsafe fn run_step(
     let whole_out = || unsafe { arena.slice_mut::<f32>(out.offset, ov.min_len()) };
     let whole_out16 = || unsafe { arena.slice_mut::<f16>(out.offset, ov.min_len()) };
     let f16 = out.elem == Elem::F16;
+    let u8 = out.elem == Elem::U8;
+    let input8 =
+        |i: usize| unsafe { arena.slice::<u8>(step.inputs[i].offset, step.inputs[i].view.min_len()) };
+    let whole_out8 = || unsafe { arena.slice_mut::<u8>(out.offset, ov.min_len()) };
     match &step.kernel {
+        Kernel::QConv { w, rq, lut: table } => {
+            let x = input8(0);
+            let x_v = iv(0);
+            let run = |range: Range<usize>| {
+                if range.is_empty() {
+                    return;
+                }
+                let npix = range.len();
+                let olen = (npix - 1) * ov.stride + ov.c;
+                // SAFETY: chunks are disjoint pixel ranges of the output span.
+                let o = unsafe { arena.slice_mut::<u8>(out.skip_pixels(range.start), olen) };
+                match w {
+                    QConvW::Dense(w) => {
+                        qconv2d_igemm_u8s8(qpath, x, x_v, w, rq, o, ov, range)
+                    }
+                    QConvW::Depthwise(w) => qdwconv_u8s8(qpath, x, x_v, w, rq, o, ov, range),
+                    QConvW::Pointwise(w) => qgemm_u8s8(
+                        qpath,
+                        npix,
+                        &x[range.start * x_v.stride..],
+                        x_v.stride,
+                        w,
+                        rq,
+                        o,
+                        ov.stride,
+                    ),
+                }
+                if let Some(t) = table {
+                    if ov.stride == ov.c {
+                        lut_u8_inplace(lut, &mut o[..npix * ov.c], t);
+                    } else {
+                        for p in 0..npix {
+                            lut_u8_inplace(lut, &mut o[p * ov.stride..p * ov.stride + ov.c], t);
+                        }
+                    }
+                }
+            };
+            let parts = chunks(ov.pixels(), threads, 8);
+            if parts.len() == 1 {
+                run(0..ov.pixels());
+            } else {
+                parts.into_par_iter().for_each(run);
+            }
+        }
+        Kernel::QAdd(p) => qadd_u8(qpath, input8(0), iv(0), input8(1), iv(1), p, whole_out8(), ov),
+        Kernel::QGap { in_zp, mult, out_zp } => qglobal_avgpool_u8(
+            input8(0),
+            iv(0),
+            *in_zp,
+            *mult,
+            (*out_zp, 0, 255),
+            whole_out8(),
+            ov.stride,
+        ),
+        Kernel::QScale { x_zp, s_zp, k, out_zp } => {
+            let (s, sv) = (input8(1), iv(1));
+            let c = sv.c;
+            let mut mult = vec![0.0f32; sv.n * c];
+            for b in 0..sv.n {
+                for ch in 0..c {
+                    mult[b * c + ch] = *k * (s[b * sv.stride + ch] as i32 - *s_zp as i32) as f32;
+                }
+            }
+            qscale_channels_u8(
+                qpath,
+                input8(0),
+                iv(0),
+                *x_zp,
+                &mult,
+                c,
+                (*out_zp, 0, 255),
+                whole_out8(),
+                ov,
+            )
+        }
+        Kernel::Quantize(q) => {
+            let (src, v, dst) = (input(0), iv(0), whole_out8());
+            for p in 0..v.pixels() {
+                for (d, &x) in dst[p * ov.stride..p * ov.stride + v.c]
+                    .iter_mut()
+                    .zip(&src[p * v.stride..p * v.stride + v.c])
+                {
+                    *d = quantize(x, *q);
+                }
+            }
+        }
+        Kernel::Dequantize(q) => {
+            let (src, v, dst) = (input8(0), iv(0), whole_out());
+            for p in 0..v.pixels() {
+                for (d, &x) in dst[p * ov.stride..p * ov.stride + v.c]
+                    .iter_mut()
+                    .zip(&src[p * v.stride..p * v.stride + v.c])
+                {
+                    *d = dequantize(x, *q);
+                }
+            }
+        }
+        Kernel::MaxPool(geom) if u8 => qmaxpool_u8(input8(0), iv(0), *geom, whole_out8(), ov),
+        Kernel::CopyChannels(ch0) if u8 => copy_channels_u8(input8(0), iv(0), whole_out8(), ov, *ch0),
+        Kernel::Shuffle(groups) if u8 => channel_shuffle_u8(input8(0), iv(0), *groups, whole_out8(), ov),
+        Kernel::Interleave if u8 => interleave2(input8(0), iv(0), input8(1), iv(1), whole_out8(), ov),
         Kernel::Conv { bias, act, .. }
         | Kernel::Pointwise { bias, act, .. }
         | Kernel::Depthwise { bias, act, .. } => {

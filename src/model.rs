@@ -6,7 +6,9 @@ use crate::exec::Executor;
 use crate::ir::Graph;
 use crate::models::{self, Family};
 use crate::passes::{self, PassReport};
-use crate::plan::{build_plan, Plan, PlanOptions};
+use crate::plan::{build_plan, build_qplan, Plan, PlanOptions};
+use crate::quant::QuantModel;
+use edgelpr_weights::quant_format::{QuantTables, PREFIX as QUANT_PREFIX};
 use edgelpr_kernels::{Isa, Nhwc};
 use edgelpr_weights::{KeyMap, WeightFile};
 use std::collections::BTreeMap;
@@ -44,6 +46,7 @@ pub struct Model {
     params: ParamCounts,
     passes: PassReport,
     unused: Vec<String>,
+    quant: Option<Arc<QuantModel>>,
 }
 
 impl Model {
@@ -80,7 +83,12 @@ impl Model {
                 Error::new(e.kind, format!("{}: {}", file.name(), e.message))
             }
         })?;
-        let unused = keys.unused();
+        let quantised = QuantTables::is_quantised(file);
+        let unused: Vec<String> = keys
+            .unused()
+            .into_iter()
+            .filter(|k| !(quantised && k.starts_with(QUANT_PREFIX)))
+            .collect();
         if opts.strict && !unused.is_empty() {
             return Err(Error::new(
                 ErrorKind::UnsupportedModel,
@@ -94,7 +102,14 @@ impl Model {
         }
         let params = count_params(&keys, family, &unused);
         let passes = passes::optimize(&mut graph);
+        let quant = if quantised {
+            let t = QuantTables::read(file)?;
+            Some(Arc::new(QuantModel::from_tables(&graph, &t, file.name())?))
+        } else {
+            None
+        };
         Ok(Model {
+            quant,
             family,
             graph,
             source: file.name().to_string(),
@@ -112,6 +127,19 @@ impl Model {
             .ok_or_else(|| Error::model(format!("unknown architecture `{arch}` (expected shufflenet_v2, mobilenet_v3_large, resnet18 or resnet34)")))?;
         let file = models::synth::weight_file(&a, d, seed)?;
         Model::from_weights(&file, &LoadOptions::default())
+    }
+
+    /// This model with a quantisation attached (from [`crate::quant::calibrate`]): it can
+    /// then be planned with [`Precision::Int8`].
+    pub fn with_quant(mut self, q: QuantModel) -> Model {
+        self.quant = Some(Arc::new(q));
+        self
+    }
+
+    /// The int8 quantisation, when the model was calibrated (a quantised file, or
+    /// [`Model::with_quant`]).
+    pub fn quant(&self) -> Option<&QuantModel> {
+        self.quant.as_deref()
     }
 
     /// The family.
@@ -179,7 +207,8 @@ fn count_params(keys: &KeyMap, family: Family, unused: &[String]) -> ParamCounts
     let prefix = keys.prefix();
     for t in keys.file().tensors() {
         let key = t.name.strip_prefix(prefix).unwrap_or(t.name);
-        if key.ends_with("running_mean")
+        if key.starts_with(QUANT_PREFIX)
+            || key.ends_with("running_mean")
             || key.ends_with("running_var")
             || key.ends_with("num_batches_tracked")
             || unused.iter().any(|u| u == key)
@@ -300,20 +329,32 @@ impl Engine {
     pub fn new(model: &Model, opts: EngineOptions) -> Result<Engine> {
         let best = Isa::selected().map_err(Error::input)?;
         let isa = opts.isa.map_or(best, |cap| cap.min(best));
-        let plan = build_plan(
-            model.graph(),
-            PlanOptions {
-                batch: opts.batch,
-                in_channels: opts.in_channels,
-                height: opts.height,
-                width: opts.width,
-                isa,
-                keep_taps: opts.keep_taps,
-                keep_all: false,
-                precision: opts.precision,
-                winograd: true,
-            },
-        )?;
+        let popts = PlanOptions {
+            batch: opts.batch,
+            in_channels: opts.in_channels,
+            height: opts.height,
+            width: opts.width,
+            isa,
+            keep_taps: opts.keep_taps,
+            keep_all: false,
+            precision: opts.precision,
+            winograd: true,
+        };
+        let plan = if opts.precision == Precision::Int8 {
+            let q = model.quant().ok_or_else(|| {
+                Error::input(format!(
+                    "{}: precision int8 needs a quantised model: run `edgelpr calibrate --model {} --images DIR` and use the .int8.safetensors file it writes",
+                    model.source(),
+                    model.source()
+                ))
+            })?;
+            if opts.keep_taps {
+                return Err(Error::input("taps are not available in int8 plans"));
+            }
+            build_qplan(q, popts)?
+        } else {
+            build_plan(model.graph(), popts)?
+        };
         Ok(Engine {
             exec: Executor::new(Arc::new(plan), opts.threads)?,
         })

@@ -29,6 +29,13 @@ use edgelpr_kernels::dwconv_f32::DwWeights;
 use edgelpr_kernels::gemm_f16::PackedBF16;
 use edgelpr_kernels::gemm_f32::PackedB;
 use edgelpr_kernels::isa_f16::HalfPath;
+use edgelpr_kernels::qconv_igemm_u8s8::QConvWeights;
+use edgelpr_kernels::qdwconv_u8s8::QDwWeights;
+use edgelpr_kernels::qeltwise_u8::QAddParams;
+use edgelpr_kernels::qgemm_u8s8::QPackedB;
+use edgelpr_kernels::qpath::{LutPath, QPath};
+use edgelpr_kernels::requant::QRequant;
+use crate::quant::{qplan, QParams, QuantModel};
 use edgelpr_kernels::{Activation, ConvGeom, Isa, Nhwc};
 
 /// Arena offsets are multiples of this many bytes (one cache line, one zmm register).
@@ -138,9 +145,56 @@ pub enum DwW {
     F16(DwWeightsF16),
 }
 
+/// Packed s8 weights of an int8 convolution (with the folded i32 bias).
+#[derive(Clone, Debug)]
+pub enum QConvW {
+    /// Dense KxK implicit GEMM.
+    Dense(QConvWeights),
+    /// 1x1 stride-1: a GEMM over pixels.
+    Pointwise(QPackedB),
+    /// Depthwise.
+    Depthwise(QDwWeights),
+}
+
 /// The kernel a step runs, with its packed weights.
 #[derive(Clone, Debug)]
 pub enum Kernel {
+    /// int8 convolution: u8 in, requantised u8 out, then an optional lookup table (the
+    /// hardswish / hardsigmoid epilogue).
+    QConv {
+        /// Packed weights.
+        w: QConvW,
+        /// Requantisation (ReLU fused as the clamp).
+        rq: QRequant,
+        /// Activation table from the pre-activation codes to the output codes.
+        lut: Option<Box<[u8; 256]>>,
+    },
+    /// Quantised `act(a + b)`.
+    QAdd(QAddParams),
+    /// Quantised global average pooling.
+    QGap {
+        /// Input zero point.
+        in_zp: u8,
+        /// `in_scale / (h * w * out_scale)`.
+        mult: f32,
+        /// Output zero point.
+        out_zp: u8,
+    },
+    /// Quantised squeeze-excitation `x * s`.
+    QScale {
+        /// `x`'s zero point.
+        x_zp: u8,
+        /// `s`'s zero point.
+        s_zp: u8,
+        /// `x_scale * s_scale / out_scale`.
+        k: f32,
+        /// Output zero point.
+        out_zp: u8,
+    },
+    /// f32 -> u8.
+    Quantize(QParams),
+    /// u8 -> f32.
+    Dequantize(QParams),
     /// Dense KxK (or strided 1x1) convolution as an implicit GEMM.
     Conv {
         /// Packed weights.
@@ -212,6 +266,14 @@ impl Kernel {
             Kernel::Interleave => "interleave",
             Kernel::Scale => "scale",
             Kernel::L2Norm => "l2norm",
+            Kernel::QConv { w: QConvW::Dense(_), .. } => "qconv_igemm",
+            Kernel::QConv { w: QConvW::Pointwise(_), .. } => "qgemm",
+            Kernel::QConv { w: QConvW::Depthwise(_), .. } => "qdwconv",
+            Kernel::QAdd(_) => "qadd",
+            Kernel::QGap { .. } => "qgap",
+            Kernel::QScale { .. } => "qscale",
+            Kernel::Quantize(_) => "quantize",
+            Kernel::Dequantize(_) => "dequantize",
         }
     }
 }
@@ -238,6 +300,13 @@ pub struct Plan {
     pub options: PlanOptions,
     /// The f16 kernel path (meaningful for f16 plans).
     pub half: HalfPath,
+    /// The int8 kernel path (meaningful for int8 plans).
+    pub qpath: QPath,
+    /// The lookup-table path (int8 plans).
+    pub lut: LutPath,
+    /// The input's quantisation when the input is stored as u8 (int8 plans; a
+    /// 1-channel input is then replicated to the model's 3 channels).
+    pub input_q: Option<QParams>,
     /// Kernel calls in execution order.
     pub steps: Vec<Step>,
     /// Arena length in bytes.
@@ -322,16 +391,38 @@ struct Alias {
     ch0: usize,
 }
 
-/// Builds a plan for `g` (already optimised) with `opts`.
+/// Builds a plan for `g` (already optimised) with `opts` (f32 or f16).
 pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
-    if opts.batch == 0 {
-        return Err(Error::input("batch size must be at least 1"));
-    }
     if opts.precision == Precision::Int8 {
         return Err(Error::input(
             "int8 plans are built from a quantised model (see `edgelpr calibrate`)",
         ));
     }
+    build_plan_inner(g, opts, None)
+}
+
+/// Builds an int8 plan for a quantised model (see [`crate::quant::qplan`]).
+pub fn build_qplan(qm: &QuantModel, opts: PlanOptions) -> Result<Plan> {
+    let low = qplan::lower(qm)?;
+    let opts = PlanOptions {
+        precision: Precision::Int8,
+        keep_taps: false,
+        winograd: false,
+        ..opts
+    };
+    build_plan_inner(&low.graph, opts, Some((&low, qm)))
+}
+
+fn build_plan_inner(
+    g: &Graph,
+    opts: PlanOptions,
+    q: Option<(&qplan::Lowered, &QuantModel)>,
+) -> Result<Plan> {
+    if opts.batch == 0 {
+        return Err(Error::input("batch size must be at least 1"));
+    }
+    let elem_of = |t: TensorId| q.map(|(l, _)| l.elem[t]);
+    let input_u8 = elem_of(g.input) == Some(Elem::U8);
     let model_c = g.channels(g.input);
     if opts.in_channels != model_c && !(opts.in_channels == 1 && model_c == 3) {
         return Err(Error::input(format!(
@@ -342,7 +433,7 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
     let sizes = infer_sizes(g, opts.height, opts.width)?;
     let nt = g.tensors.len();
     let chans = |t: TensorId| {
-        if t == g.input {
+        if t == g.input && !input_u8 {
             opts.in_channels
         } else {
             g.channels(t)
@@ -361,7 +452,8 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
                 let writes_strided = g
                     .producer(i)
                     .is_some_and(|p| matches!(g.nodes[p].op, Op::Conv(_)));
-                if writes_strided && uses[i] == 1 && !g.is_observed(i) && !in_place[i] {
+                let same_elem = elem_of(i) == elem_of(n.output);
+                if writes_strided && same_elem && uses[i] == 1 && !g.is_observed(i) && !in_place[i] {
                     in_place[i] = true;
                     alias[i] = Alias {
                         root: n.output,
@@ -430,6 +522,7 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
         .map(|n| n.output)
         .collect();
     let elem = |t: TensorId| match opts.precision {
+        _ if q.is_some() => elem_of(t).unwrap_or(Elem::F32),
         Precision::F16 if !l2_outputs.contains(&t) => Elem::F16,
         Precision::F16 | Precision::F32 => Elem::F32,
         Precision::Int8 => Elem::U8,
@@ -493,11 +586,41 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
         HalfPath::Avx512Fp16 => HalfPath::Avx512,
         p => p,
     };
+    let qpath = QPath::best_for(opts.isa);
+    let lut = LutPath::best_for(opts.isa);
     let mut steps = Vec::new();
     for n in &g.nodes {
         let out = region(n.output);
         let ins: Vec<Region> = n.inputs.iter().map(|&t| region(t)).collect();
         let pixels = out.view.pixels() as u64;
+        if let Some((low, qm)) = q.filter(|_| out.elem == Elem::U8 || n.inputs.iter().any(|&t| elem(t) == Elem::U8)) {
+            let p = |t: TensorId| low.qp[t];
+            let qk = match &n.op {
+                Op::Conv(c) if out.elem == Elem::U8 => {
+                    let layer = qm.layers.get(&n.name).ok_or_else(|| Error::model(format!("int8 plan: no quantised weights for `{}`", n.name)))?;
+                    let macs = pixels * (c.oc * (c.ic / c.groups) * c.geom.kh * c.geom.kw) as u64;
+                    Some((qplan::conv_kernel(&n.name, c, layer, p(n.inputs[0]), p(n.output), qpath)?, macs))
+                }
+                Op::Add(a) if out.elem == Elem::U8 => Some((qplan::add_kernel(*a, p(n.inputs[0]), p(n.inputs[1]), p(n.output)), 0)),
+                Op::GlobalAvgPool if out.elem == Elem::U8 => {
+                    let (h, w) = sizes[n.inputs[0]];
+                    Some((qplan::gap_kernel(p(n.inputs[0]), p(n.output), h * w), 0))
+                }
+                Op::ScaleChannels if out.elem == Elem::U8 => Some((qplan::scale_kernel(p(n.inputs[0]), p(n.inputs[1]), p(n.output)), 0)),
+                Op::Concat if n.inputs.len() == 1 && ins[0].elem != out.elem => {
+                    let k = if out.elem == Elem::U8 { Kernel::Quantize(p(n.output)) } else { Kernel::Dequantize(p(n.inputs[0])) };
+                    Some((k, 0))
+                }
+                Op::Conv(_) | Op::Add(_) | Op::GlobalAvgPool | Op::ScaleChannels | Op::Linear { .. } | Op::L2Norm => {
+                    return Err(Error::model(format!("internal planning error: float step `{}` reads a quantised tensor", n.name)))
+                }
+                _ => None,
+            };
+            if let Some((kernel, macs)) = qk {
+                steps.push(Step { name: n.name.clone(), kernel, inputs: ins, output: out, macs });
+                continue;
+            }
+        }
         let (kernel, macs) = match &n.op {
             Op::Conv(c) => {
                 let mut weight = std::borrow::Cow::Borrowed(&c.weight[..]);
@@ -612,6 +735,9 @@ pub fn build_plan(g: &Graph, opts: PlanOptions) -> Result<Plan> {
     Ok(Plan {
         options: opts,
         half,
+        qpath,
+        lut,
+        input_q: if input_u8 { q.map(|(l, _)| l.qp[g.input]) } else { None },
         input: region(g.input),
         outputs: named(&g.outputs),
         taps: if opts.keep_taps {

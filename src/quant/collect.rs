@@ -5,7 +5,7 @@
 use super::calib::Histogram;
 use crate::error::{Error, Result};
 use crate::exec::Executor;
-use crate::ir::TensorId;
+use crate::ir::{Graph, TensorId};
 use crate::model::Model;
 use crate::plan::{build_plan, PlanOptions};
 use crate::Isa;
@@ -44,6 +44,17 @@ pub fn collect_stats(
     threads: usize,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<ActivationStats> {
+    collect_stats_graph(model.graph(), images, threads, progress)
+}
+
+/// [`collect_stats`] for any optimised graph (the int8 graph of
+/// [`super::qmodel::int8_graph`] in particular).
+pub fn collect_stats_graph(
+    g: &Graph,
+    images: Images,
+    threads: usize,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<ActivationStats> {
     let per = images.c * images.h * images.w;
     if images.n == 0 || images.data.len() != images.n * per {
         return Err(Error::input(format!(
@@ -53,7 +64,6 @@ pub fn collect_stats(
             images.n
         )));
     }
-    let g = model.graph();
     let opts = PlanOptions {
         batch: 1,
         in_channels: images.c,

@@ -1,6 +1,13 @@
-//! Static post-training int8 quantisation: calibration statistics and range choice.
+//! Static post-training int8 quantisation: calibration statistics, range choice, the
+//! quantised model ([`QuantModel`]) and its int8 plan ([`qplan`]).
 
 pub mod calib;
 pub mod collect;
+pub mod qmodel;
+pub mod qplan;
 
 pub use calib::{Histogram, Method, QParams};
+pub use collect::Images;
+pub use qmodel::{
+    calibrate, int8_graph, quantised_file, save, CalibOptions, QLayer, QuantModel, WeightScales,
+};

@@ -150,6 +150,10 @@ pub enum WeightErrorKind {
         /// Flat (row-major) index of the first non-finite element.
         index: usize,
     },
+    /// A quantised-model file (`edgelpr_quant_format`) is inconsistent: an unsupported
+    /// format version, a scale that is not finite and positive, a zero point out of range,
+    /// a list in the metadata that does not match the tensors.
+    BadQuant(String),
     /// Anything else (e.g. an error reported by the safetensors writer).
     Other(String),
 }
@@ -264,6 +268,7 @@ impl fmt::Display for WeightErrorKind {
                 write!(f, "dtype {found}, expected {expected}")
             }
             K::NonFinite { index } => write!(f, "non-finite value (NaN or inf) at element {index}"),
+            K::BadQuant(s) => write!(f, "bad quantisation data: {s}"),
             K::Other(s) => f.write_str(s),
         }
     }

@@ -44,6 +44,7 @@ mod file;
 mod header;
 mod keymap;
 mod limits;
+pub mod quant_format;
 mod writer;
 
 pub use dtype::Dtype;

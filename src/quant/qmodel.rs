@@ -1,0 +1,412 @@
+//! The quantised model: the optimised f32 graph with its residual adds split back out
+//! (an int8 convolution cannot add a residual of another scale in its epilogue), one
+//! [`QParams`] per tensor, s8 weights with per-output-channel scales per quantised
+//! convolution, and the layers kept in float.
+//!
+//! Calibration ([`calibrate`]) runs the split graph in f32 over the calibration images
+//! (so the pre-add tensors get statistics of their own), picks each tensor's range with
+//! a [`Method`], then gives every group of tensors joined by pure data movement (slice,
+//! concat, interleave, shuffle, max pool) one common range, so that those ops copy
+//! bytes and never requantise.
+
+use super::calib::{weight_scales, Method, QParams};
+use super::collect::{collect_stats_graph, Images};
+use crate::error::{Error, Result};
+use crate::ir::{Graph, Node, Op, TensorInfo};
+use crate::model::Model;
+use edgelpr_kernels::Activation;
+use edgelpr_weights::quant_format::{QuantLayer, QuantTables};
+use std::collections::BTreeMap;
+
+/// s8 weights of one layer (`[oc][ic / groups][kh][kw]`) and their scales.
+#[derive(Clone, Debug, PartialEq)]
+pub struct QLayer {
+    /// Values in `[-127, 127]`.
+    pub weight: Vec<i8>,
+    /// Per output channel, > 0.
+    pub scale: Vec<f32>,
+}
+
+/// How weight scales are chosen.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum WeightScales {
+    /// Minimise the squared rounding + clipping error per channel (default).
+    #[default]
+    Mse,
+    /// The channel's largest magnitude maps to 127.
+    MaxAbs,
+}
+
+impl WeightScales {
+    /// `mse` or `maxabs`.
+    pub fn name(self) -> &'static str {
+        match self {
+            WeightScales::Mse => "mse",
+            WeightScales::MaxAbs => "maxabs",
+        }
+    }
+}
+
+impl std::str::FromStr for WeightScales {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim() {
+            "mse" => Ok(WeightScales::Mse),
+            "maxabs" | "max" => Ok(WeightScales::MaxAbs),
+            o => Err(Error::input(format!(
+                "unknown weight scale choice `{o}` (expected mse or maxabs)"
+            ))),
+        }
+    }
+}
+
+/// A calibrated int8 model (see the module docs).
+#[derive(Clone, Debug)]
+pub struct QuantModel {
+    /// The int8 graph: the model's optimised graph with residual adds split out.
+    pub graph: Graph,
+    /// Per tensor of `graph`.
+    pub act: Vec<QParams>,
+    /// Quantised convolutions, by node name.
+    pub layers: BTreeMap<String, QLayer>,
+    /// Layers run in float.
+    pub keep_float: Vec<String>,
+    /// Range-choice method used.
+    pub method: String,
+    /// Calibration images.
+    pub samples: usize,
+    /// Weight scale choice.
+    pub weight_scales: WeightScales,
+}
+
+/// Calibration settings.
+#[derive(Clone, Debug, Default)]
+pub struct CalibOptions {
+    /// Activation range method.
+    pub method: Method,
+    /// Weight scale choice.
+    pub weights: WeightScales,
+    /// Layers (node names) to keep in float.
+    pub keep_float: Vec<String>,
+    /// Threads for the f32 statistics runs.
+    pub threads: usize,
+}
+
+/// The int8 graph of an optimised graph: every convolution with a fused residual
+/// becomes `conv` (no activation) into a new tensor `<name>.preadd`, then
+/// `Add(act)(preadd, residual)` into the original output. Existing tensor ids keep
+/// their meaning; new tensors are appended.
+pub fn int8_graph(g: &Graph) -> Graph {
+    let mut out = g.clone();
+    out.nodes.clear();
+    for n in &g.nodes {
+        match &n.op {
+            Op::Conv(c) if c.residual => {
+                let pre = out.tensors.len();
+                out.tensors.push(TensorInfo {
+                    name: format!("{}.preadd", n.name),
+                    c: c.oc,
+                });
+                let mut conv = c.clone();
+                conv.residual = false;
+                conv.act = Activation::None;
+                out.nodes.push(Node {
+                    name: n.name.clone(),
+                    op: Op::Conv(conv),
+                    inputs: vec![n.inputs[0]],
+                    output: pre,
+                });
+                out.nodes.push(Node {
+                    name: format!("{}.add", n.name),
+                    op: Op::Add(c.act),
+                    inputs: vec![pre, n.inputs[1]],
+                    output: n.output,
+                });
+            }
+            _ => out.nodes.push(n.clone()),
+        }
+    }
+    out
+}
+
+/// Union-find root.
+fn find(p: &mut [usize], mut x: usize) -> usize {
+    while p[x] != x {
+        p[x] = p[p[x]];
+        x = p[x];
+    }
+    x
+}
+
+/// Calibrates `model` on `images`: statistics, ranges, shared ranges, weights.
+/// `progress(done, total)` as in [`collect_stats_graph`].
+pub fn calibrate(
+    model: &Model,
+    images: Images,
+    opts: &CalibOptions,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<QuantModel> {
+    let g = int8_graph(model.graph());
+    for k in &opts.keep_float {
+        if !g.nodes.iter().any(|n| &n.name == k && matches!(n.op, Op::Conv(_))) {
+            let convs: Vec<&str> = g
+                .nodes
+                .iter()
+                .filter(|n| matches!(n.op, Op::Conv(_)))
+                .map(|n| n.name.as_str())
+                .take(8)
+                .collect();
+            return Err(Error::input(format!(
+                "--keep-float: `{k}` is not a convolution of this model (e.g. {}, ...)",
+                convs.join(", ")
+            )));
+        }
+    }
+    let stats = collect_stats_graph(&g, images, opts.threads.max(1), progress)?;
+    let nt = g.tensors.len();
+    let mut act: Vec<QParams> = (0..nt)
+        .map(|t| match &stats.hist[t] {
+            Some(h) => h.choose(opts.method),
+            None => QParams::from_range(0.0, 1.0),
+        })
+        .collect();
+    // The input: exact 1/255 steps for images in [0, 1].
+    if let Some(h) = &stats.hist[g.input] {
+        act[g.input] = if h.lo >= 0.0 && h.hi <= 1.0 {
+            QParams::from_range(0.0, 1.0)
+        } else {
+            QParams::from_range(h.lo, h.hi)
+        };
+    }
+    // One range per group joined by data movement.
+    let mut parent: Vec<usize> = (0..nt).collect();
+    for n in &g.nodes {
+        if matches!(
+            n.op,
+            Op::Slice { .. } | Op::Concat | Op::Interleave | Op::Shuffle(_) | Op::MaxPool(_)
+        ) {
+            for &i in &n.inputs {
+                let (a, b) = (find(&mut parent, i), find(&mut parent, n.output));
+                parent[a] = b;
+            }
+        }
+    }
+    let mut range: BTreeMap<usize, (f64, f64)> = BTreeMap::new();
+    for (t, q) in act.iter().enumerate() {
+        if stats.hist[t].is_none() {
+            continue;
+        }
+        let r = find(&mut parent, t);
+        let (lo, hi) = q.range();
+        let e = range.entry(r).or_insert((lo, hi));
+        *e = (e.0.min(lo), e.1.max(hi));
+    }
+    let roots: Vec<usize> = (0..nt).map(|t| find(&mut parent, t)).collect();
+    let mut members: BTreeMap<usize, usize> = BTreeMap::new();
+    for &r in &roots {
+        *members.entry(r).or_default() += 1;
+    }
+    for t in 0..nt {
+        if members[&roots[t]] > 1 {
+            if let Some(&(lo, hi)) = range.get(&roots[t]) {
+                act[t] = QParams::from_range(lo, hi);
+            }
+        }
+    }
+    let mut layers = BTreeMap::new();
+    for n in &g.nodes {
+        if let Op::Conv(c) = &n.op {
+            if opts.keep_float.contains(&n.name) {
+                continue;
+            }
+            layers.insert(
+                n.name.clone(),
+                quantise_weights(&c.weight, c.oc, opts.weights),
+            );
+        }
+    }
+    Ok(QuantModel {
+        graph: g,
+        act,
+        layers,
+        keep_float: opts.keep_float.clone(),
+        method: opts.method.to_string(),
+        samples: stats.samples,
+        weight_scales: opts.weights,
+    })
+}
+
+/// Per-output-channel symmetric s8 quantisation of `w` (`oc` rows).
+pub fn quantise_weights(w: &[f32], oc: usize, mode: WeightScales) -> QLayer {
+    let scale = weight_scales(w, oc, mode == WeightScales::Mse);
+    let per = w.len() / oc.max(1);
+    let weight = w
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            (v as f64 / scale[i / per.max(1)] as f64)
+                .round_ties_even()
+                .clamp(-127.0, 127.0) as i8
+        })
+        .collect();
+    QLayer { weight, scale }
+}
+
+impl QuantModel {
+    /// The file tables of this model (`arch` names the family).
+    pub fn to_tables(&self, arch: &str) -> QuantTables {
+        QuantTables {
+            layers: self
+                .layers
+                .iter()
+                .map(|(name, l)| {
+                    let shape = self
+                        .graph
+                        .nodes
+                        .iter()
+                        .find(|n| &n.name == name)
+                        .and_then(|n| match &n.op {
+                            Op::Conv(c) => Some(vec![
+                                c.oc,
+                                c.ic / c.groups,
+                                c.geom.kh,
+                                c.geom.kw,
+                            ]),
+                            _ => None,
+                        })
+                        .unwrap_or_else(|| vec![l.scale.len(), l.weight.len() / l.scale.len().max(1)]);
+                    QuantLayer {
+                        name: name.clone(),
+                        shape,
+                        weight: l.weight.clone(),
+                        scale: l.scale.clone(),
+                    }
+                })
+                .collect(),
+            act_names: self.graph.tensors.iter().map(|t| t.name.clone()).collect(),
+            act_scale: self.act.iter().map(|q| q.scale).collect(),
+            act_zero_point: self.act.iter().map(|q| q.zero_point).collect(),
+            keep_float: self.keep_float.clone(),
+            arch: arch.to_string(),
+            calibration_method: self.method.clone(),
+            calibration_samples: self.samples,
+            weight_scales: self.weight_scales.name().to_string(),
+        }
+    }
+
+    /// Rebuilds a quantised model for the optimised graph `g` from file tables,
+    /// checking that every name and shape fits the network. `file` names errors.
+    pub fn from_tables(g: &Graph, t: &QuantTables, file: &str) -> Result<QuantModel> {
+        let graph = int8_graph(g);
+        let bad = |m: String| Error::model(format!("{file}: quantisation does not fit the model: {m}"));
+        if t.act_names.len() != graph.tensors.len() {
+            return Err(bad(format!(
+                "{} activation entries for a network of {} tensors",
+                t.act_names.len(),
+                graph.tensors.len()
+            )));
+        }
+        if let Some((i, (a, b))) = t
+            .act_names
+            .iter()
+            .zip(&graph.tensors)
+            .enumerate()
+            .find(|(_, (a, b))| **a != b.name)
+        {
+            return Err(bad(format!("activation {i} is `{a}`, the network's tensor {i} is `{}`", b.name)));
+        }
+        let mut layers = BTreeMap::new();
+        for l in &t.layers {
+            let node = graph
+                .nodes
+                .iter()
+                .find(|n| n.name == l.name)
+                .ok_or_else(|| bad(format!("tensor \"q.{}.weight\": no layer `{}`", l.name, l.name)))?;
+            let Op::Conv(c) = &node.op else {
+                return Err(bad(format!("layer `{}` is not a convolution", l.name)));
+            };
+            let want = vec![c.oc, c.ic / c.groups, c.geom.kh, c.geom.kw];
+            if l.shape != want {
+                return Err(bad(format!(
+                    "tensor \"q.{}.weight\": shape {:?} expected {:?}",
+                    l.name, l.shape, want
+                )));
+            }
+            layers.insert(
+                l.name.clone(),
+                QLayer {
+                    weight: l.weight.clone(),
+                    scale: l.scale.clone(),
+                },
+            );
+        }
+        for n in &graph.nodes {
+            if matches!(n.op, Op::Conv(_))
+                && !layers.contains_key(&n.name)
+                && !t.keep_float.contains(&n.name)
+            {
+                return Err(bad(format!(
+                    "convolution `{}` has no quantised weights (\"q.{}.weight\") and is not kept in float",
+                    n.name, n.name
+                )));
+            }
+        }
+        Ok(QuantModel {
+            graph,
+            act: t
+                .act_scale
+                .iter()
+                .zip(&t.act_zero_point)
+                .map(|(&scale, &zero_point)| QParams { scale, zero_point })
+                .collect(),
+            layers,
+            keep_float: t.keep_float.clone(),
+            method: t.calibration_method.clone(),
+            samples: t.calibration_samples,
+            weight_scales: t.weight_scales.parse()?,
+        })
+    }
+}
+
+/// The tensors and metadata of the quantised file of `qm`: the source file's tensors
+/// (wrapper prefix stripped, bytes unchanged) plus the quantisation tables.
+pub fn quantised_file(
+    src: &edgelpr_weights::WeightFile,
+    model: &Model,
+    qm: &QuantModel,
+) -> (
+    Vec<edgelpr_weights::OwnedTensor>,
+    BTreeMap<String, String>,
+) {
+    let keys = edgelpr_weights::KeyMap::new(src);
+    let prefix = keys.prefix().to_string();
+    let mut tensors: Vec<edgelpr_weights::OwnedTensor> = src
+        .tensors()
+        .filter(|t| !t.name.starts_with(edgelpr_weights::quant_format::PREFIX))
+        .map(|t| {
+            edgelpr_weights::OwnedTensor::new(
+                t.name.strip_prefix(prefix.as_str()).unwrap_or(t.name),
+                t.dtype,
+                t.shape.to_vec(),
+                t.data.to_vec(),
+            )
+        })
+        .collect();
+    let (qt, qmeta) = qm.to_tables(model.family().name()).to_tensors();
+    tensors.extend(qt);
+    let mut meta = src.metadata().clone();
+    meta.extend(qmeta);
+    (tensors, meta)
+}
+
+/// Writes the quantised file of `qm` (see [`quantised_file`]) to `path`.
+pub fn save(
+    src: &edgelpr_weights::WeightFile,
+    model: &Model,
+    qm: &QuantModel,
+    path: &std::path::Path,
+) -> Result<()> {
+    let (t, m) = quantised_file(src, model, qm);
+    edgelpr_weights::write_safetensors(path, &t, &m)?;
+    Ok(())
+}
