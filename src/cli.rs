@@ -39,6 +39,38 @@ enum Command {
     Bev(BevArgs),
     /// Place-recognition accuracy on a dataset: Recall@1/5/10/20, MRR, max F1, PR-AUC.
     Eval(EvalArgs),
+    /// Calibrate a model for int8 (static post-training quantisation) and write the
+    /// quantised model file.
+    Calibrate(CalibrateArgs),
+}
+
+#[derive(Args)]
+struct CalibrateArgs {
+    /// Weight file (.safetensors).
+    #[arg(long)]
+    model: PathBuf,
+    /// Calibration images: a directory of PNGs (N evenly spaced ones are used, resized to
+    /// the model's input size), or a safetensors file with an `input` tensor [N, C, H, W].
+    #[arg(long)]
+    images: PathBuf,
+    /// Activation range method: mse, minmax, percentile[:P], kl.
+    #[arg(long, default_value = "mse")]
+    method: String,
+    /// Weight scales: mse or maxabs.
+    #[arg(long, default_value = "mse")]
+    weights: String,
+    /// Calibration images to use.
+    #[arg(long, default_value_t = 64)]
+    samples: usize,
+    /// Layers (convolution names) to keep in float, comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    keep_float: Vec<String>,
+    /// Output file (default: MODEL with `.int8.safetensors`).
+    #[arg(long)]
+    output: Option<PathBuf>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 #[derive(Args)]
@@ -197,6 +229,7 @@ pub fn main() -> Result<()> {
         Command::Bench(a) => run_bench(a),
         Command::Bev(a) => bev(a),
         Command::Eval(a) => eval(a),
+        Command::Calibrate(a) => calibrate(a),
     }
 }
 
@@ -207,12 +240,115 @@ fn default_threads() -> usize {
 }
 
 fn check_precision(p: &str) -> Result<Precision> {
-    match p.parse::<Precision>()? {
-        Precision::Int8 => Err(Error::input(
-            "precision int8 runs a calibrated model: this build has no int8 plan yet (use f32 or f16)",
-        )),
-        other => Ok(other),
+    p.parse::<Precision>()
+}
+
+/// Calibration images from a PNG directory or an `input` tensor.
+fn calibration_images(
+    path: &std::path::Path,
+    model: &Model,
+    samples: usize,
+) -> Result<(Vec<f32>, usize, usize, usize, usize)> {
+    if path.is_dir() {
+        let mut files: Vec<PathBuf> = std::fs::read_dir(path)
+            .map_err(|e| Error::new(ErrorKind::Io, format!("{}: {e}", path.display())))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x.eq_ignore_ascii_case("png")))
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(Error::input(format!("{}: no .png files", path.display())));
+        }
+        let n = samples.clamp(1, files.len());
+        let size = model.input_size();
+        let norm = InputNorm::from_metadata(model.metadata()).map_err(Error::model)?;
+        let mut data = vec![0.0f32; n * size * size];
+        for i in 0..n {
+            let f = &files[i * files.len() / n];
+            let img = edgelpr::image::load_png(f)
+                .map_err(|e| Error::new(ErrorKind::InvalidFile, e.to_string()))?;
+            let img = if (img.w, img.h) == (size, size) {
+                img
+            } else {
+                edgelpr::image::resize_bilinear(&img, size, size)
+            };
+            norm.apply_into(&img, &mut data[i * size * size..(i + 1) * size * size]);
+        }
+        Ok((data, n, 1, size, size))
+    } else {
+        let file = WeightFile::open(path)?;
+        let t = file.tensor("input")?;
+        if t.shape.len() != 4 {
+            return Err(Error::input(format!(
+                "{}: tensor `input` has shape {:?}; expected [N, C, H, W]",
+                file.name(),
+                t.shape
+            )));
+        }
+        let (n, c, h, w) = (t.shape[0], t.shape[1], t.shape[2], t.shape[3]);
+        let all = t.to_f32_vec()?;
+        let take = samples.clamp(1, n.max(1));
+        let per = c * h * w;
+        let mut data = Vec::with_capacity(take * per);
+        for i in 0..take {
+            let j = i * n / take;
+            data.extend_from_slice(&all[j * per..(j + 1) * per]);
+        }
+        Ok((data, take, c, h, w))
     }
+}
+
+fn calibrate(a: CalibrateArgs) -> Result<()> {
+    let method: edgelpr::quant::Method = a.method.parse().map_err(Error::input)?;
+    let weights: edgelpr::quant::WeightScales = a.weights.parse()?;
+    let src = WeightFile::open(&a.model)?;
+    let model = Model::from_weights(&src, &Default::default())?;
+    let t0 = std::time::Instant::now();
+    let (data, n, c, h, w) = calibration_images(&a.images, &model, a.samples)?;
+    eprintln!(
+        "edgelpr: calibrating {} on {n} images ({c}x{h}x{w}) with {method}, weights {}",
+        a.model.display(),
+        weights.name()
+    );
+    let opts = edgelpr::quant::CalibOptions {
+        method,
+        weights,
+        keep_float: a.keep_float.clone(),
+        threads: a.threads.unwrap_or_else(default_threads),
+    };
+    let qm = edgelpr::quant::calibrate(
+        &model,
+        edgelpr::quant::Images {
+            data: &data,
+            n,
+            c,
+            h,
+            w,
+        },
+        &opts,
+        &mut |done, total| {
+            eprint!("\redgelpr: statistics {done}/{total} runs");
+            if done == total {
+                eprintln!();
+            }
+        },
+    )?;
+    let out = a.output.clone().unwrap_or_else(|| {
+        let s = a.model.display().to_string();
+        PathBuf::from(format!(
+            "{}.int8.safetensors",
+            s.strip_suffix(".safetensors").unwrap_or(&s)
+        ))
+    });
+    edgelpr::quant::save(&src, &model, &qm, &out)?;
+    eprintln!(
+        "edgelpr: {} int8 layers, {} kept in float, written to {} in {:.1} s",
+        qm.layers.len(),
+        qm.keep_float.len(),
+        out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
 }
 
 fn mib(bytes: usize) -> f64 {
@@ -373,8 +509,35 @@ fn run_bench(a: BenchArgs) -> Result<()> {
         } else {
             a.arch.clone()
         };
+        let int8 = a
+            .precision
+            .iter()
+            .any(|p| p.parse::<Precision>().ok() == Some(Precision::Int8));
         for arch in archs {
-            models.push((arch.clone(), Model::synthetic(&arch, 1000, 0x5EED)?));
+            let mut m = Model::synthetic(&arch, 1000, 0x5EED)?;
+            if int8 {
+                // Calibrate the random-weight model on synthetic BEV-like images.
+                let size = a.size.unwrap_or(256);
+                let n = 8;
+                let data = bench::bev_like_input(n, size, 0xCA11B);
+                let qm = edgelpr::quant::calibrate(
+                    &m,
+                    edgelpr::quant::Images {
+                        data: &data,
+                        n,
+                        c: 3,
+                        h: size,
+                        w: size,
+                    },
+                    &edgelpr::quant::CalibOptions {
+                        threads,
+                        ..Default::default()
+                    },
+                    &mut |_, _| {},
+                )?;
+                m = m.with_quant(qm);
+            }
+            models.push((arch.clone(), m));
         }
     }
     let isa = Isa::selected().map_err(Error::input)?;

@@ -7,14 +7,6 @@
 use crate::error::{Error, Result};
 use crate::plan::{ConvW, DwW, Elem, GemmW, Kernel, Plan, QConvW, Region, Step};
 use crate::quant::qplan::{dequantize, quantize};
-use edgelpr_kernels::qconv_igemm_u8s8::qconv2d_igemm_u8s8;
-use edgelpr_kernels::qdwconv_u8s8::qdwconv_u8s8;
-use edgelpr_kernels::qeltwise_u8::{
-    channel_shuffle_u8, copy_channels_u8, lut_u8_inplace, qadd_u8, qscale_channels_u8,
-};
-use edgelpr_kernels::qgemm_u8s8::qgemm_u8s8;
-use edgelpr_kernels::qpath::{LutPath, QPath};
-use edgelpr_kernels::qpool_u8::{qglobal_avgpool_u8, qmaxpool_u8};
 use edgelpr_kernels::conv_igemm_f16::conv2d_igemm_f16;
 use edgelpr_kernels::conv_igemm_f32::conv2d_igemm_f32;
 use edgelpr_kernels::conv_winograd_f32::{
@@ -37,6 +29,14 @@ use edgelpr_kernels::interleave::interleave2;
 use edgelpr_kernels::isa_f16::HalfPath;
 use edgelpr_kernels::pool_f16::{global_avgpool_f16, maxpool_f16};
 use edgelpr_kernels::pool_f32::{global_avgpool_f32, maxpool_f32};
+use edgelpr_kernels::qconv_igemm_u8s8::qconv2d_igemm_u8s8;
+use edgelpr_kernels::qdwconv_u8s8::qdwconv_u8s8;
+use edgelpr_kernels::qeltwise_u8::{
+    channel_shuffle_u8, copy_channels_u8, lut_u8_inplace, qadd_u8, qscale_channels_u8,
+};
+use edgelpr_kernels::qgemm_u8s8::qgemm_u8s8;
+use edgelpr_kernels::qpath::{LutPath, QPath};
+use edgelpr_kernels::qpool_u8::{qglobal_avgpool_u8, qmaxpool_u8};
 use edgelpr_kernels::{Epilogue, Isa, Nhwc};
 use half::f16;
 use rayon::prelude::*;
@@ -356,8 +356,9 @@ unsafe fn run_step(
     let whole_out16 = || unsafe { arena.slice_mut::<f16>(out.offset, ov.min_len()) };
     let f16 = out.elem == Elem::F16;
     let u8 = out.elem == Elem::U8;
-    let input8 =
-        |i: usize| unsafe { arena.slice::<u8>(step.inputs[i].offset, step.inputs[i].view.min_len()) };
+    let input8 = |i: usize| unsafe {
+        arena.slice::<u8>(step.inputs[i].offset, step.inputs[i].view.min_len())
+    };
     let whole_out8 = || unsafe { arena.slice_mut::<u8>(out.offset, ov.min_len()) };
     match &step.kernel {
         Kernel::QConv { w, rq, lut: table } => {
@@ -372,9 +373,7 @@ unsafe fn run_step(
                 // SAFETY: chunks are disjoint pixel ranges of the output span.
                 let o = unsafe { arena.slice_mut::<u8>(out.skip_pixels(range.start), olen) };
                 match w {
-                    QConvW::Dense(w) => {
-                        qconv2d_igemm_u8s8(qpath, x, x_v, w, rq, o, ov, range)
-                    }
+                    QConvW::Dense(w) => qconv2d_igemm_u8s8(qpath, x, x_v, w, rq, o, ov, range),
                     QConvW::Depthwise(w) => qdwconv_u8s8(qpath, x, x_v, w, rq, o, ov, range),
                     QConvW::Pointwise(w) => qgemm_u8s8(
                         qpath,
@@ -404,8 +403,21 @@ unsafe fn run_step(
                 parts.into_par_iter().for_each(run);
             }
         }
-        Kernel::QAdd(p) => qadd_u8(qpath, input8(0), iv(0), input8(1), iv(1), p, whole_out8(), ov),
-        Kernel::QGap { in_zp, mult, out_zp } => qglobal_avgpool_u8(
+        Kernel::QAdd(p) => qadd_u8(
+            qpath,
+            input8(0),
+            iv(0),
+            input8(1),
+            iv(1),
+            p,
+            whole_out8(),
+            ov,
+        ),
+        Kernel::QGap {
+            in_zp,
+            mult,
+            out_zp,
+        } => qglobal_avgpool_u8(
             input8(0),
             iv(0),
             *in_zp,
@@ -414,7 +426,12 @@ unsafe fn run_step(
             whole_out8(),
             ov.stride,
         ),
-        Kernel::QScale { x_zp, s_zp, k, out_zp } => {
+        Kernel::QScale {
+            x_zp,
+            s_zp,
+            k,
+            out_zp,
+        } => {
             let (s, sv) = (input8(1), iv(1));
             let c = sv.c;
             let mut mult = vec![0.0f32; sv.n * c];
@@ -458,9 +475,15 @@ unsafe fn run_step(
             }
         }
         Kernel::MaxPool(geom) if u8 => qmaxpool_u8(input8(0), iv(0), *geom, whole_out8(), ov),
-        Kernel::CopyChannels(ch0) if u8 => copy_channels_u8(input8(0), iv(0), whole_out8(), ov, *ch0),
-        Kernel::Shuffle(groups) if u8 => channel_shuffle_u8(input8(0), iv(0), *groups, whole_out8(), ov),
-        Kernel::Interleave if u8 => interleave2(input8(0), iv(0), input8(1), iv(1), whole_out8(), ov),
+        Kernel::CopyChannels(ch0) if u8 => {
+            copy_channels_u8(input8(0), iv(0), whole_out8(), ov, *ch0)
+        }
+        Kernel::Shuffle(groups) if u8 => {
+            channel_shuffle_u8(input8(0), iv(0), *groups, whole_out8(), ov)
+        }
+        Kernel::Interleave if u8 => {
+            interleave2(input8(0), iv(0), input8(1), iv(1), whole_out8(), ov)
+        }
         Kernel::Conv { bias, act, .. }
         | Kernel::Pointwise { bias, act, .. }
         | Kernel::Depthwise { bias, act, .. } => {

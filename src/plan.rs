@@ -19,6 +19,7 @@
 use crate::error::{Error, Result};
 use crate::ir::{Graph, Op, TensorId};
 use crate::model::Precision;
+use crate::quant::{qplan, QParams, QuantModel};
 use edgelpr_kernels::conv_igemm_f16::ConvWeightsF16;
 use edgelpr_kernels::conv_igemm_f32::ConvWeights;
 use edgelpr_kernels::conv_winograd_f32::{
@@ -35,7 +36,6 @@ use edgelpr_kernels::qeltwise_u8::QAddParams;
 use edgelpr_kernels::qgemm_u8s8::QPackedB;
 use edgelpr_kernels::qpath::{LutPath, QPath};
 use edgelpr_kernels::requant::QRequant;
-use crate::quant::{qplan, QParams, QuantModel};
 use edgelpr_kernels::{Activation, ConvGeom, Isa, Nhwc};
 
 /// Arena offsets are multiples of this many bytes (one cache line, one zmm register).
@@ -266,9 +266,18 @@ impl Kernel {
             Kernel::Interleave => "interleave",
             Kernel::Scale => "scale",
             Kernel::L2Norm => "l2norm",
-            Kernel::QConv { w: QConvW::Dense(_), .. } => "qconv_igemm",
-            Kernel::QConv { w: QConvW::Pointwise(_), .. } => "qgemm",
-            Kernel::QConv { w: QConvW::Depthwise(_), .. } => "qdwconv",
+            Kernel::QConv {
+                w: QConvW::Dense(_),
+                ..
+            } => "qconv_igemm",
+            Kernel::QConv {
+                w: QConvW::Pointwise(_),
+                ..
+            } => "qgemm",
+            Kernel::QConv {
+                w: QConvW::Depthwise(_),
+                ..
+            } => "qdwconv",
             Kernel::QAdd(_) => "qadd",
             Kernel::QGap { .. } => "qgap",
             Kernel::QScale { .. } => "qscale",
@@ -453,7 +462,8 @@ fn build_plan_inner(
                     .producer(i)
                     .is_some_and(|p| matches!(g.nodes[p].op, Op::Conv(_)));
                 let same_elem = elem_of(i) == elem_of(n.output);
-                if writes_strided && same_elem && uses[i] == 1 && !g.is_observed(i) && !in_place[i] {
+                if writes_strided && same_elem && uses[i] == 1 && !g.is_observed(i) && !in_place[i]
+                {
                     in_place[i] = true;
                     alias[i] = Alias {
                         root: n.output,
@@ -593,31 +603,62 @@ fn build_plan_inner(
         let out = region(n.output);
         let ins: Vec<Region> = n.inputs.iter().map(|&t| region(t)).collect();
         let pixels = out.view.pixels() as u64;
-        if let Some((low, qm)) = q.filter(|_| out.elem == Elem::U8 || n.inputs.iter().any(|&t| elem(t) == Elem::U8)) {
+        if let Some((low, qm)) =
+            q.filter(|_| out.elem == Elem::U8 || n.inputs.iter().any(|&t| elem(t) == Elem::U8))
+        {
             let p = |t: TensorId| low.qp[t];
             let qk = match &n.op {
                 Op::Conv(c) if out.elem == Elem::U8 => {
-                    let layer = qm.layers.get(&n.name).ok_or_else(|| Error::model(format!("int8 plan: no quantised weights for `{}`", n.name)))?;
+                    let layer = qm.layers.get(&n.name).ok_or_else(|| {
+                        Error::model(format!("int8 plan: no quantised weights for `{}`", n.name))
+                    })?;
                     let macs = pixels * (c.oc * (c.ic / c.groups) * c.geom.kh * c.geom.kw) as u64;
-                    Some((qplan::conv_kernel(&n.name, c, layer, p(n.inputs[0]), p(n.output), qpath)?, macs))
+                    Some((
+                        qplan::conv_kernel(&n.name, c, layer, p(n.inputs[0]), p(n.output), qpath)?,
+                        macs,
+                    ))
                 }
-                Op::Add(a) if out.elem == Elem::U8 => Some((qplan::add_kernel(*a, p(n.inputs[0]), p(n.inputs[1]), p(n.output)), 0)),
+                Op::Add(a) if out.elem == Elem::U8 => Some((
+                    qplan::add_kernel(*a, p(n.inputs[0]), p(n.inputs[1]), p(n.output)),
+                    0,
+                )),
                 Op::GlobalAvgPool if out.elem == Elem::U8 => {
                     let (h, w) = sizes[n.inputs[0]];
                     Some((qplan::gap_kernel(p(n.inputs[0]), p(n.output), h * w), 0))
                 }
-                Op::ScaleChannels if out.elem == Elem::U8 => Some((qplan::scale_kernel(p(n.inputs[0]), p(n.inputs[1]), p(n.output)), 0)),
+                Op::ScaleChannels if out.elem == Elem::U8 => Some((
+                    qplan::scale_kernel(p(n.inputs[0]), p(n.inputs[1]), p(n.output)),
+                    0,
+                )),
                 Op::Concat if n.inputs.len() == 1 && ins[0].elem != out.elem => {
-                    let k = if out.elem == Elem::U8 { Kernel::Quantize(p(n.output)) } else { Kernel::Dequantize(p(n.inputs[0])) };
+                    let k = if out.elem == Elem::U8 {
+                        Kernel::Quantize(p(n.output))
+                    } else {
+                        Kernel::Dequantize(p(n.inputs[0]))
+                    };
                     Some((k, 0))
                 }
-                Op::Conv(_) | Op::Add(_) | Op::GlobalAvgPool | Op::ScaleChannels | Op::Linear { .. } | Op::L2Norm => {
-                    return Err(Error::model(format!("internal planning error: float step `{}` reads a quantised tensor", n.name)))
+                Op::Conv(_)
+                | Op::Add(_)
+                | Op::GlobalAvgPool
+                | Op::ScaleChannels
+                | Op::Linear { .. }
+                | Op::L2Norm => {
+                    return Err(Error::model(format!(
+                        "internal planning error: float step `{}` reads a quantised tensor",
+                        n.name
+                    )))
                 }
                 _ => None,
             };
             if let Some((kernel, macs)) = qk {
-                steps.push(Step { name: n.name.clone(), kernel, inputs: ins, output: out, macs });
+                steps.push(Step {
+                    name: n.name.clone(),
+                    kernel,
+                    inputs: ins,
+                    output: out,
+                    macs,
+                });
                 continue;
             }
         }
@@ -737,7 +778,11 @@ fn build_plan_inner(
         half,
         qpath,
         lut,
-        input_q: if input_u8 { q.map(|(l, _)| l.qp[g.input]) } else { None },
+        input_q: if input_u8 {
+            q.map(|(l, _)| l.qp[g.input])
+        } else {
+            None
+        },
         input: region(g.input),
         outputs: named(&g.outputs),
         taps: if opts.keep_taps {

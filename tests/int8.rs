@@ -10,7 +10,11 @@ use edgelpr::{Engine, EngineOptions, Isa, Model, Precision};
 use edgelpr_kernels::qpath::QPath;
 use edgelpr_weights::{serialize_safetensors, WeightErrorKind, WeightFile};
 
-const ARCHS: [&str; 3] = ["tiny_shufflenet_v2", "tiny_mobilenet_v3_large", "tiny_resnet18"];
+const ARCHS: [&str; 3] = [
+    "tiny_shufflenet_v2",
+    "tiny_mobilenet_v3_large",
+    "tiny_resnet18",
+];
 
 fn path(name: &str) -> std::path::PathBuf {
     common::tiny_dir().join(format!("{name}.safetensors"))
@@ -22,17 +26,44 @@ fn calibrated(name: &str) -> (Model, quant::QuantModel) {
     let data = bev_like_input(8, s, 7);
     let qm = quant::calibrate(
         &m,
-        Images { data: &data, n: 8, c: 3, h: s, w: s },
-        &CalibOptions { threads: 1, ..CalibOptions::default() },
+        Images {
+            data: &data,
+            n: 8,
+            c: 3,
+            h: s,
+            w: s,
+        },
+        &CalibOptions {
+            threads: 1,
+            ..CalibOptions::default()
+        },
         &mut |_, _| {},
     )
     .unwrap();
     (m, qm)
 }
 
-fn embed(m: &Model, p: Precision, batch: usize, threads: usize, isa: Option<Isa>, x: &[f32]) -> Vec<f32> {
+fn embed(
+    m: &Model,
+    p: Precision,
+    batch: usize,
+    threads: usize,
+    isa: Option<Isa>,
+    x: &[f32],
+) -> Vec<f32> {
     let s = m.input_size();
-    let mut e = Engine::new(m, EngineOptions { batch, threads, isa, precision: p, in_channels: 1, ..EngineOptions::new(s) }).unwrap();
+    let mut e = Engine::new(
+        m,
+        EngineOptions {
+            batch,
+            threads,
+            isa,
+            precision: p,
+            in_channels: 1,
+            ..EngineOptions::new(s)
+        },
+    )
+    .unwrap();
     let per = s * s;
     let mut out = Vec::new();
     for c in x.chunks(batch * per) {
@@ -43,11 +74,16 @@ fn embed(m: &Model, p: Precision, batch: usize, threads: usize, isa: Option<Isa>
 
 fn gray(n: usize, s: usize, seed: u64) -> Vec<f32> {
     let v = bev_like_input(n, s, seed);
-    (0..n).flat_map(|b| v[b * 3 * s * s..b * 3 * s * s + s * s].to_vec()).collect()
+    (0..n)
+        .flat_map(|b| v[b * 3 * s * s..b * 3 * s * s + s * s].to_vec())
+        .collect()
 }
 
 fn cosines(a: &[f32], b: &[f32], d: usize) -> Vec<f32> {
-    a.chunks(d).zip(b.chunks(d)).map(|(x, y)| x.iter().zip(y).map(|(p, q)| p * q).sum()).collect()
+    a.chunks(d)
+        .zip(b.chunks(d))
+        .map(|(x, y)| x.iter().zip(y).map(|(p, q)| p * q).sum())
+        .collect()
 }
 
 #[test]
@@ -63,15 +99,27 @@ fn int8_is_close_to_f32_and_bit_identical_across_batch_paths_threads() {
         let min = cos.iter().cloned().fold(1.0f32, f32::min);
         println!("{name}: int8 vs f32 cosine min {min:.4} ({cos:?})");
         assert!(min >= 0.99, "{name}: cosine {min}");
-        assert_eq!(q1, embed(&m, Precision::Int8, 4, 1, None, &x), "{name}: batch 4");
-        assert_eq!(q1, embed(&m, Precision::Int8, 2, 2, None, &x), "{name}: 2 threads");
+        assert_eq!(
+            q1,
+            embed(&m, Precision::Int8, 4, 1, None, &x),
+            "{name}: batch 4"
+        );
+        assert_eq!(
+            q1,
+            embed(&m, Precision::Int8, 2, 2, None, &x),
+            "{name}: 2 threads"
+        );
         for isa in [Isa::Scalar, Isa::Avx2, Isa::Avx512] {
             if isa.is_supported() {
                 println!("{name}: path {}", QPath::best_for(isa));
                 // The int8 body is bit-exact on every path; only the f32 head (linear +
                 // L2 norm) sums in a path-dependent order: last-ulp differences.
                 let other = embed(&m, Precision::Int8, 1, 1, Some(isa), &x);
-                let diff = q1.iter().zip(&other).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+                let diff = q1
+                    .iter()
+                    .zip(&other)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0f32, f32::max);
                 assert!(diff <= 1e-6, "{name}: {isa}: max diff {diff}");
             }
         }
@@ -81,7 +129,15 @@ fn int8_is_close_to_f32_and_bit_identical_across_batch_paths_threads() {
 #[test]
 fn int8_needs_a_quantised_model() {
     let m = Model::load(path("tiny_resnet18")).unwrap();
-    let err = Engine::new(&m, EngineOptions { precision: Precision::Int8, ..EngineOptions::new(64) }).err().unwrap();
+    let err = Engine::new(
+        &m,
+        EngineOptions {
+            precision: Precision::Int8,
+            ..EngineOptions::new(64)
+        },
+    )
+    .err()
+    .unwrap();
     assert!(err.message.contains("calibrate"), "{}", err.message);
 }
 
@@ -92,20 +148,41 @@ fn quantised_file_round_trip_and_malformed_files() {
         let src = WeightFile::open(path(name)).unwrap();
         let (t, meta) = quant::quantised_file(&src, &m, &qm);
         let bytes = serialize_safetensors(&t, &meta).unwrap();
-        let loaded = Model::from_weights(&WeightFile::from_bytes("q.safetensors", bytes).unwrap(), &Default::default()).unwrap();
-        assert!(loaded.unused_tensors().is_empty(), "{:?}", loaded.unused_tensors());
+        let loaded = Model::from_weights(
+            &WeightFile::from_bytes("q.safetensors", bytes).unwrap(),
+            &Default::default(),
+        )
+        .unwrap();
+        assert!(
+            loaded.unused_tensors().is_empty(),
+            "{:?}",
+            loaded.unused_tensors()
+        );
         assert_eq!(loaded.params(), m.params());
         let s = m.input_size();
         let x = gray(2, s, 5);
         let mem = m.clone().with_quant(qm.clone());
-        assert_eq!(embed(&mem, Precision::Int8, 2, 1, None, &x), embed(&loaded, Precision::Int8, 2, 1, None, &x), "{name}");
+        assert_eq!(
+            embed(&mem, Precision::Int8, 2, 1, None, &x),
+            embed(&loaded, Precision::Int8, 2, 1, None, &x),
+            "{name}"
+        );
 
         let first = qm.layers.keys().next().unwrap().clone();
-        let load = |edit: &dyn Fn(&mut Vec<edgelpr_weights::OwnedTensor>, &mut std::collections::BTreeMap<String, String>)| {
+        let load = |edit: &dyn Fn(
+            &mut Vec<edgelpr_weights::OwnedTensor>,
+            &mut std::collections::BTreeMap<String, String>,
+        )| {
             let (mut t, mut meta) = (t.clone(), meta.clone());
             edit(&mut t, &mut meta);
-            let f = WeightFile::from_bytes("bad.safetensors", serialize_safetensors(&t, &meta).unwrap()).unwrap();
-            Model::from_weights(&f, &Default::default()).err().expect("must fail")
+            let f = WeightFile::from_bytes(
+                "bad.safetensors",
+                serialize_safetensors(&t, &meta).unwrap(),
+            )
+            .unwrap();
+            Model::from_weights(&f, &Default::default())
+                .err()
+                .expect("must fail")
         };
         let sk = format!("q.{first}.scale");
         let e = load(&|t, _| t.retain(|x| x.name != sk));
@@ -117,7 +194,11 @@ fn quantised_file_round_trip_and_malformed_files() {
                     *x = edgelpr_weights::OwnedTensor::from_f32(sk.clone(), vec![n], &vec![v; n]);
                 }
             });
-            assert!(e.message.contains(&sk) && e.message.contains("scale"), "{}", e.message);
+            assert!(
+                e.message.contains(&sk) && e.message.contains("scale"),
+                "{}",
+                e.message
+            );
         }
         let e = load(&|t, _| {
             for x in t.iter_mut().filter(|x| x.name == sk) {

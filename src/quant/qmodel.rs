@@ -148,7 +148,11 @@ pub fn calibrate(
 ) -> Result<QuantModel> {
     let g = int8_graph(model.graph());
     for k in &opts.keep_float {
-        if !g.nodes.iter().any(|n| &n.name == k && matches!(n.op, Op::Conv(_))) {
+        if !g
+            .nodes
+            .iter()
+            .any(|n| &n.name == k && matches!(n.op, Op::Conv(_)))
+        {
             let convs: Vec<&str> = g
                 .nodes
                 .iter()
@@ -266,15 +270,12 @@ impl QuantModel {
                         .iter()
                         .find(|n| &n.name == name)
                         .and_then(|n| match &n.op {
-                            Op::Conv(c) => Some(vec![
-                                c.oc,
-                                c.ic / c.groups,
-                                c.geom.kh,
-                                c.geom.kw,
-                            ]),
+                            Op::Conv(c) => Some(vec![c.oc, c.ic / c.groups, c.geom.kh, c.geom.kw]),
                             _ => None,
                         })
-                        .unwrap_or_else(|| vec![l.scale.len(), l.weight.len() / l.scale.len().max(1)]);
+                        .unwrap_or_else(|| {
+                            vec![l.scale.len(), l.weight.len() / l.scale.len().max(1)]
+                        });
                     QuantLayer {
                         name: name.clone(),
                         shape,
@@ -298,7 +299,8 @@ impl QuantModel {
     /// checking that every name and shape fits the network. `file` names errors.
     pub fn from_tables(g: &Graph, t: &QuantTables, file: &str) -> Result<QuantModel> {
         let graph = int8_graph(g);
-        let bad = |m: String| Error::model(format!("{file}: quantisation does not fit the model: {m}"));
+        let bad =
+            |m: String| Error::model(format!("{file}: quantisation does not fit the model: {m}"));
         if t.act_names.len() != graph.tensors.len() {
             return Err(bad(format!(
                 "{} activation entries for a network of {} tensors",
@@ -313,7 +315,10 @@ impl QuantModel {
             .enumerate()
             .find(|(_, (a, b))| **a != b.name)
         {
-            return Err(bad(format!("activation {i} is `{a}`, the network's tensor {i} is `{}`", b.name)));
+            return Err(bad(format!(
+                "activation {i} is `{a}`, the network's tensor {i} is `{}`",
+                b.name
+            )));
         }
         let mut layers = BTreeMap::new();
         for l in &t.layers {
@@ -321,7 +326,12 @@ impl QuantModel {
                 .nodes
                 .iter()
                 .find(|n| n.name == l.name)
-                .ok_or_else(|| bad(format!("tensor \"q.{}.weight\": no layer `{}`", l.name, l.name)))?;
+                .ok_or_else(|| {
+                    bad(format!(
+                        "tensor \"q.{}.weight\": no layer `{}`",
+                        l.name, l.name
+                    ))
+                })?;
             let Op::Conv(c) = &node.op else {
                 return Err(bad(format!("layer `{}` is not a convolution", l.name)));
             };
@@ -374,10 +384,7 @@ pub fn quantised_file(
     src: &edgelpr_weights::WeightFile,
     model: &Model,
     qm: &QuantModel,
-) -> (
-    Vec<edgelpr_weights::OwnedTensor>,
-    BTreeMap<String, String>,
-) {
+) -> (Vec<edgelpr_weights::OwnedTensor>, BTreeMap<String, String>) {
     let keys = edgelpr_weights::KeyMap::new(src);
     let prefix = keys.prefix().to_string();
     let mut tensors: Vec<edgelpr_weights::OwnedTensor> = src

@@ -82,7 +82,11 @@ pub fn lower(qm: &QuantModel) -> Result<Lowered> {
             }
             let id = *converted.entry((t, want)).or_insert_with(|| {
                 let id = out.tensors.len();
-                let suffix = if want == Elem::U8 { "quantize" } else { "dequantize" };
+                let suffix = if want == Elem::U8 {
+                    "quantize"
+                } else {
+                    "dequantize"
+                };
                 let name = format!("{}.{suffix}", g.tensors[t].name);
                 out.tensors.push(TensorInfo {
                     name: name.clone(),
@@ -155,11 +159,9 @@ pub fn conv_kernel(
             } else {
                 QParams::from_range(-3.0, hi)
             };
-            let t = build_lut_u8(
-                (pre.scale, pre.zero_point),
-                (o.scale, o.zero_point),
-                |x| act.apply(x),
-            );
+            let t = build_lut_u8((pre.scale, pre.zero_point), (o.scale, o.zero_point), |x| {
+                act.apply(x)
+            });
             (pre, Some(Box::new(t)))
         }
     };

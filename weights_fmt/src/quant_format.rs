@@ -184,11 +184,17 @@ impl QuantTables {
             let wk = format!("{PREFIX}{l}.weight");
             let w = tensor(&wk, Dtype::I8)?;
             if w.shape.is_empty() || w.shape[0] == 0 {
-                return Err(bad(Some(&wk), format!("shape {:?} has no output channels", w.shape)));
+                return Err(bad(
+                    Some(&wk),
+                    format!("shape {:?} has no output channels", w.shape),
+                ));
             }
             let weight: Vec<i8> = w.data.iter().map(|&b| b as i8).collect();
             if let Some(i) = weight.iter().position(|&v| v == i8::MIN) {
-                return Err(bad(Some(&wk), format!("value -128 at index {i} (weights are in [-127, 127])")));
+                return Err(bad(
+                    Some(&wk),
+                    format!("value -128 at index {i} (weights are in [-127, 127])"),
+                ));
             }
             let scale = scales(&format!("{PREFIX}{l}.scale"), w.shape[0])?;
             layers.push(QuantLayer {
@@ -251,7 +257,10 @@ mod tests {
         }
     }
 
-    fn file(t: &QuantTables, edit: impl Fn(&mut Vec<OwnedTensor>, &mut BTreeMap<String, String>)) -> WeightFile {
+    fn file(
+        t: &QuantTables,
+        edit: impl Fn(&mut Vec<OwnedTensor>, &mut BTreeMap<String, String>),
+    ) -> WeightFile {
         let (mut ts, mut m) = t.to_tensors();
         edit(&mut ts, &mut m);
         WeightFile::from_bytes("q.safetensors", serialize_safetensors(&ts, &m).unwrap()).unwrap()
@@ -264,8 +273,12 @@ mod tests {
         assert!(QuantTables::is_quantised(&f));
         assert_eq!(QuantTables::read(&f).unwrap(), t);
 
-        let e = QuantTables::read(&file(&t, |ts, _| ts.retain(|x| x.name != "q.conv1.scale"))).unwrap_err();
-        assert_eq!((e.kind, e.tensor.as_deref()), (WeightErrorKind::Missing, Some("q.conv1.scale")));
+        let e = QuantTables::read(&file(&t, |ts, _| ts.retain(|x| x.name != "q.conv1.scale")))
+            .unwrap_err();
+        assert_eq!(
+            (e.kind, e.tensor.as_deref()),
+            (WeightErrorKind::Missing, Some("q.conv1.scale"))
+        );
 
         for bad in [0.0f32, -1.0, f32::NAN] {
             let e = QuantTables::read(&file(&t, |ts, _| {
@@ -274,7 +287,13 @@ mod tests {
                 }
             }))
             .unwrap_err();
-            assert!(matches!(e.kind, WeightErrorKind::BadQuant(_) | WeightErrorKind::NonFinite { .. }), "{e}");
+            assert!(
+                matches!(
+                    e.kind,
+                    WeightErrorKind::BadQuant(_) | WeightErrorKind::NonFinite { .. }
+                ),
+                "{e}"
+            );
             assert_eq!(e.tensor.as_deref(), Some("q.act.scale"));
         }
         let e = QuantTables::read(&file(&t, |ts, _| {
@@ -283,11 +302,17 @@ mod tests {
             }
         }))
         .unwrap_err();
-        assert!(matches!(e.kind, WeightErrorKind::ShapeMismatch { .. }), "{e}");
+        assert!(
+            matches!(e.kind, WeightErrorKind::ShapeMismatch { .. }),
+            "{e}"
+        );
         let e = QuantTables::read(&file(&t, |_, m| {
             m.insert(FORMAT_KEY.into(), "2".into());
         }))
         .unwrap_err();
-        assert!(matches!(e.kind, WeightErrorKind::BadQuant(_)) && e.to_string().contains("version"), "{e}");
+        assert!(
+            matches!(e.kind, WeightErrorKind::BadQuant(_)) && e.to_string().contains("version"),
+            "{e}"
+        );
     }
 }

@@ -1,0 +1,173 @@
+//! int8 accuracy on real data with the really trained weights: calibrate on 64 evenly
+//! spaced KITTI 05 BEV frames, evaluate Recall@1 on KITTI 06 (BEVPlace split protocol)
+//! and the mean cosine between int8 and f32 descriptors. PyTorch's int8 collapses on
+//! the MobileNetV3 (cosine ~0.2); this must not (`../shared/trained/README.md`).
+
+use edgelpr::dataset::{Dataset, DatasetSpec};
+use edgelpr::embedder::ModelEmbedder;
+use edgelpr::eval::{evaluate, Embedder, EvalOptions, Protocol, ProtocolResult};
+use edgelpr::image::{load_png, InputNorm};
+use edgelpr::quant::{self, CalibOptions, Images};
+use edgelpr::{EngineOptions, Model, Precision};
+use std::path::{Path, PathBuf};
+
+fn shared(var: &str, sub: &str, test: &str) -> Option<PathBuf> {
+    let ci = std::env::var("CI").map(|v| v == "true").unwrap_or(false);
+    let dir = std::env::var_os(var).map(PathBuf::from).unwrap_or_else(|| {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../shared")
+            .join(sub)
+    });
+    if dir.exists() {
+        return Some(dir);
+    }
+    assert!(
+        !ci,
+        "{test}: {} not found (set {var}; CI=true requires it)",
+        dir.display()
+    );
+    println!("{test}: skipped ({} not found; set {var})", dir.display());
+    None
+}
+
+fn pngs(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "png"))
+        .collect();
+    v.sort();
+    v
+}
+
+fn load(files: &[PathBuf], norm: &InputNorm) -> Vec<f32> {
+    let mut out = Vec::new();
+    for f in files {
+        let img = load_png(f).unwrap();
+        let mut v = vec![0.0; img.w * img.h];
+        norm.apply_into(&img, &mut v);
+        out.extend(v);
+    }
+    out
+}
+
+fn recall1(model: &Model, precision: Precision, ds: &Dataset, norm: InputNorm) -> f64 {
+    let emb = ModelEmbedder::new(
+        model,
+        EngineOptions {
+            threads: 2,
+            precision,
+            ..EngineOptions::new(151)
+        },
+    );
+    let opts = EvalOptions {
+        norm,
+        ..EvalOptions::default()
+    };
+    let p = Protocol::Split {
+        db_size: 600,
+        gap: 200,
+        pos_dist: 5.0,
+    };
+    let report = evaluate(&emb, ds, &p, &opts, &mut |_, _| {}).unwrap_or_else(|e| panic!("{e}"));
+    let ProtocolResult::Retrieval(r) = report.result else {
+        panic!("retrieval")
+    };
+    r.recall_at[0].1
+}
+
+fn run(file: &str, keep_float: &[&str], min_r1: f64, min_cos: f64) {
+    let t = "int8_trained";
+    let (Some(data), Some(trained)) = (
+        shared("EDGELPR_DATA", "data", t),
+        shared("EDGELPR_TRAINED", "trained", t),
+    ) else {
+        return;
+    };
+    let model = Model::load(trained.join(file)).unwrap_or_else(|e| panic!("{e}"));
+    let norm = InputNorm::from_metadata(model.metadata()).unwrap();
+    let cal = pngs(&data.join("kitti_bev/05/imgs"));
+    let pick: Vec<PathBuf> = (0..64).map(|i| cal[i * cal.len() / 64].clone()).collect();
+    let x = load(&pick, &norm);
+    let t0 = std::time::Instant::now();
+    let qm = quant::calibrate(
+        &model,
+        Images {
+            data: &x,
+            n: 64,
+            c: 1,
+            h: 151,
+            w: 151,
+        },
+        &CalibOptions {
+            threads: 2,
+            keep_float: keep_float.iter().map(|s| s.to_string()).collect(),
+            ..Default::default()
+        },
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let secs = t0.elapsed().as_secs_f64();
+    let q = model.clone().with_quant(qm);
+    // Mean cosine over every 4th frame of 06.
+    let frames: Vec<PathBuf> = pngs(&data.join("kitti_bev/06/imgs"))
+        .into_iter()
+        .step_by(4)
+        .collect();
+    let xs = load(&frames, &norm);
+    let n = frames.len();
+    let ef = ModelEmbedder::new(
+        &model,
+        EngineOptions {
+            threads: 2,
+            ..EngineOptions::new(151)
+        },
+    );
+    let eq = ModelEmbedder::new(
+        &q,
+        EngineOptions {
+            threads: 2,
+            precision: Precision::Int8,
+            ..EngineOptions::new(151)
+        },
+    );
+    let d = model.descriptor_dim();
+    let (mut sum, mut worst) = (0.0f64, 1.0f32);
+    let per = 151 * 151;
+    for c in (0..n).step_by(16) {
+        let b = 16.min(n - c);
+        let a = ef
+            .embed_batch(&xs[c * per..(c + b) * per], b, 151, 151)
+            .unwrap();
+        let z = eq
+            .embed_batch(&xs[c * per..(c + b) * per], b, 151, 151)
+            .unwrap();
+        for (u, v) in a.chunks(d).zip(z.chunks(d)) {
+            let cos: f32 = u.iter().zip(v).map(|(p, q)| p * q).sum();
+            sum += cos as f64;
+            worst = worst.min(cos);
+        }
+    }
+    let mean_cos = sum / n as f64;
+    let spec: DatasetSpec = format!("kitti-bev:{}", data.join("kitti_bev/06").display())
+        .parse()
+        .unwrap();
+    let ds = Dataset::open(&spec).unwrap_or_else(|e| panic!("{e}"));
+    let r_f = recall1(&model, Precision::F32, &ds, norm);
+    let r_q = recall1(&q, Precision::Int8, &ds, norm);
+    println!(
+        "{file} (keep-float {keep_float:?}): calibration {secs:.1} s; KITTI 06 R@1 f32 {r_f:.4} int8 {r_q:.4}; int8 vs f32 cosine mean {mean_cos:.4} min {worst:.4} over {n} frames"
+    );
+    assert!(r_q >= min_r1, "{file}: int8 R@1 {r_q}");
+    assert!(mean_cos >= min_cos, "{file}: mean cosine {mean_cos}");
+}
+
+#[test]
+fn trained_shufflenet_int8_on_kitti06() {
+    run("shufflenet_v2_kitti00.safetensors", &[], 0.90, 0.95);
+}
+
+#[test]
+fn trained_mobilenet_v3_int8_on_kitti06() {
+    run("mobilenet_v3_large_kitti00.safetensors", &[], 0.80, 0.95);
+}
