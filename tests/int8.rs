@@ -8,7 +8,10 @@ use edgelpr::bench::bev_like_input;
 use edgelpr::quant::{self, CalibOptions, Images};
 use edgelpr::{Engine, EngineOptions, Isa, Model, Precision};
 use edgelpr_kernels::qpath::QPath;
-use edgelpr_weights::{serialize_safetensors, WeightErrorKind, WeightFile};
+use edgelpr_weights::{serialize_safetensors, OwnedTensor, WeightErrorKind, WeightFile};
+use std::collections::BTreeMap;
+
+type Edit<'a> = dyn Fn(&mut Vec<OwnedTensor>, &mut BTreeMap<String, String>) + 'a;
 
 const ARCHS: [&str; 3] = [
     "tiny_shufflenet_v2",
@@ -169,10 +172,7 @@ fn quantised_file_round_trip_and_malformed_files() {
         );
 
         let first = qm.layers.keys().next().unwrap().clone();
-        let load = |edit: &dyn Fn(
-            &mut Vec<edgelpr_weights::OwnedTensor>,
-            &mut std::collections::BTreeMap<String, String>,
-        )| {
+        let load = |edit: &Edit<'_>| {
             let (mut t, mut meta) = (t.clone(), meta.clone());
             edit(&mut t, &mut meta);
             let f = WeightFile::from_bytes(
@@ -180,9 +180,7 @@ fn quantised_file_round_trip_and_malformed_files() {
                 serialize_safetensors(&t, &meta).unwrap(),
             )
             .unwrap();
-            Model::from_weights(&f, &Default::default())
-                .err()
-                .expect("must fail")
+            Model::from_weights(&f, &Default::default()).expect_err("must fail")
         };
         let sk = format!("q.{first}.scale");
         let e = load(&|t, _| t.retain(|x| x.name != sk));
