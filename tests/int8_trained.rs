@@ -77,6 +77,10 @@ fn recall1(model: &Model, precision: Precision, ds: &Dataset, norm: InputNorm) -
 }
 
 fn run(file: &str, keep_float: &[&str], min_r1: f64, min_cos: f64) {
+    run_with(file, keep_float, quant::Method::default(), min_r1, min_cos)
+}
+
+fn run_with(file: &str, keep_float: &[&str], method: quant::Method, min_r1: f64, min_cos: f64) {
     let t = "int8_trained";
     let (Some(data), Some(trained)) = (
         shared("EDGELPR_DATA", "data", t),
@@ -101,6 +105,7 @@ fn run(file: &str, keep_float: &[&str], min_r1: f64, min_cos: f64) {
         },
         &CalibOptions {
             threads: 2,
+            method,
             keep_float: keep_float.iter().map(|s| s.to_string()).collect(),
             ..Default::default()
         },
@@ -156,7 +161,7 @@ fn run(file: &str, keep_float: &[&str], min_r1: f64, min_cos: f64) {
     let r_f = recall1(&model, Precision::F32, &ds, norm);
     let r_q = recall1(&q, Precision::Int8, &ds, norm);
     println!(
-        "{file} (keep-float {keep_float:?}): calibration {secs:.1} s; KITTI 06 R@1 f32 {r_f:.4} int8 {r_q:.4}; int8 vs f32 cosine mean {mean_cos:.4} min {worst:.4} over {n} frames"
+        "{file} ({method}, keep-float {keep_float:?}): calibration {secs:.1} s; KITTI 06 R@1 f32 {r_f:.4} int8 {r_q:.4}; int8 vs f32 cosine mean {mean_cos:.4} min {worst:.4} over {n} frames"
     );
     assert!(r_q >= min_r1, "{file}: int8 R@1 {r_q}");
     assert!(mean_cos >= min_cos, "{file}: mean cosine {mean_cos}");
@@ -170,4 +175,19 @@ fn trained_shufflenet_int8_on_kitti06() {
 #[test]
 fn trained_mobilenet_v3_int8_on_kitti06() {
     run("mobilenet_v3_large_kitti00.safetensors", &[], 0.80, 0.95);
+}
+
+/// Every range method on both models (prints only): `cargo test --release --test
+/// int8_trained -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn method_sweep() {
+    for file in [
+        "shufflenet_v2_kitti00.safetensors",
+        "mobilenet_v3_large_kitti00.safetensors",
+    ] {
+        for m in ["mse", "minmax", "percentile", "percentile:99.9", "kl"] {
+            run_with(file, &[], m.parse().unwrap(), 0.0, 0.0);
+        }
+    }
 }
