@@ -165,18 +165,17 @@ fn errors_are_one_type_with_a_kind() {
     let model = tiny();
     let e = Model::load("/nonexistent/model.safetensors").unwrap_err();
     assert_eq!(e.kind, ErrorKind::InvalidFile);
-    for precision in [Precision::F16, Precision::Int8] {
-        let e = Pipeline::new(
-            &model,
-            PipelineOptions {
-                precision,
-                ..Default::default()
-            },
-        )
-        .err()
-        .expect("not supported yet");
-        assert!(e.message.contains("not supported"), "{}", e.message);
-    }
+    // f16 is supported now; int8 needs a calibrated model, and this one is not.
+    let e = Pipeline::new(
+        &model,
+        PipelineOptions {
+            precision: Precision::Int8,
+            ..Default::default()
+        },
+    )
+    .err()
+    .expect("int8 without calibration");
+    assert!(e.message.contains("quantised model"), "{}", e.message);
     let e = Pipeline::new(
         &model,
         PipelineOptions {
