@@ -191,3 +191,137 @@ fn method_sweep() {
         }
     }
 }
+
+/// Diagnostics of the MobileNetV3's int8 error on KITTI 05 (prints only): mean cosine
+/// to f32 with max-abs weight scales on some layers, with the stem's output range
+/// scaled, and (with `SENS_ALL=1`) with each single layer kept in float:
+/// `cargo test --release --test int8_trained sensitivity -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn sensitivity() {
+    let t = "sensitivity";
+    let (Some(data), Some(trained)) = (
+        shared("EDGELPR_DATA", "data", t),
+        shared("EDGELPR_TRAINED", "trained", t),
+    ) else {
+        return;
+    };
+    let model = Model::load(trained.join("mobilenet_v3_large_kitti00.safetensors")).unwrap();
+    let norm = InputNorm::from_metadata(model.metadata()).unwrap();
+    let cal = pngs(&data.join("kitti_bev/05/imgs"));
+    let pick: Vec<PathBuf> = (0..64).map(|i| cal[i * cal.len() / 64].clone()).collect();
+    let x = load(&pick, &norm);
+    let qm = quant::calibrate(
+        &model,
+        Images {
+            data: &x,
+            n: 64,
+            c: 1,
+            h: 151,
+            w: 151,
+        },
+        &CalibOptions {
+            threads: 2,
+            ..Default::default()
+        },
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let frames: Vec<PathBuf> = pngs(&data.join("kitti_bev/05/imgs"))
+        .into_iter()
+        .skip(3)
+        .step_by(8)
+        .collect();
+    let xs = load(&frames, &norm);
+    let n = frames.len();
+    let ef = ModelEmbedder::new(
+        &model,
+        EngineOptions {
+            threads: 2,
+            ..EngineOptions::new(151)
+        },
+    );
+    let reference = ef.embed_batch(&xs, n, 151, 151).unwrap();
+    let d = model.descriptor_dim();
+    let cos = |q: &quant::QuantModel| -> f64 {
+        let m = model.clone().with_quant(q.clone());
+        let e = ModelEmbedder::new(
+            &m,
+            EngineOptions {
+                threads: 2,
+                precision: Precision::Int8,
+                ..EngineOptions::new(151)
+            },
+        );
+        let z = e.embed_batch(&xs, n, 151, 151).unwrap();
+        reference
+            .chunks(d)
+            .zip(z.chunks(d))
+            .map(|(u, v)| u.iter().zip(v).map(|(p, q)| (p * q) as f64).sum::<f64>())
+            .sum::<f64>()
+            / n as f64
+    };
+    println!("all int8: mean cos {:.4} over {n} frames of 05", cos(&qm));
+    let requant = |pred: &dyn Fn(&str, usize) -> bool| {
+        let mut q = qm.clone();
+        for n in &q.graph.nodes {
+            if let edgelpr::ir::Op::Conv(c) = &n.op {
+                if q.layers.contains_key(&n.name) && pred(&n.name, c.weight.len() / c.oc) {
+                    let l = quant::qmodel::quantise_weights(
+                        &c.weight,
+                        c.oc,
+                        quant::WeightScales::MaxAbs,
+                    );
+                    q.layers.insert(n.name.clone(), l);
+                }
+            }
+        }
+        q
+    };
+    println!(
+        "stem maxabs: mean cos {:.4}",
+        cos(&requant(&|n, _| n == "features.0.0"))
+    );
+    println!(
+        "<=32 weights/channel maxabs: mean cos {:.4}",
+        cos(&requant(&|_, k| k <= 32))
+    );
+    println!("all maxabs: mean cos {:.4}", cos(&requant(&|_, _| true)));
+    let stem = qm
+        .graph
+        .nodes
+        .iter()
+        .find(|n| n.name == "features.0.0")
+        .unwrap()
+        .output;
+    let (lo, hi) = qm.act[stem].range();
+    println!("stem output range [{lo:.3}, {hi:.3}] {:?}", qm.act[stem]);
+    for f in [0.5, 0.75, 1.5, 2.0, 3.0] {
+        let mut q = qm.clone();
+        q.act[stem] = quant::QParams::from_range(lo, hi * f);
+        println!("stem output hi x{f}: mean cos {:.4}", cos(&q));
+    }
+    for (i, n) in qm.graph.nodes.iter().enumerate().take(8) {
+        let t = n.output;
+        println!(
+            "node {i} {} {:?} range {:?}",
+            n.name,
+            n.op.kind(),
+            qm.act[t].range()
+        );
+    }
+    if std::env::var_os("SENS_ALL").is_none() {
+        return;
+    }
+    let mut rows = Vec::new();
+    for name in qm.layers.keys() {
+        let mut q = qm.clone();
+        q.layers.remove(name);
+        q.keep_float.push(name.clone());
+        rows.push((cos(&q), name.clone()));
+    }
+    rows.sort_by(|a, b| b.0.partial_cmp(&a.0).unwrap());
+    for (c, name) in rows.iter().take(12) {
+        println!("keep {name:<28} mean cos {c:.4}");
+    }
+}
