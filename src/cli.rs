@@ -412,6 +412,17 @@ fn inspect(a: InspectArgs) -> Result<()> {
         r.fused_add,
         r.fused_shuffle
     );
+    if let Some(q) = model.quant() {
+        println!(
+            "int8            {} quantised layers, {} kept in float ({}), activations by {} over {} images, weight scales {}",
+            q.layers.len(),
+            q.keep_float.len(),
+            q.keep_float.join(", "),
+            q.method,
+            q.samples,
+            q.weight_scales.name()
+        );
+    }
     if !unused.is_empty() {
         println!("unused tensors  {} ({})", unused.len(), unused.join(", "));
     }
