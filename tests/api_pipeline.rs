@@ -179,6 +179,7 @@ fn errors_are_one_type_with_a_kind() {
         .err()
         .expect("an f32 model has no int8 plan");
     assert_eq!(e.kind, ErrorKind::InvalidInput, "{}", e.message);
+    assert!(e.message.contains("quantised model"), "{}", e.message);
     let e = Pipeline::new(
         &model,
         PipelineOptions {
