@@ -584,14 +584,14 @@ fn run_bench(a: BenchArgs) -> Result<()> {
                 let m = bench::measure(model, &cfg)?;
                 if a.json {
                     println!(
-                        "{{\"model\":\"{}\",\"precision\":\"{precision}\",\"batch\":{batch},\"threads\":{threads},\"latency_ms\":{:.4},\"throughput_img_s\":{:.3},\"size\":{size},\"isa\":\"{isa}\",\"runs\":{},\"gmac_per_s\":{:.3},\"arena_bytes\":{},\"peak_gflops_per_core\":{peak:.1},\"peak_fraction\":{:.3}}}",
+                        "{{\"model\":\"{}\",\"precision\":\"{precision}\",\"batch\":{batch},\"threads\":{threads},\"latency_ms\":{:.4},\"throughput_img_s\":{:.3},\"size\":{size},\"isa\":\"{isa}\",\"runs\":{},\"gmac_per_s\":{:.3},\"arena_bytes\":{},\"peak_gflops_per_core\":{peak:.1},\"peak_fraction\":{}}}",
                         json_escape(label),
                         m.latency_ms,
                         m.throughput,
                         m.runs,
                         m.gmacs,
                         m.arena_bytes,
-                        2.0 * m.gmacs / (peak * threads as f64)
+                        peak_fraction(precision, m.gmacs, peak, threads)
                     );
                 } else {
                     eprintln!(
@@ -618,7 +618,9 @@ fn run_bench(a: BenchArgs) -> Result<()> {
                 m.latency_ms,
                 m.throughput,
                 m.gmacs,
-                100.0 * 2.0 * m.gmacs / (peak * threads as f64),
+                peak_fraction(p, m.gmacs, peak, threads)
+                    .parse::<f64>()
+                    .map_or(f64::NAN, |f| 100.0 * f),
                 mib(m.arena_bytes)
             );
         }
@@ -843,6 +845,16 @@ fn eval(a: EvalArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Arithmetic rate as a fraction of the measured f32 FMA peak (2 FLOP per MAC), for
+/// float precisions; `null` for int8, whose MACs are not f32 FMAs.
+fn peak_fraction(precision: &str, gmacs: f64, peak: f64, threads: usize) -> String {
+    if precision == "int8" {
+        "null".to_string()
+    } else {
+        format!("{:.3}", 2.0 * gmacs / (peak * threads as f64))
+    }
 }
 
 fn print_profile(label: &str, batch: usize, p: &bench::Profile) {
