@@ -43,22 +43,25 @@ fn files_under(dir: &Path) -> Vec<PathBuf> {
     out
 }
 
+/// A fuzz-target body.
+type Target = fn(&[u8]);
+
 /// The entry functions for an input, by the target directory it sits in
 /// (`.../<target>/<file>`): the weight-file targets for `load_model` and
 /// `safetensors_header` (both run each other's inputs too), the reader targets for
 /// theirs.
-fn targets_for(path: &Path) -> Vec<(&'static str, fn(&[u8]))> {
+fn targets_for(path: &Path) -> Vec<(&'static str, Target)> {
     let dir = path
         .parent()
         .and_then(|d| d.file_name())
         .and_then(|d| d.to_str())
         .unwrap_or("");
     match dir {
-        "point_cloud" => vec![("fuzz_point_cloud", fuzz_point_cloud as fn(&[u8]))],
+        "point_cloud" => vec![("fuzz_point_cloud", fuzz_point_cloud as Target)],
         #[cfg(feature = "png")]
-        "png" => vec![("fuzz_png", edgelpr::fuzzing::fuzz_png as fn(&[u8]))],
+        "png" => vec![("fuzz_png", edgelpr::fuzzing::fuzz_png as Target)],
         _ => vec![
-            ("fuzz_weight_file", fuzz_weight_file as fn(&[u8])),
+            ("fuzz_weight_file", fuzz_weight_file as Target),
             ("fuzz_load_model", fuzz_load_model),
         ],
     }
