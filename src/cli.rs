@@ -200,8 +200,10 @@ struct BenchArgs {
     /// Built-in architecture(s), comma-separated: shufflenet_v2, mobilenet_v3_large, resnet18, resnet34.
     #[arg(long, value_delimiter = ',')]
     arch: Vec<String>,
-    /// Precision(s), comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "f32")]
+    /// Precision(s), comma-separated: the paper's Table III by default. int8 needs a
+    /// calibrated model: the built-in models are calibrated on synthetic BEV-like
+    /// images first; a --model that is not quantised skips int8 (with a note).
+    #[arg(long, value_delimiter = ',', default_value = "f32,f16,int8")]
     precision: Vec<String>,
     /// Batch sizes, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,32")]
@@ -572,6 +574,10 @@ fn run_bench(a: BenchArgs) -> Result<()> {
             256
         });
         for precision in &a.precision {
+            if check_precision(precision)? == Precision::Int8 && model.quant().is_none() {
+                eprintln!("edgelpr: {label}: int8 skipped: not a quantised model (make one with `edgelpr calibrate`)");
+                continue;
+            }
             for &batch in &a.batch {
                 let cfg = BenchConfig {
                     precision: check_precision(precision)?,
@@ -614,13 +620,13 @@ fn run_bench(a: BenchArgs) -> Result<()> {
         );
         for (label, p, b, m) in &rows {
             println!(
-                "{label:<22} {p:>5} {b:>6} {:>12.2} {:>14.1} {:>9.1} {:>6.1}% {:>10.2}",
+                "{label:<22} {p:>5} {b:>6} {:>12.2} {:>14.1} {:>9.1} {:>7} {:>10.2}",
                 m.latency_ms,
                 m.throughput,
                 m.gmacs,
                 peak_fraction(p, m.gmacs, peak, threads)
                     .parse::<f64>()
-                    .map_or(f64::NAN, |f| 100.0 * f),
+                    .map_or("-".to_string(), |f| format!("{:.1}%", 100.0 * f)),
                 mib(m.arena_bytes)
             );
         }

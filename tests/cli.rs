@@ -120,7 +120,9 @@ fn bench_json_has_the_documented_keys() {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let s = String::from_utf8_lossy(&o.stdout);
-    assert_eq!(s.lines().count(), 2);
+    // f32 and f16 for each batch; int8 is skipped (this model is not quantised).
+    assert_eq!(s.lines().count(), 4, "{s}");
+    assert!(s.contains("\"precision\":\"f16\""), "{s}");
     for key in [
         "\"model\"",
         "\"precision\":\"f32\"",
