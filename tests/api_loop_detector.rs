@@ -1,30 +1,15 @@
 //! The streaming loop detector against the batch evaluation code, and on KITTI 06 with
 //! the trained weights (when the shared data is present; required under `CI=true`).
 
+mod common;
+use common::shared;
+
 use edgelpr::dataset::{Dataset, DatasetSpec};
 use edgelpr::eval::online_protocol;
 use edgelpr::image::GrayImage;
 use edgelpr::retrieval::Storage;
 use edgelpr::{LoopDetector, LoopDetectorOptions, Model, Pipeline, PipelineOptions};
 use std::path::PathBuf;
-
-fn shared(sub: &str, var: &str, test: &str) -> Option<PathBuf> {
-    let dir = std::env::var_os(var).map(PathBuf::from).unwrap_or_else(|| {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("../shared")
-            .join(sub)
-    });
-    if dir.exists() {
-        return Some(dir);
-    }
-    assert!(
-        std::env::var("CI").as_deref() != Ok("true"),
-        "{test}: {} not found (set {var})",
-        dir.display()
-    );
-    println!("{test}: skipped ({} not found; set {var})", dir.display());
-    None
-}
 
 #[test]
 fn push_bev_equals_embedding_then_push_descriptor() {
@@ -76,8 +61,8 @@ fn push_bev_equals_embedding_then_push_descriptor() {
 fn kitti06_matches_online_protocol_and_finds_true_loops() {
     let t = "kitti06_matches_online_protocol_and_finds_true_loops";
     let (Some(data), Some(trained)) = (
-        shared("data", "EDGELPR_DATA", t),
-        shared("trained", "EDGELPR_TRAINED", t),
+        shared("EDGELPR_DATA", "data", t),
+        shared("EDGELPR_TRAINED", "trained", t),
     ) else {
         return;
     };

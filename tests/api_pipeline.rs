@@ -1,6 +1,9 @@
 //! The library API a robot links, end to end on the tiny fixtures (always) and on the
 //! shared real data and trained weights (when present; required under `CI=true`).
 
+mod common;
+use common::shared;
+
 use edgelpr::bev::{project, BevConfig};
 use edgelpr::image::{resize_bilinear, to_nchw, GrayImage, InputNorm};
 use edgelpr::pipeline::bevplace_config;
@@ -30,24 +33,6 @@ fn dist(a: &[f32], b: &[f32]) -> f32 {
         .map(|(x, y)| (x - y) * (x - y))
         .sum::<f32>()
         .sqrt()
-}
-
-fn shared(sub: &str, var: &str, test: &str) -> Option<PathBuf> {
-    let dir = std::env::var_os(var).map(PathBuf::from).unwrap_or_else(|| {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("../shared")
-            .join(sub)
-    });
-    if dir.exists() {
-        return Some(dir);
-    }
-    assert!(
-        std::env::var("CI").as_deref() != Ok("true"),
-        "{test}: {} not found (set {var})",
-        dir.display()
-    );
-    println!("{test}: skipped ({} not found; set {var})", dir.display());
-    None
 }
 
 #[test]
@@ -214,8 +199,8 @@ fn errors_are_one_type_with_a_kind() {
 fn trained_model_on_real_scans() {
     let t = "trained_model_on_real_scans";
     let (Some(data), Some(trained)) = (
-        shared("data", "EDGELPR_DATA", t),
-        shared("trained", "EDGELPR_TRAINED", t),
+        shared("EDGELPR_DATA", "data", t),
+        shared("EDGELPR_TRAINED", "trained", t),
     ) else {
         return;
     };

@@ -1,33 +1,15 @@
 //! BEV projection and readers on the real scans of the shared data
 //! directory (KITTI HDL-64E and NCLT HDL-32E).
 
+mod common;
+use common::shared;
+
 use edgelpr::bev::{project, BevConfig, BevMode};
 use edgelpr::pointcloud::{read_kitti_bin_file, read_nclt_bin_file, read_pcd};
-use std::path::PathBuf;
-
-/// `EDGELPR_DATA`, else `../shared/data` next to the crate. `None` (and a
-/// "skipped" line) when absent, except under `CI=true`, where that fails.
-fn data_dir(test: &str) -> Option<PathBuf> {
-    let p = match std::env::var_os("EDGELPR_DATA") {
-        Some(p) => PathBuf::from(p),
-        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"),
-    };
-    if p.join("README.md").is_file() {
-        return Some(p);
-    }
-    if std::env::var("CI").as_deref() == Ok("true") {
-        panic!(
-            "{test}: real data not found at {} (set EDGELPR_DATA)",
-            p.display()
-        );
-    }
-    eprintln!("{test}: skipped (no data at {})", p.display());
-    None
-}
 
 #[test]
 fn kitti_scan_projects_sensibly() {
-    let Some(d) = data_dir("kitti_scan") else {
+    let Some(d) = shared("EDGELPR_DATA", "data", "kitti_scan") else {
         return;
     };
     let pc = read_kitti_bin_file(&d.join("scans/kitti/000094.bin")).unwrap();
@@ -78,7 +60,7 @@ fn kitti_scan_projects_sensibly() {
 #[cfg(feature = "png")]
 #[test]
 fn kitti_bev_png_writes_and_reads_back() {
-    let Some(d) = data_dir("kitti_png") else {
+    let Some(d) = shared("EDGELPR_DATA", "data", "kitti_png") else {
         return;
     };
     let pc = read_kitti_bin_file(&d.join("scans/kitti/000095.bin")).unwrap();
@@ -101,7 +83,7 @@ fn kitti_bev_png_writes_and_reads_back() {
 
 #[test]
 fn nclt_scan_reads() {
-    let Some(d) = data_dir("nclt_scan") else {
+    let Some(d) = shared("EDGELPR_DATA", "data", "nclt_scan") else {
         return;
     };
     let pc = read_nclt_bin_file(&d.join("scans/nclt/1326652795280148.bin")).unwrap();
@@ -120,7 +102,7 @@ fn nclt_scan_reads() {
 
 #[test]
 fn kitti_scan_as_pcd_matches_bin() {
-    let Some(d) = data_dir("kitti_pcd") else {
+    let Some(d) = shared("EDGELPR_DATA", "data", "kitti_pcd") else {
         return;
     };
     let pc = read_kitti_bin_file(&d.join("scans/kitti/000094.bin")).unwrap();

@@ -3,32 +3,15 @@
 //! downsampled to 16x16, flattened, L2-normalised), and run the split
 //! protocol. The query counts must match the data README (a check of the
 //! protocol, not of the embedder); the embedder's Recall@1 is printed.
+
 #![cfg(feature = "png")]
+
+mod common;
+use common::shared;
 
 use edgelpr::dataset::{Dataset, DatasetSpec};
 use edgelpr::eval::{evaluate, Embedder, EvalOptions, Protocol, ProtocolResult};
 use edgelpr::retrieval::Storage;
-use std::path::PathBuf;
-
-/// `EDGELPR_DATA`, else `../shared/data` next to the crate. `None` (and a
-/// "skipped" line) when absent, except under `CI=true`, where that fails.
-fn data_dir(test: &str) -> Option<PathBuf> {
-    let p = match std::env::var_os("EDGELPR_DATA") {
-        Some(p) => PathBuf::from(p),
-        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"),
-    };
-    if p.join("README.md").is_file() {
-        return Some(p);
-    }
-    if std::env::var("CI").as_deref() == Ok("true") {
-        panic!(
-            "{test}: real data not found at {} (set EDGELPR_DATA)",
-            p.display()
-        );
-    }
-    eprintln!("{test}: skipped (no data at {})", p.display());
-    None
-}
 
 /// The input image itself, 16x16, as the descriptor.
 struct Thumbnail;
@@ -58,7 +41,7 @@ impl Embedder for Thumbnail {
 }
 
 fn run(seq: &str, db_size: usize, want_total: usize, want_match: usize) {
-    let Some(dir) = data_dir(&format!("kitti_bev_{seq}")) else {
+    let Some(dir) = shared("EDGELPR_DATA", "data", &format!("kitti_bev_{seq}")) else {
         return;
     };
     let spec: DatasetSpec = format!("kitti-bev:{}", dir.join("kitti_bev").join(seq).display())
@@ -135,7 +118,7 @@ fn kitti_bev_05_split() {
 
 #[test]
 fn kitti_bev_06_online() {
-    let Some(dir) = data_dir("kitti_bev_06_online") else {
+    let Some(dir) = shared("EDGELPR_DATA", "data", "kitti_bev_06_online") else {
         return;
     };
     let ds = Dataset::open(&DatasetSpec::KittiBev(dir.join("kitti_bev/06"))).unwrap();

@@ -2,31 +2,14 @@
 //! BEV PNGs of KITTI 06 -> engine -> index -> BEVPlace's split protocol must give the
 //! Recall@1 PyTorch gets with the same weights (`../shared/trained/README.md`: 0.933).
 
+mod common;
+use common::shared;
+
 use edgelpr::dataset::{Dataset, DatasetSpec};
 use edgelpr::embedder::ModelEmbedder;
 use edgelpr::eval::{evaluate, EvalOptions, Protocol, ProtocolResult};
 use edgelpr::image::InputNorm;
 use edgelpr::{EngineOptions, Model};
-use std::path::PathBuf;
-
-fn shared(var: &str, sub: &str, test: &str) -> Option<PathBuf> {
-    let ci = std::env::var("CI").map(|v| v == "true").unwrap_or(false);
-    let dir = std::env::var_os(var).map(PathBuf::from).unwrap_or_else(|| {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("../shared")
-            .join(sub)
-    });
-    if dir.exists() {
-        return Some(dir);
-    }
-    assert!(
-        !ci,
-        "{test}: {} not found (set {var}; CI=true requires it)",
-        dir.display()
-    );
-    println!("{test}: skipped ({} not found; set {var})", dir.display());
-    None
-}
 
 #[test]
 fn trained_shufflenet_matches_pytorch_recall_on_kitti06() {

@@ -3,6 +3,9 @@
 //! and the mean cosine between int8 and f32 descriptors. PyTorch's int8 collapses on
 //! the MobileNetV3 (cosine ~0.2); this must not (`../shared/trained/README.md`).
 
+mod common;
+use common::shared;
+
 use edgelpr::dataset::{Dataset, DatasetSpec};
 use edgelpr::embedder::ModelEmbedder;
 use edgelpr::eval::{evaluate, Embedder, EvalOptions, Protocol, ProtocolResult};
@@ -10,25 +13,6 @@ use edgelpr::image::{load_png, InputNorm};
 use edgelpr::quant::{self, CalibOptions, Images};
 use edgelpr::{EngineOptions, Model, Precision};
 use std::path::{Path, PathBuf};
-
-fn shared(var: &str, sub: &str, test: &str) -> Option<PathBuf> {
-    let ci = std::env::var("CI").map(|v| v == "true").unwrap_or(false);
-    let dir = std::env::var_os(var).map(PathBuf::from).unwrap_or_else(|| {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("../shared")
-            .join(sub)
-    });
-    if dir.exists() {
-        return Some(dir);
-    }
-    assert!(
-        !ci,
-        "{test}: {} not found (set {var}; CI=true requires it)",
-        dir.display()
-    );
-    println!("{test}: skipped ({} not found; set {var})", dir.display());
-    None
-}
 
 fn pngs(dir: &Path) -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir)

@@ -80,3 +80,25 @@ pub fn index_entries(dir: &std::path::Path) -> Vec<(String, String)> {
     };
     grab("file").into_iter().zip(grab("golden")).collect()
 }
+
+/// A directory of the shared material: `$var`, else `../shared/<sub>` beside the crate.
+/// `None` (the caller's test is skipped, and says so) when it is absent; under
+/// `CI=true` absence is a failure.
+pub fn shared(var: &str, sub: &str, test: &str) -> Option<PathBuf> {
+    let dir = std::env::var_os(var).map(PathBuf::from).unwrap_or_else(|| {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../shared")
+            .join(sub)
+    });
+    if dir.exists() {
+        return Some(dir);
+    }
+    let ci = std::env::var("CI").map(|v| v == "true").unwrap_or(false);
+    assert!(
+        !ci,
+        "{test}: {} not found (set {var}; CI=true requires it)",
+        dir.display()
+    );
+    println!("{test}: skipped ({} not found; set {var})", dir.display());
+    None
+}
