@@ -9,13 +9,15 @@
 //! Defaults (run from the repository root): the trained ShuffleNetV2
 //! (`$EDGELPR_TRAINED` or `../shared/trained`) and KITTI 06 BEV images
 //! (`$EDGELPR_DATA` or `../shared/data`, `kitti_bev/06`, split protocol with database
-//! 600, gap 200, 5 m). `INT8_MODEL` is a calibrated model file for int8, if int8 needs
-//! one; otherwise `MODEL` is used for every precision. A precision this build cannot
-//! run yet is reported and skipped. Needs the `png` feature (default).
+//! 600, gap 200, 5 m). `INT8_MODEL` is a file from `edgelpr calibrate`; without it the
+//! example calibrates `MODEL` itself, on 64 evenly spaced frames of KITTI 05 (when the
+//! sequence is 06 and 05 sits beside it; else of the sequence itself). A precision the
+//! engine cannot run is reported and skipped. Needs the `png` feature (default).
 
 use edgelpr::dataset::{Dataset, DatasetSpec};
 use edgelpr::eval::split_protocol;
-use edgelpr::image::GrayImage;
+use edgelpr::image::{to_nchw1, GrayImage, InputNorm};
+use edgelpr::quant::{calibrate, CalibOptions, Images};
 use edgelpr::retrieval::Storage;
 use edgelpr::{Error, Model, Pipeline, PipelineOptions, Precision};
 use std::path::PathBuf;
@@ -38,6 +40,51 @@ fn db_size(seq: &std::path::Path, frames: usize) -> usize {
     }
 }
 
+/// Calibrates `model` for int8 on 64 evenly spaced frames of another sequence (KITTI 05
+/// when `seq` is 06 and 05 sits beside it, else `seq` itself), as `edgelpr calibrate`
+/// does: resized to the input size, normalised by the model's metadata, MSE ranges.
+fn calibrate_on_another_sequence(
+    model: &Model,
+    seq: &std::path::Path,
+    s: usize,
+) -> Result<Model, Error> {
+    let sibling = seq.with_file_name("05");
+    let calib_seq = if seq.file_name().and_then(|n| n.to_str()) == Some("06") && sibling.exists() {
+        sibling
+    } else {
+        seq.to_path_buf()
+    };
+    let ds = Dataset::open(&DatasetSpec::KittiBev(calib_seq.clone()))?;
+    let n = ds.len().min(64);
+    let frames: Vec<GrayImage> = (0..n)
+        .map(|i| ds.load_bev(i * ds.len() / n, &Default::default(), (s, s)))
+        .collect::<Result<_, _>>()?;
+    let norm = InputNorm::from_metadata(model.metadata()).map_err(Error::model)?;
+    let data = to_nchw1(&frames, &norm).map_err(Error::input)?;
+    let t = Instant::now();
+    let q = calibrate(
+        model,
+        Images {
+            data: &data,
+            n,
+            c: 1,
+            h: s,
+            w: s,
+        },
+        &CalibOptions {
+            threads: 2,
+            ..Default::default()
+        },
+        &mut |_, _| {},
+    )?;
+    println!(
+        "int8: calibrated on {n} frames of {} in {:.1} s (mse ranges)",
+        calib_seq.display(),
+        t.elapsed().as_secs_f64()
+    );
+    Ok(model.clone().with_quant(q))
+}
+
 fn main() {
     if let Err(e) = run() {
         eprintln!("compare_precisions: error: {e}");
@@ -57,9 +104,12 @@ fn run() -> Result<(), Error> {
     let int8_path = args.get(2).cloned();
 
     let model = Model::load(&model_path)?;
-    let int8_model = int8_path.as_ref().map(Model::load).transpose()?;
     let ds = Dataset::open(&DatasetSpec::KittiBev(seq.clone()))?;
     let s = model.input_size();
+    let int8_model = match &int8_path {
+        Some(p) => Model::load(p)?,
+        None => calibrate_on_another_sequence(&model, &seq, s)?,
+    };
     let t = Instant::now();
     let frames: Vec<GrayImage> = (0..ds.len())
         .map(|i| ds.load_bev(i, &Default::default(), (s, s)))
@@ -77,9 +127,10 @@ fn run() -> Result<(), Error> {
 
     let mut reference: Option<Vec<f32>> = None;
     for precision in [Precision::F32, Precision::F16, Precision::Int8] {
-        let m = match (precision, &int8_model) {
-            (Precision::Int8, Some(m)) => m,
-            _ => &model,
+        let m = if precision == Precision::Int8 {
+            &int8_model
+        } else {
+            &model
         };
         let opts = PipelineOptions {
             threads: 2,
