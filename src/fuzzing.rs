@@ -184,3 +184,39 @@ pub fn fuzz_png(data: &[u8]) {
         "resized pixel outside 0..1"
     );
 }
+
+/// bytes -> [`WeightFile::from_bytes_with_limits`] ([`FUZZ_LIMITS`], raised to 1 MiB a
+/// tensor for the int8 copies) -> [`Model::from_weights`] (which validates the
+/// quantisation tables against the rebuilt graph) -> if the model is quantised, an int8
+/// [`Engine`] at 1x3x32x32 and one inference.
+pub fn fuzz_quant_model(data: &[u8]) {
+    let limits = Limits {
+        max_tensor_bytes: 1 << 20,
+        ..FUZZ_LIMITS
+    };
+    let Ok(file) =
+        WeightFile::from_bytes_with_limits("fuzz.int8.safetensors", data.to_vec(), &limits)
+    else {
+        return;
+    };
+    let Ok(model) = Model::from_weights(&file, &LoadOptions::default()) else {
+        return;
+    };
+    if model.quant().is_none() {
+        return;
+    }
+    let opts = EngineOptions {
+        precision: crate::Precision::Int8,
+        ..EngineOptions::new(FUZZ_INPUT)
+    };
+    let Ok(mut engine) = Engine::new(&model, opts) else {
+        return;
+    };
+    let n = 3 * FUZZ_INPUT * FUZZ_INPUT;
+    let input: Vec<f32> = (0..n).map(|i| ((i * 37) % 101) as f32 / 101.0).collect();
+    let out = match engine.embed(&input) {
+        Ok(out) => out,
+        Err(e) => panic!("an int8 engine refused the input it was planned for: {e}"),
+    };
+    assert_eq!((out.n, out.d), (1, model.descriptor_dim()));
+}

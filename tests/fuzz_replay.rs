@@ -58,6 +58,10 @@ fn targets_for(path: &Path) -> Vec<(&'static str, Target)> {
         .unwrap_or("");
     match dir {
         "point_cloud" => vec![("fuzz_point_cloud", fuzz_point_cloud as Target)],
+        "quant_model" => vec![(
+            "fuzz_quant_model",
+            edgelpr::fuzzing::fuzz_quant_model as Target,
+        )],
         #[cfg(feature = "png")]
         "png" => vec![("fuzz_png", edgelpr::fuzzing::fuzz_png as Target)],
         _ => vec![
