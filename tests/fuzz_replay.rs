@@ -443,3 +443,17 @@ fn regression_png_huge_dimension_claim_is_refused_before_allocating() {
     let e = edgelpr::image::decode_png(&bytes).unwrap_err();
     assert!(e.to_string().contains("100000x100000"), "{e}");
 }
+
+/// A quantised file whose scales were each finite and positive, but whose
+/// `a_scale * w_scale / out_scale` overflowed to infinity, loaded and then panicked in
+/// the requantisation kernel's assert. Found by the `quant_model` fuzzer in 65k
+/// executions. Scales outside `SCALE_RANGE` are now refused at load.
+#[test]
+fn regression_quant_scales_that_overflow_a_multiplier_are_refused_at_load() {
+    let path = root()
+        .join("tests/fuzz_regressions/quant_model/overflowing_requant_multiplier.int8.safetensors");
+    let bytes = std::fs::read(&path).unwrap();
+    let file = edgelpr_weights::WeightFile::from_bytes("crash.int8.safetensors", bytes).unwrap();
+    let e = edgelpr::Model::from_weights(&file, &edgelpr::LoadOptions::default()).unwrap_err();
+    assert!(e.message.contains("scales must lie in"), "{e}");
+}

@@ -17,6 +17,7 @@
 //! * `kl`: TensorRT's entropy calibration, the clip that minimises the KL divergence
 //!   between the histogram and its quantised version (ncnn's `ncnn2table` does the same).
 
+use edgelpr_weights::quant_format::SCALE_RANGE;
 use std::fmt;
 use std::str::FromStr;
 
@@ -95,7 +96,8 @@ impl QParams {
     pub fn from_range(lo: f64, hi: f64) -> QParams {
         let lo = lo.min(0.0);
         let hi = hi.max(0.0);
-        let scale = ((hi - lo) / 255.0).max(1e-8);
+        let (min, max) = (*SCALE_RANGE.start() as f64, *SCALE_RANGE.end() as f64);
+        let scale = ((hi - lo) / 255.0).clamp(min.max(1e-8), max);
         let zp = (-lo / scale).round().clamp(0.0, 255.0);
         QParams {
             scale: scale as f32,
@@ -309,33 +311,41 @@ pub fn weight_scales(w: &[f32], rows: usize, mse: bool) -> Vec<f32> {
     let cols = w.len() / rows.max(1);
     w.chunks(cols.max(1))
         .take(rows)
-        .map(|row| {
-            let amax = row.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
-            if amax == 0.0 {
-                return 1.0;
-            }
-            if !mse {
-                return (amax / 127.0) as f32;
-            }
-            let err = |s: f64| -> f64 {
-                row.iter()
-                    .map(|&v| {
-                        let q = (v as f64 / s).round_ties_even().clamp(-127.0, 127.0);
-                        (v as f64 - q * s).powi(2)
-                    })
-                    .sum()
-            };
-            let mut best = (err(amax / 127.0), amax / 127.0);
-            for i in 50..100 {
-                let s = amax * i as f64 / 100.0 / 127.0;
-                let e = err(s);
-                if e < best.0 {
-                    best = (e, s);
-                }
-            }
-            best.1 as f32
-        })
+        .map(|row| clamp_scale(weight_scale(row, mse)))
         .collect()
+}
+
+/// Keeps a scale inside the range the quantised-model format accepts.
+fn clamp_scale(s: f32) -> f32 {
+    s.clamp(*SCALE_RANGE.start(), *SCALE_RANGE.end())
+}
+
+/// One row's symmetric int8 scale (see [`weight_scales`]).
+fn weight_scale(row: &[f32], mse: bool) -> f32 {
+    let amax = row.iter().fold(0.0f32, |m, v| m.max(v.abs())) as f64;
+    if amax == 0.0 {
+        return 1.0;
+    }
+    if !mse {
+        return (amax / 127.0) as f32;
+    }
+    let err = |s: f64| -> f64 {
+        row.iter()
+            .map(|&v| {
+                let q = (v as f64 / s).round_ties_even().clamp(-127.0, 127.0);
+                (v as f64 - q * s).powi(2)
+            })
+            .sum()
+    };
+    let mut best = (err(amax / 127.0), amax / 127.0);
+    for i in 50..100 {
+        let s = amax * i as f64 / 100.0 / 127.0;
+        let e = err(s);
+        if e < best.0 {
+            best = (e, s);
+        }
+    }
+    best.1 as f32
 }
 
 #[cfg(test)]

@@ -9,6 +9,13 @@
 use crate::{Dtype, OwnedTensor, WeightError, WeightErrorKind, WeightFile};
 use std::collections::BTreeMap;
 
+/// The scales a quantised file may hold. The engine's requantisation multipliers are
+/// products and quotients of three scales (`a_scale * w_scale / out_scale`); inside this
+/// range every one of them is a finite, normal f32 (1e-30 ..= 1e30), while real
+/// calibrations sit around 1e-4 ..= 1e2. Outside it a file is refused at load, not
+/// discovered as an overflow inside a kernel.
+pub const SCALE_RANGE: std::ops::RangeInclusive<f32> = 1e-10..=1e10;
+
 /// `__metadata__` key holding the format version.
 pub const FORMAT_KEY: &str = "edgelpr_quant_format";
 /// The version this crate reads and writes.
@@ -168,12 +175,14 @@ impl QuantTables {
         let scales = |k: &str, n: usize| -> Result<Vec<f32>, WeightError> {
             tensor(k, Dtype::F32)?;
             let v = file.f32_tensor(k, &[n])?;
-            if let Some(i) = v.iter().position(|s| !(s.is_finite() && *s > 0.0)) {
+            if let Some(i) = v.iter().position(|s| !SCALE_RANGE.contains(s)) {
                 return Err(bad(
                     Some(k),
                     format!(
-                        "scale {} at index {i} (scales must be finite and > 0)",
-                        v[i]
+                        "scale {} at index {i} (scales must lie in [{:e}, {:e}])",
+                        v[i],
+                        SCALE_RANGE.start(),
+                        SCALE_RANGE.end()
                     ),
                 ));
             }
