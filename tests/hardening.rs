@@ -700,3 +700,65 @@ fn one_model_serves_four_threads_at_once() {
         }
     }
 }
+
+#[test]
+fn f16_and_int8_descriptors_are_bit_identical_across_runs_and_thread_counts() {
+    use edgelpr::quant::{calibrate, CalibOptions, Images};
+    use edgelpr::Precision;
+    for name in TINY {
+        let m = tiny(name);
+        let calib = bev(4, 3, 64, 64, 21);
+        let q = calibrate(
+            &m,
+            Images {
+                data: &calib,
+                n: 4,
+                c: 3,
+                h: 64,
+                w: 64,
+            },
+            &CalibOptions {
+                threads: 1,
+                ..Default::default()
+            },
+            &mut |_, _| {},
+        )
+        .unwrap_or_else(|e| panic!("{name}: {e}"));
+        let qm = m.clone().with_quant(q);
+        let x = bev(2, 3, 64, 64, 12);
+        for (model, precision) in [(&m, Precision::F16), (&qm, Precision::Int8)] {
+            let embed = |threads| {
+                let opts = EngineOptions {
+                    batch: 2,
+                    threads,
+                    precision,
+                    ..EngineOptions::new(64)
+                };
+                let mut e =
+                    Engine::new(model, opts).unwrap_or_else(|e| panic!("{name} {precision}: {e}"));
+                let first = e.embed(&x).unwrap();
+                let again = e.embed(&x).unwrap();
+                assert_eq!(
+                    bits(&first.raw),
+                    bits(&again.raw),
+                    "{name} {precision}: rerun"
+                );
+                first
+            };
+            let want = embed(1);
+            for threads in [2, 4] {
+                let got = embed(threads);
+                assert_eq!(
+                    bits(&got.raw),
+                    bits(&want.raw),
+                    "{name} {precision}: {threads} threads (raw)"
+                );
+                assert_eq!(
+                    bits(&got.l2),
+                    bits(&want.l2),
+                    "{name} {precision}: {threads} threads (l2)"
+                );
+            }
+        }
+    }
+}
