@@ -264,32 +264,41 @@ impl Executor {
                 v.pixels() * v.c
             )));
         }
-        let all = self.gather(r);
-        out.copy_from_slice(&all);
+        self.gather_into(r, out);
         Ok(())
     }
 
     /// A region's values as dense f32 (converted from its element type).
     fn gather(&self, r: Region) -> Vec<f32> {
+        let mut out = vec![0.0; r.view.pixels() * r.view.c];
+        self.gather_into(r, &mut out);
+        out
+    }
+
+    /// Writes a region's values as dense f32 into `out` (`pixels * c` values): no
+    /// allocation, so [`Executor::read_into`] keeps inference allocation-free.
+    fn gather_into(&self, r: Region, out: &mut [f32]) {
         let v = r.view;
         let bytes: &[u8] = bytemuck::cast_slice(&self.arena);
-        let mut out = Vec::with_capacity(v.pixels() * v.c);
-        for p in 0..v.pixels() {
+        for (p, dst) in out
+            .chunks_exact_mut(v.c.max(1))
+            .take(v.pixels())
+            .enumerate()
+        {
             let s = r.offset + p * v.stride * r.elem.size();
             let px = &bytes[s..s + v.c * r.elem.size()];
             match r.elem {
-                Elem::F32 => out.extend(
-                    px.chunks_exact(4)
-                        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
-                ),
-                Elem::F16 => out.extend(
-                    px.chunks_exact(2)
-                        .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32()),
-                ),
+                Elem::F32 => dst
+                    .iter_mut()
+                    .zip(px.chunks_exact(4))
+                    .for_each(|(d, b)| *d = f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+                Elem::F16 => dst
+                    .iter_mut()
+                    .zip(px.chunks_exact(2))
+                    .for_each(|(d, b)| *d = half::f16::from_le_bytes([b[0], b[1]]).to_f32()),
                 Elem::U8 => unreachable!("quantised outputs are dequantised by their own step"),
             }
         }
-        out
     }
 }
 
