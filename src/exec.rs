@@ -73,6 +73,44 @@ unsafe impl Send for ArenaPtr {}
 unsafe impl Sync for ArenaPtr {}
 
 impl ArenaPtr {
+    /// The `npix` pixels of `r` starting at pixel `p0`, writable: one thread's share of
+    /// a step's output.
+    ///
+    /// # Safety
+    /// As [`ArenaPtr::slice_mut`]; concurrent callers use disjoint pixel ranges of the
+    /// same region (disjoint byte spans, since a pixel's channels lie below the next
+    /// pixel's start).
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn pixels_mut<'a, T: bytemuck::Pod>(
+        self,
+        r: Region,
+        p0: usize,
+        npix: usize,
+    ) -> &'a mut [T] {
+        // SAFETY: guaranteed by the caller.
+        unsafe { self.slice_mut(r.skip_pixels(p0), (npix - 1) * r.view.stride + r.view.c) }
+    }
+
+    /// The `npix` pixels of `r` from pixel `p0` with the region's pixel stride, read-only
+    /// (a residual input's share), or `None` for no region.
+    ///
+    /// # Safety
+    /// As [`ArenaPtr::slice`].
+    unsafe fn pixels<'a, T: bytemuck::Pod>(
+        self,
+        r: Option<Region>,
+        p0: usize,
+        npix: usize,
+    ) -> Option<(&'a [T], usize)> {
+        // SAFETY: guaranteed by the caller.
+        r.map(|r| {
+            (
+                unsafe { self.slice(r.skip_pixels(p0), (npix - 1) * r.view.stride + r.view.c) },
+                r.view.stride,
+            )
+        })
+    }
+
     /// `len` elements of `T` from byte `offset`.
     ///
     /// # Safety
@@ -403,9 +441,8 @@ unsafe fn run_step(
                     return;
                 }
                 let npix = range.len();
-                let olen = (npix - 1) * ov.stride + ov.c;
                 // SAFETY: chunks are disjoint pixel ranges of the output span.
-                let o = unsafe { arena.slice_mut::<u8>(out.skip_pixels(range.start), olen) };
+                let o = unsafe { arena.pixels_mut::<u8>(out, range.start, npix) };
                 match w {
                     QConvW::Dense(w) => qconv2d_igemm_u8s8(qpath, x, x_v, w, rq, o, ov, range),
                     QConvW::Depthwise(w) => qdwconv_u8s8(qpath, x, x_v, w, rq, o, ov, range),
@@ -527,20 +564,18 @@ unsafe fn run_step(
                     return;
                 }
                 let npix = range.len();
-                let (x_v, olen) = (iv(0), (npix - 1) * ov.stride + ov.c);
-                let res_len = |r: Region| (npix - 1) * r.view.stride + r.view.c;
+                let x_v = iv(0);
                 let bias = bias.as_deref();
                 if f16 {
                     // SAFETY: each chunk's pixels are disjoint, so these output slices
                     // are disjoint sub-spans of the step's output span; the residual is
                     // a sub-span of an input span.
-                    let o = unsafe { arena.slice_mut::<f16>(out.skip_pixels(range.start), olen) };
-                    let res = residual.map(|r| {
+                    let (o, res) = unsafe {
                         (
-                            unsafe { arena.slice::<f16>(r.skip_pixels(range.start), res_len(r)) },
-                            r.view.stride,
+                            arena.pixels_mut::<f16>(out, range.start, npix),
+                            arena.pixels::<f16>(residual, range.start, npix),
                         )
-                    });
+                    };
                     let ep = EpilogueF16 {
                         bias,
                         act: *act,
@@ -570,13 +605,12 @@ unsafe fn run_step(
                     }
                 } else {
                     // SAFETY: as above.
-                    let o = unsafe { arena.slice_mut::<f32>(out.skip_pixels(range.start), olen) };
-                    let res = residual.map(|r| {
+                    let (o, res) = unsafe {
                         (
-                            unsafe { arena.slice::<f32>(r.skip_pixels(range.start), res_len(r)) },
-                            r.view.stride,
+                            arena.pixels_mut::<f32>(out, range.start, npix),
+                            arena.pixels::<f32>(residual, range.start, npix),
                         )
-                    });
+                    };
                     let ep = Epilogue {
                         bias,
                         act: *act,
@@ -628,20 +662,12 @@ unsafe fn run_step(
                 let npix = range.len() * ov.w;
                 // SAFETY: row ranges are disjoint, so these are disjoint sub-spans of
                 // the output span; the residual is a sub-span of an input span.
-                let o = unsafe {
-                    arena.slice_mut::<f32>(out.skip_pixels(p0), (npix - 1) * ov.stride + ov.c)
-                };
-                let res = residual.map(|r| {
+                let (o, res) = unsafe {
                     (
-                        unsafe {
-                            arena.slice::<f32>(
-                                r.skip_pixels(p0),
-                                (npix - 1) * r.view.stride + r.view.c,
-                            )
-                        },
-                        r.view.stride,
+                        arena.pixels_mut::<f32>(out, p0, npix),
+                        arena.pixels::<f32>(residual, p0, npix),
                     )
-                });
+                };
                 let ep = Epilogue {
                     bias: bias.as_deref(),
                     act: *act,
