@@ -51,7 +51,8 @@ const MIN_PIXELS_PER_TASK: usize = 32;
 pub struct Executor {
     plan: Arc<Plan>,
     arena: Vec<Line>,
-    /// Winograd working memory: `threads` slices of `scratch.len() / threads`.
+    /// Winograd working memory (`threads` slices of `scratch.len() / threads`), also the
+    /// int8 SE multipliers: allocated once, never per run.
     scratch: Vec<f32>,
     pool: rayon::ThreadPool,
     threads: usize,
@@ -159,7 +160,16 @@ impl Executor {
             })
             .max()
             .unwrap_or(0);
-        let scratch = vec![0.0f32; per_thread * threads];
+        // The int8 SE step's per-image, per-channel multipliers live in the same
+        // buffer (its steps run alone, never beside a Winograd step).
+        let qscale = plan
+            .steps
+            .iter()
+            .filter(|s| matches!(s.kernel, Kernel::QScale { .. }))
+            .map(|s| s.inputs[1].view.n * s.inputs[1].view.c)
+            .max()
+            .unwrap_or(0);
+        let scratch = vec![0.0f32; (per_thread * threads).max(qscale.div_ceil(threads) * threads)];
         Ok(Executor {
             plan,
             arena,
@@ -505,7 +515,7 @@ unsafe fn run_step(
         } => {
             let (s, sv) = (input8(1), iv(1));
             let c = sv.c;
-            let mut mult = vec![0.0f32; sv.n * c];
+            let mult = &mut scratch[..sv.n * c];
             for b in 0..sv.n {
                 for ch in 0..c {
                     mult[b * c + ch] = *k * (s[b * sv.stride + ch] as i32 - *s_zp as i32) as f32;
@@ -516,7 +526,7 @@ unsafe fn run_step(
                 input8(0),
                 iv(0),
                 *x_zp,
-                &mult,
+                mult,
                 c,
                 (*out_zp, 0, 255),
                 whole_out8(),
