@@ -367,10 +367,11 @@ fn inspect(a: InspectArgs) -> Result<()> {
     let macs = model.graph().macs(size, size);
     let engine = Engine::new(&model, EngineOptions::new(size))?;
     let arena = engine.plan().arena_bytes();
+    let unshared = engine.plan().unshared_len;
     let unused = model.unused_tensors();
     if a.json {
         println!(
-            "{{\"model\":\"{}\",\"family\":\"{}\",\"input_size\":{size},\"descriptor_dim\":{},\"params_total\":{},\"params_backbone\":{},\"params_head\":{},\"weights_f32_bytes\":{},\"weights_f16_bytes\":{},\"weights_int8_bytes\":{},\"macs\":{macs},\"arena_bytes_batch1\":{arena},\"unused_tensors\":{}}}",
+            "{{\"model\":\"{}\",\"family\":\"{}\",\"input_size\":{size},\"descriptor_dim\":{},\"params_total\":{},\"params_backbone\":{},\"params_head\":{},\"weights_f32_bytes\":{},\"weights_f16_bytes\":{},\"weights_int8_bytes\":{},\"macs\":{macs},\"arena_bytes_batch1\":{arena},\"activations_unshared_bytes_batch1\":{unshared},\"unused_tensors\":{}}}",
             json_escape(&a.model.display().to_string()),
             model.family(),
             model.descriptor_dim(),
@@ -405,8 +406,9 @@ fn inspect(a: InspectArgs) -> Result<()> {
         macs as f64 / 1e9
     );
     println!(
-        "arena           {:.2} MB activations at batch 1",
-        mib(arena)
+        "arena           {:.2} MB activations at batch 1 ({:.2} MB without liveness reuse)",
+        mib(arena),
+        mib(unshared)
     );
     let r = model.pass_report();
     println!(

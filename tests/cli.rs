@@ -60,6 +60,7 @@ fn inspect_json_reports_parameter_counts() {
         s.contains("\"params_total\":21936") && s.contains("\"family\":\"shufflenet_v2\""),
         "{s}"
     );
+    assert!(s.contains("\"activations_unshared_bytes_batch1\":"), "{s}");
 }
 
 #[test]
