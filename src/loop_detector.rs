@@ -77,7 +77,8 @@ pub struct LoopDetectorOptions {
     /// true and false matches separate depends on the model: calibrate it on a sequence
     /// with ground truth (the `loop_detection` example prints precision and recall).
     /// The default, 0.12, is that calibration for the shared trained ShuffleNetV2 on
-    /// KITTI 05 (precision 99%). `f32::INFINITY` reports the `top_k` nearest frames
+    /// KITTI 05 (84 of 85 reported loops true there, 98.8%; measured with the
+    /// `loop_detection` example). `f32::INFINITY` reports the `top_k` nearest frames
     /// whatever their distance.
     pub max_distance: f32,
     /// At most this many candidates per frame (default 1, at least 1).
