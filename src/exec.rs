@@ -9,7 +9,7 @@ use crate::plan::{ConvW, DwW, Elem, GemmW, Kernel, Plan, QConvW, Region, Step};
 use crate::quant::qplan::{dequantize, quantize};
 use edgelpr_kernels::channels::interleave2;
 use edgelpr_kernels::conv_igemm_f16::conv2d_igemm_f16;
-use edgelpr_kernels::conv_igemm_f32::conv2d_igemm_f32;
+use edgelpr_kernels::conv_igemm_f32::conv2d_igemm_f32_panels;
 use edgelpr_kernels::conv_winograd_f32::{
     conv2d_winograd_f32, winograd_scratch_len, WINOGRAD_TILE,
 };
@@ -25,7 +25,7 @@ use edgelpr_kernels::eltwise_f32::{
 };
 use edgelpr_kernels::epilogue_f16::EpilogueF16;
 use edgelpr_kernels::gemm_f16::gemm_f16;
-use edgelpr_kernels::gemm_f32::gemm_f32;
+use edgelpr_kernels::gemm_f32::{gemm_f32_panels, tile_rows};
 use edgelpr_kernels::isa_f16::HalfPath;
 use edgelpr_kernels::pool_f16::{global_avgpool_f16, maxpool_f16};
 use edgelpr_kernels::pool_f32::{global_avgpool_f32, maxpool_f32};
@@ -90,6 +90,16 @@ impl ArenaPtr {
     ) -> &'a mut [T] {
         // SAFETY: guaranteed by the caller.
         unsafe { self.slice_mut(r.skip_pixels(p0), (npix - 1) * r.view.stride + r.view.c) }
+    }
+
+    /// The `npix` pixels of `r` starting at pixel `p0` as a raw pointer and length: one
+    /// task's share of a step's output when tasks split the channels of the same pixels
+    /// (no `&mut` slice may then exist, as the shares' byte spans interleave).
+    fn pixels_raw<T>(self, r: Region, p0: usize, npix: usize) -> (*mut T, usize) {
+        (
+            self.0.wrapping_add(r.skip_pixels(p0)) as *mut T,
+            (npix - 1) * r.view.stride + r.view.c,
+        )
     }
 
     /// The `npix` pixels of `r` from pixel `p0` with the region's pixel stride, read-only
@@ -405,6 +415,50 @@ fn winograd_parts(rows: usize, threads: usize) -> Vec<Range<usize>> {
         .collect()
 }
 
+/// Tasks of a GEMM-like step (`pixels` output rows times `panels` column panels of
+/// `nr` channels): pixel ranges (multiples of the tile height `mr`) crossed with panel
+/// ranges. Every task re-reads the weights of its panels and the inputs of its pixels,
+/// so the cheaper one is split: by pixels while there are at least as many pixels as
+/// output channels (each extra pixel chunk re-reads B, `k x n`), by panels below that
+/// (each extra panel chunk re-reads A, `m x k`): the late, small layers and the head.
+fn gemm_tasks(
+    pixels: usize,
+    panels: usize,
+    nr: usize,
+    mr: usize,
+    threads: usize,
+) -> Vec<(Range<usize>, Range<usize>)> {
+    let whole = 0..panels;
+    if threads <= 1 || pixels >= panels * nr || panels < 2 {
+        return chunks(pixels, threads, 8)
+            .into_iter()
+            .map(|p| (p, whole.clone()))
+            .collect();
+    }
+    let want = threads * 2;
+    let nc = panels.min(want);
+    let row_tiles = pixels.div_ceil(mr.max(1));
+    let pc = want.div_ceil(nc).min(row_tiles).max(1);
+    let per_p = row_tiles.div_ceil(pc) * mr.max(1);
+    let per_n = panels.div_ceil(nc);
+    let mut tasks = Vec::with_capacity(pc * nc);
+    for p0 in (0..pixels).step_by(per_p.max(1)) {
+        for n0 in (0..panels).step_by(per_n) {
+            tasks.push((p0..(p0 + per_p).min(pixels), n0..(n0 + per_n).min(panels)));
+        }
+    }
+    tasks
+}
+
+/// Runs `tasks` on the pool (inline when there is only one).
+fn run_tasks<T: Send>(tasks: Vec<T>, run: impl Fn(T) + Sync + Send) {
+    if tasks.len() == 1 {
+        tasks.into_iter().for_each(run);
+    } else {
+        tasks.into_par_iter().for_each(run);
+    }
+}
+
 /// Runs one step.
 ///
 /// # Safety
@@ -565,6 +619,63 @@ unsafe fn run_step(
         Kernel::Interleave if u8 => {
             interleave2(input8(0), iv(0), input8(1), iv(1), whole_out8(), ov)
         }
+        Kernel::Conv {
+            w: ConvW::F32(w),
+            bias,
+            act,
+        } => {
+            let panels = w.packed.first().map_or(0, |p| p.panels());
+            let nr = w.packed.first().map_or(1, |p| p.nr);
+            let (x, x_v) = (input(0), iv(0));
+            let residual = step.inputs.get(1).copied();
+            let tasks = gemm_tasks(ov.pixels(), panels, nr, tile_rows(isa, nr), threads);
+            let run = |(px, pn): (Range<usize>, Range<usize>)| {
+                if px.is_empty() {
+                    return;
+                }
+                let npix = px.len();
+                let (o, o_len) = arena.pixels_raw::<f32>(out, px.start, npix);
+                // SAFETY: the residual is a sub-span of an input span.
+                let res = unsafe { arena.pixels::<f32>(residual, px.start, npix) };
+                let ep = Epilogue {
+                    bias: bias.as_deref(),
+                    act: *act,
+                    residual: res,
+                };
+                // SAFETY: `o` is inside the step's output span (written by this step
+                // alone) and tasks cover disjoint (pixel, panel) blocks, so no two
+                // write the same values.
+                unsafe { conv2d_igemm_f32_panels(isa, x, x_v, w, &ep, o, o_len, ov, px, pn) };
+            };
+            run_tasks(tasks, run);
+        }
+        Kernel::Pointwise {
+            w: GemmW::F32(w),
+            bias,
+            act,
+        } => {
+            let (x, x_v) = (input(0), iv(0));
+            let residual = step.inputs.get(1).copied();
+            let tasks = gemm_tasks(ov.pixels(), w.panels(), w.nr, tile_rows(isa, w.nr), threads);
+            let run = |(px, pn): (Range<usize>, Range<usize>)| {
+                if px.is_empty() {
+                    return;
+                }
+                let npix = px.len();
+                let (o, o_len) = arena.pixels_raw::<f32>(out, px.start, npix);
+                // SAFETY: the residual is a sub-span of an input span.
+                let res = unsafe { arena.pixels::<f32>(residual, px.start, npix) };
+                let ep = Epilogue {
+                    bias: bias.as_deref(),
+                    act: *act,
+                    residual: res,
+                };
+                let a = &x[px.start * x_v.stride..];
+                // SAFETY: as for the convolution above.
+                unsafe { gemm_f32_panels(isa, npix, a, x_v.stride, w, &ep, o, o_len, ov.stride, pn) };
+            };
+            run_tasks(tasks, run);
+        }
         Kernel::Conv { bias, act, .. }
         | Kernel::Pointwise { bias, act, .. }
         | Kernel::Depthwise { bias, act, .. } => {
@@ -628,25 +739,10 @@ unsafe fn run_step(
                     };
                     let x = input(0);
                     match &step.kernel {
-                        Kernel::Conv {
-                            w: ConvW::F32(w), ..
-                        } => conv2d_igemm_f32(isa, x, x_v, w, &ep, o, ov, range),
                         Kernel::Depthwise { w: DwW::F32(w), .. } => {
                             dwconv_f32(isa, x, x_v, w, &ep, o, ov, range)
                         }
-                        Kernel::Pointwise {
-                            w: GemmW::F32(w), ..
-                        } => gemm_f32(
-                            isa,
-                            npix,
-                            &x[range.start * x_v.stride..],
-                            x_v.stride,
-                            w,
-                            &ep,
-                            o,
-                            ov.stride,
-                        ),
-                        _ => unreachable!("f32 step with f16 weights"),
+                        _ => unreachable!("f32 dense and pointwise convs have their own arms"),
                     }
                 }
             };
@@ -762,6 +858,43 @@ unsafe fn run_step(
                 copy_channels_f32(input(0), v, dst, ov, 0);
             }
             l2_normalize_rows_f32(isa, dst, ov.pixels(), ov.c, ov.stride);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every (pixel, panel) pair is in exactly one task; pixel cuts fall on tile rows.
+    #[test]
+    fn gemm_tasks_cover_each_block_once() {
+        for &(pixels, panels, nr, mr, threads) in &[
+            (1, 32, 32, 14, 2),
+            (64, 16, 32, 14, 2),
+            (256, 4, 32, 14, 2),
+            (4096, 2, 32, 14, 4),
+            (7, 3, 16, 6, 3),
+            (100, 1, 32, 14, 2),
+            (33, 40, 16, 6, 1),
+        ] {
+            let tasks = gemm_tasks(pixels, panels, nr, mr, threads);
+            let mut seen = vec![0u32; pixels * panels];
+            for (px, pn) in &tasks {
+                assert!(px.start % mr == 0 || px.start % 8 == 0, "{px:?}");
+                for p in px.clone() {
+                    for q in pn.clone() {
+                        seen[p * panels + q] += 1;
+                    }
+                }
+            }
+            assert!(
+                seen.iter().all(|&c| c == 1),
+                "{pixels} px, {panels} panels, {threads} threads: {tasks:?}"
+            );
+            if threads > 1 && pixels < panels * nr && panels >= 2 {
+                assert!(tasks.len() >= threads, "{tasks:?}");
+            }
         }
     }
 }

@@ -87,6 +87,43 @@ pub fn conv2d_igemm_f32(
     out_view: Nhwc,
     pixels: Range<usize>,
 ) {
+    let panels = w.packed.first().map_or(0, |p| p.panels());
+    // SAFETY: `out` is a unique borrow; its length is checked inside.
+    unsafe {
+        conv2d_igemm_f32_panels(
+            isa,
+            input,
+            in_view,
+            w,
+            ep,
+            out.as_mut_ptr(),
+            out.len(),
+            out_view,
+            pixels,
+            0..panels,
+        )
+    }
+}
+
+/// [`conv2d_igemm_f32`] for the output channels of panels `panels` of every group only
+/// (channels `g * ocg + panels.start * nr ..`), through a raw output pointer, so that
+/// threads can compute disjoint channel blocks of the same pixels.
+///
+/// # Safety
+/// `out` is valid for reads and writes of `out_len` values; while this runs, no other
+/// code accesses the channels of `panels` of the output pixels `pixels` in `out`.
+pub unsafe fn conv2d_igemm_f32_panels(
+    isa: Isa,
+    input: &[f32],
+    in_view: Nhwc,
+    w: &ConvWeights,
+    ep: &Epilogue,
+    out: *mut f32,
+    out_len: usize,
+    out_view: Nhwc,
+    pixels: Range<usize>,
+    panels: Range<usize>,
+) {
     let g = w.geom;
     let (oh, ow) = g
         .output_size(in_view.h, in_view.w)
@@ -108,7 +145,7 @@ pub fn conv2d_igemm_f32(
         return;
     }
     assert!(
-        out.len() >= (npix - 1) * out_view.stride + out_view.c,
+        out_len >= (npix - 1) * out_view.stride + out_view.c,
         "conv output too short"
     );
     let icg = w.icg;
@@ -117,7 +154,7 @@ pub fn conv2d_igemm_f32(
     let mr = family.mr();
     assert!(w.zeros.len() >= icg * g.kw);
     let zero = w.zeros.as_ptr();
-    let out_all = tile_out(ep, npix, w.oc(), out.as_mut_ptr(), out_view.stride);
+    let out_all = tile_out(ep, npix, w.oc(), out, out_view.stride);
     let hw = oh * ow;
     // Row merging: when the input is dense (pixel stride == channels, so one group) and
     // the kernel undilated in x, the `kw` taps of kernel row `ky` read `kw * icg`
@@ -176,7 +213,8 @@ pub fn conv2d_igemm_f32(
         // of the same slot, after the tile that reads it); `tile_out` checked bias and
         // residual for `npix` rows of `oc`, and group `gi` offsets them (and `out`) by
         // `gi * ocg` channels, so its `ocg` columns stay inside; `out` is a unique
-        // borrow of `npix` rows of `oc` at stride `out_view.stride`.
+        // pointer to `npix` rows of `oc` at stride `out_view.stride` whose `panels`
+        // columns are this call's alone (caller).
         if merge {
             let fill = |i0: usize, rows: usize, ptrs: &mut [*const f32]| {
                 for r in 0..rows {
@@ -203,7 +241,7 @@ pub fn conv2d_igemm_f32(
                     }
                 }
             };
-            unsafe { run_tiles(family, npix, packed, taps, kc, &og, &mut ptrs, fill) };
+            unsafe { run_tiles(family, npix, packed, taps, kc, &og, &mut ptrs, panels.clone(), fill) };
         } else {
             let fill = |i0: usize, rows: usize, ptrs: &mut [*const f32]| {
                 for r in 0..rows {
@@ -221,7 +259,7 @@ pub fn conv2d_igemm_f32(
                     }
                 }
             };
-            unsafe { run_tiles(family, npix, packed, taps, kc, &og, &mut ptrs, fill) };
+            unsafe { run_tiles(family, npix, packed, taps, kc, &og, &mut ptrs, panels.clone(), fill) };
         }
     }
 }
@@ -325,6 +363,37 @@ mod tests {
                     cuts.len() - 1
                 );
             }
+            // Channel blocks: one panel at a time over two pixel halves, written
+            // through the raw entry point, must equal the whole call bit for bit.
+            let mut whole = vec![0.25; ov.min_len()];
+            conv2d_igemm_f32(isa, &x, iv, &cw, &ep, &mut whole, ov, 0..total);
+            let mut got = vec![0.25; ov.min_len()];
+            let panels = cw.packed[0].panels();
+            for (lo, hi) in [(0, total / 2), (total / 2, total)] {
+                let ep_part = Epilogue {
+                    residual: ep.residual.map(|(r, rs)| (&r[lo * rs..], rs)),
+                    ..ep
+                };
+                for p in 0..panels {
+                    let out = &mut got[lo * out_stride..];
+                    // SAFETY: `out` is a unique borrow of the rest of the buffer.
+                    unsafe {
+                        conv2d_igemm_f32_panels(
+                            isa,
+                            &x,
+                            iv,
+                            &cw,
+                            &ep_part,
+                            out.as_mut_ptr(),
+                            out.len(),
+                            ov,
+                            lo..hi,
+                            p..p + 1,
+                        )
+                    };
+                }
+            }
+            assert_eq!(got, whole, "case {case} {shape:?} isa {isa}: panel split");
         }
     }
 

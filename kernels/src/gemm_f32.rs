@@ -19,6 +19,7 @@
 
 use crate::ukernel_f32::{run_tile, Family, TileArgs, MAX_MR};
 use crate::{Activation, Epilogue, Isa};
+use std::ops::Range;
 
 /// Bytes of packed B a panel block may take (about half of a 2 MiB L2).
 pub const L2_B_BYTES: usize = 1 << 20;
@@ -128,7 +129,7 @@ pub(crate) struct TileOut {
     pub ldc: usize,
 }
 
-/// Runs every `MR x NR` tile of a `rows x b.n` product.
+/// Runs every `MR x NR` tile of a `rows x b.n` product whose panel lies in `panels`.
 ///
 /// `fill(i0, rows, ptrs)` writes the A row pointers of output rows `i0..i0 + rows`:
 /// `ptrs[t * MR + r]` for tap `t < taps`, row `r < rows`, each valid for `kc` reads;
@@ -146,16 +147,17 @@ pub(crate) unsafe fn run_tiles(
     kc: usize,
     out: &TileOut,
     ptrs: &mut [*const f32],
+    panel_range: Range<usize>,
     mut fill: impl FnMut(usize, usize, &mut [*const f32]),
 ) {
     let (mr, nr) = (family.mr(), family.nr());
     debug_assert_eq!(b.nr, nr);
     debug_assert_eq!(b.k, taps * kc);
     debug_assert!(ptrs.len() >= taps * mr);
-    let panels = b.panels();
+    let panels = panel_range.end.min(b.panels());
     let panel_bytes = (b.k * nr * std::mem::size_of::<f32>()).max(1);
-    let block = (L2_B_BYTES / panel_bytes).clamp(1, panels.max(1));
-    let mut p0 = 0;
+    let block = (L2_B_BYTES / panel_bytes).clamp(1, b.panels().max(1));
+    let mut p0 = panel_range.start;
     while p0 < panels {
         let p1 = (p0 + block).min(panels);
         let mut i0 = 0;
@@ -195,6 +197,12 @@ pub(crate) unsafe fn run_tiles(
     }
 }
 
+/// Rows of the register tile [`gemm_f32`] and [`crate::conv_igemm_f32`] use for panels
+/// of width `nr` on `isa` (callers that split work align pixel ranges to it).
+pub fn tile_rows(isa: Isa, nr: usize) -> usize {
+    Family::for_panels(isa, nr).mr()
+}
+
 /// `C = epilogue(A * B)` for `m` rows. A row `i` starts at `a[i * lda]` (`k` values);
 /// C row `i` at `c[i * ldc]` (`b.n` values); a residual, if any, is indexed like C with
 /// its own stride.
@@ -210,6 +218,36 @@ pub fn gemm_f32(
     c: &mut [f32],
     ldc: usize,
 ) {
+    if m > 0 && b.n > 0 {
+        assert!(
+            c.len() >= (m - 1) * ldc + b.n,
+            "gemm: C too short"
+        );
+    }
+    // SAFETY: `c` is a unique borrow of at least the rows and columns written.
+    unsafe { gemm_f32_panels(isa, m, a, lda, b, ep, c.as_mut_ptr(), c.len(), ldc, 0..b.panels()) }
+}
+
+/// [`gemm_f32`] for the output columns of the panels in `panels` only (columns
+/// `panels.start * b.nr .. min(panels.end * b.nr, b.n)`), through a raw C pointer, so
+/// that threads can compute disjoint column blocks of the same rows (a layer with few
+/// output pixels and many channels).
+///
+/// # Safety
+/// `c` is valid for reads and writes of `c_len` values; while this runs, no other code
+/// accesses the columns of `panels` in rows `0..m` (stride `ldc`) of `c`.
+pub unsafe fn gemm_f32_panels(
+    isa: Isa,
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    ep: &Epilogue,
+    c: *mut f32,
+    c_len: usize,
+    ldc: usize,
+    panels: Range<usize>,
+) {
     let (k, n) = (b.k, b.n);
     assert!(
         lda >= k && ldc >= n,
@@ -220,20 +258,21 @@ pub fn gemm_f32(
         b.offset + b.panels() * k * b.nr,
         "gemm: PackedB data length"
     );
-    if m == 0 || n == 0 {
+    if m == 0 || n == 0 || panels.is_empty() {
         return;
     }
     assert!(a.len() >= (m - 1) * lda + k, "gemm: A too short");
-    assert!(c.len() >= (m - 1) * ldc + n, "gemm: C too short");
-    let out = tile_out(ep, m, n, c.as_mut_ptr(), ldc);
+    assert!(c_len >= (m - 1) * ldc + n, "gemm: C too short");
+    let out = tile_out(ep, m, n, c, ldc);
     let family = Family::for_panels(isa, b.nr);
     let mut ptrs = [std::ptr::null::<f32>(); MAX_MR];
     let a = a.as_ptr();
     // SAFETY: `family` was checked against the CPU and `b.nr`; `fill` points row `i`
     // at `a[i * lda..i * lda + k]`, in bounds by the asserts above; `tile_out` checked
-    // bias and residual; `c` is a unique borrow holding `m` rows of `n` at stride `ldc`.
+    // bias and residual; `c` holds `m` rows of `n` at stride `ldc` (asserted) and the
+    // columns of `panels` are ours alone (caller).
     unsafe {
-        run_tiles(family, m, b, 1, k, &out, &mut ptrs, |i0, rows, ptrs| {
+        run_tiles(family, m, b, 1, k, &out, &mut ptrs, panels, |i0, rows, ptrs| {
             for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
                 *p = a.wrapping_add((i0 + r) * lda);
             }
@@ -345,6 +384,28 @@ mod tests {
                     "m={m} k={k} n={n} lda={lda} ldc={ldc} rs={rs} {act:?} bias={bias} \
                      res={res} isa={isa} packed for {pack_isa}: err {e}"
                 );
+                // Column blocks of uneven panel counts through the raw entry point
+                // equal the whole product bit for bit.
+                let mut split = vec![0.5f32; m * ldc];
+                let cuts = [0, 1.min(packed.panels()), packed.panels().div_ceil(2), packed.panels()];
+                for w in cuts.windows(2) {
+                    // SAFETY: `split` is a unique borrow; one block at a time.
+                    unsafe {
+                        gemm_f32_panels(
+                            isa,
+                            m,
+                            &a,
+                            lda,
+                            &packed,
+                            &ep,
+                            split.as_mut_ptr(),
+                            split.len(),
+                            ldc,
+                            w[0]..w[1],
+                        )
+                    };
+                }
+                assert_eq!(split, got, "m={m} k={k} n={n} isa={isa}: panel split");
             }
         }
     }
