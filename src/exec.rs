@@ -672,7 +672,9 @@ unsafe fn run_step(
                 };
                 let a = &x[px.start * x_v.stride..];
                 // SAFETY: as for the convolution above.
-                unsafe { gemm_f32_panels(isa, npix, a, x_v.stride, w, &ep, o, o_len, ov.stride, pn) };
+                unsafe {
+                    gemm_f32_panels(isa, npix, a, x_v.stride, w, &ep, o, o_len, ov.stride, pn)
+                };
             };
             run_tasks(tasks, run);
         }

@@ -241,7 +241,19 @@ pub unsafe fn conv2d_igemm_f32_panels(
                     }
                 }
             };
-            unsafe { run_tiles(family, npix, packed, taps, kc, &og, &mut ptrs, panels.clone(), fill) };
+            unsafe {
+                run_tiles(
+                    family,
+                    npix,
+                    packed,
+                    taps,
+                    kc,
+                    &og,
+                    &mut ptrs,
+                    panels.clone(),
+                    fill,
+                )
+            };
         } else {
             let fill = |i0: usize, rows: usize, ptrs: &mut [*const f32]| {
                 for r in 0..rows {
@@ -259,7 +271,19 @@ pub unsafe fn conv2d_igemm_f32_panels(
                     }
                 }
             };
-            unsafe { run_tiles(family, npix, packed, taps, kc, &og, &mut ptrs, panels.clone(), fill) };
+            unsafe {
+                run_tiles(
+                    family,
+                    npix,
+                    packed,
+                    taps,
+                    kc,
+                    &og,
+                    &mut ptrs,
+                    panels.clone(),
+                    fill,
+                )
+            };
         }
     }
 }

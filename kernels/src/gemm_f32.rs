@@ -219,13 +219,23 @@ pub fn gemm_f32(
     ldc: usize,
 ) {
     if m > 0 && b.n > 0 {
-        assert!(
-            c.len() >= (m - 1) * ldc + b.n,
-            "gemm: C too short"
-        );
+        assert!(c.len() >= (m - 1) * ldc + b.n, "gemm: C too short");
     }
     // SAFETY: `c` is a unique borrow of at least the rows and columns written.
-    unsafe { gemm_f32_panels(isa, m, a, lda, b, ep, c.as_mut_ptr(), c.len(), ldc, 0..b.panels()) }
+    unsafe {
+        gemm_f32_panels(
+            isa,
+            m,
+            a,
+            lda,
+            b,
+            ep,
+            c.as_mut_ptr(),
+            c.len(),
+            ldc,
+            0..b.panels(),
+        )
+    }
 }
 
 /// [`gemm_f32`] for the output columns of the panels in `panels` only (columns
@@ -272,11 +282,21 @@ pub unsafe fn gemm_f32_panels(
     // bias and residual; `c` holds `m` rows of `n` at stride `ldc` (asserted) and the
     // columns of `panels` are ours alone (caller).
     unsafe {
-        run_tiles(family, m, b, 1, k, &out, &mut ptrs, panels, |i0, rows, ptrs| {
-            for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
-                *p = a.wrapping_add((i0 + r) * lda);
-            }
-        })
+        run_tiles(
+            family,
+            m,
+            b,
+            1,
+            k,
+            &out,
+            &mut ptrs,
+            panels,
+            |i0, rows, ptrs| {
+                for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
+                    *p = a.wrapping_add((i0 + r) * lda);
+                }
+            },
+        )
     };
 }
 
@@ -387,7 +407,12 @@ mod tests {
                 // Column blocks of uneven panel counts through the raw entry point
                 // equal the whole product bit for bit.
                 let mut split = vec![0.5f32; m * ldc];
-                let cuts = [0, 1.min(packed.panels()), packed.panels().div_ceil(2), packed.panels()];
+                let cuts = [
+                    0,
+                    1.min(packed.panels()),
+                    packed.panels().div_ceil(2),
+                    packed.panels(),
+                ];
                 for w in cuts.windows(2) {
                     // SAFETY: `split` is a unique borrow; one block at a time.
                     unsafe {
