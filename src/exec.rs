@@ -450,6 +450,45 @@ fn gemm_tasks(
     tasks
 }
 
+/// Output elements below which an elementwise step runs on one thread.
+const MIN_PARALLEL_ELEMS: usize = 16 * 1024;
+
+/// Runs `f` over `threads` disjoint pixel ranges covering `0..pixels` (`c` channels
+/// each), or once over all of them when the step is too small to split; never with
+/// an empty range.
+fn par_pixels(pixels: usize, c: usize, threads: usize, f: impl Fn(Range<usize>) + Sync + Send) {
+    if pixels == 0 {
+        return;
+    }
+    if threads <= 1 || pixels * c < MIN_PARALLEL_ELEMS || pixels < 2 {
+        f(0..pixels);
+        return;
+    }
+    let per = pixels.div_ceil(threads);
+    let tasks: Vec<Range<usize>> = (0..pixels)
+        .step_by(per)
+        .map(|s| s..(s + per).min(pixels))
+        .collect();
+    run_tasks(tasks, f);
+}
+
+/// Pixels `r` of a tensor (`x` with view `v`) as a slice from the first of them and a
+/// `1 x 1 x len` view.
+fn sub<'a, T>(x: &'a [T], v: Nhwc, r: &Range<usize>) -> (&'a [T], Nhwc) {
+    (&x[r.start * v.stride..], sub_view(v, r))
+}
+
+/// The `1 x 1 x len` view of pixels `r` of `v`.
+fn sub_view(v: Nhwc, r: &Range<usize>) -> Nhwc {
+    Nhwc {
+        n: 1,
+        h: 1,
+        w: r.len(),
+        c: v.c,
+        stride: v.stride,
+    }
+}
+
 /// Runs `tasks` on the pool (inline when there is only one).
 fn run_tasks<T: Send>(tasks: Vec<T>, run: impl Fn(T) + Sync + Send) {
     if tasks.len() == 1 {
@@ -810,21 +849,39 @@ unsafe fn run_step(
             whole_out16(),
             ov,
         ),
-        Kernel::Add(act) => add_f32(isa, input(0), iv(0), input(1), iv(1), *act, whole_out(), ov),
+        Kernel::Add(act) => par_pixels(ov.pixels(), ov.c, threads, |r| {
+            let ((a, av), (b, bv)) = (sub(input(0), iv(0), &r), sub(input(1), iv(1), &r));
+            // SAFETY: tasks own disjoint pixel ranges of the output span.
+            let o = unsafe { arena.pixels_mut::<f32>(out, r.start, r.len()) };
+            add_f32(isa, a, av, b, bv, *act, o, sub_view(ov, &r))
+        }),
         Kernel::CopyChannels(ch0) if f16 => {
             copy_channels_f16(input16(0), iv(0), whole_out16(), ov, *ch0)
         }
-        Kernel::CopyChannels(ch0) => copy_channels_f32(input(0), iv(0), whole_out(), ov, *ch0),
+        Kernel::CopyChannels(ch0) => par_pixels(ov.pixels(), iv(0).c, threads, |r| {
+            let (x, xv) = sub(input(0), iv(0), &r);
+            // SAFETY: as for `Add`.
+            let o = unsafe { arena.pixels_mut::<f32>(out, r.start, r.len()) };
+            copy_channels_f32(x, xv, o, sub_view(ov, &r), *ch0)
+        }),
         Kernel::Shuffle(groups) if f16 => {
             channel_shuffle_f16(input16(0), iv(0), *groups, whole_out16(), ov)
         }
-        Kernel::Shuffle(groups) => {
-            channel_shuffle_f32(isa, input(0), iv(0), *groups, whole_out(), ov)
-        }
+        Kernel::Shuffle(groups) => par_pixels(ov.pixels(), ov.c, threads, |r| {
+            let (x, xv) = sub(input(0), iv(0), &r);
+            // SAFETY: as for `Add`.
+            let o = unsafe { arena.pixels_mut::<f32>(out, r.start, r.len()) };
+            channel_shuffle_f32(isa, x, xv, *groups, o, sub_view(ov, &r))
+        }),
         Kernel::Interleave if f16 => {
             interleave2(input16(0), iv(0), input16(1), iv(1), whole_out16(), ov)
         }
-        Kernel::Interleave => interleave2(input(0), iv(0), input(1), iv(1), whole_out(), ov),
+        Kernel::Interleave => par_pixels(ov.pixels(), ov.c, threads, |r| {
+            let ((a, av), (b, bv)) = (sub(input(0), iv(0), &r), sub(input(1), iv(1), &r));
+            // SAFETY: as for `Add`.
+            let o = unsafe { arena.pixels_mut::<f32>(out, r.start, r.len()) };
+            interleave2(a, av, b, bv, o, sub_view(ov, &r))
+        }),
         Kernel::Scale if f16 => scale_channels_f16(
             half,
             input16(0),
@@ -834,15 +891,23 @@ unsafe fn run_step(
             whole_out16(),
             ov,
         ),
-        Kernel::Scale => scale_channels_f32(
-            isa,
-            input(0),
-            iv(0),
-            input(1),
-            iv(1).stride,
-            whole_out(),
-            ov,
-        ),
+        Kernel::Scale => {
+            // Tasks stay inside one image: each image has its own channel scales.
+            let (x, xv, s, lds) = (input(0), iv(0), input(1), iv(1).stride);
+            let hw = xv.h * xv.w;
+            par_pixels(ov.pixels(), ov.c, threads, |r| {
+                let mut p = r.start;
+                while p < r.end {
+                    let b = p / hw;
+                    let q = p..r.end.min((b + 1) * hw);
+                    let (xs, xsv) = sub(x, xv, &q);
+                    // SAFETY: as for `Add`.
+                    let o = unsafe { arena.pixels_mut::<f32>(out, q.start, q.len()) };
+                    scale_channels_f32(isa, xs, xsv, &s[b * lds..], lds, o, sub_view(ov, &q));
+                    p = q.end;
+                }
+            })
+        }
         Kernel::L2Norm => {
             let dst = whole_out();
             let v = iv(0);

@@ -658,6 +658,29 @@ fn descriptors_are_bit_identical_across_runs_and_thread_counts() {
     }
 }
 
+/// At 128x128 and batch 3 the steps are large enough to be split across threads
+/// (elementwise steps by pixels, with per-image SE scales; late convolutions by output
+/// channels): still the same bits as one thread, per image equal to batch 1.
+#[test]
+fn split_steps_are_bit_identical_to_one_thread() {
+    for name in TINY {
+        let m = tiny(name);
+        let x = bev(3, 3, 128, 128, 5);
+        let want = run(&m, &x, 3, 128, 1);
+        for threads in [2, 3] {
+            let got = run(&m, &x, 3, 128, threads);
+            assert_eq!(bits(&got.raw), bits(&want.raw), "{name}: {threads} threads");
+        }
+        let d = want.raw.len() / 3;
+        let one = run(&m, &x[2 * 3 * 128 * 128..], 1, 128, 2);
+        assert_eq!(
+            bits(&one.raw),
+            bits(&want.raw[2 * d..]),
+            "{name}: image 3 alone"
+        );
+    }
+}
+
 #[allow(dead_code)]
 fn static_thread_bounds() {
     fn send_sync<T: Send + Sync>() {}
