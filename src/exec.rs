@@ -10,6 +10,7 @@ use crate::quant::qplan::{dequantize, quantize};
 use edgelpr_kernels::channels::interleave2;
 use edgelpr_kernels::conv_igemm_f16::conv2d_igemm_f16;
 use edgelpr_kernels::conv_igemm_f32::conv2d_igemm_f32_panels;
+use edgelpr_kernels::conv_stem_f32::conv_stem_f32;
 use edgelpr_kernels::conv_winograd_f32::{
     conv2d_winograd_f32, winograd_scratch_len, WINOGRAD_TILE,
 };
@@ -687,6 +688,30 @@ unsafe fn run_step(
                 unsafe { conv2d_igemm_f32_panels(isa, x, x_v, w, &ep, o, o_len, ov, px, pn) };
             };
             run_tasks(tasks, run);
+        }
+        Kernel::Stem { w, bias, act } => {
+            let (x, x_v) = (input(0), iv(0));
+            let residual = step.inputs.get(1).copied();
+            let run = |px: Range<usize>| {
+                if px.is_empty() {
+                    return;
+                }
+                // SAFETY: chunks are disjoint pixel ranges of the output span; the
+                // residual is a sub-span of an input span.
+                let (o, res) = unsafe {
+                    (
+                        arena.pixels_mut::<f32>(out, px.start, px.len()),
+                        arena.pixels::<f32>(residual, px.start, px.len()),
+                    )
+                };
+                let ep = Epilogue {
+                    bias: bias.as_deref(),
+                    act: *act,
+                    residual: res,
+                };
+                conv_stem_f32(isa, x, x_v, w, &ep, o, ov, px);
+            };
+            run_tasks(chunks(ov.pixels(), threads, 8), run);
         }
         Kernel::Pointwise {
             w: GemmW::F32(w),

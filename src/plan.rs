@@ -22,6 +22,7 @@ use crate::model::Precision;
 use crate::quant::{qplan, QParams, QuantModel};
 use edgelpr_kernels::conv_igemm_f16::ConvWeightsF16;
 use edgelpr_kernels::conv_igemm_f32::ConvWeights;
+use edgelpr_kernels::conv_stem_f32::StemWeights;
 use edgelpr_kernels::conv_winograd_f32::{
     winograd_applicable, winograd_variant_for, WinogradWeights,
 };
@@ -207,6 +208,15 @@ pub enum Kernel {
         /// Fused activation.
         act: Activation,
     },
+    /// Direct convolution over few input channels (the first layer, f32).
+    Stem {
+        /// Packed weights.
+        w: StemWeights,
+        /// Folded bias.
+        bias: Option<Vec<f32>>,
+        /// Fused activation.
+        act: Activation,
+    },
     /// 3x3 stride-1 convolution by Winograd's minimal filtering (f32).
     Winograd {
         /// Transformed weights.
@@ -259,6 +269,7 @@ impl Kernel {
         match self {
             Kernel::Conv { .. } => "conv_igemm",
             Kernel::Winograd { .. } => "winograd",
+            Kernel::Stem { .. } => "conv_stem",
             Kernel::Pointwise { .. } => "gemm",
             Kernel::Depthwise { .. } => "dwconv",
             Kernel::MaxPool(_) => "maxpool",
@@ -712,6 +723,8 @@ fn build_plan_inner(
                     Kernel::Pointwise { w, bias, act }
                 } else if let Some(v) = winograd_variant_for(ic, c.oc, ih, iw).filter(|_| wino) {
                     Kernel::Winograd { w: WinogradWeights::from_oihw_variant(&weight, c.oc, ic, v, opts.isa), bias, act }
+                } else if !f16 && StemWeights::preferred(&g1, ic, c.groups) {
+                    Kernel::Stem { w: StemWeights::from_oihw(&weight, c.oc, ic, g1), bias, act }
                 } else {
                     let w = if f16 {
                         ConvW::F16(ConvWeightsF16::from_oihw(&weight, c.oc, ic, c.groups, g1, half))

@@ -1,0 +1,463 @@
+//! Direct convolution for few input channels: the networks' first layer (a BEV image
+//! of 1 or 3 channels into 16-64 channels, 3x3 stride 2 or 7x7 stride 2).
+//!
+//! Layout: NHWC input/output views; weights packed at plan time as `[kh][kw][ic][ocp]`
+//! with `ocp = oc` rounded up to [`STEM_CHANNEL_PAD`] (zeros beyond `oc`), so every
+//! weight load is a whole register.
+//!
+//! Why not the implicit GEMM: with K = 9 or 27 and N = 16 or 24, a GEMM tile is mostly
+//! overhead (row pointers per tap, a 32-wide panel half empty, the epilogue of a tile
+//! amortised over a handful of FMAs). Here a register tile is `P` consecutive output
+//! pixels of one row times two channel registers: each packed weight pair is loaded
+//! once per tap and input channel and feeds `P` pixels, each input value is one
+//! broadcast feeding both registers.
+//!
+//! Padding: a tile whose horizontal taps all fall inside the image runs with no bounds
+//! checks; kernel rows in the vertical padding are skipped per tile (a branch per row,
+//! not per tap); tiles touching the left or right padding, and a row's last pixels
+//! when fewer than `P` remain, run one pixel at a time with each column checked.
+//!
+//! Channel tails (`oc` not a multiple of the register) use masked residual loads and
+//! output stores. Per output the order is: taps in (ky, kx, ic) order with FMA from
+//! zero, then bias, residual, activation, on every path.
+
+use crate::simd::{act, ld, simd_entry, st, Vf};
+use crate::{ConvGeom, Epilogue, Isa, Nhwc};
+use std::ops::Range;
+
+/// Packed output channel counts are rounded up to a multiple of this (the widest
+/// register).
+pub const STEM_CHANNEL_PAD: usize = 16;
+
+/// Largest input channel count the kernel takes (beyond it the implicit GEMM wins).
+pub const STEM_MAX_IC: usize = 4;
+
+/// Weights packed for [`conv_stem_f32`].
+#[derive(Clone, Debug)]
+pub struct StemWeights {
+    /// Window geometry (no dilation).
+    pub geom: ConvGeom,
+    /// Input channels.
+    pub ic: usize,
+    /// Output channels.
+    pub oc: usize,
+    /// `oc` rounded up to [`STEM_CHANNEL_PAD`].
+    pub ocp: usize,
+    /// `[kh][kw][ic][ocp]`.
+    pub w: Vec<f32>,
+}
+
+impl StemWeights {
+    /// Whether the kernel handles this convolution: dense (one group), undilated, at
+    /// most [`STEM_MAX_IC`] input channels.
+    pub fn applicable(geom: &ConvGeom, ic: usize, groups: usize) -> bool {
+        groups == 1 && geom.dh == 1 && geom.dw == 1 && (1..=STEM_MAX_IC).contains(&ic)
+    }
+
+    /// Whether the kernel is the faster choice over the implicit GEMM: applicable, and a
+    /// reduction of at most 64 (`kh * kw * ic`). Measured (`benches/stem.rs`, AVX-512,
+    /// 256 x 256 input): 3x3 s2 stems 1.3-1.8x faster than the implicit GEMM at 1 or 3
+    /// input channels, the 7x7 s2 stem 1.25x faster over 1 channel (K = 49) but 0.73x
+    /// over 3 (K = 147, where the GEMM's row-merged taps win).
+    pub fn preferred(geom: &ConvGeom, ic: usize, groups: usize) -> bool {
+        StemWeights::applicable(geom, ic, groups) && geom.kh * geom.kw * ic <= 64
+    }
+
+    /// Packs PyTorch OIHW weights (`[oc][ic][kh][kw]`).
+    pub fn from_oihw(w: &[f32], oc: usize, ic: usize, geom: ConvGeom) -> StemWeights {
+        assert!(
+            StemWeights::applicable(&geom, ic, 1),
+            "stem conv: unsupported shape"
+        );
+        let (kh, kw) = (geom.kh, geom.kw);
+        assert_eq!(w.len(), oc * ic * kh * kw, "stem conv: weight length");
+        let ocp = oc.div_ceil(STEM_CHANNEL_PAD) * STEM_CHANNEL_PAD;
+        let mut packed = vec![0.0; kh * kw * ic * ocp];
+        for o in 0..oc {
+            for i in 0..ic {
+                for y in 0..kh {
+                    for x in 0..kw {
+                        packed[((y * kw + x) * ic + i) * ocp + o] =
+                            w[((o * ic + i) * kh + y) * kw + x];
+                    }
+                }
+            }
+        }
+        StemWeights {
+            geom,
+            ic,
+            oc,
+            ocp,
+            w: packed,
+        }
+    }
+}
+
+/// Computes output pixels `pixels` (flattened over `n * oh * ow`) of
+/// `out = epilogue(conv(input, w))`; `out` (and the residual) start at the range's
+/// first pixel, as for [`crate::conv_igemm_f32::conv2d_igemm_f32`].
+pub fn conv_stem_f32(
+    isa: Isa,
+    input: &[f32],
+    in_view: Nhwc,
+    w: &StemWeights,
+    ep: &Epilogue,
+    out: &mut [f32],
+    out_view: Nhwc,
+    pixels: Range<usize>,
+) {
+    let g = w.geom;
+    let (oh, ow) = g
+        .output_size(in_view.h, in_view.w)
+        .expect("conv window fits");
+    assert_eq!(
+        (out_view.n, out_view.h, out_view.w, out_view.c),
+        (in_view.n, oh, ow, w.oc),
+        "stem conv: output view"
+    );
+    assert_eq!(in_view.c, w.ic, "stem conv: input channels");
+    assert!(pixels.end <= out_view.pixels() && out_view.stride >= out_view.c);
+    in_view.check(input.len(), "stem conv input");
+    let npix = pixels.len();
+    if npix == 0 || w.oc == 0 {
+        return;
+    }
+    assert!(
+        out.len() >= (npix - 1) * out_view.stride + out_view.c,
+        "stem conv output too short"
+    );
+    if let Some(b) = ep.bias {
+        assert!(b.len() >= w.oc, "stem conv: bias length");
+    }
+    if let Some((r, rs)) = ep.residual {
+        assert!(
+            rs >= w.oc && r.len() >= (npix - 1) * rs + w.oc,
+            "stem conv: residual"
+        );
+    }
+    let ctx = Ctx {
+        x: input.as_ptr(),
+        iv: in_view,
+        w: w.w.as_ptr(),
+        ic: w.ic,
+        oc: w.oc,
+        ocp: w.ocp,
+        g,
+        oh,
+        ow,
+        bias: ep.bias.map_or(std::ptr::null(), |b| b.as_ptr()),
+        res: ep.residual.map_or(std::ptr::null(), |(r, _)| r.as_ptr()),
+        res_stride: ep.residual.map_or(0, |(_, rs)| rs),
+        act: ep.act,
+        out: out.as_mut_ptr(),
+        os: out_view.stride,
+        p0: pixels.start,
+    };
+    // SAFETY: every pointer in `ctx` was checked above against the views, the pixel
+    // range and the packed weight length; `isa` is supported (plan time).
+    unsafe { stem_entry(isa, &ctx, pixels) }
+}
+
+/// Everything a kernel body needs, checked by [`conv_stem_f32`].
+struct Ctx {
+    x: *const f32,
+    iv: Nhwc,
+    w: *const f32,
+    ic: usize,
+    oc: usize,
+    ocp: usize,
+    g: ConvGeom,
+    oh: usize,
+    ow: usize,
+    bias: *const f32,
+    res: *const f32,
+    res_stride: usize,
+    act: crate::Activation,
+    out: *mut f32,
+    os: usize,
+    p0: usize,
+}
+
+simd_entry! {
+    unsafe fn stem_entry(ctx: &Ctx, pixels: Range<usize>) => run
+}
+
+/// Output pixels per register tile.
+const P: usize = 8;
+
+/// Walks the range row segment by row segment, in tiles of [`P`] pixels.
+#[inline(always)]
+unsafe fn run<V: Vf, const _U: usize>(ctx: &Ctx, pixels: Range<usize>) {
+    let g = ctx.g;
+    let mut q = pixels.start;
+    while q < pixels.end {
+        let (b, rem) = (q / (ctx.oh * ctx.ow), q % (ctx.oh * ctx.ow));
+        let (oy, ox0) = (rem / ctx.ow, rem % ctx.ow);
+        let end = (q - ox0 + ctx.ow).min(pixels.end);
+        let mut ox = ox0;
+        while ox < ox0 + (end - q) {
+            let left = (ox * g.sw) as isize - g.pw as isize;
+            let right = ((ox + P - 1) * g.sw + g.kw) as isize - g.pw as isize;
+            let tile = ox + P <= ox0 + (end - q) && left >= 0 && right <= ctx.iv.w as isize;
+            let n = if tile { P } else { 1 };
+            let mut c0 = 0;
+            while c0 < ctx.oc {
+                let two = c0 + V::W < ctx.ocp;
+                let at = q + (ox - ox0);
+                // SAFETY: pixels `ox..ox + n` of row `oy` are inside the range and the
+                // output (caller); `tile` pixels read only in-image columns, the
+                // single-pixel path checks each column.
+                unsafe {
+                    match (tile, two) {
+                        (true, true) => block::<V, P, true, true>(ctx, b, oy, ox, at, c0),
+                        (true, false) => block::<V, P, true, false>(ctx, b, oy, ox, at, c0),
+                        (false, true) => block::<V, 1, false, true>(ctx, b, oy, ox, at, c0),
+                        (false, false) => block::<V, 1, false, false>(ctx, b, oy, ox, at, c0),
+                    }
+                }
+                c0 += 2 * V::W;
+            }
+            ox += n;
+        }
+        q = end;
+    }
+}
+
+/// Output channels `c0 .. c0 + 2W` (clipped to `oc`) of pixels `ox .. ox + N` of row
+/// `oy` of image `b`; `q` is the flattened index of pixel `ox`.
+///
+/// # Safety
+/// As [`run`]: with `INTERIOR`, every tap column of the `N` pixels is inside the image;
+/// without, `N == 1`. `TWO` when channels `c0 + W..` exist in the packing.
+#[inline(always)]
+unsafe fn block<V: Vf, const N: usize, const INTERIOR: bool, const TWO: bool>(
+    ctx: &Ctx,
+    b: usize,
+    oy: usize,
+    ox: usize,
+    q: usize,
+    c0: usize,
+) {
+    let g = ctx.g;
+    let iv = ctx.iv;
+    let mut acc0 = [unsafe { V::zero() }; N];
+    let mut acc1 = [unsafe { V::zero() }; N];
+    // Input step between the tile's consecutive pixels.
+    let step = g.sw * iv.stride;
+    for ky in 0..g.kh {
+        let iy = (oy * g.sh + ky) as isize - g.ph as isize;
+        if iy < 0 || iy >= iv.h as isize {
+            continue;
+        }
+        let row = (b * iv.h + iy as usize) * iv.w;
+        for kx in 0..g.kw {
+            // Column of the first pixel's tap (in the image when INTERIOR).
+            let ix0 = (ox * g.sw + kx) as isize - g.pw as isize;
+            if !INTERIOR && (ix0 < 0 || ix0 >= iv.w as isize) {
+                // N == 1 off the interior: this tap is in the padding.
+                continue;
+            }
+            // SAFETY: `(b, iy, ix0)` is inside the image; with INTERIOR so are the
+            // columns `ix0 + p * sw` of the other pixels (checked by `run`).
+            let xb = unsafe { ctx.x.add((row + ix0 as usize) * iv.stride) };
+            let wk = (ky * g.kw + kx) * ctx.ic;
+            for ci in 0..ctx.ic {
+                let wp = (wk + ci) * ctx.ocp + c0;
+                // SAFETY: `wp + 2W <= ocp` when TWO, else `wp + W <= ocp` (`ocp` is a
+                // multiple of 16 >= W); weights are `kh * kw * ic * ocp` long.
+                let (w0, w1) = unsafe {
+                    let w0 = V::load(ctx.w.add(wp));
+                    (
+                        w0,
+                        if TWO {
+                            V::load(ctx.w.add(wp + V::W))
+                        } else {
+                            w0
+                        },
+                    )
+                };
+                for p in 0..N {
+                    // SAFETY: in-image input value (above); register arithmetic.
+                    unsafe {
+                        let xv = V::splat(*xb.add(p * step + ci));
+                        acc0[p] = xv.fma(w0, acc0[p]);
+                        if TWO {
+                            acc1[p] = xv.fma(w1, acc1[p]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let n0 = (ctx.oc - c0).min(V::W);
+    let n1 = ctx.oc.saturating_sub(c0 + V::W).min(V::W);
+    // SAFETY: mask construction only.
+    let (m0, m1) = unsafe { (V::mask(n0), V::mask(n1)) };
+    for p in 0..N {
+        let at = q + p - ctx.p0;
+        // SAFETY: pixel `at` of the range and channels below `oc` are inside `out`,
+        // the residual and the bias (checked by the caller).
+        unsafe {
+            store::<V>(ctx, acc0[p], at, c0, n0, m0);
+            if n1 > 0 {
+                store::<V>(ctx, acc1[p], at, c0 + V::W, n1, m1);
+            }
+        }
+    }
+}
+
+/// Epilogue and store of `n <= W` channels from `c` of range pixel `at`.
+///
+/// # Safety
+/// As [`block`].
+#[inline(always)]
+unsafe fn store<V: Vf>(ctx: &Ctx, mut v: V, at: usize, c: usize, n: usize, m: V::M) {
+    // SAFETY: forwarded: channels `c..c + n` exist in bias, residual and output.
+    unsafe {
+        if n == V::W {
+            v = epilogue::<V, false>(ctx, v, at, c, m);
+            st::<V, false>(v, ctx.out.add(at * ctx.os + c), m);
+        } else {
+            v = epilogue::<V, true>(ctx, v, at, c, m);
+            st::<V, true>(v, ctx.out.add(at * ctx.os + c), m);
+        }
+    }
+}
+
+/// Bias, residual and activation on one register.
+///
+/// # Safety
+/// As [`store`].
+#[inline(always)]
+unsafe fn epilogue<V: Vf, const T: bool>(ctx: &Ctx, mut v: V, at: usize, c: usize, m: V::M) -> V {
+    // SAFETY: forwarded.
+    unsafe {
+        if !ctx.bias.is_null() {
+            v = v.add(ld::<V, T>(ctx.bias.add(c), m));
+        }
+        if !ctx.res.is_null() {
+            v = v.add(ld::<V, T>(ctx.res.add(at * ctx.res_stride + c), m));
+        }
+        act(v, ctx.act)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv_ref::{conv2d_ref, max_rel_err, test_values};
+    use crate::Activation;
+
+    /// (h, w, ic, oc, k, stride, pad)
+    type Shape = (usize, usize, usize, usize, usize, usize, usize);
+
+    fn check(shape: Shape, n: usize, case: u32, act: Activation, bias: bool, res: bool) {
+        let (h, w, ic, oc, k, s, p) = shape;
+        let geom = ConvGeom::square(k, s, p);
+        let (oh, ow) = geom.output_size(h, w).unwrap();
+        let iv = Nhwc {
+            n,
+            h,
+            w,
+            c: ic,
+            stride: ic + (case as usize % 2),
+        };
+        let ov = Nhwc {
+            n,
+            h: oh,
+            w: ow,
+            c: oc,
+            stride: oc + (case as usize % 3),
+        };
+        let rs = oc + (case as usize % 4);
+        let total = ov.pixels();
+        let x = test_values(iv.min_len(), case, 1.0);
+        let wt = test_values(oc * ic * k * k, case + 3, 0.5);
+        let bias_v = test_values(oc, case + 5, 0.5);
+        let res_v = test_values((total - 1) * rs + oc, case + 7, 1.0);
+        let ep = Epilogue {
+            bias: bias.then_some(&bias_v[..]),
+            act,
+            residual: res.then_some((&res_v[..], rs)),
+        };
+        let mut want = vec![0.25; ov.min_len()];
+        conv2d_ref(&x, iv, &wt, oc, 1, geom, &ep, &mut want, ov);
+        let sw = StemWeights::from_oihw(&wt, oc, ic, geom);
+        let mut cuts = vec![0, total / 3, total / 3 + 1, total];
+        cuts.dedup();
+        for isa in Isa::supported() {
+            let mut whole = vec![0.25; ov.min_len()];
+            conv_stem_f32(isa, &x, iv, &sw, &ep, &mut whole, ov, 0..total);
+            let e = max_rel_err(&whole, &want);
+            assert!(
+                e <= 1e-5,
+                "{shape:?} n={n} {act:?} bias={bias} res={res} {isa}: err {e}"
+            );
+            // Pieces that start and end mid-row give the same bits.
+            let mut got = vec![0.25; ov.min_len()];
+            for c in cuts.windows(2) {
+                let (lo, hi) = (c[0], c[1]);
+                let ep_part = Epilogue {
+                    residual: ep.residual.map(|(r, rs)| (&r[lo * rs..], rs)),
+                    ..ep
+                };
+                conv_stem_f32(
+                    isa,
+                    &x,
+                    iv,
+                    &sw,
+                    &ep_part,
+                    &mut got[lo * ov.stride..],
+                    ov,
+                    lo..hi,
+                );
+            }
+            assert_eq!(got, whole, "{shape:?} {isa}: pieces");
+        }
+    }
+
+    #[test]
+    fn stem_matches_reference() {
+        let shapes: [Shape; 12] = [
+            (32, 32, 3, 16, 3, 2, 1),
+            (33, 31, 3, 24, 3, 2, 1),
+            (32, 32, 1, 16, 3, 2, 1),
+            (29, 35, 1, 24, 3, 2, 1),
+            (40, 40, 3, 64, 7, 2, 3),
+            (21, 19, 1, 64, 7, 2, 3),
+            (9, 9, 2, 5, 3, 1, 1),
+            (12, 7, 4, 33, 5, 1, 2),
+            (5, 5, 3, 17, 3, 2, 0),
+            (3, 3, 1, 1, 3, 1, 1),
+            (16, 16, 3, 40, 1, 2, 0),
+            (20, 14, 3, 48, 3, 3, 2),
+        ];
+        let acts = [
+            Activation::None,
+            Activation::Relu,
+            Activation::Hardswish,
+            Activation::Hardsigmoid,
+        ];
+        let mut case = 0u32;
+        for shape in shapes {
+            for (i, act) in acts.into_iter().enumerate() {
+                case += 1;
+                let n = 1 + (case as usize % 2);
+                check(shape, n, case, act, i % 2 == 0, i % 3 == 1);
+            }
+        }
+    }
+
+    #[test]
+    fn applicability() {
+        let g = ConvGeom::square(3, 2, 1);
+        assert!(StemWeights::applicable(&g, 3, 1));
+        assert!(StemWeights::applicable(&g, 1, 1));
+        assert!(!StemWeights::applicable(&g, 5, 1));
+        assert!(!StemWeights::applicable(&g, 3, 3));
+        let mut d = g;
+        d.dh = 2;
+        d.dw = 2;
+        assert!(!StemWeights::applicable(&d, 3, 1));
+    }
+}
