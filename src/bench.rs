@@ -82,13 +82,13 @@ pub fn measure(model: &Model, cfg: &BenchConfig) -> Result<Measurement> {
     }
     times.sort_by(f64::total_cmp);
     let median = times[times.len() / 2];
-    let macs = engine.plan().macs() as f64;
+    let macs = engine.macs() as f64;
     Ok(Measurement {
         latency_ms: median * 1e3,
         throughput: cfg.batch as f64 / median,
         runs: times.len(),
         gmacs: macs / median / 1e9,
-        arena_bytes: engine.plan().arena_bytes(),
+        arena_bytes: engine.arena_bytes(),
     })
 }
 
@@ -119,6 +119,9 @@ pub fn profile(model: &Model, cfg: &BenchConfig, runs: usize) -> Result<Profile>
         all.push(engine.run_profiled(&input)?);
     }
     let plan = engine.plan();
+    // A micro-batched engine's profile is its first shard's: the plan's steps over
+    // that shard's images.
+    let images = (cfg.batch.div_ceil(engine.shards()) / plan.options.batch.max(1)).max(1) as u64;
     let mut p = Profile::default();
     let mut kinds: Vec<(String, f64, u64)> = Vec::new();
     for (i, step) in plan.steps.iter().enumerate() {
@@ -130,11 +133,11 @@ pub fn profile(model: &Model, cfg: &BenchConfig, runs: usize) -> Result<Profile>
         match kinds.iter_mut().find(|e| e.0 == k) {
             Some(e) => {
                 e.1 += t;
-                e.2 += step.macs;
+                e.2 += step.macs * images;
             }
-            None => kinds.push((k.clone(), t, step.macs)),
+            None => kinds.push((k.clone(), t, step.macs * images)),
         }
-        p.steps.push((step.name.clone(), k, t, step.macs));
+        p.steps.push((step.name.clone(), k, t, step.macs * images));
     }
     kinds.sort_by(|a, b| b.1.total_cmp(&a.1));
     p.steps.sort_by(|a, b| b.2.total_cmp(&a.2));

@@ -55,7 +55,10 @@ pub struct Executor {
     /// Winograd working memory (`threads` slices of `scratch.len() / threads`), also the
     /// int8 SE multipliers: allocated once, never per run.
     scratch: Vec<f32>,
-    pool: rayon::ThreadPool,
+    /// Worker threads; `None` for one thread, which runs every step on the caller's
+    /// thread (no hand-off, so a single-threaded executor can itself be one task of
+    /// an outer pool).
+    pool: Option<rayon::ThreadPool>,
     threads: usize,
 }
 
@@ -148,11 +151,17 @@ impl Executor {
     /// An executor for `plan` running on `threads` threads (at least 1).
     pub fn new(plan: Arc<Plan>, threads: usize) -> Result<Executor> {
         let threads = threads.max(1);
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .thread_name(|i| format!("edgelpr-{i}"))
-            .build()
-            .map_err(|e| Error::input(format!("cannot start {threads} threads: {e}")))?;
+        let pool = if threads > 1 {
+            Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .thread_name(|i| format!("edgelpr-{i}"))
+                    .build()
+                    .map_err(|e| Error::input(format!("cannot start {threads} threads: {e}")))?,
+            )
+        } else {
+            None
+        };
         let arena = zeroed_arena(plan.arena_len.div_ceil(64))?;
         let per_thread = plan
             .steps
@@ -277,7 +286,7 @@ impl Executor {
         let threads = self.threads;
         let (isa, half, qpath, lut) = (o.isa, plan.half, plan.qpath, plan.lut);
         let scratch = &mut self.scratch;
-        self.pool.install(|| {
+        let mut run_all = || {
             for (i, step) in plan.steps.iter().enumerate() {
                 let t0 = times.as_ref().map(|_| std::time::Instant::now());
                 // SAFETY: `build_plan` checked that every step's output span is inside
@@ -289,7 +298,11 @@ impl Executor {
                     t[i] += t0.elapsed().as_secs_f64();
                 }
             }
-        });
+        };
+        match &self.pool {
+            Some(pool) => pool.install(run_all),
+            None => run_all(),
+        }
         Ok(())
     }
 

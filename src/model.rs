@@ -326,16 +326,59 @@ pub struct Descriptors {
 
 /// A model planned for one batch and input size: packed weights, arena, threads.
 pub struct Engine {
-    exec: Executor,
+    /// One executor per shard; a single one unless the batch is micro-batched.
+    shards: Vec<Executor>,
+    /// Runs the shards side by side (micro-batched engines on several threads).
+    pool: Option<rayon::ThreadPool>,
+    /// Images per [`Engine::run`].
+    batch: usize,
+    /// Descriptor dimension.
+    dim: usize,
+    /// Raw and L2-normalised descriptors of the last run, gathered from the shards
+    /// (micro-batched engines only; a single executor is read directly).
+    raw: Vec<f32>,
+    l2: Vec<f32>,
+}
+
+/// One shard's part of a micro-batched run: its executor, its images, and its rows of
+/// the raw and L2-normalised descriptors.
+type ShardWork<'a> = (
+    (&'a mut Executor, &'a [f32]),
+    (&'a mut [f32], &'a mut [f32]),
+);
+
+/// Whether a batched run goes image by image: networks built of depthwise-separable
+/// blocks (ShuffleNetV2, MobileNetV3) are bound by activation traffic, and one image's
+/// activations stay in a core's L2 where a batch of them streams from memory at
+/// every layer; measured at 256 x 256, 1 thread: 3.8 ms per image at batch 1 against
+/// 4.6 (ShuffleNetV2) and 6.3 against 8.7 (MobileNetV3) inside a batch of 32. Dense
+/// networks (ResNet) gain from batching (fuller GEMM tiles, Winograd on the late
+/// layers) and keep one plan for the whole batch.
+fn micro_batched(g: &Graph, opts: &EngineOptions) -> bool {
+    opts.batch > 1
+        && !opts.keep_taps
+        && g.nodes.iter().any(|n| {
+            matches!(&n.op, crate::ir::Op::Conv(c) if c.groups == c.ic && c.ic > 1 && c.groups == c.oc)
+        })
 }
 
 impl Engine {
     /// Plans `model` for `opts`. The ISA is chosen here, once.
+    ///
+    /// A batch of a depthwise-separable network is run one image at a time, by
+    /// `min(threads, batch)` single-threaded executors side by side, each over its share
+    /// of the batch (see [`Engine::shards`]); results are the batch-1 plan's, bit for
+    /// bit.
     pub fn new(model: &Model, opts: EngineOptions) -> Result<Engine> {
         let best = Isa::selected().map_err(Error::input)?;
         let isa = opts.isa.map_or(best, |cap| cap.min(best));
+        let graph = match (opts.precision, model.quant()) {
+            (Precision::Int8, Some(q)) => &q.graph,
+            _ => model.graph(),
+        };
+        let micro = micro_batched(graph, &opts);
         let popts = PlanOptions {
-            batch: opts.batch,
+            batch: if micro { 1 } else { opts.batch },
             in_channels: opts.in_channels,
             height: opts.height,
             width: opts.width,
@@ -358,47 +401,174 @@ impl Engine {
             }
             build_qplan(q, popts)?
         } else {
-            build_plan(model.graph(), popts)?
+            build_plan(graph, popts)?
         };
+        let dim = plan.output("descriptor").map_or(0, |r| r.view.c);
+        let plan = Arc::new(plan);
+        let threads = opts.threads.max(1);
+        let (shards, pool) = if micro {
+            let n = threads.min(opts.batch);
+            let shards = (0..n)
+                .map(|_| Executor::new(Arc::clone(&plan), 1))
+                .collect::<Result<Vec<_>>>()?;
+            let pool = if n > 1 {
+                Some(
+                    rayon::ThreadPoolBuilder::new()
+                        .num_threads(n)
+                        .thread_name(|i| format!("edgelpr-shard-{i}"))
+                        .build()
+                        .map_err(|e| Error::input(format!("cannot start {n} threads: {e}")))?,
+                )
+            } else {
+                None
+            };
+            (shards, pool)
+        } else {
+            (vec![Executor::new(plan, threads)?], None)
+        };
+        let out = if micro { opts.batch * dim } else { 0 };
         Ok(Engine {
-            exec: Executor::new(Arc::new(plan), opts.threads)?,
+            shards,
+            pool,
+            batch: opts.batch,
+            dim,
+            raw: vec![0.0; out],
+            l2: vec![0.0; out],
         })
     }
 
-    /// The plan (steps, arena size, ISA).
+    /// The plan of one executor run: the whole batch's, or one image's when the batch
+    /// is micro-batched (steps, arena size, ISA).
     pub fn plan(&self) -> &Plan {
-        self.exec.plan()
+        self.shards[0].plan()
+    }
+
+    /// Images per run.
+    pub fn batch(&self) -> usize {
+        self.batch
+    }
+
+    /// Executors the batch is spread over (1 unless micro-batched; each owns an arena).
+    pub fn shards(&self) -> usize {
+        self.shards.len()
+    }
+
+    /// Multiply-accumulates per run (the whole batch).
+    pub fn macs(&self) -> u64 {
+        let p = self.plan();
+        p.macs() * (self.batch / p.options.batch.max(1)) as u64
+    }
+
+    /// Activation memory of all executors, bytes.
+    pub fn arena_bytes(&self) -> usize {
+        self.shards.iter().map(|e| e.plan().arena_bytes()).sum()
     }
 
     /// Runs on an NCHW input (`batch x in_channels x height x width`).
     pub fn run(&mut self, input_nchw: &[f32]) -> Result<()> {
-        self.exec.run(input_nchw)
+        self.run_timed(input_nchw, None)
+    }
+
+    fn run_timed(&mut self, input_nchw: &[f32], times: Option<&mut Vec<f64>>) -> Result<()> {
+        if self.raw.is_empty() {
+            return match times {
+                Some(t) => self.shards[0].run_profiled(input_nchw, t),
+                None => self.shards[0].run(input_nchw),
+            };
+        }
+        let o = self.plan().options;
+        let img = o.in_channels * o.height * o.width;
+        if input_nchw.len() != self.batch * img {
+            return Err(Error::input(format!(
+                "input has {} values; the engine expects {} x {} x {} x {} = {}",
+                input_nchw.len(),
+                self.batch,
+                o.in_channels,
+                o.height,
+                o.width,
+                self.batch * img
+            )));
+        }
+        let (d, per) = (self.dim, self.batch.div_ceil(self.shards.len()));
+        // One shard's share: its images in order, descriptors gathered after each.
+        let shard = |ex: &mut Executor,
+                     x: &[f32],
+                     raw: &mut [f32],
+                     l2: &mut [f32],
+                     mut times: Option<&mut Vec<f64>>|
+         -> Result<()> {
+            let mut step_times = Vec::new();
+            for (i, xi) in x.chunks(img).enumerate() {
+                match times.as_deref_mut() {
+                    Some(t) => {
+                        ex.run_profiled(xi, &mut step_times)?;
+                        t.resize(step_times.len(), 0.0);
+                        t.iter_mut().zip(&step_times).for_each(|(a, b)| *a += b);
+                    }
+                    None => ex.run(xi)?,
+                }
+                ex.read_into("descriptor", &mut raw[i * d..(i + 1) * d])?;
+                ex.read_into("descriptor_l2", &mut l2[i * d..(i + 1) * d])?;
+            }
+            Ok(())
+        };
+        let mut times = times;
+        if let Some(t) = times.as_deref_mut() {
+            t.clear();
+        }
+        let Some(pool) = &self.pool else {
+            // One shard (one thread): every image in turn, on the caller's thread.
+            return shard(
+                &mut self.shards[0],
+                input_nchw,
+                &mut self.raw,
+                &mut self.l2,
+                times,
+            );
+        };
+        // The first shard records the step times, if asked.
+        let times = std::sync::Mutex::new(times);
+        let work = |(i, ((ex, x), (raw, l2))): (usize, ShardWork)| {
+            if i == 0 {
+                let mut t = times
+                    .lock()
+                    .map_err(|_| Error::input("profiling lock poisoned"))?;
+                shard(ex, x, raw, l2, t.as_deref_mut())
+            } else {
+                shard(ex, x, raw, l2, None)
+            }
+        };
+        use rayon::prelude::*;
+        let parts = self
+            .shards
+            .par_iter_mut()
+            .zip(input_nchw.par_chunks(per * img))
+            .zip(
+                self.raw
+                    .par_chunks_mut(per * d)
+                    .zip(self.l2.par_chunks_mut(per * d)),
+            )
+            .enumerate();
+        pool.install(|| parts.try_for_each(work))
     }
 
     /// Runs once, returning each plan step's wall time in seconds (see
-    /// [`Executor::run_profiled`]).
+    /// [`Executor::run_profiled`]); for a micro-batched engine, the first shard's times
+    /// summed over its images (the shards run side by side).
     pub fn run_profiled(&mut self, input_nchw: &[f32]) -> Result<Vec<f64>> {
         let mut t = Vec::new();
-        self.exec.run_profiled(input_nchw, &mut t)?;
+        self.run_timed(input_nchw, Some(&mut t))?;
         Ok(t)
     }
 
     /// Runs and returns the descriptors.
     pub fn embed(&mut self, input_nchw: &[f32]) -> Result<Descriptors> {
-        self.run(input_nchw)?;
-        let o = self.plan().options;
-        let d = self
-            .plan()
-            .output("descriptor")
-            .map(|r| r.view.c)
-            .unwrap_or(0);
-        let mut raw = vec![0.0; o.batch * d];
-        let mut l2 = vec![0.0; o.batch * d];
-        self.exec.read_into("descriptor", &mut raw)?;
-        self.exec.read_into("descriptor_l2", &mut l2)?;
+        let mut raw = vec![0.0; self.batch * self.dim];
+        let mut l2 = vec![0.0; self.batch * self.dim];
+        self.embed_into(input_nchw, &mut raw, &mut l2)?;
         Ok(Descriptors {
-            n: o.batch,
-            d,
+            n: self.batch,
+            d: self.dim,
             raw,
             l2,
         })
@@ -413,13 +583,29 @@ impl Engine {
         l2: &mut [f32],
     ) -> Result<()> {
         self.run(input_nchw)?;
-        self.exec.read_into("descriptor", raw)?;
-        self.exec.read_into("descriptor_l2", l2)
+        if self.raw.is_empty() {
+            self.shards[0].read_into("descriptor", raw)?;
+            return self.shards[0].read_into("descriptor_l2", l2);
+        }
+        for (name, dst, src) in [
+            ("descriptor", raw, &self.raw),
+            ("descriptor_l2", l2, &self.l2),
+        ] {
+            if dst.len() != src.len() {
+                return Err(Error::input(format!(
+                    "output buffer for `{name}` has {} values, needs {}",
+                    dst.len(),
+                    src.len()
+                )));
+            }
+            dst.copy_from_slice(src);
+        }
+        Ok(())
     }
 
     /// A tap (module output) of the last run, as dense NHWC, when planned with
     /// `keep_taps`.
     pub fn tap(&self, name: &str) -> Option<(Nhwc, Vec<f32>)> {
-        self.exec.read(name)
+        self.shards[0].read(name)
     }
 }

@@ -82,10 +82,10 @@ impl Engine {
     /// [`embed_image`](Engine::embed_image).
     pub fn embed_images(&mut self, imgs: &[GrayImage], norm: &InputNorm) -> Result<Descriptors> {
         let o = self.plan().options;
-        if imgs.len() != o.batch {
+        if imgs.len() != self.batch() {
             return Err(Error::input(format!(
                 "engine is planned for batch {}, got {} images",
-                o.batch,
+                self.batch(),
                 imgs.len()
             )));
         }

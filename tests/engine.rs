@@ -333,3 +333,42 @@ fn synthetic_state_dicts_round_trip_through_the_loader() {
     .unwrap();
     assert_eq!(m.descriptor_dim(), 10);
 }
+
+/// Batches of the depthwise-separable networks run image by image on single-threaded
+/// shards; ResNet keeps one batched plan. Sizes, MACs and profiles account for that.
+#[test]
+fn depthwise_networks_are_micro_batched_and_resnet_is_not() {
+    for (name, micro) in [
+        ("tiny_shufflenet_v2", true),
+        ("tiny_mobilenet_v3_large", true),
+        ("tiny_resnet18", false),
+    ] {
+        let m = tiny(name);
+        let opts = EngineOptions {
+            batch: 5,
+            threads: 2,
+            ..EngineOptions::new(64)
+        };
+        let mut e = Engine::new(&m, opts).unwrap();
+        assert_eq!(e.batch(), 5);
+        let plan_batch = e.plan().options.batch;
+        assert_eq!(
+            (e.shards(), plan_batch),
+            if micro { (2, 1) } else { (1, 5) },
+            "{name}"
+        );
+        assert_eq!(e.arena_bytes(), e.shards() * e.plan().arena_bytes());
+        assert_eq!(e.macs(), e.plan().macs() * (5 / plan_batch) as u64);
+        let x = input(5, 3, 64, 3);
+        let t = e.run_profiled(&x).unwrap();
+        assert_eq!(t.len(), e.plan().steps.len());
+        assert!(t.iter().all(|&s| s >= 0.0) && t.iter().sum::<f64>() > 0.0);
+        let d = e.embed(&x).unwrap();
+        assert_eq!((d.n, d.raw.len()), (5, 5 * d.d));
+        let err = e.run(&x[1..]).unwrap_err().to_string();
+        assert!(err.contains("input has"), "{err}");
+        let mut short = vec![0.0; 4 * d.d];
+        let mut l2 = vec![0.0; 5 * d.d];
+        assert!(e.embed_into(&x, &mut short, &mut l2).is_err());
+    }
+}
