@@ -29,7 +29,7 @@ use edgelpr_kernels::gemm_f16::gemm_f16;
 use edgelpr_kernels::gemm_f32::{gemm_f32_panels, tile_rows};
 use edgelpr_kernels::isa_f16::HalfPath;
 use edgelpr_kernels::pool_f16::{global_avgpool_f16, maxpool_f16};
-use edgelpr_kernels::pool_f32::{global_avgpool_f32, maxpool_f32};
+use edgelpr_kernels::pool_f32::{global_avgpool_f32, maxpool_f32_rows};
 use edgelpr_kernels::qconv_igemm_u8s8::qconv2d_igemm_u8s8;
 use edgelpr_kernels::qdwconv_u8s8::qdwconv_u8s8;
 use edgelpr_kernels::qeltwise_u8::{
@@ -467,8 +467,8 @@ fn gemm_tasks(
 /// Output elements below which an elementwise step runs on one thread.
 const MIN_PARALLEL_ELEMS: usize = 16 * 1024;
 
-/// Runs `f` over `threads` disjoint pixel ranges covering `0..pixels` (`c` channels
-/// each), or once over all of them when the step is too small to split; never with
+/// Runs `f` over `threads` disjoint pixel ranges covering `0..pixels` (`c` values
+/// each; a caller may pass rows of pixels as the units), or once over all of them when the step is too small to split; never with
 /// an empty range.
 fn par_pixels(pixels: usize, c: usize, threads: usize, f: impl Fn(Range<usize>) + Sync + Send) {
     if pixels == 0 {
@@ -872,7 +872,11 @@ unsafe fn run_step(
         Kernel::MaxPool(geom) if f16 => {
             maxpool_f16(half, input16(0), iv(0), *geom, whole_out16(), ov)
         }
-        Kernel::MaxPool(geom) => maxpool_f32(isa, input(0), iv(0), *geom, whole_out(), ov),
+        Kernel::MaxPool(geom) => par_pixels(ov.n * ov.h, ov.w * ov.c, threads, |rows| {
+            // SAFETY: tasks own disjoint bands of output rows.
+            let o = unsafe { arena.pixels_mut::<f32>(out, rows.start * ov.w, rows.len() * ov.w) };
+            maxpool_f32_rows(isa, input(0), iv(0), *geom, o, ov, rows)
+        }),
         Kernel::GlobalAvgPool if f16 => {
             global_avgpool_f16(half, input16(0), iv(0), whole_out16(), ov.stride)
         }

@@ -21,17 +21,51 @@ pub fn maxpool_f32(
     out: &mut [f32],
     out_view: Nhwc,
 ) {
+    maxpool_f32_rows(
+        isa,
+        input,
+        in_view,
+        geom,
+        out,
+        out_view,
+        0..out_view.n * out_view.h,
+    )
+}
+
+/// [`maxpool_f32`] for output rows `rows` only (flattened over `n * oh`): `out` starts
+/// at the first pixel of row `rows.start`, so threads can each pool a band of rows.
+pub fn maxpool_f32_rows(
+    isa: Isa,
+    input: &[f32],
+    in_view: Nhwc,
+    geom: ConvGeom,
+    out: &mut [f32],
+    out_view: Nhwc,
+    rows: std::ops::Range<usize>,
+) {
     let (oh, ow) = geom.output_size(in_view.h, in_view.w).expect("window fits");
     assert_eq!(
         (out_view.n, out_view.h, out_view.w, out_view.c),
         (in_view.n, oh, ow, in_view.c)
     );
+    assert!(
+        rows.end <= out_view.n * oh,
+        "maxpool: rows beyond the output"
+    );
     in_view.check(input.len(), "maxpool input");
-    out_view.check(out.len(), "maxpool output");
-    if in_view.c == 0 {
+    if in_view.c == 0 || rows.is_empty() {
         return;
     }
-    // SAFETY: the views were checked against the slices above.
+    let band = Nhwc {
+        n: 1,
+        h: 1,
+        w: rows.len() * ow,
+        c: out_view.c,
+        stride: out_view.stride,
+    };
+    band.check(out.len(), "maxpool output");
+    // SAFETY: the input view and the band of output rows were checked against the
+    // slices above.
     unsafe {
         maxpool_entry(
             isa,
@@ -40,6 +74,7 @@ pub fn maxpool_f32(
             geom,
             out.as_mut_ptr(),
             out_view,
+            rows,
         )
     }
 }
@@ -51,6 +86,7 @@ simd_entry! {
         g: ConvGeom,
         out: *mut f32,
         ov: Nhwc,
+        rows: std::ops::Range<usize>,
     ) => maxpool_impl
 }
 
@@ -61,27 +97,27 @@ unsafe fn maxpool_impl<V: Vf, const P: usize>(
     g: ConvGeom,
     out: *mut f32,
     ov: Nhwc,
+    rows: std::ops::Range<usize>,
 ) {
     let c = iv.c;
     let full = c / V::W * V::W;
     let m = V::mask(c - full);
-    for b in 0..iv.n {
-        for oy in 0..ov.h {
-            // Window rows and columns inside the image, as (first tap, taps).
-            let iy0 = (oy * g.sh) as isize - g.ph as isize;
-            for ox in 0..ov.w {
-                let ix0 = (ox * g.sw) as isize - g.pw as isize;
-                let o = out.add(((b * ov.h + oy) * ov.w + ox) * ov.stride);
-                let mut c0 = 0;
-                while c0 < full {
-                    let v = window::<V, false>(inp, iv, g, b, iy0, ix0, c0, m);
-                    st::<V, false>(v, o.add(c0), m);
-                    c0 += V::W;
-                }
-                if c0 < c {
-                    let v = window::<V, true>(inp, iv, g, b, iy0, ix0, c0, m);
-                    st::<V, true>(v, o.add(c0), m);
-                }
+    for row in rows.clone() {
+        let (b, oy) = (row / ov.h, row % ov.h);
+        // Window rows and columns inside the image, as (first tap, taps).
+        let iy0 = (oy * g.sh) as isize - g.ph as isize;
+        for ox in 0..ov.w {
+            let ix0 = (ox * g.sw) as isize - g.pw as isize;
+            let o = out.add(((row - rows.start) * ov.w + ox) * ov.stride);
+            let mut c0 = 0;
+            while c0 < full {
+                let v = window::<V, false>(inp, iv, g, b, iy0, ix0, c0, m);
+                st::<V, false>(v, o.add(c0), m);
+                c0 += V::W;
+            }
+            if c0 < c {
+                let v = window::<V, true>(inp, iv, g, b, iy0, ix0, c0, m);
+                st::<V, true>(v, o.add(c0), m);
             }
         }
     }
@@ -344,6 +380,18 @@ mod tests {
                             .zip(&want)
                             .all(|(a, b)| a.to_bits() == b.to_bits());
                         assert!(same, "{isa} h{h} w{w} c{c} {g:?}");
+                        // Bands of rows (crossing the image boundary) give the same bits.
+                        let rows = 2 * oh;
+                        let mut banded = vec![9.0; ov.min_len() + 20];
+                        for r in [0..rows / 3, rows / 3..rows / 3 + 1, rows / 3 + 1..rows] {
+                            let at = r.start * ow * ov.stride;
+                            maxpool_f32_rows(isa, &x, iv, g, &mut banded[at..], ov, r);
+                        }
+                        let same = banded
+                            .iter()
+                            .zip(&want)
+                            .all(|(a, b)| a.to_bits() == b.to_bits());
+                        assert!(same, "{isa} h{h} w{w} c{c} {g:?}: row bands");
                     }
                 }
             }
