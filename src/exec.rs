@@ -437,12 +437,16 @@ fn winograd_parts(rows: usize, threads: usize) -> Vec<Range<usize>> {
 /// (each extra panel chunk re-reads A, `m x k`): the late, small layers and the head.
 fn gemm_tasks(
     pixels: usize,
+    k: usize,
     panels: usize,
     nr: usize,
     mr: usize,
     threads: usize,
 ) -> Vec<(Range<usize>, Range<usize>)> {
     let whole = 0..panels;
+    if pixels * k * panels * nr < MIN_PARALLEL_MACS {
+        return vec![(0..pixels, whole)];
+    }
     if threads <= 1 || pixels >= panels * nr || panels < 2 {
         return chunks(pixels, threads, 8)
             .into_iter()
@@ -463,6 +467,10 @@ fn gemm_tasks(
     }
     tasks
 }
+
+/// Multiply-accumulates below which a GEMM-like step runs as one task (a task costs a
+/// few microseconds to hand over; the SE block's 1-pixel convolutions are smaller).
+const MIN_PARALLEL_MACS: usize = 64 * 1024;
 
 /// Output elements below which an elementwise step runs on one thread.
 const MIN_PARALLEL_ELEMS: usize = 16 * 1024;
@@ -681,7 +689,8 @@ unsafe fn run_step(
             let nr = w.packed.first().map_or(1, |p| p.nr);
             let (x, x_v) = (input(0), iv(0));
             let residual = step.inputs.get(1).copied();
-            let tasks = gemm_tasks(ov.pixels(), panels, nr, tile_rows(isa, nr), threads);
+            let k = w.packed.first().map_or(0, |p| p.k);
+            let tasks = gemm_tasks(ov.pixels(), k, panels, nr, tile_rows(isa, nr), threads);
             let run = |(px, pn): (Range<usize>, Range<usize>)| {
                 if px.is_empty() {
                     return;
@@ -733,7 +742,14 @@ unsafe fn run_step(
         } => {
             let (x, x_v) = (input(0), iv(0));
             let residual = step.inputs.get(1).copied();
-            let tasks = gemm_tasks(ov.pixels(), w.panels(), w.nr, tile_rows(isa, w.nr), threads);
+            let tasks = gemm_tasks(
+                ov.pixels(),
+                w.k,
+                w.panels(),
+                w.nr,
+                tile_rows(isa, w.nr),
+                threads,
+            );
             let run = |(px, pn): (Range<usize>, Range<usize>)| {
                 if px.is_empty() {
                     return;
@@ -987,7 +1003,7 @@ mod tests {
             (100, 1, 32, 14, 2),
             (33, 40, 16, 6, 1),
         ] {
-            let tasks = gemm_tasks(pixels, panels, nr, mr, threads);
+            let tasks = gemm_tasks(pixels, 1024, panels, nr, mr, threads);
             let mut seen = vec![0u32; pixels * panels];
             for (px, pn) in &tasks {
                 assert!(px.start % mr == 0 || px.start % 8 == 0, "{px:?}");
@@ -1005,5 +1021,7 @@ mod tests {
                 assert!(tasks.len() >= threads, "{tasks:?}");
             }
         }
+        // An SE-sized product (1 pixel, 24 -> 72) is not worth a hand-over.
+        assert_eq!(gemm_tasks(1, 24, 3, 32, 14, 2).len(), 1);
     }
 }
