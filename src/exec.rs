@@ -599,16 +599,12 @@ unsafe fn run_step(
                 parts.into_par_iter().for_each(run);
             }
         }
-        Kernel::QAdd(p) => qadd_u8(
-            qpath,
-            input8(0),
-            iv(0),
-            input8(1),
-            iv(1),
-            p,
-            whole_out8(),
-            ov,
-        ),
+        Kernel::QAdd(p) => par_pixels(ov.pixels(), ov.c, threads, |r| {
+            let ((a, av), (b, bv)) = (sub(input8(0), iv(0), &r), sub(input8(1), iv(1), &r));
+            // SAFETY: tasks own disjoint pixel ranges of the output span.
+            let o = unsafe { arena.pixels_mut::<u8>(out, r.start, r.len()) };
+            qadd_u8(qpath, a, av, b, bv, p, o, sub_view(ov, &r))
+        }),
         Kernel::QGap {
             in_zp,
             mult,
@@ -636,17 +632,33 @@ unsafe fn run_step(
                     mult[b * c + ch] = *k * (s[b * sv.stride + ch] as i32 - *s_zp as i32) as f32;
                 }
             }
-            qscale_channels_u8(
-                qpath,
-                input8(0),
-                iv(0),
-                *x_zp,
-                mult,
-                c,
-                (*out_zp, 0, 255),
-                whole_out8(),
-                ov,
-            )
+            let mult = &*mult;
+            let (x, xv) = (input8(0), iv(0));
+            let hw = xv.h * xv.w;
+            // Tasks stay inside one image: each image has its own multipliers.
+            par_pixels(ov.pixels(), ov.c, threads, |r| {
+                let mut p = r.start;
+                while p < r.end {
+                    let b = p / hw;
+                    let q = p..r.end.min((b + 1) * hw);
+                    let (xs, xsv) = sub(x, xv, &q);
+                    // SAFETY: tasks own disjoint pixel ranges of the output span.
+                    let o = unsafe { arena.pixels_mut::<u8>(out, q.start, q.len()) };
+                    let m = &mult[b * c..];
+                    qscale_channels_u8(
+                        qpath,
+                        xs,
+                        xsv,
+                        *x_zp,
+                        m,
+                        c,
+                        (*out_zp, 0, 255),
+                        o,
+                        sub_view(ov, &q),
+                    );
+                    p = q.end;
+                }
+            })
         }
         Kernel::Quantize(q) => {
             let (src, v, dst) = (input(0), iv(0), whole_out8());
@@ -671,15 +683,24 @@ unsafe fn run_step(
             }
         }
         Kernel::MaxPool(geom) if u8 => qmaxpool_u8(input8(0), iv(0), *geom, whole_out8(), ov),
-        Kernel::CopyChannels(ch0) if u8 => {
-            copy_channels_u8(input8(0), iv(0), whole_out8(), ov, *ch0)
-        }
-        Kernel::Shuffle(groups) if u8 => {
-            channel_shuffle_u8(input8(0), iv(0), *groups, whole_out8(), ov)
-        }
-        Kernel::Interleave if u8 => {
-            interleave2(input8(0), iv(0), input8(1), iv(1), whole_out8(), ov)
-        }
+        Kernel::CopyChannels(ch0) if u8 => par_pixels(ov.pixels(), iv(0).c, threads, |r| {
+            let (x, xv) = sub(input8(0), iv(0), &r);
+            // SAFETY: tasks own disjoint pixel ranges of the output span.
+            let o = unsafe { arena.pixels_mut::<u8>(out, r.start, r.len()) };
+            copy_channels_u8(x, xv, o, sub_view(ov, &r), *ch0)
+        }),
+        Kernel::Shuffle(groups) if u8 => par_pixels(ov.pixels(), ov.c, threads, |r| {
+            let (x, xv) = sub(input8(0), iv(0), &r);
+            // SAFETY: as above.
+            let o = unsafe { arena.pixels_mut::<u8>(out, r.start, r.len()) };
+            channel_shuffle_u8(x, xv, *groups, o, sub_view(ov, &r))
+        }),
+        Kernel::Interleave if u8 => par_pixels(ov.pixels(), ov.c, threads, |r| {
+            let ((a, av), (b, bv)) = (sub(input8(0), iv(0), &r), sub(input8(1), iv(1), &r));
+            // SAFETY: as above.
+            let o = unsafe { arena.pixels_mut::<u8>(out, r.start, r.len()) };
+            interleave2(a, av, b, bv, o, sub_view(ov, &r))
+        }),
         Kernel::Conv {
             w: ConvW::F32(w),
             bias,

@@ -658,25 +658,43 @@ fn descriptors_are_bit_identical_across_runs_and_thread_counts() {
     }
 }
 
-/// At 128x128 and batch 3 the steps are large enough to be split across threads
-/// (elementwise steps by pixels, with per-image SE scales; late convolutions by output
-/// channels): still the same bits as one thread, per image equal to batch 1.
+/// At 128x128 the steps are large enough to be split across threads (elementwise
+/// steps by pixels, with per-image SE scales; late convolutions by output channels):
+/// still the same bits as one thread. Batch 3 is planned whole (taps kept, so the
+/// depthwise networks are not micro-batched) and per image equals batch 1.
 #[test]
 fn split_steps_are_bit_identical_to_one_thread() {
+    let run_taps = |m: &Model, x: &[f32], batch: usize, threads: usize| {
+        let opts = EngineOptions {
+            batch,
+            threads,
+            keep_taps: true,
+            ..EngineOptions::new(128)
+        };
+        let mut e = Engine::new(m, opts).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(e.shards(), 1);
+        e.embed(x).unwrap_or_else(|e| panic!("{e}"))
+    };
     for name in TINY {
         let m = tiny(name);
         let x = bev(3, 3, 128, 128, 5);
-        let want = run(&m, &x, 3, 128, 1);
+        let want = run_taps(&m, &x, 3, 1);
         for threads in [2, 3] {
-            let got = run(&m, &x, 3, 128, threads);
+            let got = run_taps(&m, &x, 3, threads);
             assert_eq!(bits(&got.raw), bits(&want.raw), "{name}: {threads} threads");
         }
         let d = want.raw.len() / 3;
-        let one = run(&m, &x[2 * 3 * 128 * 128..], 1, 128, 2);
+        let last = &x[2 * 3 * 128 * 128..];
+        let one = run(&m, last, 1, 128, 2);
         assert_eq!(
             bits(&one.raw),
             bits(&want.raw[2 * d..]),
             "{name}: image 3 alone"
+        );
+        assert_eq!(
+            bits(&run(&m, last, 1, 128, 1).raw),
+            bits(&one.raw),
+            "{name}: batch 1"
         );
     }
 }
@@ -768,6 +786,22 @@ fn f16_and_int8_descriptors_are_bit_identical_across_runs_and_thread_counts() {
                 );
                 first
             };
+            // One image at 128x128 on 2 threads: steps large enough to be split.
+            let big = bev(1, 3, 128, 128, 13);
+            let one = |threads| {
+                let opts = EngineOptions {
+                    threads,
+                    precision,
+                    ..EngineOptions::new(128)
+                };
+                let mut e = Engine::new(model, opts).unwrap();
+                e.embed(&big).unwrap().raw
+            };
+            assert_eq!(
+                bits(&one(2)),
+                bits(&one(1)),
+                "{name} {precision}: 128x128 split"
+            );
             let want = embed(1);
             for threads in [2, 4] {
                 let got = embed(threads);
