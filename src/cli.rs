@@ -44,6 +44,66 @@ enum Command {
     /// Calibrate a model for int8 (static post-training quantisation) and write the
     /// quantised model file.
     Calibrate(CalibrateArgs),
+    /// Per-layer int8 sensitivity: each convolution quantised alone (all others in f32):
+    /// the SQNR of its output and the descriptor cosine to f32; and the whole int8
+    /// model's cosine with only that layer in float. Sorted by the latter, most helpful
+    /// first (what --auto-keep K keeps).
+    QuantReport(QuantReportArgs),
+}
+
+/// On-the-fly int8 calibration for `embed`, `bench` and `eval`.
+#[derive(Args)]
+struct CalibFlags {
+    /// With --precision int8: calibrate on these images first (a directory of PNGs or
+    /// a safetensors file with an `input` tensor, as for `calibrate`) instead of
+    /// needing a quantised model file; replaces a quantised file's own tables.
+    #[arg(long)]
+    calib: Option<PathBuf>,
+    /// Calibration images to use (with --calib).
+    #[arg(long, default_value_t = 64, requires = "calib")]
+    calib_samples: usize,
+    /// Activation range method (with --calib): mse, minmax, percentile[:P], kl.
+    #[arg(long, default_value = "mse", requires = "calib")]
+    calib_method: String,
+    /// Keep K layers in float: the K whose move to float helps the descriptor most
+    /// (`quant-report`'s first K rows on up to 16 of the calibration images); with
+    /// --calib, or a built-in bench model.
+    #[arg(long, default_value_t = 0)]
+    auto_keep: usize,
+}
+
+#[derive(Args)]
+struct QuantReportArgs {
+    /// Weight file (.safetensors); a quantised file is recalibrated.
+    #[arg(long)]
+    model: PathBuf,
+    /// Calibration images: a directory of PNGs or a safetensors file with an `input`
+    /// tensor [N, C, H, W].
+    #[arg(long)]
+    images: PathBuf,
+    /// Calibration images to use.
+    #[arg(long, default_value_t = 64)]
+    samples: usize,
+    /// Activation range method: mse, minmax, percentile[:P], kl.
+    #[arg(long, default_value = "mse")]
+    method: String,
+    /// Images the layers are measured on (default: the calibration images).
+    #[arg(long)]
+    eval_images: Option<PathBuf>,
+    /// Evaluation images to use (evenly spaced); each costs one run per layer.
+    #[arg(long, default_value_t = 16)]
+    eval_samples: usize,
+    /// Print only the N worst layers.
+    #[arg(long)]
+    top: Option<usize>,
+    /// Print one JSON object (keys: samples, quantised_layers, full_cosine,
+    /// floor_cosine, layers: [{name, kind, macs, sqnr_db, cosine, min_cosine,
+    /// keep_float_cosine}]).
+    #[arg(long)]
+    json: bool,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 #[derive(Args)]
@@ -67,6 +127,10 @@ struct CalibrateArgs {
     /// Layers (convolution names) to keep in float, comma-separated.
     #[arg(long, value_delimiter = ',')]
     keep_float: Vec<String>,
+    /// Also keep K layers in float: the K whose move to float helps the descriptor most
+    /// (`quant-report`'s first K rows on up to 16 of the calibration images).
+    #[arg(long, default_value_t = 0)]
+    auto_keep: usize,
     /// Output file (default: MODEL with `.int8.safetensors`).
     #[arg(long)]
     output: Option<PathBuf>,
@@ -118,6 +182,8 @@ struct EvalArgs {
     /// Numeric precision.
     #[arg(long, default_value = "f32")]
     precision: String,
+    #[command(flatten)]
+    calib: CalibFlags,
     /// split: database = frames [0, N), queries = frames >= N + gap (BEVPlace's KITTI
     /// regime); online: each frame searches all frames older than --exclusion (loop closure).
     #[arg(long, default_value = "split")]
@@ -190,6 +256,8 @@ struct EmbedArgs {
     /// Numeric precision.
     #[arg(long, default_value = "f32")]
     precision: String,
+    #[command(flatten)]
+    calib: CalibFlags,
 }
 
 #[derive(Args)]
@@ -202,9 +270,12 @@ struct BenchArgs {
     arch: Vec<String>,
     /// Precision(s), comma-separated: the paper's Table III by default. int8 needs a
     /// calibrated model: the built-in models are calibrated on synthetic BEV-like
-    /// images first; a --model that is not quantised skips int8 (with a note).
+    /// images first (or on --calib); a --model that is not quantised is calibrated on
+    /// --calib, else skips int8 (with a note).
     #[arg(long, value_delimiter = ',', default_value = "f32,f16,int8")]
     precision: Vec<String>,
+    #[command(flatten)]
+    calib: CalibFlags,
     /// Batch sizes, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,32")]
     batch: Vec<usize>,
@@ -235,6 +306,7 @@ pub fn main() -> Result<()> {
         Command::Bev(a) => bev(a),
         Command::Eval(a) => eval(a),
         Command::Calibrate(a) => calibrate(a),
+        Command::QuantReport(a) => quant_report(a),
     }
 }
 
@@ -320,6 +392,7 @@ fn calibrate(a: CalibrateArgs) -> Result<()> {
         weights,
         keep_float: a.keep_float.clone(),
         threads: a.threads.unwrap_or_else(default_threads),
+        auto_keep: a.auto_keep,
     };
     let qm = edgelpr::quant::calibrate(
         &model,
@@ -332,7 +405,7 @@ fn calibrate(a: CalibrateArgs) -> Result<()> {
         },
         &opts,
         &mut |done, total| {
-            eprint!("\redgelpr: statistics {done}/{total} runs");
+            eprint!("\redgelpr: calibration {done}/{total} runs");
             if done == total {
                 eprintln!();
             }
@@ -353,6 +426,156 @@ fn calibrate(a: CalibrateArgs) -> Result<()> {
         out.display(),
         t0.elapsed().as_secs_f64()
     );
+    Ok(())
+}
+
+/// `model` calibrated on `--calib` when given (int8 only); `model` unchanged otherwise.
+fn calibrate_on_the_fly(model: Model, f: &CalibFlags, int8: bool, threads: usize) -> Result<Model> {
+    let Some(path) = &f.calib else {
+        if f.auto_keep > 0 {
+            return Err(Error::input(
+                "--auto-keep needs --calib DIR (or use `edgelpr calibrate --auto-keep K`)",
+            ));
+        }
+        return Ok(model);
+    };
+    if !int8 {
+        return Err(Error::input(format!(
+            "--calib {}: calibration is for --precision int8",
+            path.display()
+        )));
+    }
+    if !path.exists() {
+        return Err(Error::new(
+            ErrorKind::Io,
+            format!("--calib {}: no such file or directory", path.display()),
+        ));
+    }
+    let method: edgelpr::quant::Method = f.calib_method.parse().map_err(Error::input)?;
+    let (data, n, c, h, w) = calibration_images(path, &model, f.calib_samples)?;
+    let t0 = std::time::Instant::now();
+    let qm = edgelpr::quant::calibrate(
+        &model,
+        edgelpr::quant::Images {
+            data: &data,
+            n,
+            c,
+            h,
+            w,
+        },
+        &edgelpr::quant::CalibOptions {
+            method,
+            threads,
+            auto_keep: f.auto_keep,
+            ..Default::default()
+        },
+        &mut |_, _| {},
+    )
+    .map_err(|e| Error::new(e.kind, format!("--calib {}: {}", path.display(), e.message)))?;
+    eprintln!(
+        "edgelpr: calibrated on {n} images of {} with {method} in {:.1} s ({} layers in float{}{})",
+        path.display(),
+        t0.elapsed().as_secs_f64(),
+        qm.keep_float.len(),
+        if qm.keep_float.is_empty() { "" } else { ": " },
+        qm.keep_float.join(", ")
+    );
+    Ok(model.with_quant(qm))
+}
+
+fn quant_report(a: QuantReportArgs) -> Result<()> {
+    let method: edgelpr::quant::Method = a.method.parse().map_err(Error::input)?;
+    let model = Model::load(&a.model)?;
+    let threads = a.threads.unwrap_or_else(default_threads);
+    let t0 = std::time::Instant::now();
+    let (data, n, c, h, w) = calibration_images(&a.images, &model, a.samples)?;
+    let cal = edgelpr::quant::Images {
+        data: &data,
+        n,
+        c,
+        h,
+        w,
+    };
+    let quiet = a.json;
+    let progress = |what: &str, done: usize, total: usize| {
+        if !quiet {
+            eprint!("\redgelpr: {what} {done}/{total}");
+            if done == total {
+                eprintln!();
+            }
+        }
+    };
+    let qm = edgelpr::quant::calibrate(
+        &model,
+        cal,
+        &edgelpr::quant::CalibOptions {
+            method,
+            threads,
+            ..Default::default()
+        },
+        &mut |d, t| progress("statistics runs", d, t),
+    )?;
+    let (eval_data, eval) = match &a.eval_images {
+        Some(p) => {
+            let (d, n, c, h, w) = calibration_images(p, &model, a.eval_samples)?;
+            (d, (n, c, h, w))
+        }
+        None => {
+            let (d, n) = edgelpr::quant::report::subsample(&cal, a.eval_samples);
+            (d, (n, c, h, w))
+        }
+    };
+    let (en, ec, eh, ew) = eval;
+    let report = edgelpr::quant::sensitivity(
+        &qm,
+        edgelpr::quant::Images {
+            data: &eval_data,
+            n: en,
+            c: ec,
+            h: eh,
+            w: ew,
+        },
+        threads,
+        &mut |d, t| progress("variants", d, t),
+    )?;
+    if a.json {
+        println!("{}", report.to_json(a.top));
+        return Ok(());
+    }
+    println!(
+        "model      {} ({}, {} quantised convolutions, activations by {method} over {n} images)",
+        a.model.display(),
+        model.family(),
+        report.layers.len()
+    );
+    println!(
+        "cosine     to f32 over {en} images: all int8 {:.5}; no convolution int8 (adds, pooling, SE in int8) {:.5}",
+        report.full_cosine, report.floor_cosine
+    );
+    println!("time       {:.1} s", t0.elapsed().as_secs_f64());
+    println!();
+    println!(
+        "{:>4}  {:<36} {:<13} {:>8} {:>8} {:>9} {:>9} {:>11}",
+        "rank", "layer", "kind", "MMAC", "SQNR dB", "cosine", "min cos", "kept float"
+    );
+    for (i, l) in report
+        .layers
+        .iter()
+        .take(a.top.unwrap_or(usize::MAX))
+        .enumerate()
+    {
+        println!(
+            "{:>4}  {:<36} {:<13} {:>8.2} {:>8.2} {:>9.5} {:>9.5} {:>11.5}",
+            i + 1,
+            l.name,
+            l.kind,
+            l.macs as f64 / 1e6,
+            l.sqnr_db,
+            l.cosine,
+            l.min_cosine,
+            l.keep_float_cosine
+        );
+    }
     Ok(())
 }
 
@@ -437,8 +660,14 @@ fn inspect(a: InspectArgs) -> Result<()> {
 }
 
 fn embed(a: EmbedArgs) -> Result<()> {
-    check_precision(&a.precision)?;
-    let model = Model::load(&a.model)?;
+    let precision = check_precision(&a.precision)?;
+    let threads = a.threads.unwrap_or_else(default_threads);
+    let model = calibrate_on_the_fly(
+        Model::load(&a.model)?,
+        &a.calib,
+        precision == Precision::Int8,
+        threads,
+    )?;
     let file = WeightFile::open(&a.input)?;
     let name = file.name().to_string();
     let t = file.tensor("input")?;
@@ -457,7 +686,6 @@ fn embed(a: EmbedArgs) -> Result<()> {
     }
     let d = model.descriptor_dim();
     let batch = a.batch.clamp(1, n.max(1));
-    let threads = a.threads.unwrap_or_else(default_threads);
     let per = c * h * w;
     let mut raw = vec![0.0f32; n * d];
     let mut l2 = vec![0.0f32; n * d];
@@ -473,7 +701,7 @@ fn embed(a: EmbedArgs) -> Result<()> {
                 threads,
                 isa: None,
                 keep_taps: false,
-                precision: check_precision(&a.precision)?,
+                precision,
             };
             engine = Some((
                 b,
@@ -515,8 +743,13 @@ fn run_bench(a: BenchArgs) -> Result<()> {
     }
     let threads = a.threads.unwrap_or_else(default_threads);
     let mut models: Vec<(String, Model)> = Vec::new();
+    let int8 = a
+        .precision
+        .iter()
+        .any(|p| p.parse::<Precision>().ok() == Some(Precision::Int8));
     if let Some(path) = &a.model {
-        models.push((path.display().to_string(), Model::load(path)?));
+        let m = calibrate_on_the_fly(Model::load(path)?, &a.calib, int8, threads)?;
+        models.push((path.display().to_string(), m));
     } else {
         let archs = if a.arch.is_empty() {
             vec![
@@ -527,13 +760,11 @@ fn run_bench(a: BenchArgs) -> Result<()> {
         } else {
             a.arch.clone()
         };
-        let int8 = a
-            .precision
-            .iter()
-            .any(|p| p.parse::<Precision>().ok() == Some(Precision::Int8));
         for arch in archs {
             let mut m = Model::synthetic(&arch, 1000, 0x5EED)?;
-            if int8 {
+            if a.calib.calib.is_some() {
+                m = calibrate_on_the_fly(m, &a.calib, int8, threads)?;
+            } else if int8 {
                 // Calibrate the random-weight model on synthetic BEV-like images.
                 let size = a.size.unwrap_or(256);
                 let n = 8;
@@ -549,6 +780,7 @@ fn run_bench(a: BenchArgs) -> Result<()> {
                     },
                     &edgelpr::quant::CalibOptions {
                         threads,
+                        auto_keep: a.calib.auto_keep,
                         ..Default::default()
                     },
                     &mut |_, _| {},
@@ -577,7 +809,7 @@ fn run_bench(a: BenchArgs) -> Result<()> {
         });
         for precision in &a.precision {
             if check_precision(precision)? == Precision::Int8 && model.quant().is_none() {
-                eprintln!("edgelpr: {label}: int8 skipped: not a quantised model (make one with `edgelpr calibrate`)");
+                eprintln!("edgelpr: {label}: int8 skipped: not a quantised model (make one with `edgelpr calibrate`, or pass --calib DIR)");
                 continue;
             }
             for &batch in &a.batch {
@@ -689,8 +921,14 @@ fn bevplace_db_size(spec: &str) -> Option<usize> {
 }
 
 fn eval(a: EvalArgs) -> Result<()> {
-    check_precision(&a.precision)?;
-    let model = Model::load(&a.model)?;
+    let precision = check_precision(&a.precision)?;
+    let threads = a.threads.unwrap_or_else(default_threads);
+    let model = calibrate_on_the_fly(
+        Model::load(&a.model)?,
+        &a.calib,
+        precision == Precision::Int8,
+        threads,
+    )?;
     let storage: Storage = a.storage.parse().map_err(Error::input)?;
     let spec: DatasetSpec = a.dataset.parse().map_err(Error::input)?;
     let dataset =
@@ -740,8 +978,6 @@ fn eval(a: EvalArgs) -> Result<()> {
     let size = a.size.unwrap_or_else(|| model.input_size());
     let norm = InputNorm::from_metadata(model.metadata())
         .map_err(|e| Error::model(format!("{}: {e}", a.model.display())))?;
-    let threads = a.threads.unwrap_or_else(default_threads);
-    let precision = check_precision(&a.precision)?;
     let embedder = ModelEmbedder::new(
         &model,
         EngineOptions {

@@ -292,10 +292,21 @@ impl Executor {
     }
 
     /// Tensor `t`'s values (dense NHWC f32) after a run of a plan built with
-    /// `keep_all`.
+    /// `keep_all`; u8 tensors of an int8 plan come back dequantised.
     pub fn read_tensor(&self, t: crate::ir::TensorId) -> Option<Vec<f32>> {
         let r = self.plan.tensors.iter().find(|(id, _)| *id == t)?.1;
-        Some(self.gather(r))
+        if r.elem != Elem::U8 {
+            return Some(self.gather(r));
+        }
+        let q = *self.plan.tensor_q.get(t)?;
+        let v = r.view;
+        let bytes: &[u8] = bytemuck::cast_slice(&self.arena);
+        let mut out = Vec::with_capacity(v.pixels() * v.c);
+        for p in 0..v.pixels() {
+            let s = r.offset + p * v.stride;
+            out.extend(bytes[s..s + v.c].iter().map(|&b| dequantize(b, q)));
+        }
+        Some(out)
     }
 
     /// Copies named output `name` (an `[n, 1, 1, d]` vector output) into `out` (`n * d`).

@@ -329,6 +329,9 @@ pub struct Plan {
     pub outputs: Vec<(String, Region)>,
     /// Every tensor's region, by tensor id (when [`PlanOptions::keep_all`]).
     pub tensors: Vec<(TensorId, Region)>,
+    /// Quantisation parameters by tensor id, so that u8 tensors of an int8 plan built
+    /// with [`PlanOptions::keep_all`] read back dequantised (empty otherwise).
+    pub tensor_q: Vec<QParams>,
     /// Named taps (when [`PlanOptions::keep_taps`]).
     pub taps: Vec<(String, Region)>,
     /// Sum of all activation buffer sizes without reuse, in bytes (for reports).
@@ -823,6 +826,10 @@ fn build_plan_inner(
                 .collect()
         } else {
             Vec::new()
+        },
+        tensor_q: match q {
+            Some((l, _)) if opts.keep_all => l.qp.clone(),
+            _ => Vec::new(),
         },
         steps,
         arena_len,

@@ -5,9 +5,11 @@ pub mod calib;
 pub mod collect;
 pub mod qmodel;
 pub mod qplan;
+pub mod report;
 
 pub use calib::{Histogram, Method, QParams};
 pub use collect::Images;
 pub use qmodel::{
     calibrate, int8_graph, quantised_file, save, CalibOptions, QLayer, QuantModel, WeightScales,
 };
+pub use report::{most_sensitive, sensitivity, LayerSensitivity, SensitivityReport};

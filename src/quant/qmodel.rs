@@ -90,7 +90,14 @@ pub struct CalibOptions {
     pub keep_float: Vec<String>,
     /// Threads for the f32 statistics runs.
     pub threads: usize,
+    /// Also keep this many more layers in float: the first rows of the
+    /// [`super::report`] on (up to [`AUTO_KEEP_IMAGES`] of) the calibration images,
+    /// whose move to float helps the descriptor most.
+    pub auto_keep: usize,
 }
+
+/// Calibration images the `auto_keep` sensitivity ranking evaluates on (evenly spaced).
+pub const AUTO_KEEP_IMAGES: usize = 16;
 
 /// The int8 graph of an optimised graph: every convolution with a fused residual
 /// becomes `conv` (no activation) into a new tensor `<name>.preadd`, then
@@ -138,8 +145,9 @@ fn find(p: &mut [usize], mut x: usize) -> usize {
     x
 }
 
-/// Calibrates `model` on `images`: statistics, ranges, shared ranges, weights.
-/// `progress(done, total)` as in [`collect_stats_graph`].
+/// Calibrates `model` on `images`: statistics, ranges, shared ranges, weights, and with
+/// `opts.auto_keep` the sensitivity ranking that moves the worst layers to float.
+/// `progress(done, total)` as in [`collect_stats_graph`], then once per ranked variant.
 pub fn calibrate(
     model: &Model,
     images: Images,
@@ -166,7 +174,31 @@ pub fn calibrate(
             )));
         }
     }
-    let stats = collect_stats_graph(&g, images, opts.threads.max(1), progress)?;
+    let convs = g
+        .nodes
+        .iter()
+        .filter(|n| matches!(n.op, Op::Conv(_)) && !opts.keep_float.contains(&n.name))
+        .count();
+    if opts.auto_keep > convs {
+        return Err(Error::input(format!(
+            "--auto-keep {}: the model has only {convs} convolutions to quantise{}",
+            opts.auto_keep,
+            if opts.keep_float.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    " besides the {} kept by --keep-float",
+                    opts.keep_float.len()
+                )
+            }
+        )));
+    }
+    // Ranking runs `layers + 2` variants after the `2 n` statistics runs.
+    let extra = if opts.auto_keep > 0 { convs + 2 } else { 0 };
+    let stats_total = 2 * images.n;
+    let stats = collect_stats_graph(&g, images, opts.threads.max(1), &mut |d, _| {
+        progress(d, stats_total + extra)
+    })?;
     let nt = g.tensors.len();
     let mut act: Vec<QParams> = (0..nt)
         .map(|t| match &stats.hist[t] {
@@ -229,7 +261,7 @@ pub fn calibrate(
             );
         }
     }
-    Ok(QuantModel {
+    let mut qm = QuantModel {
         graph: g,
         act,
         layers,
@@ -237,7 +269,23 @@ pub fn calibrate(
         method: opts.method.to_string(),
         samples: stats.samples,
         weight_scales: opts.weights,
-    })
+    };
+    if opts.auto_keep > 0 {
+        let (data, n) = super::report::subsample(&images, AUTO_KEEP_IMAGES);
+        let eval = Images {
+            data: &data,
+            n,
+            ..images
+        };
+        let report = super::report::sensitivity(&qm, eval, opts.threads, &mut |d, _| {
+            progress(stats_total + d, stats_total + extra)
+        })?;
+        for name in super::report::most_sensitive(&report, opts.auto_keep)? {
+            qm.layers.remove(&name);
+            qm.keep_float.push(name);
+        }
+    }
+    Ok(qm)
 }
 
 /// Per-output-channel symmetric s8 quantisation of `w` (`oc` rows).
