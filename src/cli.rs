@@ -420,9 +420,11 @@ fn calibrate(a: CalibrateArgs) -> Result<()> {
     });
     edgelpr::quant::save(&src, &model, &qm, &out)?;
     eprintln!(
-        "edgelpr: {} int8 layers, {} kept in float, written to {} in {:.1} s",
+        "edgelpr: {} int8 layers, {} kept in float{}{}, written to {} in {:.1} s",
         qm.layers.len(),
         qm.keep_float.len(),
+        if qm.keep_float.is_empty() { "" } else { ": " },
+        qm.keep_float.join(", "),
         out.display(),
         t0.elapsed().as_secs_f64()
     );
@@ -473,7 +475,7 @@ fn calibrate_on_the_fly(model: Model, f: &CalibFlags, int8: bool, threads: usize
     )
     .map_err(|e| Error::new(e.kind, format!("--calib {}: {}", path.display(), e.message)))?;
     eprintln!(
-        "edgelpr: calibrated on {n} images of {} with {method} in {:.1} s ({} layers in float{}{})",
+        "edgelpr: calibrated on {n} images of {} with {method} in {:.1} s ({} in float{}{})",
         path.display(),
         t0.elapsed().as_secs_f64(),
         qm.keep_float.len(),

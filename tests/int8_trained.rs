@@ -61,16 +61,32 @@ fn recall1(model: &Model, precision: Precision, ds: &Dataset, norm: InputNorm) -
 }
 
 fn run(file: &str, keep_float: &[&str], min_r1: f64, min_cos: f64) {
-    run_with(file, keep_float, quant::Method::default(), min_r1, min_cos)
+    run_with(
+        file,
+        keep_float,
+        quant::Method::default(),
+        0,
+        min_r1,
+        min_cos,
+    );
 }
 
-fn run_with(file: &str, keep_float: &[&str], method: quant::Method, min_r1: f64, min_cos: f64) {
+/// Calibrates, checks R@1 and the mean cosine to f32 on 06 against the bounds, and
+/// returns them (`None` when the shared data is absent).
+fn run_with(
+    file: &str,
+    keep_float: &[&str],
+    method: quant::Method,
+    auto_keep: usize,
+    min_r1: f64,
+    min_cos: f64,
+) -> Option<(f64, f64)> {
     let t = "int8_trained";
     let (Some(data), Some(trained)) = (
         shared("EDGELPR_DATA", "data", t),
         shared("EDGELPR_TRAINED", "trained", t),
     ) else {
-        return;
+        return None;
     };
     let model = Model::load(trained.join(file)).unwrap_or_else(|e| panic!("{e}"));
     let norm = InputNorm::from_metadata(model.metadata()).unwrap();
@@ -91,12 +107,14 @@ fn run_with(file: &str, keep_float: &[&str], method: quant::Method, min_r1: f64,
             threads: 2,
             method,
             keep_float: keep_float.iter().map(|s| s.to_string()).collect(),
+            auto_keep,
             ..Default::default()
         },
         &mut |_, _| {},
     )
     .unwrap();
     let secs = t0.elapsed().as_secs_f64();
+    let kept = qm.keep_float.clone();
     let q = model.clone().with_quant(qm);
     // Mean cosine over every 4th frame of 06.
     let frames: Vec<PathBuf> = pngs(&data.join("kitti_bev/06/imgs"))
@@ -145,10 +163,11 @@ fn run_with(file: &str, keep_float: &[&str], method: quant::Method, min_r1: f64,
     let r_f = recall1(&model, Precision::F32, &ds, norm);
     let r_q = recall1(&q, Precision::Int8, &ds, norm);
     println!(
-        "{file} ({method}, keep-float {keep_float:?}): calibration {secs:.1} s; KITTI 06 R@1 f32 {r_f:.4} int8 {r_q:.4}; int8 vs f32 cosine mean {mean_cos:.4} min {worst:.4} over {n} frames"
+        "{file} ({method}, auto-keep {auto_keep}, in float {kept:?}): calibration {secs:.1} s; KITTI 06 R@1 f32 {r_f:.4} int8 {r_q:.4}; int8 vs f32 cosine mean {mean_cos:.4} min {worst:.4} over {n} frames"
     );
     assert!(r_q >= min_r1, "{file}: int8 R@1 {r_q}");
     assert!(mean_cos >= min_cos, "{file}: mean cosine {mean_cos}");
+    Some((r_q, mean_cos))
 }
 
 #[test]
@@ -171,7 +190,36 @@ fn method_sweep() {
         "mobilenet_v3_large_kitti00.safetensors",
     ] {
         for m in ["mse", "minmax", "percentile", "percentile:99.9", "kl"] {
-            run_with(file, &[], m.parse().unwrap(), 0.0, 0.0);
+            run_with(file, &[], m.parse().unwrap(), 0, 0.0, 0.0);
+        }
+    }
+}
+
+/// `--auto-keep 2` on the MobileNetV3: the two layers the sensitivity report (on 16 of
+/// the 05 calibration frames) ranks first move to float, and the mean cosine to f32 on
+/// 06 must rise over all-int8 (R@1, over 270 queries, is too coarse to order them).
+#[test]
+fn trained_mobilenet_v3_auto_keep_raises_the_cosine_on_kitti06() {
+    let file = "mobilenet_v3_large_kitti00.safetensors";
+    let m = quant::Method::default();
+    let Some((_, c0)) = run_with(file, &[], m, 0, 0.80, 0.95) else {
+        return;
+    };
+    let (_, c2) = run_with(file, &[], m, 2, 0.79, 0.95).expect("data was found above");
+    assert!(c2 > c0, "auto-keep 2: mean cosine {c2} vs all-int8 {c0}");
+}
+
+/// R@1 and cosine on 06 for `--auto-keep` 0, 1, 2, 4 on both models (prints only):
+/// `cargo test --release --test int8_trained auto_keep_sweep -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn auto_keep_sweep() {
+    for file in [
+        "shufflenet_v2_kitti00.safetensors",
+        "mobilenet_v3_large_kitti00.safetensors",
+    ] {
+        for k in [0, 1, 2, 4] {
+            run_with(file, &[], quant::Method::default(), k, 0.0, 0.0);
         }
     }
 }
