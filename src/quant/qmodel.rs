@@ -146,7 +146,8 @@ fn find(p: &mut [usize], mut x: usize) -> usize {
 }
 
 /// Calibrates `model` on `images`: statistics, ranges, shared ranges, weights, and with
-/// `opts.auto_keep` the sensitivity ranking that moves the worst layers to float.
+/// `opts.auto_keep` the sensitivity ranking that moves to float the layers whose move
+/// helps the descriptor most.
 /// `progress(done, total)` as in [`collect_stats_graph`], then once per ranked variant.
 pub fn calibrate(
     model: &Model,
