@@ -7,11 +7,13 @@
 //!
 //! For each tile of `MR` output pixels the kernel gathers the tile's A rows (`MR x K`,
 //! one `icg` run per tap, a zero run where the tap falls in the padding) into a
-//! per-call buffer, then sweeps every panel of output channels over it: f16 for the
-//! native path (which broadcasts from it), widened to f32 for the f32-compute paths,
-//! so the gather (and widening) is paid once per pixel tile, not once per panel. The
-//! native path's half accumulation is chunked exactly as in GEMM ([`KC_F16`] steps of
-//! the full K, across tap boundaries).
+//! per-call buffer, then sweeps every panel of output channels over it, so the gather
+//! (and widening) is paid once per pixel tile, not once per panel. The f32-compute
+//! paths widen while gathering and run the f32 convolution's tile driver and
+//! microkernels with f16 panels (`gemm_f32::run_tiles`, L2 panel blocking, 14x32 /
+//! 6x16 / 4x8 tiles); the native path keeps the tile in f16 and broadcasts from it,
+//! its half accumulation chunked exactly as in GEMM ([`KC_F16`] steps of the full K,
+//! across tap boundaries).
 
 // Kernel signatures mirror the f32 kernels: raw slices, views, strides, a range.
 #![allow(clippy::too_many_arguments)]
@@ -21,7 +23,9 @@
 #![allow(clippy::incompatible_msrv)]
 
 use crate::epilogue_f16::EpilogueF16;
-use crate::gemm_f16::{row_block, ARows, PackedBF16, KC_F16};
+use crate::gemm_f16::{family_for, tile_out_f16, PackedBF16, KC_F16};
+use crate::gemm_f32::run_tiles;
+use crate::ukernel_f32::MAX_MR;
 use crate::isa_f16::HalfPath;
 use crate::{ConvGeom, Nhwc};
 use half::f16;
@@ -120,77 +124,98 @@ pub fn conv2d_igemm_f16(
         out.len() >= (npix - 1) * out_view.stride + out_view.c,
         "conv_f16 output too short"
     );
-    ep.check(npix, w.oc());
+    let out_all = tile_out_f16(ep, npix, w.oc(), out.as_mut_ptr(), out_view.stride);
     let icg = w.icg;
     let taps = g.kh * g.kw;
     let kk = taps * icg;
-    let mr = PackedBF16::mr_for(path);
-    let native = path == HalfPath::Avx512Fp16;
-    let mut a16 = vec![f16::ZERO; if native { mr * kk } else { 0 }];
-    let mut a32 = vec![0f32; if native { 0 } else { mr * kk }];
-    let op = out.as_mut_ptr();
-    let mut i = 0;
-    while i < npix {
-        let rows = (npix - i).min(mr);
-        for (gi, packed) in w.packed.iter().enumerate() {
-            let ic0 = gi * icg;
-            for r in 0..rows {
-                let q = pixels.start + i + r;
-                let (b, rem) = (q / (oh * ow), q % (oh * ow));
-                let (oy, ox) = (rem / ow, rem % ow);
-                for ky in 0..g.kh {
-                    let iy = (oy * g.sh + ky * g.dh) as isize - g.ph as isize;
-                    for kx in 0..g.kw {
-                        let ix = (ox * g.sw + kx * g.dw) as isize - g.pw as isize;
-                        let dst = r * kk + (ky * g.kw + kx) * icg;
-                        let inside = iy >= 0
-                            && ix >= 0
-                            && (iy as usize) < in_view.h
-                            && (ix as usize) < in_view.w;
-                        let src = if inside {
-                            let at = ((b * in_view.h + iy as usize) * in_view.w + ix as usize)
-                                * in_view.stride
-                                + ic0;
-                            Some(&input[at..at + icg])
-                        } else {
-                            None
-                        };
-                        match (native, src) {
-                            (true, Some(s)) => a16[dst..dst + icg].copy_from_slice(s),
-                            (true, None) => a16[dst..dst + icg].fill(f16::ZERO),
-                            (false, Some(s)) => {
-                                crate::convert_f16::f16_to_f32(path, s, &mut a32[dst..dst + icg])
-                            }
-                            (false, None) => a32[dst..dst + icg].fill(0.0),
-                        }
-                    }
+    // Hands output pixel `q`'s A row (`K` values, tap-major) to `put`, one tap at a
+    // time: `put(offset in the row, Some(icg input values))`, or `None` in the padding.
+    let gather = |q: usize, ic0: usize, put: &mut dyn FnMut(usize, Option<&[f16]>)| {
+        let (b, rem) = (q / (oh * ow), q % (oh * ow));
+        let (oy, ox) = (rem / ow, rem % ow);
+        for ky in 0..g.kh {
+            let iy = (oy * g.sh + ky * g.dh) as isize - g.ph as isize;
+            for kx in 0..g.kw {
+                let ix = (ox * g.sw + kx * g.dw) as isize - g.pw as isize;
+                let dst = (ky * g.kw + kx) * icg;
+                let inside =
+                    iy >= 0 && ix >= 0 && (iy as usize) < in_view.h && (ix as usize) < in_view.w;
+                if inside {
+                    let at = ((b * in_view.h + iy as usize) * in_view.w + ix as usize)
+                        * in_view.stride
+                        + ic0;
+                    put(dst, Some(&input[at..at + icg]));
+                } else {
+                    put(dst, None);
                 }
             }
-            let a = if native {
-                ARows::Half(a16.as_ptr(), kk)
-            } else {
-                ARows::Single(a32.as_ptr(), kk)
-            };
-            // SAFETY: the buffer holds `rows` gathered rows of `K` values in the
-            // path's representation; output and epilogue were checked for `npix`
-            // pixels of `oc` channels and this group's channels end at
-            // `(gi + 1) * ocg <= oc`; the path is supported and matches the packing.
-            unsafe {
-                row_block(
-                    path,
-                    rows,
-                    a,
-                    packed,
-                    KC_F16,
-                    i,
-                    gi * w.ocg,
-                    ep,
-                    op,
-                    out_view.stride,
-                )
-            };
         }
-        i += rows;
+    };
+    let Some(family) = family_for(path) else {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let mr = PackedBF16::mr_for(path);
+            let mut a16 = vec![f16::ZERO; mr * kk];
+            let mut i = 0;
+            while i < npix {
+                let rows = (npix - i).min(mr);
+                for (gi, packed) in w.packed.iter().enumerate() {
+                    for r in 0..rows {
+                        let row = &mut a16[r * kk..(r + 1) * kk];
+                        gather(pixels.start + i + r, gi * icg, &mut |d, src| match src {
+                            Some(s) => row[d..d + icg].copy_from_slice(s),
+                            None => row[d..d + icg].fill(f16::ZERO),
+                        });
+                    }
+                    // SAFETY: the buffer holds `rows` gathered rows of `K` halves;
+                    // output and epilogue were checked for `npix` pixels of `oc`
+                    // channels and this group's channels end at `(gi + 1) * ocg <= oc`;
+                    // the path is supported and matches the packing.
+                    unsafe {
+                        crate::gemm_f16::row_block_fp16(
+                            rows,
+                            a16.as_ptr(),
+                            kk,
+                            packed,
+                            KC_F16,
+                            i,
+                            gi * w.ocg,
+                            ep,
+                            out_all.c,
+                            out_view.stride,
+                        )
+                    };
+                }
+                i += rows;
+            }
+        }
+        return;
+    };
+    let mr = family.mr();
+    let mut a32 = vec![0f32; mr * kk];
+    let mut ptrs = [std::ptr::null::<f32>(); MAX_MR];
+    for (gi, packed) in w.packed.iter().enumerate() {
+        let og = out_all.shifted(gi * w.ocg);
+        let fill = |i0: usize, rows: usize, ptrs: &mut [*const f32]| {
+            for r in 0..rows {
+                let row = &mut a32[r * kk..(r + 1) * kk];
+                gather(pixels.start + i0 + r, gi * icg, &mut |d, src| match src {
+                    Some(s) => crate::convert_f16::f16_to_f32(path, s, &mut row[d..d + icg]),
+                    None => row[d..d + icg].fill(0.0),
+                });
+            }
+            let base = a32.as_ptr();
+            for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
+                *p = base.wrapping_add(r * kk);
+            }
+        };
+        // SAFETY: `family` runs on this CPU (path asserted) and matches the packing;
+        // each row pointer addresses `K` gathered values of `a32`, rewritten only by
+        // the next `fill`, after the tiles that read them; `tile_out_f16` checked bias
+        // and residual for `npix` rows of `oc` channels, and group `gi` shifts them
+        // (and `out`) by `gi * ocg` channels, so its `ocg` columns stay inside; `out`
+        // is a unique borrow of `npix` rows at stride `out_view.stride`.
+        unsafe { run_tiles(family, npix, &packed.view(), 1, kk, &og, &mut ptrs, fill) };
     }
 }
 

@@ -145,15 +145,7 @@ pub fn conv2d_igemm_f32(
         );
         let ic0 = gi * icg;
         let ch = gi * w.ocg;
-        let nullable = |q: *const f32| if q.is_null() { q } else { q.wrapping_add(ch) };
-        let og = crate::gemm_f32::TileOut {
-            bias: nullable(out_all.bias),
-            res: nullable(out_all.res),
-            res_stride: out_all.res_stride,
-            act: out_all.act,
-            c: out_all.c.wrapping_add(ch),
-            ldc: out_all.ldc,
-        };
+        let og = out_all.shifted(ch);
         // Output pixel `q` -> (image, top-left input row, top-left input column).
         let origin = |q: usize| {
             let (b, rem) = (q / hw, q % hw);
@@ -203,7 +195,7 @@ pub fn conv2d_igemm_f32(
                     }
                 }
             };
-            unsafe { run_tiles(family, npix, packed, taps, kc, &og, &mut ptrs, fill) };
+            unsafe { run_tiles(family, npix, &packed.view(), taps, kc, &og, &mut ptrs, fill) };
         } else {
             let fill = |i0: usize, rows: usize, ptrs: &mut [*const f32]| {
                 for r in 0..rows {
@@ -221,7 +213,7 @@ pub fn conv2d_igemm_f32(
                     }
                 }
             };
-            unsafe { run_tiles(family, npix, packed, taps, kc, &og, &mut ptrs, fill) };
+            unsafe { run_tiles(family, npix, &packed.view(), taps, kc, &og, &mut ptrs, fill) };
         }
     }
 }

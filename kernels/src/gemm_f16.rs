@@ -9,9 +9,15 @@
 //! | path         | tile  | math                                                     |
 //! |--------------|-------|----------------------------------------------------------|
 //! | `Avx512Fp16` | 8x64  | `vfmadd231ph`, 16 zmm of half accumulators, A broadcast straight from the f16 row |
-//! | `Avx512`     | 8x32  | B `vcvtph2ps` per k, f32 FMA; A rows widened once per row block |
-//! | `F16c`       | 6x16  | as `Avx512` on ymm                                       |
-//! | `Scalar`     | 4x16  | `half` conversions, f32 math                             |
+//! | `Avx512`     | 14x32 | the f32 AVX-512 microkernel, B rows widened by `vcvtph2ps` |
+//! | `F16c`       | 6x16  | the f32 AVX2 microkernel, B rows widened by `vcvtph2ps`  |
+//! | `Scalar`     | 4x8   | the portable f32 microkernel, `half` conversions         |
+//!
+//! The f32-accumulating paths run the f32 GEMM's microkernels and driver
+//! ([`crate::ukernel_f32`] with `f16` elements, the same L2 panel blocking): each tile
+//! of `MR` A rows is widened once into an f32 buffer, then multiplied by every panel
+//! of the block; the epilogue (f32 bias, f16 residual, activation) runs on the f32
+//! accumulators and narrows at the single store.
 //!
 //! **Accumulation.** Half has an 11-bit significand: summing K products in half adds
 //! a rounding error of up to half an ulp of the running sum per step, so the error
@@ -30,7 +36,9 @@
 #![allow(clippy::incompatible_msrv)]
 
 use crate::epilogue_f16::{store_row, EpilogueF16};
+use crate::gemm_f32::{run_tiles, Panels, TileOut};
 use crate::isa_f16::HalfPath;
+use crate::ukernel_f32::{Family, MAX_MR};
 use half::f16;
 
 /// Half-precision accumulation chunk of the native path: at most this many products
@@ -60,8 +68,9 @@ pub(crate) const MR_MAX: usize = 8;
 pub(crate) const NR_MAX: usize = 64;
 
 /// B (`k x n`) packed into `ceil(n / nr)` f16 panels, each `k x nr`, row-major,
-/// zero-padded; `nr` depends on the path it was packed for.
-#[derive(Clone, Debug)]
+/// zero-padded; `nr` depends on the path it was packed for. Panel 0 starts at
+/// `data[offset]`, on a 64-byte boundary (a 32-wide half row is one cache line).
+#[derive(Debug)]
 pub struct PackedBF16 {
     /// Reduction length.
     pub k: usize,
@@ -71,26 +80,58 @@ pub struct PackedBF16 {
     pub nr: usize,
     /// The path this packing is laid out for.
     pub path: HalfPath,
-    /// `panels * k * nr` halves.
+    /// `offset` padding halves, then `panels * k * nr` packed halves.
     pub data: Vec<f16>,
+    /// Index of panel 0 in `data`.
+    pub offset: usize,
+}
+
+/// A zeroed buffer of `len` halves whose element `offset` is 64-byte aligned.
+fn aligned_zeros(len: usize) -> (Vec<f16>, usize) {
+    let mut data = vec![f16::ZERO; len + 31];
+    let offset = data.as_ptr().align_offset(64).min(31);
+    data.truncate(offset + len);
+    (data, offset)
+}
+
+impl Clone for PackedBF16 {
+    fn clone(&self) -> PackedBF16 {
+        let len = self.data.len() - self.offset;
+        let (mut data, offset) = aligned_zeros(len);
+        data[offset..].copy_from_slice(&self.data[self.offset..]);
+        PackedBF16 {
+            data,
+            offset,
+            ..*self
+        }
+    }
+}
+
+/// The f32 microkernel family an f32-accumulating path runs on (`None` for the
+/// native half path, which has its own kernel).
+pub(crate) fn family_for(path: HalfPath) -> Option<Family> {
+    match path {
+        HalfPath::Scalar => Some(Family::Scalar),
+        HalfPath::F16c => Some(Family::Avx2),
+        HalfPath::Avx512 => Some(Family::Avx512),
+        HalfPath::Avx512Fp16 => None,
+    }
 }
 
 impl PackedBF16 {
     /// Panel width of a path's microkernel.
     pub fn nr_for(path: HalfPath) -> usize {
-        match path {
-            HalfPath::Scalar | HalfPath::F16c => 16,
-            HalfPath::Avx512 => 32,
-            HalfPath::Avx512Fp16 => 64,
+        match family_for(path) {
+            Some(f) => f.nr(),
+            None => 64,
         }
     }
 
     /// Tile height of a path's microkernel.
     pub fn mr_for(path: HalfPath) -> usize {
-        match path {
-            HalfPath::Scalar => 4,
-            HalfPath::F16c => 6,
-            HalfPath::Avx512 | HalfPath::Avx512Fp16 => 8,
+        match family_for(path) {
+            Some(f) => f.mr(),
+            None => MR_MAX,
         }
     }
 
@@ -103,11 +144,12 @@ impl PackedBF16 {
     ) -> PackedBF16 {
         let nr = Self::nr_for(path);
         let panels = n.div_ceil(nr);
-        let mut data = vec![f16::ZERO; panels * k * nr];
+        let (mut data, offset) = aligned_zeros(panels * k * nr);
+        let packed = &mut data[offset..];
         for p in 0..panels {
             for kk in 0..k {
                 for j in 0..nr.min(n - p * nr) {
-                    data[(p * k + kk) * nr + j] = f16::from_f32(b(kk, p * nr + j));
+                    packed[(p * k + kk) * nr + j] = f16::from_f32(b(kk, p * nr + j));
                 }
             }
         }
@@ -117,6 +159,7 @@ impl PackedBF16 {
             nr,
             path,
             data,
+            offset,
         }
     }
 
@@ -134,17 +177,44 @@ impl PackedBF16 {
     /// Panel `p` (`k * nr` halves).
     #[inline]
     pub fn panel(&self, p: usize) -> &[f16] {
-        &self.data[p * self.k * self.nr..(p + 1) * self.k * self.nr]
+        let len = self.k * self.nr;
+        &self.data[self.offset + p * len..self.offset + (p + 1) * len]
+    }
+
+    /// The panels as the f32 tile driver sees them (checked to hold every panel).
+    pub(crate) fn view(&self) -> Panels<'_, f16> {
+        let data = &self.data[self.offset..];
+        assert_eq!(data.len(), self.panels() * self.k * self.nr, "PackedBF16 length");
+        Panels {
+            k: self.k,
+            n: self.n,
+            nr: self.nr,
+            data,
+        }
     }
 }
 
-/// Where a row block's A rows live: f16 (native path) or already widened to f32.
-#[derive(Clone, Copy)]
-pub(crate) enum ARows {
-    /// Row `r` at `ptr + r * lda`, `k` halves.
-    Half(*const f16, usize),
-    /// Row `r` at `ptr + r * lda`, `k` f32.
-    Single(*const f32, usize),
+/// Checks an f16 epilogue against a `rows x n` output and returns its raw form.
+pub(crate) fn tile_out_f16(
+    ep: &EpilogueF16,
+    rows: usize,
+    n: usize,
+    c: *mut f16,
+    ldc: usize,
+) -> TileOut<f16> {
+    ep.check(rows, n);
+    let (res, res_stride) = match ep.residual {
+        Some((r, rs)) => (r.as_ptr(), rs),
+        None => (std::ptr::null(), 0),
+    };
+    TileOut {
+        bias: ep.bias.map_or(std::ptr::null(), |b| b.as_ptr()),
+        res,
+        res_stride,
+        act: ep.act,
+        c,
+        ldc,
+    }
 }
 
 type Tile = [[f32; NR_MAX]; MR_MAX];
@@ -165,116 +235,11 @@ macro_rules! by_rows {
     };
 }
 
-/// Portable microkernel: `acc[r][..16] = sum_kk a[r][kk] * panel[kk][..16]`.
-///
-/// # Safety
-/// `a + r * lda` readable for `k` values for `r < R`; `b` readable for `16 * k`.
-unsafe fn ukr_scalar<const R: usize>(
-    k: usize,
-    a: *const f32,
-    lda: usize,
-    b: *const f16,
-    acc: &mut Tile,
-) {
-    let mut c = [[0f32; 16]; R];
-    for kk in 0..k {
-        let mut bw = [0f32; 16];
-        for (j, v) in bw.iter_mut().enumerate() {
-            // SAFETY: `kk < k`, `j < 16`: inside the panel (caller).
-            *v = unsafe { *b.add(kk * 16 + j) }.to_f32();
-        }
-        for (r, cr) in c.iter_mut().enumerate() {
-            // SAFETY: `r < R`, `kk < k` (caller).
-            let x = unsafe { *a.add(r * lda + kk) };
-            for j in 0..16 {
-                cr[j] += x * bw[j];
-            }
-        }
-    }
-    for r in 0..R {
-        acc[r][..16].copy_from_slice(&c[r]);
-    }
-}
-
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::Tile;
     use half::f16;
     use std::arch::x86_64::*;
-
-    /// F16C microkernel, 16 columns (2 ymm) x R rows of f32 accumulators.
-    ///
-    /// # Safety
-    /// As [`super::ukr_scalar`]; AVX2/FMA/F16C available.
-    #[target_feature(enable = "avx2,fma,f16c")]
-    pub unsafe fn ukr_f16c<const R: usize>(
-        k: usize,
-        a: *const f32,
-        lda: usize,
-        b: *const f16,
-        acc: &mut Tile,
-    ) {
-        let mut c0 = [_mm256_setzero_ps(); R];
-        let mut c1 = [_mm256_setzero_ps(); R];
-        for kk in 0..k {
-            // SAFETY: row `kk` of the panel (16 halves) and A element `(r, kk)` are
-            // readable (caller).
-            unsafe {
-                let bp = b.add(kk * 16) as *const __m128i;
-                let b0 = _mm256_cvtph_ps(_mm_loadu_si128(bp));
-                let b1 = _mm256_cvtph_ps(_mm_loadu_si128(bp.add(1)));
-                for r in 0..R {
-                    let x = _mm256_broadcast_ss(&*a.add(r * lda + kk));
-                    c0[r] = _mm256_fmadd_ps(x, b0, c0[r]);
-                    c1[r] = _mm256_fmadd_ps(x, b1, c1[r]);
-                }
-            }
-        }
-        for r in 0..R {
-            // SAFETY: `acc[r]` holds 64 f32.
-            unsafe {
-                _mm256_storeu_ps(acc[r].as_mut_ptr(), c0[r]);
-                _mm256_storeu_ps(acc[r].as_mut_ptr().add(8), c1[r]);
-            }
-        }
-    }
-
-    /// AVX-512F microkernel, 32 columns (2 zmm) x R rows of f32 accumulators.
-    ///
-    /// # Safety
-    /// As [`super::ukr_scalar`] with 32-wide panels; AVX-512F available.
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    pub unsafe fn ukr_avx512<const R: usize>(
-        k: usize,
-        a: *const f32,
-        lda: usize,
-        b: *const f16,
-        acc: &mut Tile,
-    ) {
-        let mut c0 = [_mm512_setzero_ps(); R];
-        let mut c1 = [_mm512_setzero_ps(); R];
-        for kk in 0..k {
-            // SAFETY: row `kk` of the panel (32 halves) and A element `(r, kk)` are
-            // readable (caller).
-            unsafe {
-                let bp = b.add(kk * 32) as *const __m256i;
-                let b0 = _mm512_cvtph_ps(_mm256_loadu_si256(bp));
-                let b1 = _mm512_cvtph_ps(_mm256_loadu_si256(bp.add(1)));
-                for r in 0..R {
-                    let x = _mm512_set1_ps(*a.add(r * lda + kk));
-                    c0[r] = _mm512_fmadd_ps(x, b0, c0[r]);
-                    c1[r] = _mm512_fmadd_ps(x, b1, c1[r]);
-                }
-            }
-        }
-        for r in 0..R {
-            // SAFETY: `acc[r]` holds 64 f32.
-            unsafe {
-                _mm512_storeu_ps(acc[r].as_mut_ptr(), c0[r]);
-                _mm512_storeu_ps(acc[r].as_mut_ptr().add(16), c1[r]);
-            }
-        }
-    }
 
     /// Widens the 32 half lanes of `v` and stores (or adds) them to `dst[..32]`.
     #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512vl")]
@@ -348,19 +313,20 @@ mod x86 {
     }
 }
 
-/// Computes `rows` rows of A times every panel of `b` and stores them through the
-/// epilogue. Row `r` is output pixel `p0 + r` of `c` (row stride `ldc`); panel columns
-/// are output channels `ch_base + ...` (the group's first channel, for grouped conv).
+/// Native path: computes `rows` rows of A (f16, row `r` at `a + r * lda`) times every
+/// panel of `b` and stores them through the epilogue. Row `r` is output pixel `p0 + r`
+/// of `c` (row stride `ldc`); panel columns are output channels `ch_base + ...` (the
+/// group's first channel, for grouped conv).
 ///
 /// # Safety
-/// `rows <= mr_for(path)`; A rows readable for `b.k` values in the representation the
-/// path uses (`Half` for `Avx512Fp16`, `Single` otherwise); `c` writable at
+/// `rows <= MR_MAX`; A rows readable for `b.k` halves; `c` writable at
 /// `(p0 + r) * ldc + ch_base .. + b.n` for `r < rows`; `ep` checked to cover those
-/// pixels and channels; the CPU supports `path` and `b.path == path`.
-pub(crate) unsafe fn row_block(
-    path: HalfPath,
+/// pixels and channels; the CPU supports AVX512-FP16 and `b.path` is `Avx512Fp16`.
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn row_block_fp16(
     rows: usize,
-    a: ARows,
+    a: *const f16,
+    lda: usize,
     b: &PackedBF16,
     kc: usize,
     p0: usize,
@@ -369,36 +335,17 @@ pub(crate) unsafe fn row_block(
     c: *mut f16,
     ldc: usize,
 ) {
+    debug_assert_eq!(b.path, HalfPath::Avx512Fp16);
     let mut acc: Tile = [[0f32; NR_MAX]; MR_MAX];
     let k = b.k;
     for p in 0..b.panels() {
         let panel = b.panel(p).as_ptr();
         let ch0 = p * b.nr;
         let cols = (b.n - ch0).min(b.nr);
-        // SAFETY: forwarded caller contract (A rows, panel size matches the path's nr,
-        // CPU support).
+        // SAFETY: forwarded caller contract (A rows, 64-wide panels, CPU support).
         unsafe {
-            match (path, a) {
-                (HalfPath::Scalar, ARows::Single(ap, lda)) => {
-                    by_rows!(rows, ukr_scalar(k, ap, lda, panel, &mut acc))
-                }
-                #[cfg(target_arch = "x86_64")]
-                (HalfPath::F16c, ARows::Single(ap, lda)) => {
-                    use x86::ukr_f16c;
-                    by_rows!(rows, ukr_f16c(k, ap, lda, panel, &mut acc))
-                }
-                #[cfg(target_arch = "x86_64")]
-                (HalfPath::Avx512, ARows::Single(ap, lda)) => {
-                    use x86::ukr_avx512;
-                    by_rows!(rows, ukr_avx512(k, ap, lda, panel, &mut acc))
-                }
-                #[cfg(target_arch = "x86_64")]
-                (HalfPath::Avx512Fp16, ARows::Half(ap, lda)) => {
-                    use x86::ukr_fp16;
-                    by_rows!(rows, ukr_fp16(k, kc.max(1), ap, lda, panel, &mut acc))
-                }
-                _ => unreachable!("A representation does not match the path"),
-            }
+            use x86::ukr_fp16;
+            by_rows!(rows, ukr_fp16(k, kc.max(1), a, lda, panel, &mut acc))
         }
         let ch = ch_base + ch0;
         for (r, row) in acc.iter().enumerate().take(rows) {
@@ -407,7 +354,7 @@ pub(crate) unsafe fn row_block(
             // (checked by the caller); `c` row `q` is writable at `ch..ch + cols`.
             unsafe {
                 store_row(
-                    path,
+                    HalfPath::Avx512Fp16,
                     row.as_ptr(),
                     cols,
                     ep.bias.map(|bv| bv.as_ptr().add(ch)),
@@ -424,8 +371,8 @@ pub(crate) unsafe fn row_block(
 /// halves); C row `i` at `c[i * ldc]` (`b.n` halves); the residual, if any, is indexed
 /// like C with its own stride. `b` must have been packed for `path`.
 ///
-/// The f32-compute paths widen each block of `MR` A rows once (a `MR * k` f32 buffer
-/// allocated once per call), then reuse it for every panel.
+/// The f32-compute paths widen each tile of `MR` A rows once into an `MR * k` f32
+/// buffer (allocated once per call) that every panel of the block reuses.
 pub fn gemm_f16(
     path: HalfPath,
     m: usize,
@@ -457,60 +404,56 @@ pub fn gemm_f16_kc(
     assert!(lda >= k && ldc >= n, "gemm_f16: stride too small");
     assert_eq!(b.path, path, "gemm_f16: B packed for another path");
     path.assert_supported();
-    if m == 0 {
+    if m == 0 || n == 0 {
         return;
     }
     assert!(a.len() >= (m - 1) * lda + k, "gemm_f16: A too short");
     assert!(c.len() >= (m - 1) * ldc + n, "gemm_f16: C too short");
-    ep.check(m, n);
-    let mr = PackedBF16::mr_for(path);
-    let cp = c.as_mut_ptr();
-    if path == HalfPath::Avx512Fp16 {
-        for i in (0..m).step_by(mr) {
-            let rows = (m - i).min(mr);
+    let out = tile_out_f16(ep, m, n, c.as_mut_ptr(), ldc);
+    let Some(family) = family_for(path) else {
+        #[cfg(target_arch = "x86_64")]
+        for i in (0..m).step_by(MR_MAX) {
+            let rows = (m - i).min(MR_MAX);
             // SAFETY: rows `i..i + rows` of A hold `k` halves each, C and the
-            // epilogue were checked for `m` rows of `n` channels; path supported.
+            // epilogue were checked for `m` rows of `n` channels; path supported and
+            // matching the packing.
             unsafe {
-                row_block(
-                    path,
+                row_block_fp16(
                     rows,
-                    ARows::Half(a.as_ptr().add(i * lda), lda),
+                    a.as_ptr().add(i * lda),
+                    lda,
                     b,
                     kc,
                     i,
                     0,
                     ep,
-                    cp,
+                    out.c,
                     ldc,
                 )
             };
         }
         return;
-    }
+    };
+    let mr = family.mr();
     let mut abuf = vec![0f32; mr * k];
-    for i in (0..m).step_by(mr) {
-        let rows = (m - i).min(mr);
-        for r in 0..rows {
-            let src = &a[(i + r) * lda..(i + r) * lda + k];
-            crate::convert_f16::f16_to_f32(path, src, &mut abuf[r * k..(r + 1) * k]);
-        }
-        // SAFETY: `abuf` holds `rows` widened rows of `k`; C and the epilogue were
-        // checked for `m` rows of `n` channels; path supported.
-        unsafe {
-            row_block(
-                path,
-                rows,
-                ARows::Single(abuf.as_ptr(), k),
-                b,
-                kc,
-                i,
-                0,
-                ep,
-                cp,
-                ldc,
-            )
-        };
-    }
+    let mut ptrs = [std::ptr::null::<f32>(); MAX_MR];
+    // SAFETY: `family` runs on this CPU (the path was asserted supported) and matches
+    // the packing's panel width; `fill` points row `r` at `k` widened values of
+    // `abuf`, rewritten only by the next `fill`, after the tiles that read them;
+    // `tile_out_f16` checked bias and residual; `c` is a unique borrow of `m` rows of
+    // `n` at stride `ldc`.
+    unsafe {
+        run_tiles(family, m, &b.view(), 1, k, &out, &mut ptrs, |i0, rows, ptrs| {
+            for r in 0..rows {
+                let src = &a[(i0 + r) * lda..(i0 + r) * lda + k];
+                crate::convert_f16::f16_to_f32(path, src, &mut abuf[r * k..(r + 1) * k]);
+            }
+            let base = abuf.as_ptr();
+            for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
+                *p = base.wrapping_add(r * k);
+            }
+        })
+    };
 }
 
 /// Scalar reference: `C = f16(epilogue(A * B))` with B row-major `k x n` f32
@@ -621,10 +564,13 @@ mod tests {
 
     #[test]
     fn f16_gemm_matches_reference_over_shapes() {
+        // Rows around every tile height (4, 6, 8, 14), columns and K around every
+        // panel width (8, 16, 32, 64).
+        let ms = [1usize, 2, 3, 5, 6, 7, 8, 13, 14, 15, 29, 100];
         let dims = [1usize, 2, 3, 7, 8, 15, 16, 17, 31, 32, 33, 64, 100];
         let mut case = 0;
         let mut worst: Vec<(HalfPath, f32, (usize, usize, usize))> = Vec::new();
-        for &m in &dims {
+        for &m in &ms {
             for &k in &dims {
                 for &n in &dims {
                     case += 1;
@@ -739,9 +685,19 @@ mod tests {
     #[test]
     fn f16_from_out_in_is_transpose() {
         let w = test_values(6, 1, 1.0); // n=2, k=3
-        let p = PackedBF16::from_out_in(&w, 2, 3, HalfPath::Scalar);
-        assert_eq!(p.panel(0)[0], f16::from_f32(w[0]));
-        assert_eq!(p.panel(0)[1], f16::from_f32(w[3]));
-        assert_eq!(p.panel(0)[16], f16::from_f32(w[1]));
+        for path in HalfPath::ALL {
+            let p = PackedBF16::from_out_in(&w, 2, 3, path);
+            let nr = PackedBF16::nr_for(path);
+            assert_eq!(p.nr, nr);
+            assert_eq!(p.data.len(), p.offset + 3 * nr);
+            assert_eq!(p.panel(0).as_ptr() as usize % 64, 0, "{path}: panels aligned");
+            assert_eq!(p.panel(0)[0], f16::from_f32(w[0]));
+            assert_eq!(p.panel(0)[1], f16::from_f32(w[3]));
+            assert_eq!(p.panel(0)[2], f16::ZERO, "padding columns are zero");
+            assert_eq!(p.panel(0)[nr], f16::from_f32(w[1]));
+            let q = p.clone();
+            assert_eq!(q.panel(0).as_ptr() as usize % 64, 0, "{path}: clone realigned");
+            assert_eq!(q.panel(0), p.panel(0));
+        }
     }
 }

@@ -17,7 +17,7 @@
 //! the target networks a whole-K row tile fits L1 or streams well from L2 (measured in
 //! `benches/gemm.rs`), and an unblocked K keeps the epilogue a single pass.
 
-use crate::ukernel_f32::{run_tile, Family, TileArgs, MAX_MR};
+use crate::ukernel_f32::{run_tile, Family, TileArgs, TileElem, MAX_MR};
 use crate::{Activation, Epilogue, Isa};
 
 /// Bytes of packed B a panel block may take (about half of a 2 MiB L2).
@@ -115,17 +115,66 @@ impl PackedB {
         let len = self.k * self.nr;
         &self.data[self.offset + p * len..self.offset + (p + 1) * len]
     }
+
+    /// The panels as the tile driver sees them.
+    pub(crate) fn view(&self) -> Panels<'_, f32> {
+        Panels {
+            k: self.k,
+            n: self.n,
+            nr: self.nr,
+            data: &self.data[self.offset..],
+        }
+    }
+}
+
+/// Packed B panels of any [`TileElem`]: `ceil(n / nr)` panels of `k x nr`, back to
+/// back from `data[0]`.
+pub(crate) struct Panels<'a, E> {
+    pub k: usize,
+    pub n: usize,
+    pub nr: usize,
+    pub data: &'a [E],
+}
+
+impl<E> Panels<'_, E> {
+    fn count(&self) -> usize {
+        self.n.div_ceil(self.nr)
+    }
 }
 
 /// The output side of a tiled product: where C, bias and residual start for column 0
 /// of `b` (a group's first channel in a grouped convolution).
-pub(crate) struct TileOut {
+pub(crate) struct TileOut<E = f32> {
     pub bias: *const f32,
-    pub res: *const f32,
+    pub res: *const E,
     pub res_stride: usize,
     pub act: Activation,
-    pub c: *mut f32,
+    pub c: *mut E,
     pub ldc: usize,
+}
+
+impl<E> TileOut<E> {
+    /// The same output `ch` columns further right (a group's first channel).
+    pub fn shifted(&self, ch: usize) -> TileOut<E> {
+        let bias = if self.bias.is_null() {
+            self.bias
+        } else {
+            self.bias.wrapping_add(ch)
+        };
+        let res = if self.res.is_null() {
+            self.res
+        } else {
+            self.res.wrapping_add(ch)
+        };
+        TileOut {
+            bias,
+            res,
+            res_stride: self.res_stride,
+            act: self.act,
+            c: self.c.wrapping_add(ch),
+            ldc: self.ldc,
+        }
+    }
 }
 
 /// Runs every `MR x NR` tile of a `rows x b.n` product.
@@ -135,16 +184,17 @@ pub(crate) struct TileOut {
 /// `b.k == taps * kc`.
 ///
 /// # Safety
-/// `family` must run on this CPU and match `b.nr`; the pointers `fill` writes must be
-/// valid as stated; `out.c` (and `out.res`, `out.bias` when non-null) must be valid for
-/// rows `0..rows` (stride `ldc` / `res_stride`) of `b.n` values, C not aliasing inputs.
-pub(crate) unsafe fn run_tiles(
+/// `family` must run on this CPU and match `b.nr`; `b.data` must hold every panel; the
+/// pointers `fill` writes must be valid as stated; `out.c` (and `out.res`, `out.bias`
+/// when non-null) must be valid for rows `0..rows` (stride `ldc` / `res_stride`) of
+/// `b.n` values, C not aliasing inputs.
+pub(crate) unsafe fn run_tiles<E: TileElem>(
     family: Family,
     rows: usize,
-    b: &PackedB,
+    b: &Panels<'_, E>,
     taps: usize,
     kc: usize,
-    out: &TileOut,
+    out: &TileOut<E>,
     ptrs: &mut [*const f32],
     mut fill: impl FnMut(usize, usize, &mut [*const f32]),
 ) {
@@ -152,8 +202,9 @@ pub(crate) unsafe fn run_tiles(
     debug_assert_eq!(b.nr, nr);
     debug_assert_eq!(b.k, taps * kc);
     debug_assert!(ptrs.len() >= taps * mr);
-    let panels = b.panels();
-    let panel_bytes = (b.k * nr * std::mem::size_of::<f32>()).max(1);
+    let panels = b.count();
+    debug_assert!(b.data.len() >= panels * b.k * nr);
+    let panel_bytes = (b.k * nr * std::mem::size_of::<E>()).max(1);
     let block = (L2_B_BYTES / panel_bytes).clamp(1, panels.max(1));
     let mut p0 = 0;
     while p0 < panels {
@@ -164,20 +215,19 @@ pub(crate) unsafe fn run_tiles(
             fill(i0, tr, ptrs);
             for p in p0..p1 {
                 let ch0 = p * nr;
-                let nullable = |q: *const f32, off: usize| {
-                    if q.is_null() {
-                        q
-                    } else {
-                        q.wrapping_add(off)
-                    }
+                let o = out.shifted(ch0);
+                let res = if o.res.is_null() {
+                    o.res
+                } else {
+                    o.res.wrapping_add(i0 * out.res_stride)
                 };
                 let t = TileArgs {
                     taps,
                     kc,
                     a: ptrs.as_ptr(),
-                    b: b.panel(p).as_ptr(),
-                    bias: nullable(out.bias, ch0),
-                    res: nullable(out.res, i0 * out.res_stride + ch0),
+                    b: b.data[p * b.k * nr..].as_ptr(),
+                    bias: o.bias,
+                    res,
                     res_stride: out.res_stride,
                     act: out.act,
                     c: out.c.wrapping_add(i0 * out.ldc + ch0),
@@ -233,7 +283,7 @@ pub fn gemm_f32(
     // at `a[i * lda..i * lda + k]`, in bounds by the asserts above; `tile_out` checked
     // bias and residual; `c` is a unique borrow holding `m` rows of `n` at stride `ldc`.
     unsafe {
-        run_tiles(family, m, b, 1, k, &out, &mut ptrs, |i0, rows, ptrs| {
+        run_tiles(family, m, &b.view(), 1, k, &out, &mut ptrs, |i0, rows, ptrs| {
             for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
                 *p = a.wrapping_add((i0 + r) * lda);
             }

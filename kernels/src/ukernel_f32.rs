@@ -19,9 +19,58 @@
 //! with at most half a panel of columns uses the one-vector variant (`V = 1`), the rest
 //! use masked loads and stores in the epilogue only.
 //!
+//! The same kernels serve the f16 GEMM and convolutions ([`TileElem`] = `f16`): B
+//! panels, residual and C are then IEEE half, widened with `vcvtph2ps` as each B row is
+//! loaded and narrowed with `vcvtps2ph` at the single store; A rows and every
+//! accumulator stay f32 (the f16 drivers widen A once per row tile into a buffer).
+//! The element type is a generic parameter resolved at compile time, so the f32 code
+//! is unchanged by it.
+//!
 //! [`gemm_f32`]: crate::gemm_f32::gemm_f32
 
 use crate::{Activation, Isa};
+use half::f16;
+
+mod sealed {
+    pub trait Sealed {}
+    impl Sealed for f32 {}
+    impl Sealed for half::f16 {}
+}
+
+/// The element type of a microkernel's B panel, residual and C: `f32` or `f16`
+/// (arithmetic is f32 for both).
+pub trait TileElem: Copy + sealed::Sealed + 'static {
+    /// Whether the element is IEEE half (selects the converting loads and stores).
+    const HALF: bool;
+    /// Widens to f32.
+    fn to_f32(self) -> f32;
+    /// Narrows from f32 (round to nearest-even for half).
+    fn from_f32(v: f32) -> Self;
+}
+
+impl TileElem for f32 {
+    const HALF: bool = false;
+    #[inline(always)]
+    fn to_f32(self) -> f32 {
+        self
+    }
+    #[inline(always)]
+    fn from_f32(v: f32) -> f32 {
+        v
+    }
+}
+
+impl TileElem for f16 {
+    const HALF: bool = true;
+    #[inline(always)]
+    fn to_f32(self) -> f32 {
+        f16::to_f32(self)
+    }
+    #[inline(always)]
+    fn from_f32(v: f32) -> f16 {
+        f16::from_f32(v)
+    }
+}
 
 /// Largest MR of any family (sizes the caller's row-pointer arrays).
 pub const MAX_MR: usize = 14;
@@ -98,9 +147,10 @@ impl Family {
     }
 }
 
-/// One tile's operands, as raw pointers (the safe drivers check every extent).
+/// One tile's operands, as raw pointers (the safe drivers check every extent); B, the
+/// residual and C hold `E` values.
 #[derive(Clone, Copy, Debug)]
-pub struct TileArgs {
+pub struct TileArgs<E: TileElem = f32> {
     /// Taps (groups of `kc` reduction steps with their own A rows).
     pub taps: usize,
     /// Reduction steps per tap.
@@ -109,18 +159,18 @@ pub struct TileArgs {
     /// only rows `r < R` are read.
     pub a: *const *const f32,
     /// Start of the B panel: `taps * kc * NR` values.
-    pub b: *const f32,
+    pub b: *const E,
     /// Bias for this tile's columns (`cols` values), or null.
     pub bias: *const f32,
     /// Residual row 0 of this tile at its first column, or null; row `r` at
     /// `res + r * res_stride`, `cols` values each.
-    pub res: *const f32,
+    pub res: *const E,
     /// Residual row stride.
     pub res_stride: usize,
     /// Activation applied last.
     pub act: Activation,
     /// C row 0 of this tile at its first column; row `r` at `c + r * ldc`.
-    pub c: *mut f32,
+    pub c: *mut E,
     /// C row stride.
     pub ldc: usize,
     /// Valid columns, `1..=NR`.
@@ -130,7 +180,7 @@ pub struct TileArgs {
 macro_rules! dispatch_rows {
     ($rows:expr, $v:literal, $kern:ident, $t:expr, [$($r:literal)*]) => {
         match $rows {
-            $($r => $kern::<$r, $v>($t),)*
+            $($r => $kern::<$r, $v, E>($t),)*
             _ => unreachable!("tile rows out of range"),
         }
     };
@@ -144,7 +194,7 @@ macro_rules! dispatch_rows {
 /// extents documented on [`TileArgs`] (reads for `a`, `b`, `bias`, `res`; writes of
 /// `cols` values on each of `rows` rows for `c`).
 #[inline]
-pub unsafe fn run_tile(family: Family, rows: usize, t: &TileArgs) {
+pub unsafe fn run_tile<E: TileElem>(family: Family, rows: usize, t: &TileArgs<E>) {
     match family {
         Family::Scalar => {
             // SAFETY: forwarded contract; the portable kernel needs no CPU feature.
@@ -152,7 +202,8 @@ pub unsafe fn run_tile(family: Family, rows: usize, t: &TileArgs) {
         }
         #[cfg(target_arch = "x86_64")]
         Family::Avx2 => {
-            // SAFETY: forwarded contract, which includes AVX2 + FMA support.
+            // SAFETY: forwarded contract, which includes AVX2 + FMA (+ F16C, which
+            // `Isa::Avx2` requires) support.
             unsafe {
                 if t.cols > 8 {
                     dispatch_rows!(rows, 2, avx2_tile, t, [1 2 3 4 5 6])
@@ -163,7 +214,7 @@ pub unsafe fn run_tile(family: Family, rows: usize, t: &TileArgs) {
         }
         #[cfg(target_arch = "x86_64")]
         Family::Avx512 => {
-            // SAFETY: forwarded contract, which includes AVX-512F support.
+            // SAFETY: forwarded contract, which includes AVX-512F/BW/VL support.
             unsafe {
                 if t.cols > 16 {
                     dispatch_rows!(rows, 2, avx512_tile, t, [1 2 3 4 5 6 7 8 9 10 11 12 13 14])
@@ -183,7 +234,7 @@ pub unsafe fn run_tile(family: Family, rows: usize, t: &TileArgs) {
 /// # Safety
 /// As [`run_tile`] with `R <= 4`, `t.cols <= 8`.
 #[inline(always)]
-unsafe fn scalar_tile<const R: usize, const V: usize>(t: &TileArgs) {
+unsafe fn scalar_tile<const R: usize, const V: usize, E: TileElem>(t: &TileArgs<E>) {
     use wide::f32x8;
     const MR: usize = Family::Scalar.mr();
     const NR: usize = Family::Scalar.nr();
@@ -198,7 +249,7 @@ unsafe fn scalar_tile<const R: usize, const V: usize>(t: &TileArgs) {
         }
         let bt = &panel[tap * t.kc * NR..(tap + 1) * t.kc * NR];
         for (kk, bw) in bt.chunks_exact(NR).enumerate() {
-            let bv = f32x8::new(bw.try_into().expect("chunk of 8"));
+            let bv = f32x8::new(std::array::from_fn(|j| bw[j].to_f32()));
             for (accr, ar) in acc.iter_mut().zip(&a) {
                 *accr = f32x8::splat(ar[kk]).mul_add(bv, *accr);
             }
@@ -221,13 +272,15 @@ unsafe fn scalar_tile<const R: usize, const V: usize>(t: &TileArgs) {
             // SAFETY: residual row `r < R` holds `cols` values (contract).
             let res = unsafe { std::slice::from_raw_parts(t.res.add(r * t.res_stride), cols) };
             for (x, &y) in v.iter_mut().zip(res) {
-                *x += y;
+                *x += y.to_f32();
             }
         }
         t.act.apply_slice(v);
         // SAFETY: C row `r < R` is valid for `cols` writes and aliases no input (contract).
         let out = unsafe { std::slice::from_raw_parts_mut(t.c.add(r * t.ldc), cols) };
-        out.copy_from_slice(v);
+        for (o, &x) in out.iter_mut().zip(v.iter()) {
+            *o = E::from_f32(x);
+        }
     }
 }
 
@@ -240,7 +293,8 @@ mod x86 {
     // into one register per element; iterator chains obscure that.
     #![allow(clippy::needless_range_loop)]
 
-    use super::{Family, TileArgs};
+    use super::{Family, TileArgs, TileElem};
+    use crate::convert_f16::x86::ROUND;
     use crate::Activation;
     use std::arch::x86_64::*;
 
@@ -253,8 +307,8 @@ mod x86 {
     ///
     /// # Safety
     /// As `run_tile` with `R <= 14`, `t.cols <= 16 * V`, and `t.cols > 16` when `V == 2`.
-    #[target_feature(enable = "avx512f,fma")]
-    pub unsafe fn avx512_tile<const R: usize, const V: usize>(t: &TileArgs) {
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,fma")]
+    pub unsafe fn avx512_tile<const R: usize, const V: usize, E: TileElem>(t: &TileArgs<E>) {
         const MR: usize = Family::Avx512.mr();
         const NR: usize = Family::Avx512.nr();
         let mut acc = [[_mm512_setzero_ps(); V]; R];
@@ -270,15 +324,24 @@ mod x86 {
                 for v in 0..V {
                     // SAFETY: the panel has `taps * kc` rows of NR values; `b` is at row
                     // `tap * kc + kk`, and `16 * v + 16 <= NR`.
-                    bv[v] = unsafe { _mm512_loadu_ps(b.add(16 * v)) };
+                    bv[v] = unsafe {
+                        if E::HALF {
+                            _mm512_cvtph_ps(_mm256_loadu_si256(b.add(16 * v) as *const __m256i))
+                        } else {
+                            _mm512_loadu_ps(b.add(16 * v) as *const f32)
+                        }
+                    };
                 }
                 // Prefetch the B row 8 steps ahead (both lines): when the panel comes from
                 // L3 (the 4608-deep ResNet 3x3 at 512 channels) this measured +10-20%; no
                 // change on L2-resident panels. A prefetch never faults, so running past
                 // the panel's end is harmless (and the address is never dereferenced).
+                // A half row is one line.
                 let ahead = b.wrapping_add(8 * NR);
                 _mm_prefetch::<_MM_HINT_T0>(ahead as *const i8);
-                _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(16) as *const i8);
+                if !E::HALF {
+                    _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(16) as *const i8);
+                }
                 for r in 0..R {
                     // SAFETY: row pointer `r < R` is valid for `kc` reads (contract).
                     let x = _mm512_set1_ps(unsafe { *a[r].add(kk) });
@@ -293,10 +356,10 @@ mod x86 {
         // SAFETY: forwarded contract (C, bias and residual extents).
         unsafe {
             match t.act {
-                Activation::None => epilogue512::<R, V, ACT_NONE>(acc, t),
-                Activation::Relu => epilogue512::<R, V, ACT_RELU>(acc, t),
-                Activation::Hardswish => epilogue512::<R, V, ACT_HSWISH>(acc, t),
-                Activation::Hardsigmoid => epilogue512::<R, V, ACT_HSIGMOID>(acc, t),
+                Activation::None => epilogue512::<R, V, ACT_NONE, E>(acc, t),
+                Activation::Relu => epilogue512::<R, V, ACT_RELU, E>(acc, t),
+                Activation::Hardswish => epilogue512::<R, V, ACT_HSWISH, E>(acc, t),
+                Activation::Hardsigmoid => epilogue512::<R, V, ACT_HSIGMOID, E>(acc, t),
             }
         }
     }
@@ -308,11 +371,11 @@ mod x86 {
     ///
     /// # Safety
     /// As [`avx512_tile`].
-    #[target_feature(enable = "avx512f,fma")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,fma")]
     #[inline]
-    unsafe fn epilogue512<const R: usize, const V: usize, const ACT: u8>(
+    unsafe fn epilogue512<const R: usize, const V: usize, const ACT: u8, E: TileElem>(
         mut acc: [[__m512; V]; R],
-        t: &TileArgs,
+        t: &TileArgs<E>,
     ) {
         let mut mask = [0 as __mmask16; V];
         for v in 0..V {
@@ -335,7 +398,12 @@ mod x86 {
                     // SAFETY: residual row `r` holds `cols` values; lanes past `cols` are
                     // masked off (not accessed).
                     let res = unsafe {
-                        _mm512_maskz_loadu_ps(mask[v], t.res.add(r * t.res_stride + 16 * v))
+                        let p = t.res.add(r * t.res_stride + 16 * v);
+                        if E::HALF {
+                            _mm512_cvtph_ps(_mm256_maskz_loadu_epi16(mask[v], p as *const i16))
+                        } else {
+                            _mm512_maskz_loadu_ps(mask[v], p as *const f32)
+                        }
                     };
                     acc[r][v] = _mm512_add_ps(acc[r][v], res);
                 }
@@ -364,7 +432,15 @@ mod x86 {
                     _ => x,
                 };
                 // SAFETY: C row `r` is valid for `cols` writes; lanes past `cols` masked.
-                unsafe { _mm512_mask_storeu_ps(t.c.add(r * t.ldc + 16 * v), mask[v], y) };
+                unsafe {
+                    let p = t.c.add(r * t.ldc + 16 * v);
+                    if E::HALF {
+                        let h = _mm512_cvtps_ph::<ROUND>(y);
+                        _mm256_mask_storeu_epi16(p as *mut i16, mask[v], h)
+                    } else {
+                        _mm512_mask_storeu_ps(p as *mut f32, mask[v], y)
+                    }
+                };
             }
         }
     }
@@ -387,12 +463,30 @@ mod x86 {
         }
     }
 
+    /// Loads the first `n` (1..=8) of 8 `E` values at `p` as f32 (for f32: the masked
+    /// [`load256`]; for half: a whole load or a copy of `n` halves, then `vcvtph2ps`).
+    ///
+    /// # Safety
+    /// `p` valid for `n` reads; `mask` selects the low `n` lanes.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn load256e<E: TileElem>(p: *const E, n: usize, mask: __m256i) -> __m256 {
+        // SAFETY: forwarded contract.
+        unsafe {
+            if E::HALF {
+                crate::convert_f16::x86::ld_h8(p as *const half::f16, n)
+            } else {
+                load256(p as *const f32, n == 8, mask)
+            }
+        }
+    }
+
     /// AVX2 kernel: `R x 16` (`V = 2`) or `R x 8` (`V = 1`) accumulators.
     ///
     /// # Safety
     /// As `run_tile` with `R <= 6`, `t.cols <= 8 * V`, and `t.cols > 8` when `V == 2`.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn avx2_tile<const R: usize, const V: usize>(t: &TileArgs) {
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub unsafe fn avx2_tile<const R: usize, const V: usize, E: TileElem>(t: &TileArgs<E>) {
         const MR: usize = Family::Avx2.mr();
         const NR: usize = Family::Avx2.nr();
         let mut acc = [[_mm256_setzero_ps(); V]; R];
@@ -407,7 +501,13 @@ mod x86 {
                 let mut bv = [_mm256_setzero_ps(); V];
                 for v in 0..V {
                     // SAFETY: `b` is at panel row `tap * kc + kk`; `8 * v + 8 <= NR`.
-                    bv[v] = unsafe { _mm256_loadu_ps(b.add(8 * v)) };
+                    bv[v] = unsafe {
+                        if E::HALF {
+                            _mm256_cvtph_ps(_mm_loadu_si128(b.add(8 * v) as *const __m128i))
+                        } else {
+                            _mm256_loadu_ps(b.add(8 * v) as *const f32)
+                        }
+                    };
                 }
                 for r in 0..R {
                     // SAFETY: row pointer `r < R` is valid for `kc` reads (contract).
@@ -423,10 +523,10 @@ mod x86 {
         // SAFETY: forwarded contract (C, bias and residual extents).
         unsafe {
             match t.act {
-                Activation::None => epilogue256::<R, V, ACT_NONE>(acc, t),
-                Activation::Relu => epilogue256::<R, V, ACT_RELU>(acc, t),
-                Activation::Hardswish => epilogue256::<R, V, ACT_HSWISH>(acc, t),
-                Activation::Hardsigmoid => epilogue256::<R, V, ACT_HSIGMOID>(acc, t),
+                Activation::None => epilogue256::<R, V, ACT_NONE, E>(acc, t),
+                Activation::Relu => epilogue256::<R, V, ACT_RELU, E>(acc, t),
+                Activation::Hardswish => epilogue256::<R, V, ACT_HSWISH, E>(acc, t),
+                Activation::Hardsigmoid => epilogue256::<R, V, ACT_HSIGMOID, E>(acc, t),
             }
         }
     }
@@ -436,18 +536,19 @@ mod x86 {
     ///
     /// # Safety
     /// As [`avx2_tile`].
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2,fma,f16c")]
     #[inline]
-    unsafe fn epilogue256<const R: usize, const V: usize, const ACT: u8>(
+    unsafe fn epilogue256<const R: usize, const V: usize, const ACT: u8, E: TileElem>(
         mut acc: [[__m256; V]; R],
-        t: &TileArgs,
+        t: &TileArgs<E>,
     ) {
         let full = t.cols == 8 * V;
         let mut mask = [_mm256_setzero_si256(); V];
+        let mut lanes = [0usize; V];
         let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
         for v in 0..V {
-            let n = t.cols.saturating_sub(8 * v).min(8) as i32;
-            mask[v] = _mm256_cmpgt_epi32(_mm256_set1_epi32(n), lane);
+            lanes[v] = t.cols.saturating_sub(8 * v).min(8);
+            mask[v] = _mm256_cmpgt_epi32(_mm256_set1_epi32(lanes[v] as i32), lane);
         }
         if !t.bias.is_null() {
             for v in 0..V {
@@ -462,8 +563,9 @@ mod x86 {
             for r in 0..R {
                 for v in 0..V {
                     // SAFETY: residual row `r` holds `cols` values, `8 * v < cols`.
-                    let res =
-                        unsafe { load256(t.res.add(r * t.res_stride + 8 * v), full, mask[v]) };
+                    let res = unsafe {
+                        load256e(t.res.add(r * t.res_stride + 8 * v), lanes[v], mask[v])
+                    };
                     acc[r][v] = _mm256_add_ps(acc[r][v], res);
                 }
             }
@@ -492,10 +594,12 @@ mod x86 {
                 // store is masked.
                 unsafe {
                     let p = t.c.add(r * t.ldc + 8 * v);
-                    if full {
-                        _mm256_storeu_ps(p, y)
+                    if E::HALF {
+                        crate::convert_f16::x86::st_h8(p as *mut half::f16, y, lanes[v])
+                    } else if full {
+                        _mm256_storeu_ps(p as *mut f32, y)
                     } else {
-                        _mm256_maskstore_ps(p, mask[v], y)
+                        _mm256_maskstore_ps(p as *mut f32, mask[v], y)
                     }
                 }
             }
