@@ -25,8 +25,8 @@
 use crate::epilogue_f16::EpilogueF16;
 use crate::gemm_f16::{family_for, tile_out_f16, PackedBF16, KC_F16};
 use crate::gemm_f32::run_tiles;
-use crate::ukernel_f32::MAX_MR;
 use crate::isa_f16::HalfPath;
+use crate::ukernel_f32::MAX_MR;
 use crate::{ConvGeom, Nhwc};
 use half::f16;
 use std::ops::Range;
@@ -128,25 +128,43 @@ pub fn conv2d_igemm_f16(
     let icg = w.icg;
     let taps = g.kh * g.kw;
     let kk = taps * icg;
-    // Hands output pixel `q`'s A row (`K` values, tap-major) to `put`, one tap at a
-    // time: `put(offset in the row, Some(icg input values))`, or `None` in the padding.
+    // Hands output pixel `q`'s A row (`K` values, tap-major) to `put` in runs:
+    // `put(offset in the row, Some(input values))`, or `(offset, None)` for one tap in
+    // the padding. With a dense input (pixel stride == channels, so one group) and no
+    // x dilation, the in-image taps of a kernel row are consecutive in memory and in
+    // K, so they go as one run (the 3-channel stems convert 7 or 3 values per call
+    // instead of one tap of 3 values per call).
+    let merge = in_view.stride == icg && g.dw == 1;
     let gather = |q: usize, ic0: usize, put: &mut dyn FnMut(usize, Option<&[f16]>)| {
         let (b, rem) = (q / (oh * ow), q % (oh * ow));
         let (oy, ox) = (rem / ow, rem % ow);
+        let pix =
+            |iy: usize, ix: usize| ((b * in_view.h + iy) * in_view.w + ix) * in_view.stride + ic0;
         for ky in 0..g.kh {
             let iy = (oy * g.sh + ky * g.dh) as isize - g.ph as isize;
+            let row_in = iy >= 0 && (iy as usize) < in_view.h;
+            let x0 = (ox * g.sw) as isize - g.pw as isize;
+            let tap0 = ky * g.kw;
+            if merge && row_in {
+                // In-image taps `kx0..kx1` of this kernel row.
+                let kx0 = (-x0).clamp(0, g.kw as isize) as usize;
+                let kx1 = (in_view.w as isize - x0).clamp(kx0 as isize, g.kw as isize) as usize;
+                for kx in (0..kx0).chain(kx1..g.kw) {
+                    put((tap0 + kx) * icg, None);
+                }
+                if kx1 > kx0 {
+                    let at = pix(iy as usize, (x0 + kx0 as isize) as usize);
+                    put((tap0 + kx0) * icg, Some(&input[at..at + (kx1 - kx0) * icg]));
+                }
+                continue;
+            }
             for kx in 0..g.kw {
-                let ix = (ox * g.sw + kx * g.dw) as isize - g.pw as isize;
-                let dst = (ky * g.kw + kx) * icg;
-                let inside =
-                    iy >= 0 && ix >= 0 && (iy as usize) < in_view.h && (ix as usize) < in_view.w;
-                if inside {
-                    let at = ((b * in_view.h + iy as usize) * in_view.w + ix as usize)
-                        * in_view.stride
-                        + ic0;
-                    put(dst, Some(&input[at..at + icg]));
+                let ix = x0 + (kx * g.dw) as isize;
+                if row_in && ix >= 0 && (ix as usize) < in_view.w {
+                    let at = pix(iy as usize, ix as usize);
+                    put((tap0 + kx) * icg, Some(&input[at..at + icg]));
                 } else {
-                    put(dst, None);
+                    put((tap0 + kx) * icg, None);
                 }
             }
         }
@@ -163,7 +181,7 @@ pub fn conv2d_igemm_f16(
                     for r in 0..rows {
                         let row = &mut a16[r * kk..(r + 1) * kk];
                         gather(pixels.start + i + r, gi * icg, &mut |d, src| match src {
-                            Some(s) => row[d..d + icg].copy_from_slice(s),
+                            Some(s) => row[d..d + s.len()].copy_from_slice(s),
                             None => row[d..d + icg].fill(f16::ZERO),
                         });
                     }
@@ -200,7 +218,7 @@ pub fn conv2d_igemm_f16(
             for r in 0..rows {
                 let row = &mut a32[r * kk..(r + 1) * kk];
                 gather(pixels.start + i0 + r, gi * icg, &mut |d, src| match src {
-                    Some(s) => crate::convert_f16::f16_to_f32(path, s, &mut row[d..d + icg]),
+                    Some(s) => crate::convert_f16::f16_to_f32(path, s, &mut row[d..d + s.len()]),
                     None => row[d..d + icg].fill(0.0),
                 });
             }

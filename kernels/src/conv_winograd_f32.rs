@@ -25,11 +25,24 @@
 //! 5e-6 of the output's range at 64-512 channels (tests check 1e-5 against an f64
 //! reference, 2e-5 against `conv2d_ref`). `F(2x2)` stays near 3e-7.
 //!
+//! **f16.** [`conv2d_winograd_f16`] runs the same three stages on f16 tensors (f16
+//! input, residual and output; every transform and the tile GEMMs in f32, in the same
+//! f32 scratch): the input transform widens its lanes as it loads them (`vcvtph2ps`),
+//! the output transform narrows once at the store. Its transformed weights `U` are
+//! stored in half ([`WinogradWeights::from_oihw_variant_f16`]), widened as the tile
+//! GEMMs load each panel row, which halves their memory (`U` is 16/9 of the raw
+//! weights' count for `F(2x2)`, 4x for `F(4x4)`); rounding `U` to half costs accuracy
+//! that the output transform amplifies, measured in `conv_winograd_f16_accuracy`.
+//!
 //! Rows: a call computes any range of output rows (flattened over `n * oh`); tiles
 //! start at the range's first row, so any split is correct. Splitting on multiples of
 //! [`WINOGRAD_TILE`] within an image avoids partial tiles (wasted work only).
 
+use crate::epilogue_f16::EpilogueF16;
+use crate::isa_f16::HalfPath;
+use crate::ukernel_f32::TileElem;
 use crate::{Activation, ConvGeom, Epilogue, Isa, Nhwc};
+use half::f16;
 use std::ops::Range;
 
 /// Output tile height of the default variant (`F(4x4, 3x3)`): the engine should split
@@ -114,7 +127,37 @@ pub struct WinogradWeights {
     nr: usize,
     isa: Isa,
     block_tiles: usize,
-    u: Vec<f32>,
+    u: UData,
+}
+
+/// The transformed weights' storage: f32, or half for f16 plans.
+#[derive(Clone, Debug)]
+enum UData {
+    F32(Vec<f32>),
+    F16(Vec<f16>),
+}
+
+/// One panel of `U` as a tile GEMM reads it.
+#[derive(Clone, Copy)]
+enum UPanel<'a> {
+    F32(&'a [f32]),
+    F16(&'a [f16]),
+}
+
+impl UData {
+    fn len(&self) -> usize {
+        match self {
+            UData::F32(u) => u.len(),
+            UData::F16(u) => u.len(),
+        }
+    }
+
+    fn panel(&self, r: Range<usize>) -> UPanel<'_> {
+        match self {
+            UData::F32(u) => UPanel::F32(&u[r]),
+            UData::F16(u) => UPanel::F16(&u[r]),
+        }
+    }
 }
 
 impl WinogradWeights {
@@ -131,6 +174,29 @@ impl WinogradWeights {
         ic: usize,
         variant: Variant,
         isa: Isa,
+    ) -> WinogradWeights {
+        WinogradWeights::build(w, oc, ic, variant, isa, false)
+    }
+
+    /// Transforms PyTorch OIHW weights for [`conv2d_winograd_f16`] on `path`: `U`
+    /// computed in f64 as for f32, then rounded to half and stored so.
+    pub fn from_oihw_variant_f16(
+        w: &[f32],
+        oc: usize,
+        ic: usize,
+        variant: Variant,
+        path: HalfPath,
+    ) -> WinogradWeights {
+        WinogradWeights::build(w, oc, ic, variant, path.isa(), true)
+    }
+
+    fn build(
+        w: &[f32],
+        oc: usize,
+        ic: usize,
+        variant: Variant,
+        isa: Isa,
+        half: bool,
     ) -> WinogradWeights {
         assert!(ic > 0 && oc > 0);
         assert_eq!(
@@ -175,7 +241,13 @@ impl WinogradWeights {
         // sized so one point's V (tiles x ic) sits in L1 and the whole V + M in L2.
         let per_tile = pts * (ic + panels * nr);
         let mr = mr_for(isa);
-        let block_tiles = if u.len() * 4 > 1 << 20 {
+        let u = if half {
+            UData::F16(u.iter().map(|&v| f16::from_f32(v)).collect())
+        } else {
+            UData::F32(u)
+        };
+        let u_bytes = u.len() * if half { 2 } else { 4 };
+        let block_tiles = if u_bytes > 1 << 20 {
             MAX_BLOCK_TILES
         } else {
             let by_l2 = (256 * 1024) / per_tile;
@@ -206,6 +278,14 @@ impl WinogradWeights {
     /// The transform these weights were built for.
     pub fn variant(&self) -> Variant {
         self.variant
+    }
+
+    /// Bytes of the transformed weights.
+    pub fn weight_bytes(&self) -> usize {
+        match &self.u {
+            UData::F32(u) => u.len() * 4,
+            UData::F16(u) => u.len() * 2,
+        }
     }
 
     fn panels(&self) -> usize {
@@ -339,7 +419,78 @@ pub fn conv2d_winograd_f32(
     rows: Range<usize>,
     scratch: &mut [f32],
 ) {
+    assert!(
+        matches!(w.u, UData::F32(_)),
+        "winograd: f16 weights in an f32 call"
+    );
+    let tail = Tail {
+        bias: ep.bias,
+        act: ep.act,
+        residual: ep.residual,
+    };
+    conv_winograd(isa, input, in_view, w, &tail, out, out_view, rows, scratch)
+}
+
+/// [`conv2d_winograd_f32`] on f16 tensors: f16 input, residual and output, f32 math
+/// in `scratch` (the same [`winograd_scratch_len`]). The weights may hold `U` in half
+/// ([`WinogradWeights::from_oihw_variant_f16`] for `path`) or in f32
+/// ([`WinogradWeights::from_oihw_variant`] for `path.isa()`).
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_winograd_f16(
+    path: HalfPath,
+    input: &[f16],
+    in_view: Nhwc,
+    w: &WinogradWeights,
+    ep: &EpilogueF16,
+    out: &mut [f16],
+    out_view: Nhwc,
+    rows: Range<usize>,
+    scratch: &mut [f32],
+) {
+    path.assert_supported();
+    let tail = Tail {
+        bias: ep.bias,
+        act: ep.act,
+        residual: ep.residual,
+    };
+    conv_winograd(
+        path.isa(),
+        input,
+        in_view,
+        w,
+        &tail,
+        out,
+        out_view,
+        rows,
+        scratch,
+    )
+}
+
+/// The epilogue of either precision: f32 bias, activation, a residual of the output's
+/// element type.
+struct Tail<'a, E> {
+    bias: Option<&'a [f32]>,
+    act: Activation,
+    residual: Option<(&'a [E], usize)>,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn conv_winograd<E: TileElem>(
+    isa: Isa,
+    input: &[E],
+    in_view: Nhwc,
+    w: &WinogradWeights,
+    ep: &Tail<E>,
+    out: &mut [E],
+    out_view: Nhwc,
+    rows: Range<usize>,
+    scratch: &mut [f32],
+) {
     assert_eq!(isa, w.isa, "winograd weights were packed for {}", w.isa);
+    assert!(
+        isa.is_supported(),
+        "winograd: {isa} not supported by this CPU"
+    );
     assert_eq!(in_view.c, w.ic, "winograd: input channels");
     assert_eq!(
         (out_view.n, out_view.h, out_view.w, out_view.c),
@@ -430,73 +581,103 @@ fn tiles_in(rows: &Range<usize>, oh: usize, ow: usize, m: usize) -> usize {
 }
 
 /// What every block of a call shares.
-struct Ctx<'a> {
-    input: &'a [f32],
+struct Ctx<'a, E> {
+    input: &'a [E],
     iv: Nhwc,
     w: &'a WinogradWeights,
-    ep: &'a Epilogue<'a>,
+    ep: &'a Tail<'a, E>,
     os: usize,
     oh: usize,
     ow: usize,
     row0: usize,
 }
 
-fn run_block(isa: Isa, ctx: &Ctx, tiles: &[Tile], out: &mut [f32], scratch: &mut [f32]) {
+fn run_block<E: TileElem>(
+    isa: Isa,
+    ctx: &Ctx<E>,
+    tiles: &[Tile],
+    out: &mut [E],
+    scratch: &mut [f32],
+) {
     match isa {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: the engine passes an `isa` this CPU supports (`Isa::selected`), and
-        // `WinogradWeights` for it; the called functions only need those features.
+        // SAFETY: `conv_winograd` asserted that this CPU supports `isa`; the called
+        // functions only need its features.
         Isa::Avx512 => unsafe { block_avx512(ctx, tiles, out, scratch) },
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: as above, for AVX2 + FMA.
+        // SAFETY: as above, for AVX2 + FMA + F16C (which `Isa::Avx2` includes).
         Isa::Avx2 => unsafe { block_avx2(ctx, tiles, out, scratch) },
-        _ => block_generic::<8>(ctx, tiles, out, scratch, &mut gemm_scalar),
+        _ => block_generic::<8, CVT_SOFT, E>(
+            ctx,
+            tiles,
+            out,
+            scratch,
+            &mut |rows, k, a, lda, b, c, ldc, accum| match b {
+                UPanel::F32(b) => gemm_scalar(rows, k, a, lda, b, c, ldc, accum),
+                UPanel::F16(b) => gemm_scalar(rows, k, a, lda, b, c, ldc, accum),
+            },
+        ),
     }
 }
 
 /// A tile GEMM: `c[r][0..nr] (+)= sum_k a[r * lda + k] * b[k * nr + 0..nr]` for
 /// `r < rows`, `c` rows `ldc` apart; the last argument says whether to add to `c`.
-type GemmFn<'g> = dyn FnMut(usize, usize, &[f32], usize, &[f32], &mut [f32], usize, bool) + 'g;
+type GemmFn<'g> = dyn FnMut(usize, usize, &[f32], usize, UPanel<'_>, &mut [f32], usize, bool) + 'g;
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
-unsafe fn block_avx512(ctx: &Ctx, tiles: &[Tile], out: &mut [f32], scratch: &mut [f32]) {
-    block_generic::<16>(
+unsafe fn block_avx512<E: TileElem>(
+    ctx: &Ctx<E>,
+    tiles: &[Tile],
+    out: &mut [E],
+    scratch: &mut [f32],
+) {
+    block_generic::<16, CVT_512, E>(
         ctx,
         tiles,
         out,
         scratch,
-        &mut |rows, k, a, lda, b, c, ldc, accum| {
-            // SAFETY: `gemm_points` hands rows of `a` holding `k` values `lda` apart, a
-            // `k x 32` panel `b` and `rows` rows of 32 values `ldc` apart in `c` (checked
-            // by the slice bounds there); this CPU has AVX-512 (the caller's contract).
-            unsafe { gemm_avx512(rows, k, a, lda, b, c, ldc, accum) }
+        // SAFETY (both arms): `gemm_points` hands rows of `a` holding `k` values `lda`
+        // apart, a `k x 32` panel `b` and `rows` rows of 32 values `ldc` apart in `c`
+        // (asserted again inside); this CPU has AVX-512 (the caller's contract).
+        &mut |rows, k, a, lda, b, c, ldc, accum| match b {
+            UPanel::F32(b) => unsafe { gemm_avx512(rows, k, a, lda, b, c, ldc, accum) },
+            UPanel::F16(b) => unsafe { gemm_avx512(rows, k, a, lda, b, c, ldc, accum) },
         },
     )
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn block_avx2(ctx: &Ctx, tiles: &[Tile], out: &mut [f32], scratch: &mut [f32]) {
-    block_generic::<8>(
+#[target_feature(enable = "avx2,fma,f16c")]
+unsafe fn block_avx2<E: TileElem>(
+    ctx: &Ctx<E>,
+    tiles: &[Tile],
+    out: &mut [E],
+    scratch: &mut [f32],
+) {
+    block_generic::<8, CVT_F16C, E>(
         ctx,
         tiles,
         out,
         scratch,
-        &mut |rows, k, a, lda, b, c, ldc, accum| {
-            // SAFETY: as in `block_avx512`, with 16-wide panels and AVX2 + FMA.
-            unsafe { gemm_avx2(rows, k, a, lda, b, c, ldc, accum) }
+        // SAFETY (both arms): as in `block_avx512`, with 16-wide panels and AVX2 + FMA
+        // + F16C.
+        &mut |rows, k, a, lda, b, c, ldc, accum| match b {
+            UPanel::F32(b) => unsafe { gemm_avx2(rows, k, a, lda, b, c, ldc, accum) },
+            UPanel::F16(b) => unsafe { gemm_avx2(rows, k, a, lda, b, c, ldc, accum) },
         },
     )
 }
 
 /// One block of tiles, all three stages; `L` is the SIMD width of the transforms
-/// (inlined into the callers' `target_feature` functions, so it vectorises for them).
+/// (inlined into the callers' `target_feature` functions, so it vectorises for them),
+/// `X` how half lanes are converted ([`CVT_SOFT`], [`CVT_F16C`], [`CVT_512`]; only
+/// `f16` tensors use it, and only from a caller with those features).
 #[inline(always)]
-fn block_generic<const L: usize>(
-    ctx: &Ctx,
+fn block_generic<const L: usize, const X: u8, E: TileElem>(
+    ctx: &Ctx<E>,
     tiles: &[Tile],
-    out: &mut [f32],
+    out: &mut [E],
     scratch: &mut [f32],
     gemm: &mut GemmFn,
 ) {
@@ -508,13 +689,13 @@ fn block_generic<const L: usize>(
     let (v, rest) = scratch.split_at_mut(pts * vs);
     let mbuf = &mut rest[..pts * ms];
     match w.variant {
-        Variant::F4x4 => input_transform::<F43, 6, 4, L>(ctx, tiles, v, vs),
-        Variant::F2x2 => input_transform::<F23, 4, 2, L>(ctx, tiles, v, vs),
+        Variant::F4x4 => input_transform::<F43, 6, 4, L, X, E>(ctx, tiles, v, vs),
+        Variant::F2x2 => input_transform::<F23, 4, 2, L, X, E>(ctx, tiles, v, vs),
     }
     gemm_points(w, t, v, vs, mbuf, ms, gemm);
     match w.variant {
-        Variant::F4x4 => output_transform::<F43, 6, 4, L>(ctx, tiles, mbuf, ms, out),
-        Variant::F2x2 => output_transform::<F23, 4, 2, L>(ctx, tiles, mbuf, ms, out),
+        Variant::F4x4 => output_transform::<F43, 6, 4, L, X, E>(ctx, tiles, mbuf, ms, out),
+        Variant::F2x2 => output_transform::<F23, 4, 2, L, X, E>(ctx, tiles, mbuf, ms, out),
     }
 }
 
@@ -536,7 +717,8 @@ fn gemm_points(
         let vp = &v[p * vs..p * vs + t * ic];
         let mp = &mut m[p * ms..p * ms + t * ocp];
         for j in 0..panels {
-            let panel = &w.u[(p * panels + j) * ic * nr..(p * panels + j + 1) * ic * nr];
+            let panel =
+                w.u.panel((p * panels + j) * ic * nr..(p * panels + j + 1) * ic * nr);
             let mut r0 = 0;
             while r0 < t {
                 let rows = (t - r0).min(mr);
@@ -548,7 +730,11 @@ fn gemm_points(
                 while k0 < ic {
                     let kc = (ic - k0).min(KC);
                     let a = &vp[r0 * ic + k0..(r0 + rows - 1) * ic + k0 + kc];
-                    gemm(rows, kc, a, ic, &panel[k0 * nr..], c, ocp, k0 > 0);
+                    let b = match panel {
+                        UPanel::F32(u) => UPanel::F32(&u[k0 * nr..]),
+                        UPanel::F16(u) => UPanel::F16(&u[k0 * nr..]),
+                    };
+                    gemm(rows, kc, a, ic, b, c, ocp, k0 > 0);
                     k0 += kc;
                 }
                 r0 += rows;
@@ -628,7 +814,7 @@ impl Transform<4, 2> for F23 {
     }
 }
 
-/// Loads `n <= L` values (zero-filling the rest).
+/// Loads `n <= L` f32 values (zero-filling the rest).
 #[inline(always)]
 fn load<const L: usize>(src: &[f32], n: usize) -> [f32; L] {
     let mut v = [0.0f32; L];
@@ -640,10 +826,83 @@ fn load<const L: usize>(src: &[f32], n: usize) -> [f32; L] {
     v
 }
 
+/// Half lanes converted by the `half` crate (portable path).
+const CVT_SOFT: u8 = 0;
+/// Half lanes converted by F16C, 8 at a time (`L == 8`, AVX2 + F16C callers only).
+const CVT_F16C: u8 = 1;
+/// Half lanes converted by AVX-512F, 16 at a time (`L == 16`, AVX-512 callers only).
+const CVT_512: u8 = 2;
+
+/// Loads `n <= L` tensor values as f32 (zero-filling the rest).
+#[inline(always)]
+fn load_e<E: TileElem, const L: usize, const X: u8>(src: &[E], n: usize) -> [f32; L] {
+    let src = &src[..n];
+    let mut v = [0.0f32; L];
+    if !E::HALF || X == CVT_SOFT {
+        for (d, s) in v.iter_mut().zip(src) {
+            *d = s.to_f32();
+        }
+        return v;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        use crate::convert_f16::x86::{ld_h16, ld_h8};
+        let p = src.as_ptr() as *const f16;
+        // SAFETY: `E` is `f16` (`E::HALF`), `src` holds the `n` lanes read; `X` says
+        // which features the caller (a `block_*` `target_feature` function) enabled,
+        // and `L` is that path's width, so the 16- or 8-lane store fills `v` exactly.
+        unsafe {
+            if X == CVT_512 {
+                assert!(L == 16);
+                _mm512_storeu_ps(v.as_mut_ptr(), ld_h16(p, n));
+            } else {
+                assert!(L == 8);
+                _mm256_storeu_ps(v.as_mut_ptr(), ld_h8(p, n));
+            }
+        }
+    }
+    v
+}
+
+/// Stores the first `n <= L` lanes of `v` into `dst` (narrowed for half).
+#[inline(always)]
+fn store_e<E: TileElem, const L: usize, const X: u8>(dst: &mut [E], v: &[f32; L], n: usize) {
+    let dst = &mut dst[..n];
+    if !E::HALF || X == CVT_SOFT {
+        for (d, &s) in dst.iter_mut().zip(v) {
+            *d = E::from_f32(s);
+        }
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        use crate::convert_f16::x86::{st_h16, st_h8};
+        let p = dst.as_mut_ptr() as *mut f16;
+        // SAFETY: as in `load_e`: `dst` holds the `n` lanes written, `v` the `L` read,
+        // and the caller enabled the features `X` names.
+        unsafe {
+            if X == CVT_512 {
+                assert!(L == 16);
+                st_h16(p, _mm512_loadu_ps(v.as_ptr()), n);
+            } else {
+                assert!(L == 8);
+                st_h8(p, _mm256_loadu_ps(v.as_ptr()), n);
+            }
+        }
+    }
+}
+
 /// Gathers and transforms every tile of the block into `v[point][tile][ic]`.
 #[inline(always)]
-fn input_transform<T: Transform<A, M>, const A: usize, const M: usize, const L: usize>(
-    ctx: &Ctx,
+fn input_transform<
+    T: Transform<A, M>,
+    const A: usize,
+    const M: usize,
+    const L: usize,
+    const X: u8,
+    E: TileElem,
+>(
+    ctx: &Ctx<E>,
     tiles: &[Tile],
     v: &mut [f32],
     vs: usize,
@@ -667,7 +926,7 @@ fn input_transform<T: Transform<A, M>, const A: usize, const M: usize, const L: 
                         continue;
                     }
                     let at = (rowpix + ix as usize) * iv.stride + c0;
-                    *dv = load::<L>(&ctx.input[at..], n);
+                    *dv = load_e::<E, L, X>(&ctx.input[at..], n);
                 }
             }
             // Columns, then rows: V = Bt d B.
@@ -708,12 +967,19 @@ fn activate<const L: usize>(act: Activation, x: &mut [f32; L]) {
 /// Transforms `M[point][tile][ocp]` back to output tiles, applies the epilogue and
 /// stores the in-range pixels.
 #[inline(always)]
-fn output_transform<T: Transform<A, M>, const A: usize, const M: usize, const L: usize>(
-    ctx: &Ctx,
+fn output_transform<
+    T: Transform<A, M>,
+    const A: usize,
+    const M: usize,
+    const L: usize,
+    const X: u8,
+    E: TileElem,
+>(
+    ctx: &Ctx<E>,
     tiles: &[Tile],
     mbuf: &[f32],
     ms: usize,
-    out: &mut [f32],
+    out: &mut [E],
 ) {
     let w = ctx.w;
     let (oc, ocp) = (w.oc, w.ocp());
@@ -744,11 +1010,11 @@ fn output_transform<T: Transform<A, M>, const A: usize, const M: usize, const L:
                     let p = pix0 + j;
                     let mut acc = add(*yv, bias);
                     if let Some((r, rs)) = ep.residual {
-                        acc = add(acc, load::<L>(&r[p * rs + c0..], n));
+                        acc = add(acc, load_e::<E, L, X>(&r[p * rs + c0..], n));
                     }
                     activate(ep.act, &mut acc);
                     let at = p * ctx.os + c0;
-                    out[at..at + n].copy_from_slice(&acc[..n]);
+                    store_e::<E, L, X>(&mut out[at..], &acc, n);
                 }
             }
             c0 += L;
@@ -759,31 +1025,31 @@ fn output_transform<T: Transform<A, M>, const A: usize, const M: usize, const L:
 /// Portable tile GEMM: 8-wide panels, up to 4 rows, in plain Rust (the compiler
 /// vectorises the 8-wide inner loop with whatever the target has).
 #[allow(clippy::too_many_arguments)]
-fn gemm_scalar(
+fn gemm_scalar<E: TileElem>(
     rows: usize,
     k: usize,
     a: &[f32],
     lda: usize,
-    b: &[f32],
+    b: &[E],
     c: &mut [f32],
     ldc: usize,
     accum: bool,
 ) {
     match rows {
-        4 => gemm_scalar_rows::<4>(k, a, lda, b, c, ldc, accum),
-        3 => gemm_scalar_rows::<3>(k, a, lda, b, c, ldc, accum),
-        2 => gemm_scalar_rows::<2>(k, a, lda, b, c, ldc, accum),
-        1 => gemm_scalar_rows::<1>(k, a, lda, b, c, ldc, accum),
+        4 => gemm_scalar_rows::<4, E>(k, a, lda, b, c, ldc, accum),
+        3 => gemm_scalar_rows::<3, E>(k, a, lda, b, c, ldc, accum),
+        2 => gemm_scalar_rows::<2, E>(k, a, lda, b, c, ldc, accum),
+        1 => gemm_scalar_rows::<1, E>(k, a, lda, b, c, ldc, accum),
         _ => unreachable!("scalar tile GEMM rows {rows}"),
     }
 }
 
 #[inline(always)]
-fn gemm_scalar_rows<const R: usize>(
+fn gemm_scalar_rows<const R: usize, E: TileElem>(
     k: usize,
     a: &[f32],
     lda: usize,
-    b: &[f32],
+    b: &[E],
     c: &mut [f32],
     ldc: usize,
     accum: bool,
@@ -794,7 +1060,7 @@ fn gemm_scalar_rows<const R: usize>(
         for r in 0..R {
             let x = arows[r][kk];
             for j in 0..8 {
-                acc[r][j] += x * bw[j];
+                acc[r][j] += x * bw[j].to_f32();
             }
         }
     }
@@ -820,12 +1086,12 @@ use std::arch::x86_64::*;
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_avx512(
+unsafe fn gemm_avx512<E: TileElem>(
     rows: usize,
     k: usize,
     a: &[f32],
     lda: usize,
-    b: &[f32],
+    b: &[E],
     c: &mut [f32],
     ldc: usize,
     accum: bool,
@@ -837,14 +1103,14 @@ unsafe fn gemm_avx512(
     // SAFETY: bounds asserted above; features guaranteed by the caller.
     unsafe {
         match rows {
-            8 => gemm_avx512_rows::<8>(k, a, lda, b, c, ldc, accum),
-            7 => gemm_avx512_rows::<7>(k, a, lda, b, c, ldc, accum),
-            6 => gemm_avx512_rows::<6>(k, a, lda, b, c, ldc, accum),
-            5 => gemm_avx512_rows::<5>(k, a, lda, b, c, ldc, accum),
-            4 => gemm_avx512_rows::<4>(k, a, lda, b, c, ldc, accum),
-            3 => gemm_avx512_rows::<3>(k, a, lda, b, c, ldc, accum),
-            2 => gemm_avx512_rows::<2>(k, a, lda, b, c, ldc, accum),
-            _ => gemm_avx512_rows::<1>(k, a, lda, b, c, ldc, accum),
+            8 => gemm_avx512_rows::<8, E>(k, a, lda, b, c, ldc, accum),
+            7 => gemm_avx512_rows::<7, E>(k, a, lda, b, c, ldc, accum),
+            6 => gemm_avx512_rows::<6, E>(k, a, lda, b, c, ldc, accum),
+            5 => gemm_avx512_rows::<5, E>(k, a, lda, b, c, ldc, accum),
+            4 => gemm_avx512_rows::<4, E>(k, a, lda, b, c, ldc, accum),
+            3 => gemm_avx512_rows::<3, E>(k, a, lda, b, c, ldc, accum),
+            2 => gemm_avx512_rows::<2, E>(k, a, lda, b, c, ldc, accum),
+            _ => gemm_avx512_rows::<1, E>(k, a, lda, b, c, ldc, accum),
         }
     }
 }
@@ -858,11 +1124,11 @@ unsafe fn gemm_avx512(
 // The AVX-512 intrinsics are stable since Rust 1.89, above the workspace's declared
 // rust-version (1.80): building the crate needs 1.89.
 #[allow(clippy::incompatible_msrv)]
-unsafe fn gemm_avx512_rows<const R: usize>(
+unsafe fn gemm_avx512_rows<const R: usize, E: TileElem>(
     k: usize,
     a: *const f32,
     lda: usize,
-    b: *const f32,
+    b: *const E,
     c: *mut f32,
     ldc: usize,
     accum: bool,
@@ -872,8 +1138,16 @@ unsafe fn gemm_avx512_rows<const R: usize>(
     for kk in 0..k {
         // SAFETY: kk < k, so the panel row and each A element are in bounds (caller).
         unsafe {
-            let b0 = _mm512_loadu_ps(b.add(kk * 32));
-            let b1 = _mm512_loadu_ps(b.add(kk * 32 + 16));
+            let (b0, b1) = if E::HALF {
+                let bp = b.add(kk * 32) as *const __m256i;
+                (
+                    _mm512_cvtph_ps(_mm256_loadu_si256(bp)),
+                    _mm512_cvtph_ps(_mm256_loadu_si256(bp.add(1))),
+                )
+            } else {
+                let bp = b.add(kk * 32) as *const f32;
+                (_mm512_loadu_ps(bp), _mm512_loadu_ps(bp.add(16)))
+            };
             for r in 0..R {
                 let x = _mm512_set1_ps(*a.add(r * lda + kk));
                 acc0[r] = _mm512_fmadd_ps(x, b0, acc0[r]);
@@ -900,14 +1174,14 @@ unsafe fn gemm_avx512_rows<const R: usize>(
 /// # Safety
 /// As [`gemm_avx512`], with 16-wide panels and AVX2 + FMA.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
+#[target_feature(enable = "avx2,fma,f16c")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_avx2(
+unsafe fn gemm_avx2<E: TileElem>(
     rows: usize,
     k: usize,
     a: &[f32],
     lda: usize,
-    b: &[f32],
+    b: &[E],
     c: &mut [f32],
     ldc: usize,
     accum: bool,
@@ -919,12 +1193,12 @@ unsafe fn gemm_avx2(
     // SAFETY: bounds asserted above; features guaranteed by the caller.
     unsafe {
         match rows {
-            6 => gemm_avx2_rows::<6>(k, a, lda, b, c, ldc, accum),
-            5 => gemm_avx2_rows::<5>(k, a, lda, b, c, ldc, accum),
-            4 => gemm_avx2_rows::<4>(k, a, lda, b, c, ldc, accum),
-            3 => gemm_avx2_rows::<3>(k, a, lda, b, c, ldc, accum),
-            2 => gemm_avx2_rows::<2>(k, a, lda, b, c, ldc, accum),
-            _ => gemm_avx2_rows::<1>(k, a, lda, b, c, ldc, accum),
+            6 => gemm_avx2_rows::<6, E>(k, a, lda, b, c, ldc, accum),
+            5 => gemm_avx2_rows::<5, E>(k, a, lda, b, c, ldc, accum),
+            4 => gemm_avx2_rows::<4, E>(k, a, lda, b, c, ldc, accum),
+            3 => gemm_avx2_rows::<3, E>(k, a, lda, b, c, ldc, accum),
+            2 => gemm_avx2_rows::<2, E>(k, a, lda, b, c, ldc, accum),
+            _ => gemm_avx2_rows::<1, E>(k, a, lda, b, c, ldc, accum),
         }
     }
 }
@@ -933,13 +1207,13 @@ unsafe fn gemm_avx2(
 /// `a + r * lda + kk` for `r < R`, `kk < k`, `b + 0..k * 16` and `c + r * ldc + 0..16`
 /// are valid; AVX2 and FMA are available.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
+#[target_feature(enable = "avx2,fma,f16c")]
 #[inline]
-unsafe fn gemm_avx2_rows<const R: usize>(
+unsafe fn gemm_avx2_rows<const R: usize, E: TileElem>(
     k: usize,
     a: *const f32,
     lda: usize,
-    b: *const f32,
+    b: *const E,
     c: *mut f32,
     ldc: usize,
     accum: bool,
@@ -949,8 +1223,16 @@ unsafe fn gemm_avx2_rows<const R: usize>(
     for kk in 0..k {
         // SAFETY: kk < k, so the panel row and each A element are in bounds (caller).
         unsafe {
-            let b0 = _mm256_loadu_ps(b.add(kk * 16));
-            let b1 = _mm256_loadu_ps(b.add(kk * 16 + 8));
+            let (b0, b1) = if E::HALF {
+                let bp = b.add(kk * 16) as *const __m128i;
+                (
+                    _mm256_cvtph_ps(_mm_loadu_si128(bp)),
+                    _mm256_cvtph_ps(_mm_loadu_si128(bp.add(1))),
+                )
+            } else {
+                let bp = b.add(kk * 16) as *const f32;
+                (_mm256_loadu_ps(bp), _mm256_loadu_ps(bp.add(8)))
+            };
             for r in 0..R {
                 let x = _mm256_broadcast_ss(&*a.add(r * lda + kk));
                 acc0[r] = _mm256_fmadd_ps(x, b0, acc0[r]);
@@ -1118,6 +1400,120 @@ mod tests {
         worst
     }
 
+    /// The f16 error budget (max-abs over max |ref|, against `conv2d_f16_ref`, which
+    /// rounds the weights and the output to half but computes in f32): 2e-3 as the
+    /// f16 implicit GEMM, except `F(4x4)` with half-stored transformed weights, whose
+    /// rounding the output transform amplifies (measured up to 8.5e-3 over the shape
+    /// sweep, 4-6e-3 on the ResNet18 channel counts: see the output of
+    /// `conv_winograd_f16_accuracy_resnet_channels`), hence 1e-2.
+    fn bound_f16(variant: Variant, half_u: bool) -> f32 {
+        if variant == Variant::F4x4 && half_u {
+            1e-2
+        } else {
+            2e-3
+        }
+    }
+
+    /// [`check`] for the f16 entry point on every supported [`HalfPath`]: f16 input,
+    /// residual and output, transformed weights stored in half and in f32; returns
+    /// the worst error per (variant, storage): `[F4x4 half, F2x2 half, F4x4 f32,
+    /// F2x2 f32]`.
+    fn check_f16(cs: &Case) -> [f32; 4] {
+        use crate::conv_igemm_f16::conv2d_f16_ref;
+        use crate::epilogue_f16::testing::{rel_err_f16, to_f16};
+        let (n, h, w, ic, oc) = (cs.n, cs.h, cs.w, cs.ic, cs.oc);
+        let iv = Nhwc {
+            n,
+            h,
+            w,
+            c: ic,
+            stride: ic + cs.in_pad,
+        };
+        let ov = Nhwc {
+            n,
+            h,
+            w,
+            c: oc,
+            stride: oc + cs.out_pad,
+        };
+        let x = to_f16(&test_values(iv.min_len(), cs.seed, 1.0));
+        let scale = (2.0 / (9.0 * ic as f32)).sqrt();
+        let wt = test_values(oc * ic * 9, cs.seed + 1, scale * 3f32.sqrt());
+        let bias = test_values(oc, cs.seed + 2, 0.1);
+        let res = to_f16(&test_values(ov.min_len(), cs.seed + 3, 1.0));
+        let ep = EpilogueF16 {
+            bias: Some(&bias),
+            act: cs.act,
+            residual: cs.residual.then_some((&res[..], ov.stride)),
+        };
+        let fill = f16::from_f32(7.0);
+        let mut want = vec![fill; ov.min_len()];
+        let geom = ConvGeom::square(3, 1, 1);
+        conv2d_f16_ref(&x, iv, &wt, oc, 1, geom, &ep, &mut want, ov);
+        let total = n * h;
+        let splits: Vec<Vec<usize>> = vec![
+            vec![0, total],
+            vec![0, (total / 3).max(1).min(total), total],
+        ];
+        let mut worst = [0.0f32; 4];
+        let kinds = [
+            (Variant::F4x4, true),
+            (Variant::F2x2, true),
+            (Variant::F4x4, false),
+            (Variant::F2x2, false),
+        ];
+        for path in HalfPath::supported() {
+            for (vi, &(variant, half_u)) in kinds.iter().enumerate() {
+                let ww = if half_u {
+                    WinogradWeights::from_oihw_variant_f16(&wt, oc, ic, variant, path)
+                } else {
+                    WinogradWeights::from_oihw_variant(&wt, oc, ic, variant, path.isa())
+                };
+                let u_bytes = if half_u { 2 } else { 4 };
+                assert_eq!(
+                    ww.weight_bytes(),
+                    variant.points() * ic * ww.ocp() * u_bytes
+                );
+                for cuts in &splits {
+                    let mut got = vec![fill; ov.min_len()];
+                    for part in cuts.windows(2) {
+                        let rows = part[0]..part[1];
+                        if rows.is_empty() {
+                            continue;
+                        }
+                        let p0 = rows.start * w;
+                        let mut scratch = vec![0.0; winograd_scratch_len(&ww, iv, rows.len())];
+                        let ep_part = EpilogueF16 {
+                            residual: ep.residual.map(|(r, rs)| (&r[p0 * rs..], rs)),
+                            ..ep
+                        };
+                        conv2d_winograd_f16(
+                            path,
+                            &x,
+                            iv,
+                            &ww,
+                            &ep_part,
+                            &mut got[p0 * ov.stride..],
+                            ov,
+                            rows,
+                            &mut scratch,
+                        );
+                    }
+                    // Padding channels are untouched (both hold `fill`), so the
+                    // whole-buffer error measures the valid channels.
+                    let e = rel_err_f16(&got, &want);
+                    assert!(
+                        e <= bound_f16(variant, half_u),
+                        "f16 n{n} {h}x{w} ic{ic} oc{oc} {path} {variant:?} half U {half_u} \
+                         cuts {cuts:?}: err {e}"
+                    );
+                    worst[vi] = worst[vi].max(e);
+                }
+            }
+        }
+        worst
+    }
+
     #[test]
     fn conv_winograd_matches_reference_over_shapes() {
         let sizes = [1usize, 2, 3, 4, 5, 7, 8, 13, 16, 33];
@@ -1130,6 +1526,7 @@ mod tests {
         ];
         let mut seed = 1u32;
         let mut worst = 0.0f32;
+        let mut worst16 = [0.0f32; 4];
         // Every image size with a rotating channel pair; every channel pair on a few
         // sizes. Larger sizes with the largest channel counts are left to the ResNet
         // test below to keep the reference fast.
@@ -1154,6 +1551,9 @@ mod tests {
                     seed,
                 };
                 worst = worst.max(check(&cs));
+                for (w16, e) in worst16.iter_mut().zip(check_f16(&cs)) {
+                    *w16 = w16.max(e);
+                }
             }
         }
         for &ic in &chans {
@@ -1173,10 +1573,18 @@ mod tests {
                         seed,
                     };
                     worst = worst.max(check(&cs));
+                    for (w16, e) in worst16.iter_mut().zip(check_f16(&cs)) {
+                        *w16 = w16.max(e);
+                    }
                 }
             }
         }
         eprintln!("conv_winograd worst relative error over shapes: {worst:e}");
+        eprintln!(
+            "conv_winograd f16 worst error over shapes: half U F4x4 {:.2e} F2x2 {:.2e}, \
+             f32 U F4x4 {:.2e} F2x2 {:.2e}",
+            worst16[0], worst16[1], worst16[2], worst16[3]
+        );
     }
 
     /// The ResNet18 channel counts at small sizes, where F(4x4) accumulates the most
@@ -1205,6 +1613,34 @@ mod tests {
             worst = worst.max(e);
         }
         eprintln!("conv_winograd worst relative error, ResNet channels: {worst:e}");
+    }
+
+    /// The f16 path on the ResNet18 channel counts, signed and ReLU-like (as the
+    /// network feeds it) inputs: the measurement behind [`bound_f16`].
+    #[test]
+    fn conv_winograd_f16_accuracy_resnet_channels() {
+        for (i, &(c, hw)) in [(64usize, 16usize), (128, 12), (256, 8), (512, 8)]
+            .iter()
+            .enumerate()
+        {
+            let cs = Case {
+                n: 1,
+                h: hw,
+                w: hw,
+                ic: c,
+                oc: c,
+                in_pad: 0,
+                out_pad: 0,
+                residual: i % 2 == 0,
+                act: Activation::Relu,
+                seed: 950 + i as u32,
+            };
+            let [h4, h2, s4, s2] = check_f16(&cs);
+            eprintln!(
+                "conv_winograd f16 {c}ch {hw}x{hw}: half U F4x4 {h4:.2e} F2x2 {h2:.2e}, \
+                 f32 U F4x4 {s4:.2e} F2x2 {s2:.2e}"
+            );
+        }
     }
 
     /// Error against an f64 reference (the f32 reference has its own rounding), on

@@ -184,7 +184,11 @@ impl PackedBF16 {
     /// The panels as the f32 tile driver sees them (checked to hold every panel).
     pub(crate) fn view(&self) -> Panels<'_, f16> {
         let data = &self.data[self.offset..];
-        assert_eq!(data.len(), self.panels() * self.k * self.nr, "PackedBF16 length");
+        assert_eq!(
+            data.len(),
+            self.panels() * self.k * self.nr,
+            "PackedBF16 length"
+        );
         Panels {
             k: self.k,
             n: self.n,
@@ -443,16 +447,25 @@ pub fn gemm_f16_kc(
     // `tile_out_f16` checked bias and residual; `c` is a unique borrow of `m` rows of
     // `n` at stride `ldc`.
     unsafe {
-        run_tiles(family, m, &b.view(), 1, k, &out, &mut ptrs, |i0, rows, ptrs| {
-            for r in 0..rows {
-                let src = &a[(i0 + r) * lda..(i0 + r) * lda + k];
-                crate::convert_f16::f16_to_f32(path, src, &mut abuf[r * k..(r + 1) * k]);
-            }
-            let base = abuf.as_ptr();
-            for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
-                *p = base.wrapping_add(r * k);
-            }
-        })
+        run_tiles(
+            family,
+            m,
+            &b.view(),
+            1,
+            k,
+            &out,
+            &mut ptrs,
+            |i0, rows, ptrs| {
+                for r in 0..rows {
+                    let src = &a[(i0 + r) * lda..(i0 + r) * lda + k];
+                    crate::convert_f16::f16_to_f32(path, src, &mut abuf[r * k..(r + 1) * k]);
+                }
+                let base = abuf.as_ptr();
+                for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
+                    *p = base.wrapping_add(r * k);
+                }
+            },
+        )
     };
 }
 
@@ -690,13 +703,21 @@ mod tests {
             let nr = PackedBF16::nr_for(path);
             assert_eq!(p.nr, nr);
             assert_eq!(p.data.len(), p.offset + 3 * nr);
-            assert_eq!(p.panel(0).as_ptr() as usize % 64, 0, "{path}: panels aligned");
+            assert_eq!(
+                p.panel(0).as_ptr() as usize % 64,
+                0,
+                "{path}: panels aligned"
+            );
             assert_eq!(p.panel(0)[0], f16::from_f32(w[0]));
             assert_eq!(p.panel(0)[1], f16::from_f32(w[3]));
             assert_eq!(p.panel(0)[2], f16::ZERO, "padding columns are zero");
             assert_eq!(p.panel(0)[nr], f16::from_f32(w[1]));
             let q = p.clone();
-            assert_eq!(q.panel(0).as_ptr() as usize % 64, 0, "{path}: clone realigned");
+            assert_eq!(
+                q.panel(0).as_ptr() as usize % 64,
+                0,
+                "{path}: clone realigned"
+            );
             assert_eq!(q.panel(0), p.panel(0));
         }
     }

@@ -283,11 +283,20 @@ pub fn gemm_f32(
     // at `a[i * lda..i * lda + k]`, in bounds by the asserts above; `tile_out` checked
     // bias and residual; `c` is a unique borrow holding `m` rows of `n` at stride `ldc`.
     unsafe {
-        run_tiles(family, m, &b.view(), 1, k, &out, &mut ptrs, |i0, rows, ptrs| {
-            for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
-                *p = a.wrapping_add((i0 + r) * lda);
-            }
-        })
+        run_tiles(
+            family,
+            m,
+            &b.view(),
+            1,
+            k,
+            &out,
+            &mut ptrs,
+            |i0, rows, ptrs| {
+                for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
+                    *p = a.wrapping_add((i0 + r) * lda);
+                }
+            },
+        )
     };
 }
 

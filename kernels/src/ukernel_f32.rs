@@ -563,9 +563,8 @@ mod x86 {
             for r in 0..R {
                 for v in 0..V {
                     // SAFETY: residual row `r` holds `cols` values, `8 * v < cols`.
-                    let res = unsafe {
-                        load256e(t.res.add(r * t.res_stride + 8 * v), lanes[v], mask[v])
-                    };
+                    let res =
+                        unsafe { load256e(t.res.add(r * t.res_stride + 8 * v), lanes[v], mask[v]) };
                     acc[r][v] = _mm256_add_ps(acc[r][v], res);
                 }
             }
