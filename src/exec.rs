@@ -11,7 +11,7 @@ use edgelpr_kernels::channels::interleave2;
 use edgelpr_kernels::conv_igemm_f16::conv2d_igemm_f16;
 use edgelpr_kernels::conv_igemm_f32::conv2d_igemm_f32;
 use edgelpr_kernels::conv_winograd_f32::{
-    conv2d_winograd_f32, winograd_scratch_len, WINOGRAD_TILE,
+    conv2d_winograd_f16, conv2d_winograd_f32, winograd_scratch_len, WINOGRAD_TILE,
 };
 use edgelpr_kernels::convert_f16::nchw_f32_to_nhwc_f16;
 use edgelpr_kernels::dwconv_f16::dwconv_f16;
@@ -663,13 +663,30 @@ unsafe fn run_step(
             let per = scratch.len() / threads.max(1);
             debug_assert!(parts.len() <= threads);
             let residual = step.inputs.get(1).copied();
-            let x = input(0);
             let run = |(range, scr): (Range<usize>, &mut [f32])| {
                 if range.is_empty() {
                     return;
                 }
                 let p0 = range.start * ov.w;
                 let npix = range.len() * ov.w;
+                if f16 {
+                    // SAFETY: as below, f16-aligned spans of f16 tensors.
+                    let (o, res) = unsafe {
+                        (
+                            arena.pixels_mut::<f16>(out, p0, npix),
+                            arena.pixels::<f16>(residual, p0, npix),
+                        )
+                    };
+                    let ep = EpilogueF16 {
+                        bias: bias.as_deref(),
+                        act: *act,
+                        residual: res,
+                    };
+                    let x = input16(0);
+                    conv2d_winograd_f16(half, x, iv(0), w, &ep, o, ov, range, scr);
+                    return;
+                }
+                let x = input(0);
                 // SAFETY: row ranges are disjoint, so these are disjoint sub-spans of
                 // the output span; the residual is a sub-span of an input span.
                 let (o, res) = unsafe {

@@ -207,7 +207,7 @@ pub enum Kernel {
         /// Fused activation.
         act: Activation,
     },
-    /// 3x3 stride-1 convolution by Winograd's minimal filtering (f32).
+    /// 3x3 stride-1 convolution by Winograd's minimal filtering (f32 or f16 tensors).
     Winograd {
         /// Transformed weights.
         w: WinogradWeights,
@@ -695,12 +695,11 @@ fn build_plan_inner(
                 let bias = c.bias.clone();
                 let (g1, act, f16) = (c.geom, c.act, opts.precision == Precision::F16);
                 let (ih, iw) = sizes[n.inputs[0]];
-                // Winograd streams its transformed weights (36 x ic x oc floats for
+                // Winograd streams its transformed weights (36 x ic x oc values for
                 // F(4x4)) once per call; below ~1024 output pixels per call that
                 // traffic outweighs the saved multiplies (measured on ResNet18: 15-30%
                 // faster at 64x64..16x16, slower at 8x8 for batch 1).
                 let wino = opts.winograd
-                    && !f16
                     && winograd_applicable(&g1, c.groups)
                     && c.groups == 1
                     && opts.batch * ih * iw >= 1024;
@@ -711,7 +710,16 @@ fn build_plan_inner(
                     let w = if f16 { GemmW::F16(PackedBF16::from_out_in(&weight, c.oc, ic, half)) } else { GemmW::F32(PackedB::from_out_in(&weight, c.oc, ic, opts.isa)) };
                     Kernel::Pointwise { w, bias, act }
                 } else if let Some(v) = winograd_variant_for(ic, c.oc, ih, iw).filter(|_| wino) {
-                    Kernel::Winograd { w: WinogradWeights::from_oihw_variant(&weight, c.oc, ic, v, opts.isa), bias, act }
+                    // f16: the same variant, transformed weights stored in half and
+                    // widened in the tile GEMMs (half the memory of f32 ones; on the
+                    // ResNet18 fixture 1.5e-3 relative to the golden vs 5.4e-4 with
+                    // f32-stored ones, and faster at 32x32).
+                    let w = if f16 {
+                        WinogradWeights::from_oihw_variant_f16(&weight, c.oc, ic, v, half)
+                    } else {
+                        WinogradWeights::from_oihw_variant(&weight, c.oc, ic, v, opts.isa)
+                    };
+                    Kernel::Winograd { w, bias, act }
                 } else {
                     let w = if f16 {
                         ConvW::F16(ConvWeightsF16::from_oihw(&weight, c.oc, ic, c.groups, g1, half))

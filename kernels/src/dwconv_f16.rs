@@ -1,13 +1,18 @@
 //! f16 depthwise convolution (groups == channels), any kernel size, stride, padding
 //! and dilation, any channel count (masked tails), vectorised over channels.
 //!
-//! Layout: NHWC f16 views; weights packed at plan time as f16 `[kh * kw][c]` (tap-major,
-//! channels contiguous). Per output pixel the kernel first lists the taps that fall
-//! inside the image (at most `kh * kw`), then runs the channel loop over that list
-//! without a branch.
+//! Layout: NHWC f16 views; weights packed at plan time as f16 `[kh * kw][cpad]`
+//! (tap-major, channels contiguous, zero-padded to [`DW_CHANNEL_PAD`] like the f32
+//! packing).
 //!
-//! **Accumulation.** `Avx512Fp16` sums the (at most 25) taps natively in half, 32
-//! channels per zmm; the other paths widen and sum in f32. Measured in
+//! The f32-accumulating paths (`Scalar`, `F16c`, `Avx512`) run the f32 depthwise
+//! kernel ([`crate::dwconv_f32`]: channel blocks sweeping row bands, 4-pixel register
+//! tiles over a branch-free interior) instantiated for half input, weights, residual
+//! and output: every load widens (`vcvtph2ps`), the single store narrows, the math is
+//! f32 as in the f32 kernel.
+//!
+//! `Avx512Fp16` sums the (at most 25) taps natively in half, 32 channels per zmm, one
+//! pixel at a time over a per-pixel list of the taps inside the image. Measured in
 //! `f16_dwconv_matches_reference` (He-uniform weights, fan-in 9 or 25): native half
 //! accumulation stays within 2e-3 of the f32 reference; see that test's output.
 
@@ -18,6 +23,7 @@
 // built with (1.95), and the MSRV bump belongs to the workspace manifest.
 #![allow(clippy::incompatible_msrv)]
 
+use crate::dwconv_f32::{dw_entry, Ctx, DW_CHANNEL_PAD};
 use crate::epilogue_f16::EpilogueF16;
 use crate::isa_f16::HalfPath;
 use crate::{Activation, ConvGeom, Nhwc};
@@ -27,14 +33,17 @@ use std::ops::Range;
 /// Largest window the kernel supports (`kh * kw`), for the on-stack tap list.
 pub const MAX_TAPS: usize = 49;
 
-/// Depthwise weights packed as f16 `[tap][channel]`.
+/// Depthwise weights packed as f16 `[tap][cpad]`, `cpad = c` rounded up to
+/// [`DW_CHANNEL_PAD`].
 #[derive(Clone, Debug)]
 pub struct DwWeightsF16 {
     /// Window geometry.
     pub geom: ConvGeom,
     /// Channels.
     pub c: usize,
-    /// `kh * kw * c` halves.
+    /// Channels per tap in `data`.
+    pub cpad: usize,
+    /// `kh * kw * cpad` halves; padding channels are zero.
     pub data: Vec<f16>,
 }
 
@@ -47,13 +56,19 @@ impl DwWeightsF16 {
             "depthwise window larger than {MAX_TAPS} taps"
         );
         assert_eq!(w.len(), c * taps);
-        let mut data = vec![f16::ZERO; taps * c];
+        let cpad = c.div_ceil(DW_CHANNEL_PAD) * DW_CHANNEL_PAD;
+        let mut data = vec![f16::ZERO; taps * cpad];
         for ch in 0..c {
             for t in 0..taps {
-                data[t * c + ch] = f16::from_f32(w[ch * taps + t]);
+                data[t * cpad + ch] = f16::from_f32(w[ch * taps + t]);
             }
         }
-        DwWeightsF16 { geom, c, data }
+        DwWeightsF16 {
+            geom,
+            c,
+            cpad,
+            data,
+        }
     }
 }
 
@@ -65,91 +80,19 @@ struct Pixel<'a> {
     act: Activation,
 }
 
-/// # Safety
-/// Every `x + tap.0 .. + c`, `w + tap.1 .. + c`, bias/res and `dst` valid for `c`.
-unsafe fn pixel_scalar(c: usize, px: &Pixel, x: *const f16, w: *const f16, dst: *mut f16) {
-    for ch in 0..c {
-        let mut s = 0f32;
-        for &(xo, wo) in px.taps {
-            // SAFETY: `ch < c` (caller contract).
-            unsafe { s += (*x.add(xo + ch)).to_f32() * (*w.add(wo + ch)).to_f32() };
-        }
-        // SAFETY: `ch < c` (caller contract).
-        unsafe {
-            if let Some(b) = px.bias {
-                s += *b.add(ch);
-            }
-            if let Some(r) = px.res {
-                s += (*r.add(ch)).to_f32();
-            }
-            *dst.add(ch) = f16::from_f32(px.act.apply(s));
-        }
-    }
-}
-
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::Pixel;
     use crate::convert_f16::x86::*;
-    use crate::epilogue_f16::x86::{act16, act8};
+    use crate::epilogue_f16::x86::act16;
     use half::f16;
     use std::arch::x86_64::*;
-
-    /// # Safety
-    /// As [`super::pixel_scalar`]; AVX2/FMA/F16C available.
-    #[target_feature(enable = "avx2,fma,f16c")]
-    pub unsafe fn pixel_f16c(c: usize, px: &Pixel, x: *const f16, w: *const f16, dst: *mut f16) {
-        let mut c0 = 0;
-        while c0 < c {
-            let l = (c - c0).min(8);
-            // SAFETY: lanes `c0..c0 + l` are inside every range (caller contract).
-            unsafe {
-                let mut acc = _mm256_setzero_ps();
-                for &(xo, wo) in px.taps {
-                    acc = _mm256_fmadd_ps(ld_h8(x.add(xo + c0), l), ld_h8(w.add(wo + c0), l), acc);
-                }
-                if let Some(b) = px.bias {
-                    acc = _mm256_add_ps(acc, ld_f8(b.add(c0), l));
-                }
-                if let Some(r) = px.res {
-                    acc = _mm256_add_ps(acc, ld_h8(r.add(c0), l));
-                }
-                st_h8(dst.add(c0), act8(acc, px.act), l);
-            }
-            c0 += l;
-        }
-    }
-
-    /// # Safety
-    /// As [`super::pixel_scalar`]; AVX-512F/BW/VL available.
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    pub unsafe fn pixel_avx512(c: usize, px: &Pixel, x: *const f16, w: *const f16, dst: *mut f16) {
-        let mut c0 = 0;
-        while c0 < c {
-            let l = (c - c0).min(16);
-            // SAFETY: lanes `c0..c0 + l` are inside every range (caller contract).
-            unsafe {
-                let mut acc = _mm512_setzero_ps();
-                for &(xo, wo) in px.taps {
-                    acc =
-                        _mm512_fmadd_ps(ld_h16(x.add(xo + c0), l), ld_h16(w.add(wo + c0), l), acc);
-                }
-                if let Some(b) = px.bias {
-                    acc = _mm512_add_ps(acc, ld_f16(b.add(c0), l));
-                }
-                if let Some(r) = px.res {
-                    acc = _mm512_add_ps(acc, ld_h16(r.add(c0), l));
-                }
-                st_h16(dst.add(c0), act16(acc, px.act), l);
-            }
-            c0 += l;
-        }
-    }
 
     /// Native: 32 channels per zmm, taps summed in half, epilogue in f32.
     ///
     /// # Safety
-    /// As [`super::pixel_scalar`]; AVX512-FP16 available.
+    /// Every `x + tap.0 .. + c`, `w + tap.1 .. + c`, bias/res and `dst` valid for `c`;
+    /// AVX512-FP16 available.
     #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512vl")]
     pub unsafe fn pixel_fp16(c: usize, px: &Pixel, x: *const f16, w: *const f16, dst: *mut f16) {
         let mut c0 = 0;
@@ -218,7 +161,41 @@ pub fn dwconv_f16(
     }
     let c = w.c;
     assert!(out.len() >= (pixels.len() - 1) * out_view.stride + c);
+    assert!(w.cpad >= c && w.data.len() == g.kh * g.kw * w.cpad);
     ep.check(pixels.len(), c);
+    let isa = match path {
+        HalfPath::Scalar => Some(crate::Isa::Scalar),
+        HalfPath::F16c => Some(crate::Isa::Avx2),
+        HalfPath::Avx512 => Some(crate::Isa::Avx512),
+        HalfPath::Avx512Fp16 => None,
+    };
+    if let Some(isa) = isa {
+        let ctx = Ctx {
+            inp: input.as_ptr(),
+            ih: in_view.h,
+            iw: in_view.w,
+            is: in_view.stride,
+            wts: w.data.as_ptr(),
+            cpad: w.cpad,
+            c,
+            g,
+            oh,
+            ow,
+            bias: ep.bias.map_or(std::ptr::null(), |b| b.as_ptr()),
+            has_bias: ep.bias.is_some(),
+            res: ep.residual.map_or(std::ptr::null(), |(r, _)| r.as_ptr()),
+            rs: ep.residual.map_or(0, |(_, rs)| rs),
+            has_res: ep.residual.is_some(),
+            act: ep.act,
+            out: out.as_mut_ptr(),
+            os: out_view.stride,
+        };
+        // SAFETY: the asserts above (input view, output extent, weights, and
+        // `ep.check` for bias and residual) bound every access the kernel makes; the
+        // path (so `isa`) was asserted supported.
+        unsafe { dw_entry(isa, &ctx, pixels) };
+        return;
+    }
     let mut taps = [(0usize, 0usize); MAX_TAPS];
     for (i, q) in pixels.enumerate() {
         let (b, rem) = (q / (oh * ow), q % (oh * ow));
@@ -235,7 +212,7 @@ pub fn dwconv_f16(
                     continue;
                 }
                 let at = ((b * in_view.h + iy as usize) * in_view.w + ix as usize) * in_view.stride;
-                taps[nt] = (at, (ky * g.kw + kx) * c);
+                taps[nt] = (at, (ky * g.kw + kx) * w.cpad);
                 nt += 1;
             }
         }
@@ -251,18 +228,14 @@ pub fn dwconv_f16(
         // SAFETY: every tap offset is a pixel inside the checked input view with `c`
         // channels, every weight offset a row of `c` inside `w.data`; bias (checked
         // >= c), residual and `dst` cover `c` channels; the path is supported.
+        #[cfg(target_arch = "x86_64")]
         unsafe {
-            match path {
-                HalfPath::Scalar => pixel_scalar(c, &px, x, wp, dst),
-                #[cfg(target_arch = "x86_64")]
-                HalfPath::F16c => x86::pixel_f16c(c, &px, x, wp, dst),
-                #[cfg(target_arch = "x86_64")]
-                HalfPath::Avx512 => x86::pixel_avx512(c, &px, x, wp, dst),
-                #[cfg(target_arch = "x86_64")]
-                HalfPath::Avx512Fp16 => x86::pixel_fp16(c, &px, x, wp, dst),
-                #[cfg(not(target_arch = "x86_64"))]
-                _ => unreachable!(),
-            }
+            x86::pixel_fp16(c, &px, x, wp, dst)
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (&px, x, wp, dst);
+            unreachable!("AVX512-FP16 exists only on x86-64 (the path was asserted)");
         }
     }
 }
@@ -285,11 +258,15 @@ mod tests {
     fn f16_dwconv_matches_reference() {
         let mut case = 0usize;
         let mut worst: Vec<(HalfPath, usize, f32)> = Vec::new();
-        for &(h, w) in &[(1usize, 1usize), (5, 7), (16, 16), (9, 4)] {
+        for &(h, w) in &[(1usize, 1usize), (5, 7), (16, 16), (9, 4), (13, 22)] {
             for &c in &[1usize, 3, 8, 17, 24, 58, 72, 130] {
-                for &(k, s) in &[(3usize, 1usize), (3, 2), (5, 1), (5, 2)] {
+                for &(k, s) in &[(3usize, 1usize), (3, 2), (5, 1), (5, 2), (7, 1)] {
                     case += 1;
-                    let geom = ConvGeom::square(k, s, k / 2);
+                    let mut geom = ConvGeom::square(k, s, k / 2);
+                    if k == 3 && s == 1 && case % 3 == 0 {
+                        // Dilated: the per-pixel (any geometry) path.
+                        (geom.dh, geom.dw, geom.ph, geom.pw) = (2, 2, 2, 2);
+                    }
                     let Some((oh, ow)) = geom.output_size(h, w) else {
                         continue;
                     };
@@ -340,7 +317,14 @@ mod tests {
                         };
                         dwconv_f16(path, &x, iv, &dw, &ep_hi, hi, ov, mid..total);
                         let e = rel_err_f16(&got, &want);
-                        assert!(e <= 2e-3, "h{h} w{w} c{c} k{k} s{s} {path}: {e}");
+                        // Native half sums of 49 taps measured 2.6e-3; 9 and 25 taps
+                        // stay within the 2e-3 of the f32-accumulating paths.
+                        let bound = if path == HalfPath::Avx512Fp16 && k * k > 25 {
+                            4e-3
+                        } else {
+                            2e-3
+                        };
+                        assert!(e <= bound, "h{h} w{w} c{c} k{k} s{s} {path}: {e}");
                         match worst.iter_mut().find(|w| w.0 == path && w.1 == k) {
                             Some(w) => w.2 = w.2.max(e),
                             None => worst.push((path, k, e)),

@@ -22,7 +22,8 @@
 //! `c` of a channel-slice view. Accumulation order per output is the reference's
 //! (kernel rows, then columns), with FMA.
 
-use crate::simd::{act, act_n, ld, simd_entry, st, Vf};
+use crate::simd::{act, act_n, ld, lde, ste, Vf};
+use crate::ukernel_f32::TileElem;
 use crate::{Activation, ConvGeom, Epilogue, Isa, Nhwc};
 use std::ops::Range;
 
@@ -66,26 +67,28 @@ impl DwWeights {
 }
 
 /// Everything the inner loops need, as raw pointers (bounds are checked once, at entry).
+/// Input, residual and output hold `E` values, the packed weights `W` values (f32, or
+/// half for the f16 kernel, [`crate::dwconv_f16`]); bias and all arithmetic are f32.
 #[derive(Clone, Copy)]
-struct Ctx {
-    inp: *const f32,
-    ih: usize,
-    iw: usize,
-    is: usize,
-    wts: *const f32,
-    cpad: usize,
-    c: usize,
-    g: ConvGeom,
-    oh: usize,
-    ow: usize,
-    bias: *const f32,
-    has_bias: bool,
-    res: *const f32,
-    rs: usize,
-    has_res: bool,
-    act: Activation,
-    out: *mut f32,
-    os: usize,
+pub(crate) struct Ctx<E, W> {
+    pub inp: *const E,
+    pub ih: usize,
+    pub iw: usize,
+    pub is: usize,
+    pub wts: *const W,
+    pub cpad: usize,
+    pub c: usize,
+    pub g: ConvGeom,
+    pub oh: usize,
+    pub ow: usize,
+    pub bias: *const f32,
+    pub has_bias: bool,
+    pub res: *const E,
+    pub rs: usize,
+    pub has_res: bool,
+    pub act: Activation,
+    pub out: *mut E,
+    pub os: usize,
 }
 
 /// Computes output pixels `pixels` of `out = epilogue(depthwise_conv(input, w))`; `out`
@@ -154,8 +157,39 @@ pub fn dwconv_f32(
     unsafe { dw_entry(isa, &ctx, pixels) }
 }
 
-simd_entry! {
-    unsafe fn dw_entry(ctx: &Ctx, pixels: Range<usize>) => run
+/// Runs the kernel for `isa` (instantiated per ISA inside a `target_feature` function,
+/// so the generic body compiles for it).
+///
+/// # Safety
+/// `isa` is supported by this CPU; every access `ctx` and `pixels` imply is in bounds
+/// (as `dwconv_f32` / `dwconv_f16` check).
+pub(crate) unsafe fn dw_entry<E: TileElem, W: TileElem>(
+    isa: Isa,
+    ctx: &Ctx<E, W>,
+    pixels: Range<usize>,
+) {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma,f16c")]
+    unsafe fn avx512<E: TileElem, W: TileElem>(ctx: &Ctx<E, W>, pixels: Range<usize>) {
+        // SAFETY: forwarded contract.
+        unsafe { run::<crate::simd::V512, E, W, 4>(ctx, pixels) }
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn avx2<E: TileElem, W: TileElem>(ctx: &Ctx<E, W>, pixels: Range<usize>) {
+        // SAFETY: forwarded contract.
+        unsafe { run::<crate::simd::V256, E, W, 4>(ctx, pixels) }
+    }
+    // SAFETY: forwarded contract; `isa` selects the features the callee enables.
+    unsafe {
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => avx512(ctx, pixels),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => avx2(ctx, pixels),
+            _ => run::<crate::simd::Portable, E, W, 4>(ctx, pixels),
+        }
+    }
 }
 
 /// Bytes of input rows one band of output rows may span (see [`run`]): well inside L2.
@@ -171,8 +205,11 @@ const BAND_BYTES: usize = 256 * 1024;
 /// bounds what the block passes re-read to an L2-sized slab of input, so a large
 /// layer (128 x 128 x 64 is 4 MB) is not streamed from memory once per block.
 #[inline(always)]
-unsafe fn run<V: Vf, const P: usize>(ctx: &Ctx, pixels: Range<usize>) {
-    let row_bytes = ctx.iw * ctx.is * 4 * ctx.g.sh;
+unsafe fn run<V: Vf, E: TileElem, W: TileElem, const P: usize>(
+    ctx: &Ctx<E, W>,
+    pixels: Range<usize>,
+) {
+    let row_bytes = ctx.iw * ctx.is * std::mem::size_of::<E>() * ctx.g.sh;
     let band = (BAND_BYTES / row_bytes.max(1)).max(1) * ctx.ow;
     let mut q = pixels.start;
     while q < pixels.end {
@@ -181,9 +218,9 @@ unsafe fn run<V: Vf, const P: usize>(ctx: &Ctx, pixels: Range<usize>) {
         let mut c0 = 0;
         while c0 < ctx.c {
             if ctx.c - c0 >= V::W {
-                blocks::<V, P, false>(ctx, q..end, pixels.start, c0, V::mask(0));
+                blocks::<V, E, W, P, false>(ctx, q..end, pixels.start, c0, V::mask(0));
             } else {
-                blocks::<V, P, true>(ctx, q..end, pixels.start, c0, V::mask(ctx.c - c0));
+                blocks::<V, E, W, P, true>(ctx, q..end, pixels.start, c0, V::mask(ctx.c - c0));
             }
             c0 += V::W;
         }
@@ -193,8 +230,8 @@ unsafe fn run<V: Vf, const P: usize>(ctx: &Ctx, pixels: Range<usize>) {
 
 /// One channel block over the pixels `pixels` (output index 0 is pixel `first`).
 #[inline(always)]
-unsafe fn blocks<V: Vf, const P: usize, const T: bool>(
-    ctx: &Ctx,
+unsafe fn blocks<V: Vf, E: TileElem, W: TileElem, const P: usize, const T: bool>(
+    ctx: &Ctx<E, W>,
     pixels: Range<usize>,
     first: usize,
     c0: usize,
@@ -203,7 +240,7 @@ unsafe fn blocks<V: Vf, const P: usize, const T: bool>(
     let g = ctx.g;
     let square = g.kh == g.kw && g.sh == g.sw && g.dh == 1 && g.dw == 1;
     let kind = if square { (g.kh, g.sh) } else { (0, 0) };
-    let bv = bias::<V, T>(ctx, c0, m);
+    let bv = bias::<V, E, W, T>(ctx, c0, m);
     let mut q = pixels.start;
     while q < pixels.end {
         let img = q / (ctx.oh * ctx.ow);
@@ -219,13 +256,13 @@ unsafe fn blocks<V: Vf, const P: usize, const T: bool>(
             c0,
         };
         match kind {
-            (3, 1) => row::<V, 3, 1, P, T>(ctx, s, m, bv),
-            (3, 2) => row::<V, 3, 2, P, T>(ctx, s, m, bv),
-            (5, 1) => row::<V, 5, 1, P, T>(ctx, s, m, bv),
-            (5, 2) => row::<V, 5, 2, P, T>(ctx, s, m, bv),
+            (3, 1) => row::<V, E, W, 3, 1, P, T>(ctx, s, m, bv),
+            (3, 2) => row::<V, E, W, 3, 2, P, T>(ctx, s, m, bv),
+            (5, 1) => row::<V, E, W, 5, 1, P, T>(ctx, s, m, bv),
+            (5, 2) => row::<V, E, W, 5, 2, P, T>(ctx, s, m, bv),
             _ => {
                 for ox in ox0..ox1 {
-                    pixel::<V, T>(ctx, s, ox, m, bv);
+                    pixel::<V, E, W, T>(ctx, s, ox, m, bv);
                 }
             }
         }
@@ -248,8 +285,16 @@ struct Seg {
 /// One segment of a `K x K`, stride `S`, dilation 1 convolution: borders through
 /// [`edge`], the interior through `P`-pixel tiles.
 #[inline(always)]
-unsafe fn row<V: Vf, const K: usize, const S: usize, const P: usize, const T: bool>(
-    ctx: &Ctx,
+unsafe fn row<
+    V: Vf,
+    E: TileElem,
+    W: TileElem,
+    const K: usize,
+    const S: usize,
+    const P: usize,
+    const T: bool,
+>(
+    ctx: &Ctx<E, W>,
     s: Seg,
     m: V::M,
     bv: V,
@@ -269,28 +314,28 @@ unsafe fn row<V: Vf, const K: usize, const S: usize, const P: usize, const T: bo
     let a = xi0.clamp(s.ox0, s.ox1);
     let b = xi1.clamp(a, s.ox1);
     for ox in s.ox0..a {
-        edge::<V, K, S, T>(ctx, s, r, ox, m, bv);
+        edge::<V, E, W, K, S, T>(ctx, s, r, ox, m, bv);
     }
     let mut ox = a;
     debug_assert!(P.is_power_of_two() && P <= 8);
     while ox + P <= b {
-        tile::<V, K, S, P, T>(ctx, s, r, ox, m, bv);
+        tile::<V, E, W, K, S, P, T>(ctx, s, r, ox, m, bv);
         ox += P;
     }
     // The rest in halving tiles (a 16-wide row has 14 interior pixels: 8 + 4 + 2).
     if P > 4 && ox + 4 <= b {
-        tile::<V, K, S, 4, T>(ctx, s, r, ox, m, bv);
+        tile::<V, E, W, K, S, 4, T>(ctx, s, r, ox, m, bv);
         ox += 4;
     }
     if ox + 2 <= b {
-        tile::<V, K, S, 2, T>(ctx, s, r, ox, m, bv);
+        tile::<V, E, W, K, S, 2, T>(ctx, s, r, ox, m, bv);
         ox += 2;
     }
     if ox < b {
-        tile::<V, K, S, 1, T>(ctx, s, r, ox, m, bv);
+        tile::<V, E, W, K, S, 1, T>(ctx, s, r, ox, m, bv);
     }
     for ox in b..s.ox1 {
-        edge::<V, K, S, T>(ctx, s, r, ox, m, bv);
+        edge::<V, E, W, K, S, T>(ctx, s, r, ox, m, bv);
     }
 }
 
@@ -304,7 +349,11 @@ struct Rows {
 }
 
 #[inline(always)]
-unsafe fn bias<V: Vf, const T: bool>(ctx: &Ctx, c0: usize, m: V::M) -> V {
+unsafe fn bias<V: Vf, E: TileElem, W: TileElem, const T: bool>(
+    ctx: &Ctx<E, W>,
+    c0: usize,
+    m: V::M,
+) -> V {
     if ctx.has_bias {
         ld::<V, T>(ctx.bias.add(c0), m)
     } else {
@@ -314,22 +363,29 @@ unsafe fn bias<V: Vf, const T: bool>(ctx: &Ctx, c0: usize, m: V::M) -> V {
 
 /// Bias, residual, activation and the store of one output vector.
 #[inline(always)]
-unsafe fn finish<V: Vf, const T: bool>(ctx: &Ctx, acc: V, bv: V, i: usize, c0: usize, m: V::M) {
+unsafe fn finish<V: Vf, E: TileElem, W: TileElem, const T: bool>(
+    ctx: &Ctx<E, W>,
+    acc: V,
+    bv: V,
+    i: usize,
+    c0: usize,
+    m: V::M,
+) {
     let mut v = acc;
     if ctx.has_bias {
         v = v.add(bv);
     }
     if ctx.has_res {
-        v = v.add(ld::<V, T>(ctx.res.add(i * ctx.rs + c0), m));
+        v = v.add(lde::<V, E, T>(ctx.res.add(i * ctx.rs + c0), m));
     }
-    st::<V, T>(act(v, ctx.act), ctx.out.add(i * ctx.os + c0), m);
+    ste::<V, E, T>(act(v, ctx.act), ctx.out.add(i * ctx.os + c0), m);
 }
 
 /// A border pixel of a `K x K`, stride `S` row: the taps inside the image, kernel
 /// loops unrolled.
 #[inline(always)]
-unsafe fn edge<V: Vf, const K: usize, const S: usize, const T: bool>(
-    ctx: &Ctx,
+unsafe fn edge<V: Vf, E: TileElem, W: TileElem, const K: usize, const S: usize, const T: bool>(
+    ctx: &Ctx<E, W>,
     s: Seg,
     r: Rows,
     ox: usize,
@@ -347,18 +403,26 @@ unsafe fn edge<V: Vf, const K: usize, const S: usize, const T: bool>(
         let rowp = ctx.inp.add((s.img * ctx.ih + iy) * ctx.iw * is + s.c0);
         for kx in 0..K {
             if kx >= kx0 && kx < kx1 {
-                let x = ld::<V, T>(rowp.add((ix0 + kx as isize) as usize * is), m);
-                acc = x.fma(V::load(wp.add(kx * ctx.cpad)), acc);
+                let x = lde::<V, E, T>(rowp.add((ix0 + kx as isize) as usize * is), m);
+                acc = x.fma(lde::<V, W, false>(wp.add(kx * ctx.cpad), m), acc);
             }
         }
     }
-    finish::<V, T>(ctx, acc, bv, s.i0 + ox - s.ox0, s.c0, m);
+    finish::<V, E, W, T>(ctx, acc, bv, s.i0 + ox - s.ox0, s.c0, m);
 }
 
 /// `P` interior output pixels `ox..ox + P` of one channel block: no bounds checks.
 #[inline(always)]
-unsafe fn tile<V: Vf, const K: usize, const S: usize, const P: usize, const T: bool>(
-    ctx: &Ctx,
+unsafe fn tile<
+    V: Vf,
+    E: TileElem,
+    W: TileElem,
+    const K: usize,
+    const S: usize,
+    const P: usize,
+    const T: bool,
+>(
+    ctx: &Ctx<E, W>,
     s: Seg,
     r: Rows,
     ox: usize,
@@ -381,9 +445,9 @@ unsafe fn tile<V: Vf, const K: usize, const S: usize, const P: usize, const T: b
         let rowp = base.wrapping_offset(ky as isize * row_elems);
         let wp = ctx.wts.add(ky * K * ctx.cpad + s.c0);
         for kx in 0..K {
-            let wv = V::load(wp.add(kx * ctx.cpad));
+            let wv = lde::<V, W, false>(wp.add(kx * ctx.cpad), m);
             for (j, a) in acc.iter_mut().enumerate() {
-                let x = ld::<V, T>(rowp.add((j * S + kx) * is), m);
+                let x = lde::<V, E, T>(rowp.add((j * S + kx) * is), m);
                 *a = x.fma(wv, *a);
             }
         }
@@ -396,18 +460,24 @@ unsafe fn tile<V: Vf, const K: usize, const S: usize, const P: usize, const T: b
     }
     if ctx.has_res {
         for (j, a) in acc.iter_mut().enumerate() {
-            *a = a.add(ld::<V, T>(ctx.res.add((i + j) * ctx.rs + s.c0), m));
+            *a = a.add(lde::<V, E, T>(ctx.res.add((i + j) * ctx.rs + s.c0), m));
         }
     }
     act_n(&mut acc, ctx.act);
     for (j, a) in acc.iter().enumerate() {
-        st::<V, T>(*a, ctx.out.add((i + j) * ctx.os + s.c0), m);
+        ste::<V, E, T>(*a, ctx.out.add((i + j) * ctx.os + s.c0), m);
     }
 }
 
 /// One output pixel of one channel block, any geometry, each tap checked.
 #[inline(always)]
-unsafe fn pixel<V: Vf, const T: bool>(ctx: &Ctx, s: Seg, ox: usize, m: V::M, bv: V) {
+unsafe fn pixel<V: Vf, E: TileElem, W: TileElem, const T: bool>(
+    ctx: &Ctx<E, W>,
+    s: Seg,
+    ox: usize,
+    m: V::M,
+    bv: V,
+) {
     let (img, oy, c0) = (s.img, s.oy, s.c0);
     let g = ctx.g;
     let mut acc = V::zero();
@@ -422,12 +492,12 @@ unsafe fn pixel<V: Vf, const T: bool>(ctx: &Ctx, s: Seg, ox: usize, m: V::M, bv:
                 continue;
             }
             let at = ((img * ctx.ih + iy as usize) * ctx.iw + ix as usize) * ctx.is + c0;
-            let x = ld::<V, T>(ctx.inp.add(at), m);
-            let wv = V::load(ctx.wts.add((ky * g.kw + kx) * ctx.cpad + c0));
+            let x = lde::<V, E, T>(ctx.inp.add(at), m);
+            let wv = lde::<V, W, false>(ctx.wts.add((ky * g.kw + kx) * ctx.cpad + c0), m);
             acc = x.fma(wv, acc);
         }
     }
-    finish::<V, T>(ctx, acc, bv, s.i0 + ox - s.ox0, c0, m);
+    finish::<V, E, W, T>(ctx, acc, bv, s.i0 + ox - s.ox0, c0, m);
 }
 
 #[cfg(test)]

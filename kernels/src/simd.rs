@@ -13,9 +13,14 @@
 //!
 //! Every method is `unsafe`: pointers must be valid for the lanes touched, and the
 //! x86 impls may only be called from code compiled with (or running on a CPU with)
-//! their target features.
+//! their target features (the half loads and stores of `V256` also need F16C).
+//!
+//! [`lde`] / [`ste`] load and store any [`TileElem`] (f32, or IEEE half widened to /
+//! narrowed from the f32 register), so one kernel body also serves f16 tensors.
 
+use crate::ukernel_f32::TileElem;
 use crate::Activation;
+use half::f16;
 
 /// One f32 SIMD register and the operations the kernels need.
 pub(crate) trait Vf: Copy {
@@ -32,6 +37,14 @@ pub(crate) trait Vf: Copy {
     unsafe fn load_m(p: *const f32, m: Self::M) -> Self;
     /// Stores the masked lanes only.
     unsafe fn store_m(self, p: *mut f32, m: Self::M);
+    /// Loads `W` halves, widened.
+    unsafe fn load_h(p: *const f16) -> Self;
+    /// Loads the masked halves (zero elsewhere), widened; reads only those lanes.
+    unsafe fn load_hm(p: *const f16, m: Self::M) -> Self;
+    /// Narrows (nearest-even) and stores `W` halves.
+    unsafe fn store_h(self, p: *mut f16);
+    /// Narrows and stores the masked lanes only.
+    unsafe fn store_hm(self, p: *mut f16, m: Self::M);
     unsafe fn add(self, o: Self) -> Self;
     unsafe fn mul(self, o: Self) -> Self;
     unsafe fn div(self, o: Self) -> Self;
@@ -67,6 +80,26 @@ pub(crate) unsafe fn st<V: Vf, const T: bool>(v: V, p: *mut f32, m: V::M) {
         v.store_m(p, m)
     } else {
         v.store(p)
+    }
+}
+
+/// Full or masked load of `E` values as f32, chosen at compile time.
+#[inline(always)]
+pub(crate) unsafe fn lde<V: Vf, E: TileElem, const T: bool>(p: *const E, m: V::M) -> V {
+    match (E::HALF, T) {
+        (true, true) => V::load_hm(p.cast(), m),
+        (true, false) => V::load_h(p.cast()),
+        (false, _) => ld::<V, T>(p.cast(), m),
+    }
+}
+
+/// Full or masked store of f32 lanes as `E` values, chosen at compile time.
+#[inline(always)]
+pub(crate) unsafe fn ste<V: Vf, E: TileElem, const T: bool>(v: V, p: *mut E, m: V::M) {
+    match (E::HALF, T) {
+        (true, true) => v.store_hm(p.cast(), m),
+        (true, false) => v.store_h(p.cast()),
+        (false, _) => st::<V, T>(v, p.cast(), m),
     }
 }
 
@@ -163,6 +196,33 @@ impl Vf for Portable {
         }
     }
     #[inline(always)]
+    unsafe fn load_h(p: *const f16) -> Self {
+        Portable::load_hm(p, 4)
+    }
+    #[inline(always)]
+    unsafe fn load_hm(p: *const f16, n: usize) -> Self {
+        let mut a = [0.0f32; 4];
+        for (i, v) in a.iter_mut().enumerate() {
+            if i < n {
+                *v = (*p.add(i)).to_f32();
+            }
+        }
+        Portable(wide::f32x4::new(a))
+    }
+    #[inline(always)]
+    unsafe fn store_h(self, p: *mut f16) {
+        self.store_hm(p, 4)
+    }
+    #[inline(always)]
+    unsafe fn store_hm(self, p: *mut f16, n: usize) {
+        let a = self.0.to_array();
+        for (i, v) in a.iter().enumerate() {
+            if i < n {
+                *p.add(i) = f16::from_f32(*v);
+            }
+        }
+    }
+    #[inline(always)]
     unsafe fn add(self, o: Self) -> Self {
         Portable(self.0 + o.0)
     }
@@ -217,6 +277,7 @@ pub(crate) use x86::{transpose8x8, V256, V512};
 #[clippy::msrv = "1.89"]
 mod x86 {
     use super::Vf;
+    use half::f16;
     use std::arch::x86_64::*;
 
     /// Transposes the 8 x 8 block at `src` (row stride `lds`) into `dst` (row stride
@@ -304,6 +365,31 @@ mod x86 {
             _mm256_maskstore_ps(p, m, self.0)
         }
         #[inline(always)]
+        unsafe fn load_h(p: *const f16) -> Self {
+            V256(_mm256_cvtph_ps(_mm_loadu_si128(p.cast())))
+        }
+        #[inline(always)]
+        unsafe fn load_hm(p: *const f16, m: __m256i) -> Self {
+            // No 16-bit masked load in AVX2: copy the mask's lanes (a prefix).
+            let n = _mm256_movemask_ps(_mm256_castsi256_ps(m)).count_ones() as usize;
+            let mut t = [0u16; 8];
+            std::ptr::copy_nonoverlapping(p.cast::<u16>(), t.as_mut_ptr(), n);
+            V256(_mm256_cvtph_ps(_mm_loadu_si128(t.as_ptr().cast())))
+        }
+        #[inline(always)]
+        unsafe fn store_h(self, p: *mut f16) {
+            let h = _mm256_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(self.0);
+            _mm_storeu_si128(p.cast(), h)
+        }
+        #[inline(always)]
+        unsafe fn store_hm(self, p: *mut f16, m: __m256i) {
+            let n = _mm256_movemask_ps(_mm256_castsi256_ps(m)).count_ones() as usize;
+            let mut t = [0u16; 8];
+            let h = _mm256_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(self.0);
+            _mm_storeu_si128(t.as_mut_ptr().cast(), h);
+            std::ptr::copy_nonoverlapping(t.as_ptr(), p.cast::<u16>(), n);
+        }
+        #[inline(always)]
         unsafe fn add(self, o: Self) -> Self {
             V256(_mm256_add_ps(self.0, o.0))
         }
@@ -388,6 +474,24 @@ mod x86 {
         #[inline(always)]
         unsafe fn store_m(self, p: *mut f32, m: __mmask16) {
             _mm512_mask_storeu_ps(p, m, self.0)
+        }
+        #[inline(always)]
+        unsafe fn load_h(p: *const f16) -> Self {
+            V512(_mm512_cvtph_ps(_mm256_loadu_si256(p.cast())))
+        }
+        #[inline(always)]
+        unsafe fn load_hm(p: *const f16, m: __mmask16) -> Self {
+            V512(_mm512_cvtph_ps(_mm256_maskz_loadu_epi16(m, p.cast())))
+        }
+        #[inline(always)]
+        unsafe fn store_h(self, p: *mut f16) {
+            let h = _mm512_cvtps_ph::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(self.0);
+            _mm256_storeu_si256(p.cast(), h)
+        }
+        #[inline(always)]
+        unsafe fn store_hm(self, p: *mut f16, m: __mmask16) {
+            let h = _mm512_cvtps_ph::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(self.0);
+            _mm256_mask_storeu_epi16(p.cast(), m, h)
         }
         #[inline(always)]
         unsafe fn add(self, o: Self) -> Self {
