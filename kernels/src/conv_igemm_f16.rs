@@ -210,25 +210,30 @@ pub fn conv2d_igemm_f16(
         return;
     };
     let mr = family.mr();
+    // Gathered in f16 (plain copies), then the whole tile widened in one call: per-run
+    // conversion calls cost more than the conversion itself for the 3-channel stems.
+    let mut a16 = vec![f16::ZERO; mr * kk];
     let mut a32 = vec![0f32; mr * kk];
     let mut ptrs = [std::ptr::null::<f32>(); MAX_MR];
     for (gi, packed) in w.packed.iter().enumerate() {
         let og = out_all.shifted(gi * w.ocg);
         let fill = |i0: usize, rows: usize, ptrs: &mut [*const f32]| {
             for r in 0..rows {
-                let row = &mut a32[r * kk..(r + 1) * kk];
+                let row = &mut a16[r * kk..(r + 1) * kk];
                 gather(pixels.start + i0 + r, gi * icg, &mut |d, src| match src {
-                    Some(s) => crate::convert_f16::f16_to_f32(path, s, &mut row[d..d + s.len()]),
-                    None => row[d..d + icg].fill(0.0),
+                    Some(s) => row[d..d + s.len()].copy_from_slice(s),
+                    None => row[d..d + icg].fill(f16::ZERO),
                 });
             }
+            let n = rows * kk;
+            crate::convert_f16::f16_to_f32(path, &a16[..n], &mut a32[..n]);
             let base = a32.as_ptr();
             for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
                 *p = base.wrapping_add(r * kk);
             }
         };
         // SAFETY: `family` runs on this CPU (path asserted) and matches the packing;
-        // each row pointer addresses `K` gathered values of `a32`, rewritten only by
+        // each row pointer addresses `K` widened values of `a32`, rewritten only by
         // the next `fill`, after the tiles that read them; `tile_out_f16` checked bias
         // and residual for `npix` rows of `oc` channels, and group `gi` shifts them
         // (and `out`) by `gi * ocg` channels, so its `ocg` columns stay inside; `out`

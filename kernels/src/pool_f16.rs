@@ -1,8 +1,9 @@
 //! f16 max pooling and global average pooling over NHWC views.
 //!
 //! Max pool follows PyTorch (`nn.MaxPool2d`, `ceil_mode=False`; padded positions count
-//! as -inf, NaN propagates); the maximum of halves is exact, so every path agrees bit
-//! for bit. Global average pool accumulates each channel **in f32** over all pixels of
+//! as -inf, NaN propagates) and runs the f32 max-pool kernel on widened halves
+//! (`crate::pool_f32`); the maximum of halves is exact, so every path agrees bit for
+//! bit. Global average pool accumulates each channel **in f32** over all pixels of
 //! an image (in pixel order, 64-channel blocks widened with the path's conversion),
 //! divides once and rounds once: summing 4096 pixels in half would lose ~6 bits.
 
@@ -36,44 +37,21 @@ pub fn maxpool_f16(
     );
     in_view.check(input.len(), "maxpool_f16 input");
     out_view.check(out.len(), "maxpool_f16 output");
-    let c = in_view.c;
-    let (mut acc, mut tmp) = ([0f32; BLK], [0f32; BLK]);
-    for b in 0..in_view.n {
-        for oy in 0..oh {
-            for ox in 0..ow {
-                let o = ((b * oh + oy) * ow + ox) * out_view.stride;
-                let mut c0 = 0;
-                while c0 < c {
-                    let l = (c - c0).min(BLK);
-                    let acc = &mut acc[..l];
-                    acc.fill(f32::NEG_INFINITY);
-                    for ky in 0..geom.kh {
-                        let iy = (oy * geom.sh + ky * geom.dh) as isize - geom.ph as isize;
-                        if iy < 0 || iy as usize >= in_view.h {
-                            continue;
-                        }
-                        for kx in 0..geom.kw {
-                            let ix = (ox * geom.sw + kx * geom.dw) as isize - geom.pw as isize;
-                            if ix < 0 || ix as usize >= in_view.w {
-                                continue;
-                            }
-                            let at = ((b * in_view.h + iy as usize) * in_view.w + ix as usize)
-                                * in_view.stride
-                                + c0;
-                            let t = &mut tmp[..l];
-                            f16_to_f32(path, &input[at..at + l], t);
-                            for (d, &x) in acc.iter_mut().zip(t.iter()) {
-                                if x > *d || x.is_nan() {
-                                    *d = x;
-                                }
-                            }
-                        }
-                    }
-                    f32_to_f16(path, acc, &mut out[o + c0..o + c0 + l]);
-                    c0 += l;
-                }
-            }
-        }
+    path.assert_supported();
+    if in_view.c == 0 {
+        return;
+    }
+    // SAFETY: the views were checked against the slices above; the path (and so the
+    // ISA it maps to) was asserted supported.
+    unsafe {
+        crate::pool_f32::maxpool_entry(
+            path.isa(),
+            input.as_ptr(),
+            in_view,
+            geom,
+            out.as_mut_ptr(),
+            out_view,
+        )
     }
 }
 

@@ -9,7 +9,8 @@
 //! ([`maxpool_f32_ref`], [`global_avgpool_f32_ref`]): max is exact, and the average
 //! keeps one accumulator per channel summed in pixel order.
 
-use crate::simd::{ld, simd_entry, st, Vf};
+use crate::simd::{ld, lde, simd_entry, ste, Vf};
+use crate::ukernel_f32::TileElem;
 use crate::{ConvGeom, Isa, Nhwc};
 
 /// `out = maxpool(input)`; `out` is `[n, oh, ow, c]`.
@@ -44,22 +45,50 @@ pub fn maxpool_f32(
     }
 }
 
-simd_entry! {
-    unsafe fn maxpool_entry(
-        inp: *const f32,
-        iv: Nhwc,
-        g: ConvGeom,
-        out: *mut f32,
-        ov: Nhwc,
-    ) => maxpool_impl
+/// Max pooling of `E` tensors (f32, or f16 for [`crate::pool_f16`]: the maximum of
+/// widened halves narrows back exactly) with the kernel compiled for `isa`.
+///
+/// # Safety
+/// `isa` is supported by this CPU; `inp` / `out` are valid for the views `iv` / `ov`,
+/// and `ov` is `g`'s output shape of `iv`.
+pub(crate) unsafe fn maxpool_entry<E: TileElem>(
+    isa: Isa,
+    inp: *const E,
+    iv: Nhwc,
+    g: ConvGeom,
+    out: *mut E,
+    ov: Nhwc,
+) {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma,f16c")]
+    unsafe fn avx512<E: TileElem>(inp: *const E, iv: Nhwc, g: ConvGeom, out: *mut E, ov: Nhwc) {
+        // SAFETY: forwarded contract.
+        unsafe { maxpool_impl::<crate::simd::V512, E>(inp, iv, g, out, ov) }
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn avx2<E: TileElem>(inp: *const E, iv: Nhwc, g: ConvGeom, out: *mut E, ov: Nhwc) {
+        // SAFETY: forwarded contract.
+        unsafe { maxpool_impl::<crate::simd::V256, E>(inp, iv, g, out, ov) }
+    }
+    // SAFETY: forwarded contract; `isa` selects the features the callee enables.
+    unsafe {
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => avx512(inp, iv, g, out, ov),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => avx2(inp, iv, g, out, ov),
+            _ => maxpool_impl::<crate::simd::Portable, E>(inp, iv, g, out, ov),
+        }
+    }
 }
 
 #[inline(always)]
-unsafe fn maxpool_impl<V: Vf, const P: usize>(
-    inp: *const f32,
+unsafe fn maxpool_impl<V: Vf, E: TileElem>(
+    inp: *const E,
     iv: Nhwc,
     g: ConvGeom,
-    out: *mut f32,
+    out: *mut E,
     ov: Nhwc,
 ) {
     let c = iv.c;
@@ -74,13 +103,13 @@ unsafe fn maxpool_impl<V: Vf, const P: usize>(
                 let o = out.add(((b * ov.h + oy) * ov.w + ox) * ov.stride);
                 let mut c0 = 0;
                 while c0 < full {
-                    let v = window::<V, false>(inp, iv, g, b, iy0, ix0, c0, m);
-                    st::<V, false>(v, o.add(c0), m);
+                    let v = window::<V, E, false>(inp, iv, g, b, iy0, ix0, c0, m);
+                    ste::<V, E, false>(v, o.add(c0), m);
                     c0 += V::W;
                 }
                 if c0 < c {
-                    let v = window::<V, true>(inp, iv, g, b, iy0, ix0, c0, m);
-                    st::<V, true>(v, o.add(c0), m);
+                    let v = window::<V, E, true>(inp, iv, g, b, iy0, ix0, c0, m);
+                    ste::<V, E, true>(v, o.add(c0), m);
                 }
             }
         }
@@ -90,8 +119,8 @@ unsafe fn maxpool_impl<V: Vf, const P: usize>(
 /// The max over one window of channels `c0..c0 + W`.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-unsafe fn window<V: Vf, const T: bool>(
-    inp: *const f32,
+unsafe fn window<V: Vf, E: TileElem, const T: bool>(
+    inp: *const E,
     iv: Nhwc,
     g: ConvGeom,
     b: usize,
@@ -112,7 +141,7 @@ unsafe fn window<V: Vf, const T: bool>(
             if ix < 0 || ix as usize >= iv.w {
                 continue;
             }
-            acc = ld::<V, T>(row.add(ix as usize * iv.stride), m).pool_max(acc);
+            acc = lde::<V, E, T>(row.add(ix as usize * iv.stride), m).pool_max(acc);
         }
     }
     acc
