@@ -606,10 +606,10 @@ fn build_plan_inner(
 
     // Kernels.
     // Native AVX512-FP16 GEMMs sum 16-product chunks in half precision; on the
-    // MobileNetV3 fixture that alone takes the descriptor to 1.7e-2 relative error,
-    // past the 1e-2 bound (4-product chunks: 1.0e-2, and 1.6x slower). The
-    // f32-accumulating AVX-512 path stays at 8.8e-3, the f16-storage floor, so f16
-    // plans use it on such CPUs too.
+    // MobileNetV3 fixture that takes the descriptor to 1.6e-2 relative error, past
+    // the 1e-2 bound, and even on only its K <= 24 pointwise layers to 1.1e-2
+    // (BENCHMARKS.md). The f32-accumulating AVX-512 path stays at 7.9e-3, near the
+    // f16-storage floor, so f16 plans use it on such CPUs too.
     let half = match HalfPath::best_for(opts.isa) {
         HalfPath::Avx512Fp16 => HalfPath::Avx512,
         p => p,
