@@ -182,15 +182,7 @@ pub unsafe fn conv2d_igemm_f32_panels(
         );
         let ic0 = gi * icg;
         let ch = gi * w.ocg;
-        let nullable = |q: *const f32| if q.is_null() { q } else { q.wrapping_add(ch) };
-        let og = crate::gemm_f32::TileOut {
-            bias: nullable(out_all.bias),
-            res: nullable(out_all.res),
-            res_stride: out_all.res_stride,
-            act: out_all.act,
-            c: out_all.c.wrapping_add(ch),
-            ldc: out_all.ldc,
-        };
+        let og = out_all.shifted(ch);
         // Output pixel `q` -> (image, top-left input row, top-left input column).
         let origin = |q: usize| {
             let (b, rem) = (q / hw, q % hw);
@@ -245,7 +237,7 @@ pub unsafe fn conv2d_igemm_f32_panels(
                 run_tiles(
                     family,
                     npix,
-                    packed,
+                    &packed.view(),
                     taps,
                     kc,
                     &og,
@@ -275,7 +267,7 @@ pub unsafe fn conv2d_igemm_f32_panels(
                 run_tiles(
                     family,
                     npix,
-                    packed,
+                    &packed.view(),
                     taps,
                     kc,
                     &og,
