@@ -1,22 +1,37 @@
-//! Int8 depthwise convolution (groups == channels): any kernel size (3x3 and 5x5 in the
-//! target networks), stride, padding and dilation, any channel count, per-channel
-//! requantisation.
+//! Int8 depthwise convolution (groups == channels): any kernel size, stride, padding and
+//! dilation, any channel count, per-channel requantisation. 3x3 and 5x5 with stride 1
+//! or 2 (the target networks) run a register-tiled sweep specialised at compile time.
 //!
-//! Layout: u8 NHWC views. Weights are packed at plan time ([`QDwWeights`]) as
-//! `[tap][channel]` **i16** (sign-extended once, so the inner loop does no widening of
-//! weights), zero-padded to a multiple of 64 channels, as is the i32 bias.
+//! Arithmetic: `vpdpbusd`-style dot products of four u8 inputs with four s8 weights per
+//! i32 lane. The input zero point is folded into the bias at pack time
+//! (`bias - a_zp * sum(w)`, wrapping i32 like the reference), so a tap that falls into
+//! the padding must read the zero point: its load is masked (AVX-512, merge with a
+//! zero-point vector) or replaced by that vector (AVX2). u8 x s8 products summed in i32
+//! cannot overflow per lane; the accumulation wraps, as in the reference, so every path
+//! is bit-exact.
 //!
-//! Arithmetic: unlike the GEMM there is no zero-point folding; each input is widened to
-//! i16 and `a_zp` subtracted, so `x - a_zp` is in `-255..=255` and the product with an
-//! s8 weight fits i16 exactly (`|255 * -128| = 32640`): `vpmullw` is exact, and products
-//! are sign-extended and summed in i32. Padding taps are skipped, which is the same as
-//! reading the zero point. The tap list of a pixel is computed once, outside the channel
-//! loop, so the channel loop has no branch.
+//! Layout: u8 NHWC views. Channels are cut into blocks of `W` (64 for zmm, 32 for ymm).
+//! The four taps of a lane are four kernel *rows* of one kernel column (row groups of 4,
+//! padded with zero weights: 3x3 uses 9 of 12 slots, 5x5 25 of 40), so the
+//! interleaved vectors of one input column serve every output pixel that column
+//! reaches. Interleaving four row vectors takes two rounds of `punpck{l,h}bw/wd` within
+//! 128-bit lanes, which puts channel `16L + 4q + j` of lane `L` into dword `4L + j` of
+//! sub-vector `q`; the weights and the folded bias are packed in that order
+//! ([`QDwWeights::from_oihw`]), and after requantisation `packssdw` + `packuswb` undo
+//! the permutation exactly, giving the channels back in natural order.
 //!
-//! Vectorised over channels, blocks of 64 (AVX-512BW: 4 zmm i32 accumulators; AVX2: two
-//! halves of 32 with 4 ymm each), tail channels by masked loads/stores (AVX-512) or a
-//! bounce buffer (AVX2). The epilogue is the shared requantisation (`requant`).
-//! `AvxVnni` runs the AVX2 code and `Avx512Vnni` the AVX-512BW code (no VNNI needed).
+//! Tiling: the pixel range is cut into output-row segments; each channel block sweeps a
+//! segment in tiles of `P` output pixels (4 zmm, 2 ymm) whose `(P - 1) * stride + k`
+//! input columns are loaded and interleaved once. Borders need no separate code: a tap
+//! outside the image reads the zero point through its load mask. Channel tails are
+//! masked loads/stores (AVX-512) or full-width reads that stay inside the input slice
+//! (extra lanes meet zero weights) with a bounce buffer at its very end (AVX2).
+//!
+//! Paths: `Avx512Vnni` runs zmm blocks and, for a tail of at most 32 channels (and for
+//! small layers such as 16 channels), the ymm code with EVEX `vpdpbusd`; `AvxVnni` the
+//! ymm code with VEX `vpdpbusd`; `Avx2` the ymm code with `vpdpbusd` emulated by two
+//! `vpmaddwd` on the even and odd bytes (u8 in i16 x s8 weights pre-widened to i16, exact);
+//! `Scalar` the reference loop. The epilogue is the shared requantisation (`requant`).
 
 // AVX-512 intrinsics and the `avx512*` / `avxvnni` target features are stable since
 // Rust 1.89, above the workspace's declared rust-version (1.80): this module needs
@@ -26,17 +41,54 @@
 
 use crate::qpath::QPath;
 use crate::requant::QRequant;
-#[cfg(target_arch = "x86_64")]
-use crate::requant::{Rq256, Rq512};
-use crate::{ConvGeom, Isa, Nhwc};
-#[cfg(target_arch = "x86_64")]
-use std::arch::x86_64::*;
+use crate::{ConvGeom, Nhwc};
 use std::ops::Range;
 
-/// Channels per block.
-const CB: usize = 64;
+/// Weights of one block width: interleaved s8 quads `[block][kw][row group][q][W]`, the
+/// same as i16 even/odd halves for the AVX2 path, and the folded bias `[block][W]`, all
+/// in the permuted channel order of the module header.
+#[derive(Clone, Debug, Default)]
+struct Packed {
+    q8: Vec<i8>,
+    q16: Vec<i16>,
+    bias: Vec<i32>,
+}
 
-/// Depthwise weights packed as `[tap][channel]` i16, with i32 bias.
+impl Packed {
+    fn new(w: &[i8], c: usize, g: ConvGeom, bias: &[i32], a_zp: u8, width: usize) -> Packed {
+        let (kh, kw) = (g.kh, g.kw);
+        let taps = kh * kw;
+        let groups = kh.div_ceil(4);
+        let per = kw * groups * 4 * width;
+        let nb = c.div_ceil(width);
+        let mut p = Packed {
+            q8: vec![0; nb * per],
+            q16: vec![0; nb * per],
+            bias: vec![0; nb * width],
+        };
+        let quarter = width / 4;
+        for ch in 0..c {
+            let (blk, cl) = (ch / width, ch % width);
+            let (q, d) = ((cl % 16) / 4, (cl / 16) * 4 + cl % 4);
+            let wc = &w[ch * taps..(ch + 1) * taps];
+            let sum: i32 = wc.iter().map(|&v| v as i32).sum();
+            p.bias[blk * width + q * quarter + d] =
+                bias[ch].wrapping_sub((a_zp as i32).wrapping_mul(sum));
+            for ky in 0..kh {
+                let (gr, r) = (ky / 4, ky % 4);
+                for kx in 0..kw {
+                    let base = blk * per + ((kx * groups + gr) * 4 + q) * width;
+                    let v = wc[ky * kw + kx];
+                    p.q8[base + d * 4 + r] = v;
+                    p.q16[base + (r % 2) * (width / 2) + 2 * d + r / 2] = v as i16;
+                }
+            }
+        }
+        p
+    }
+}
+
+/// Depthwise weights, packed for every path at plan time.
 #[derive(Clone, Debug)]
 pub struct QDwWeights {
     /// Window geometry.
@@ -45,9 +97,13 @@ pub struct QDwWeights {
     pub c: usize,
     /// Input zero point.
     pub a_zp: u8,
-    cp: usize,
-    w16: Vec<i16>,
+    /// `[c][kh * kw]` as given (the scalar path).
+    w: Vec<i8>,
     bias: Vec<i32>,
+    /// 64-channel blocks (zmm).
+    z: Packed,
+    /// 32-channel blocks (ymm).
+    y: Packed,
 }
 
 impl QDwWeights {
@@ -56,194 +112,708 @@ impl QDwWeights {
         let taps = geom.kh * geom.kw;
         assert_eq!(w.len(), c * taps, "qdw: weight length");
         assert_eq!(bias.len(), c, "qdw: bias length");
-        let cp = c.div_ceil(CB).max(1) * CB;
-        let mut w16 = vec![0i16; taps * cp];
-        for ch in 0..c {
-            for t in 0..taps {
-                w16[t * cp + ch] = w[ch * taps + t] as i16;
-            }
-        }
-        let mut b = bias.to_vec();
-        b.resize(cp, 0);
         QDwWeights {
             geom,
             c,
             a_zp,
-            cp,
-            w16,
-            bias: b,
+            w: w.to_vec(),
+            bias: bias.to_vec(),
+            z: Packed::new(w, c, geom, bias, a_zp, 64),
+            y: Packed::new(w, c, geom, bias, a_zp, 32),
         }
     }
 }
 
-/// What one pixel's channel loop needs.
-struct Px<'a> {
-    /// (tap, input element offset) of the taps inside the image.
-    taps: &'a [(usize, usize)],
-    input: &'a [u8],
-    w: &'a QDwWeights,
-    rq: &'a QRequant,
-    out: &'a mut [u8],
+/// Shapes and pointers of one call, checked at entry.
+struct Ctx {
+    inp: *const u8,
+    in_len: usize,
+    ih: usize,
+    iw: usize,
+    is: usize,
+    os: usize,
+    c: usize,
+    g: ConvGeom,
+    zp: u8,
+    mult: *const f32,
+    lo: f32,
+    hi: f32,
+    ozp: i32,
 }
 
-fn pixel_scalar(px: &mut Px) {
-    let (w, c) = (px.w, px.w.c);
-    let zp = w.a_zp as i32;
-    for ch in 0..c {
-        let mut acc = w.bias[ch];
-        for &(t, off) in px.taps {
-            let x = px.input[off + ch] as i32 - zp;
-            acc = acc.wrapping_add(x * w.w16[t * w.cp + ch] as i32);
+/// Kernel rows the SIMD sweep handles (taller windows run the scalar loop).
+const MAX_KH: usize = 8;
+
+/// One channel block sweeping one output-row segment.
+struct Seg<'a> {
+    cx: &'a Ctx,
+    /// Block weights (s8 quads, i16 halves) and folded bias.
+    w8: *const i8,
+    w16: *const i16,
+    bias: *const i32,
+    /// Requantisation multipliers in permuted order.
+    mult: *const f32,
+    /// First channel and channel count of the block.
+    c0: usize,
+    n: usize,
+    /// Per kernel row: element offset of the input row (clamped into the image) and
+    /// whether it is inside the image.
+    rows: [(usize, bool); MAX_KH],
+    /// First output column of the segment.
+    ox0: usize,
+    /// Output of pixel `ox0`, channel 0.
+    out: *mut u8,
+}
+
+/// The block sweep of one vector width, instantiated per path with its target features.
+/// Expects in scope: `W`, `PT`, type `V` and the functions `zero`, `splat`, `load`,
+/// `ilv`, `dot`, `store` (see the `z512` module).
+macro_rules! dw_body {
+    ($feat:literal) => {
+        /// Sweeps one output-row segment `ox0..ox1` of one block (`c0`, `n` channels).
+        ///
+        /// # Safety
+        /// The CPU has the module's features; `cx` describes checked views, `kh <=
+        /// MAX_KH`, and `out` holds the segment's pixels at stride `cx.os`; `pk` is this
+        /// width's packing.
+        #[target_feature(enable = $feat)]
+        pub(super) unsafe fn block_row(
+            cx: &Ctx,
+            pk: &Packed,
+            c0: usize,
+            b: usize,
+            oy: usize,
+            ox0: usize,
+            ox1: usize,
+            out: *mut u8,
+        ) {
+            let g = cx.g;
+            let per = g.kw * g.kh.div_ceil(4) * 4 * W;
+            let blk = c0 / W;
+            // SAFETY: the multipliers are padded to a multiple of 64 channels, and
+            // `c0 + W` does not pass the padded count (blocks start below `c`).
+            let pm = unsafe { permuted_mult(cx.mult.add(c0)) };
+            let mut rows = [(0, false); MAX_KH];
+            let iy0 = (oy * g.sh) as isize - g.ph as isize;
+            for (ky, r) in rows.iter_mut().enumerate().take(g.kh) {
+                let iy = iy0 + (ky * g.dh) as isize;
+                let iyc = (iy.max(0) as usize).min(cx.ih - 1);
+                *r = (
+                    (b * cx.ih + iyc) * cx.iw * cx.is,
+                    iy >= 0 && (iy as usize) < cx.ih,
+                );
+            }
+            // SAFETY: block `blk` exists in the packing (c0 < c).
+            let s = unsafe {
+                Seg {
+                    cx,
+                    w8: pk.q8.as_ptr().add(blk * per),
+                    w16: pk.q16.as_ptr().add(blk * per),
+                    bias: pk.bias.as_ptr().add(blk * W),
+                    mult: pm.as_ptr(),
+                    c0,
+                    n: (cx.c - c0).min(W),
+                    rows,
+                    ox0,
+                    out,
+                }
+            };
+            // SAFETY: forwarded.
+            unsafe {
+                match (g.kh, g.kw, g.sw, g.dw) {
+                    (3, 3, 1, 1) => sweep::<3, 1>(&s, ox1),
+                    (3, 3, 2, 1) => sweep::<3, 2>(&s, ox1),
+                    (5, 5, 1, 1) => sweep::<5, 1>(&s, ox1),
+                    (5, 5, 2, 1) => sweep::<5, 2>(&s, ox1),
+                    _ => sweep::<0, 0>(&s, ox1),
+                }
+            }
         }
-        px.out[ch] = px.rq.apply(acc, ch);
+
+        /// `K`, `S`: square kernel and stride known at compile time (no dilation), or
+        /// 0 for the generic geometry (one pixel per tile).
+        #[inline]
+        #[target_feature(enable = $feat)]
+        unsafe fn sweep<const K: usize, const S: usize>(s: &Seg, ox1: usize) {
+            let mut ox = s.ox0;
+            if K > 0 {
+                while ox + PT <= ox1 {
+                    // SAFETY: forwarded.
+                    unsafe { tile::<PT, K, S>(s, ox) };
+                    ox += PT;
+                }
+            }
+            while ox < ox1 {
+                // SAFETY: forwarded.
+                unsafe { tile::<1, K, S>(s, ox) };
+                ox += 1;
+            }
+        }
+
+        /// Output pixels `ox..ox + P` of the segment's row and block.
+        #[inline]
+        #[target_feature(enable = $feat)]
+        unsafe fn tile<const P: usize, const K: usize, const S: usize>(s: &Seg, ox: usize) {
+            let cx = s.cx;
+            let sw = if K > 0 { S } else { cx.g.sw };
+            let ix0 = (ox * sw) as isize - cx.g.pw as isize;
+            let mut acc = [[zero(); 4]; P];
+            for a in acc.iter_mut() {
+                // SAFETY: the block's bias holds `W` values.
+                *a = unsafe { bias4(s.bias) };
+            }
+            let zpv = splat(cx.zp);
+            if K > 0 {
+                // Unrolled at compile time, so which pixel a column feeds is constant.
+                // SAFETY (all): forwarded; columns past `(P - 1) * S + K` do nothing.
+                unsafe {
+                    col::<P, K, S, 0>(s, ix0, zpv, &mut acc);
+                    col::<P, K, S, 1>(s, ix0, zpv, &mut acc);
+                    col::<P, K, S, 2>(s, ix0, zpv, &mut acc);
+                    col::<P, K, S, 3>(s, ix0, zpv, &mut acc);
+                    col::<P, K, S, 4>(s, ix0, zpv, &mut acc);
+                    col::<P, K, S, 5>(s, ix0, zpv, &mut acc);
+                    col::<P, K, S, 6>(s, ix0, zpv, &mut acc);
+                    col::<P, K, S, 7>(s, ix0, zpv, &mut acc);
+                    col::<P, K, S, 8>(s, ix0, zpv, &mut acc);
+                    col::<P, K, S, 9>(s, ix0, zpv, &mut acc);
+                    col::<P, K, S, 10>(s, ix0, zpv, &mut acc);
+                    col::<P, K, S, 11>(s, ix0, zpv, &mut acc);
+                }
+            } else {
+                for kx in 0..cx.g.kw {
+                    // SAFETY: forwarded (one pixel: column `kx` feeds tap `kx`).
+                    unsafe {
+                        col_at::<P>(
+                            s,
+                            ix0 + (kx * cx.g.dw) as isize,
+                            kx,
+                            cx.g.kh,
+                            cx.g.kw,
+                            sw,
+                            zpv,
+                            &mut acc,
+                        )
+                    };
+                }
+            }
+            for (p, a) in acc.iter().enumerate() {
+                // SAFETY: pixel `ox + p` is in the segment, whose outputs `out` holds.
+                unsafe { store(a, s, s.out.add((ox + p - s.ox0) * cx.os + s.c0)) };
+            }
+        }
+
+        /// Column `J` of a compile-time tile (nothing when `J` is past its columns).
+        #[inline]
+        #[target_feature(enable = $feat)]
+        unsafe fn col<const P: usize, const K: usize, const S: usize, const J: usize>(
+            s: &Seg,
+            ix0: isize,
+            zpv: V,
+            acc: &mut [[V; 4]; P],
+        ) {
+            if J < (P - 1) * S + K {
+                // SAFETY: forwarded.
+                unsafe { col_at::<P>(s, ix0 + J as isize, J, K, K, S, zpv, acc) };
+            }
+        }
+
+        /// Loads input column `ix` (tile column `j`), interleaves it by row groups and
+        /// adds it to every pixel `p` of the tile with `0 <= j - p * sw < kw`.
+        #[inline]
+        #[target_feature(enable = $feat)]
+        unsafe fn col_at<const P: usize>(
+            s: &Seg,
+            ix: isize,
+            j: usize,
+            kh: usize,
+            kw: usize,
+            sw: usize,
+            zpv: V,
+            acc: &mut [[V; 4]; P],
+        ) {
+            let cx = s.cx;
+            let col_ok = ix >= 0 && (ix as usize) < cx.iw;
+            let col = (ix.max(0) as usize).min(cx.iw - 1) * cx.is + s.c0;
+            let groups = kh.div_ceil(4);
+            for gr in 0..groups {
+                let mut r = [zero(); 4];
+                for (k, rv) in r.iter_mut().enumerate() {
+                    let ky = 4 * gr + k;
+                    if ky < kh {
+                        let (ro, row_ok) = s.rows[ky];
+                        // SAFETY: `ro + col` is channel `c0` of a pixel of the input
+                        // view (clamped), so its block's `n` bytes are inside it.
+                        *rv = unsafe { load(cx, ro + col, row_ok && col_ok, s.n, zpv) };
+                    }
+                }
+                let x = ilv(r);
+                for (p, a) in acc.iter_mut().enumerate() {
+                    let Some(kx) = j.checked_sub(p * sw) else {
+                        continue;
+                    };
+                    if kx >= kw {
+                        continue;
+                    }
+                    let wo = (kx * groups + gr) * 4 * W;
+                    for (q, aq) in a.iter_mut().enumerate() {
+                        // SAFETY: (kx, gr, q) is inside the block's packing.
+                        *aq =
+                            unsafe { dot(*aq, x[q], s.w8.add(wo + q * W), s.w16.add(wo + q * W)) };
+                    }
+                }
+            }
+        }
+    };
+}
+
+/// `n` low lanes of a byte mask.
+#[inline]
+fn lanes64(n: usize) -> u64 {
+    if n >= 64 {
+        !0
+    } else {
+        (1u64 << n) - 1
     }
 }
 
-/// # Safety
-/// AVX-512F/BW/VL present; `px.input[off..off + c]` valid for every tap offset, `out`
-/// holds `c` bytes.
+/// zmm: 64-channel blocks, `vpdpbusd` (AVX-512 VNNI).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-unsafe fn pixel_avx512(px: &mut Px) {
-    let (w, c) = (px.w, px.w.c);
-    let (lo, hi, z) = px.rq.bounds();
-    let rq = Rq512::new(lo, hi, z);
-    let zp16 = _mm512_set1_epi16(w.a_zp as i16);
-    let inp = px.input.as_ptr();
-    let mut c0 = 0;
-    while c0 < c {
-        let n = (c - c0).min(CB);
-        let m0: __mmask32 = if n >= 32 { !0 } else { (1u32 << n) - 1 };
-        let m1: __mmask32 = if n >= 64 {
-            !0
-        } else if n > 32 {
-            (1u32 << (n - 32)) - 1
-        } else {
-            0
+mod z512 {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    const W: usize = 64;
+    const PT: usize = 4;
+    type V = __m512i;
+
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+    fn zero() -> V {
+        _mm512_setzero_si512()
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+    fn splat(zp: u8) -> V {
+        _mm512_set1_epi8(zp as i8)
+    }
+
+    /// The block's `n` channels at `off`, or the zero point where `!ok` or past `n`.
+    ///
+    /// # Safety
+    /// `off + n` bytes are inside the input.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+    unsafe fn load(cx: &Ctx, off: usize, ok: bool, n: usize, zpv: V) -> V {
+        let m = if ok { lanes64(n) } else { 0 };
+        // SAFETY: the masked load touches the `n` valid bytes at most.
+        unsafe { _mm512_mask_loadu_epi8(zpv, m, cx.inp.add(off).cast()) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+    fn ilv(r: [V; 4]) -> [V; 4] {
+        let a = _mm512_unpacklo_epi8(r[0], r[1]);
+        let b = _mm512_unpackhi_epi8(r[0], r[1]);
+        let c = _mm512_unpacklo_epi8(r[2], r[3]);
+        let d = _mm512_unpackhi_epi8(r[2], r[3]);
+        [
+            _mm512_unpacklo_epi16(a, c),
+            _mm512_unpackhi_epi16(a, c),
+            _mm512_unpacklo_epi16(b, d),
+            _mm512_unpackhi_epi16(b, d),
+        ]
+    }
+
+    /// The block's multipliers in permuted order: a 4 x 4 transpose of 128-bit blocks.
+    ///
+    /// # Safety
+    /// `m` holds `W` values.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+    unsafe fn permuted_mult(m: *const f32) -> [f32; W] {
+        // SAFETY: caller.
+        let v = unsafe {
+            [
+                _mm512_loadu_ps(m),
+                _mm512_loadu_ps(m.add(16)),
+                _mm512_loadu_ps(m.add(32)),
+                _mm512_loadu_ps(m.add(48)),
+            ]
         };
-        let mut acc = [_mm512_setzero_si512(); 4];
-        for &(t, off) in px.taps {
-            // SAFETY: masked loads touch only the block's `n` valid channels of the
-            // pixel; the weights are padded to whole blocks.
-            unsafe {
-                let src = inp.add(off + c0);
-                let wp = w.w16.as_ptr().add(t * w.cp + c0);
-                let x0 = _mm512_cvtepu8_epi16(_mm256_maskz_loadu_epi8(m0, src.cast()));
-                let x1 =
-                    _mm512_cvtepu8_epi16(_mm256_maskz_loadu_epi8(m1, src.wrapping_add(32).cast()));
-                let p0 =
-                    _mm512_mullo_epi16(_mm512_sub_epi16(x0, zp16), _mm512_loadu_si512(wp.cast()));
-                let p1 = _mm512_mullo_epi16(
-                    _mm512_sub_epi16(x1, zp16),
-                    _mm512_loadu_si512(wp.add(32).cast()),
-                );
-                acc[0] =
-                    _mm512_add_epi32(acc[0], _mm512_cvtepi16_epi32(_mm512_castsi512_si256(p0)));
-                acc[1] = _mm512_add_epi32(
-                    acc[1],
-                    _mm512_cvtepi16_epi32(_mm512_extracti64x4_epi64::<1>(p0)),
-                );
-                acc[2] =
-                    _mm512_add_epi32(acc[2], _mm512_cvtepi16_epi32(_mm512_castsi512_si256(p1)));
-                acc[3] = _mm512_add_epi32(
-                    acc[3],
-                    _mm512_cvtepi16_epi32(_mm512_extracti64x4_epi64::<1>(p1)),
-                );
-            }
+        // Quarter q = [v0.q, v1.q, v2.q, v3.q] (128-bit blocks).
+        let q0 = (
+            _mm512_shuffle_f32x4::<0b01_00_01_00>(v[0], v[1]),
+            _mm512_shuffle_f32x4::<0b01_00_01_00>(v[2], v[3]),
+        );
+        let q1 = (
+            _mm512_shuffle_f32x4::<0b11_10_11_10>(v[0], v[1]),
+            _mm512_shuffle_f32x4::<0b11_10_11_10>(v[2], v[3]),
+        );
+        let out = [
+            _mm512_shuffle_f32x4::<0b10_00_10_00>(q0.0, q0.1),
+            _mm512_shuffle_f32x4::<0b11_01_11_01>(q0.0, q0.1),
+            _mm512_shuffle_f32x4::<0b10_00_10_00>(q1.0, q1.1),
+            _mm512_shuffle_f32x4::<0b11_01_11_01>(q1.0, q1.1),
+        ];
+        let mut pm = [0f32; W];
+        for (q, v) in out.iter().enumerate() {
+            // SAFETY: `pm` holds 4 x 16 values.
+            unsafe { _mm512_storeu_ps(pm.as_mut_ptr().add(16 * q), *v) };
         }
-        for (q, a) in acc.iter().enumerate() {
-            let ch = c0 + 16 * q;
-            if ch >= c {
-                break;
-            }
-            let k = (c - ch).min(16);
-            let mask: __mmask16 = if k == 16 { 0xffff } else { (1u16 << k) - 1 };
-            // SAFETY: bias and multipliers are padded to whole 64-channel blocks; the
-            // masked store writes the `k` valid channels only.
-            unsafe {
-                let bias = _mm512_loadu_si512(w.bias.as_ptr().add(ch).cast());
-                let mult = _mm512_loadu_ps(px.rq.mult_padded().as_ptr().add(ch));
-                let v = rq.requant(_mm512_add_epi32(*a, bias), mult);
-                _mm_mask_storeu_epi8(px.out.as_mut_ptr().add(ch).cast(), mask, v);
-            }
-        }
-        c0 += CB;
+        pm
     }
+
+    /// The folded bias of a block as four accumulators.
+    ///
+    /// # Safety
+    /// `bias` holds `W` values.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+    unsafe fn bias4(bias: *const i32) -> [V; 4] {
+        // SAFETY: caller.
+        unsafe {
+            [
+                _mm512_loadu_si512(bias.cast()),
+                _mm512_loadu_si512(bias.add(16).cast()),
+                _mm512_loadu_si512(bias.add(32).cast()),
+                _mm512_loadu_si512(bias.add(48).cast()),
+            ]
+        }
+    }
+
+    /// # Safety
+    /// `w8` holds `W` bytes.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+    unsafe fn dot(acc: V, x: V, w8: *const i8, _w16: *const i16) -> V {
+        // SAFETY: caller.
+        _mm512_dpbusd_epi32(acc, x, unsafe { _mm512_loadu_si512(w8.cast()) })
+    }
+
+    /// Requantises one pixel's accumulators and stores its `n` channels at `out`.
+    ///
+    /// # Safety
+    /// `out` holds `s.n` bytes; the block's bias and multipliers hold `W` values.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+    unsafe fn store(a: &[V; 4], s: &Seg, out: *mut u8) {
+        let cx = s.cx;
+        let (lo, hi, zp) = (
+            _mm512_set1_ps(cx.lo),
+            _mm512_set1_ps(cx.hi),
+            _mm512_set1_epi32(cx.ozp),
+        );
+        let mut y = [zero(); 4];
+        for (q, yq) in y.iter_mut().enumerate() {
+            // SAFETY: caller (16 values per quarter).
+            let mult = unsafe { _mm512_loadu_ps(s.mult.add(16 * q)) };
+            let f = _mm512_mul_ps(_mm512_cvtepi32_ps(a[q]), mult);
+            let f = _mm512_min_ps(_mm512_max_ps(f, lo), hi);
+            let r =
+                _mm512_cvt_roundps_epi32::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(f);
+            *yq = _mm512_add_epi32(r, zp);
+        }
+        // Values are in qmin..=qmax, so the saturating packs are exact; they also undo
+        // the interleaving permutation.
+        let v = _mm512_packus_epi16(
+            _mm512_packs_epi32(y[0], y[1]),
+            _mm512_packs_epi32(y[2], y[3]),
+        );
+        // SAFETY: caller; the mask writes the `n` valid channels only.
+        unsafe { _mm512_mask_storeu_epi8(out.cast(), lanes64(s.n), v) }
+    }
+
+    dw_body!("avx512f,avx512bw,avx512vl,avx512vnni");
 }
 
-/// # Safety
-/// AVX2 present; `px.input[off..off + c]` valid for every tap offset, `out` holds `c`
-/// bytes.
+/// What the ymm modules share: 32-channel blocks, interleave and requantisation.
+macro_rules! ymm_common {
+    ($feat:literal) => {
+        const W: usize = 32;
+        const PT: usize = 2;
+        type V = __m256i;
+
+        #[inline]
+        #[target_feature(enable = $feat)]
+        fn zero() -> V {
+            _mm256_setzero_si256()
+        }
+
+        #[inline]
+        #[target_feature(enable = $feat)]
+        fn splat(zp: u8) -> V {
+            _mm256_set1_epi8(zp as i8)
+        }
+
+        #[inline]
+        #[target_feature(enable = $feat)]
+        fn ilv(r: [V; 4]) -> [V; 4] {
+            let a = _mm256_unpacklo_epi8(r[0], r[1]);
+            let b = _mm256_unpackhi_epi8(r[0], r[1]);
+            let c = _mm256_unpacklo_epi8(r[2], r[3]);
+            let d = _mm256_unpackhi_epi8(r[2], r[3]);
+            [
+                _mm256_unpacklo_epi16(a, c),
+                _mm256_unpackhi_epi16(a, c),
+                _mm256_unpacklo_epi16(b, d),
+                _mm256_unpackhi_epi16(b, d),
+            ]
+        }
+
+        /// The block's multipliers in permuted order: quarter `q` is 128-bit half
+        /// `q % 2` of vectors `q / 2` and `q / 2 + 2` (channels `4q..` and `16 + 4q..`).
+        ///
+        /// # Safety
+        /// `m` holds `W` values.
+        #[inline]
+        #[target_feature(enable = $feat)]
+        unsafe fn permuted_mult(m: *const f32) -> [f32; W] {
+            // SAFETY: caller.
+            let v = unsafe {
+                [
+                    _mm256_loadu_ps(m),
+                    _mm256_loadu_ps(m.add(8)),
+                    _mm256_loadu_ps(m.add(16)),
+                    _mm256_loadu_ps(m.add(24)),
+                ]
+            };
+            let out = [
+                _mm256_permute2f128_ps::<0x20>(v[0], v[2]),
+                _mm256_permute2f128_ps::<0x31>(v[0], v[2]),
+                _mm256_permute2f128_ps::<0x20>(v[1], v[3]),
+                _mm256_permute2f128_ps::<0x31>(v[1], v[3]),
+            ];
+            let mut pm = [0f32; W];
+            for (q, v) in out.iter().enumerate() {
+                // SAFETY: `pm` holds 4 x 8 values.
+                unsafe { _mm256_storeu_ps(pm.as_mut_ptr().add(8 * q), *v) };
+            }
+            pm
+        }
+
+        /// The folded bias of a block as four accumulators.
+        ///
+        /// # Safety
+        /// `bias` holds `W` values.
+        #[inline]
+        #[target_feature(enable = $feat)]
+        unsafe fn bias4(bias: *const i32) -> [V; 4] {
+            // SAFETY: caller.
+            unsafe {
+                [
+                    _mm256_loadu_si256(bias.cast()),
+                    _mm256_loadu_si256(bias.add(8).cast()),
+                    _mm256_loadu_si256(bias.add(16).cast()),
+                    _mm256_loadu_si256(bias.add(24).cast()),
+                ]
+            }
+        }
+
+        /// One pixel's requantised channels in natural order.
+        ///
+        /// # Safety
+        /// The block's bias and multipliers hold `W` values.
+        #[inline]
+        #[target_feature(enable = $feat)]
+        unsafe fn requant(a: &[V; 4], s: &Seg) -> V {
+            let cx = s.cx;
+            let rq = Rq256::new(cx.lo, cx.hi, cx.ozp);
+            let mut y = [zero(); 4];
+            for (q, yq) in y.iter_mut().enumerate() {
+                // SAFETY: caller (8 values per quarter).
+                let mult = unsafe { _mm256_loadu_ps(s.mult.add(8 * q)) };
+                let f = _mm256_mul_ps(_mm256_cvtepi32_ps(a[q]), mult);
+                *yq = rq.quantize_i32(f);
+            }
+            // In qmin..=qmax: the saturating packs are exact and undo the permutation.
+            _mm256_packus_epi16(
+                _mm256_packs_epi32(y[0], y[1]),
+                _mm256_packs_epi32(y[2], y[3]),
+            )
+        }
+    };
+}
+
+/// What the AVX2-only ymm modules share: loads and stores without byte masks.
+macro_rules! ymm_unmasked {
+    ($feat:literal) => {
+        /// The block's lanes at `off`, or the zero point where `!ok`. Lanes past `n`
+        /// may hold any byte (their weights are zero).
+        ///
+        /// # Safety
+        /// `off + n` bytes are inside the input.
+        #[inline]
+        #[target_feature(enable = $feat)]
+        unsafe fn load(cx: &Ctx, off: usize, ok: bool, n: usize, zpv: V) -> V {
+            if !ok {
+                zpv
+            } else if off + W <= cx.in_len {
+                // SAFETY: checked just above.
+                unsafe { _mm256_loadu_si256(cx.inp.add(off).cast()) }
+            } else {
+                let mut t = [cx.zp; W];
+                // SAFETY: caller: `n` bytes at `off` are inside the input.
+                unsafe {
+                    std::ptr::copy_nonoverlapping(cx.inp.add(off), t.as_mut_ptr(), n);
+                    _mm256_loadu_si256(t.as_ptr().cast())
+                }
+            }
+        }
+
+        /// # Safety
+        /// `out` holds `s.n` bytes; see `requant`.
+        #[inline]
+        #[target_feature(enable = $feat)]
+        unsafe fn store(a: &[V; 4], s: &Seg, out: *mut u8) {
+            // SAFETY: caller.
+            let v = unsafe { requant(a, s) };
+            if s.n == W {
+                // SAFETY: caller: `W` bytes.
+                unsafe { _mm256_storeu_si256(out.cast(), v) }
+            } else {
+                let mut t = [0u8; W];
+                // SAFETY: `t` holds `W` bytes; `out` holds `n`.
+                unsafe {
+                    _mm256_storeu_si256(t.as_mut_ptr().cast(), v);
+                    std::ptr::copy_nonoverlapping(t.as_ptr(), out, s.n);
+                }
+            }
+        }
+    };
+}
+
+/// ymm with EVEX `vpdpbusd` and byte masks (the AVX-512 path's narrow blocks).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn pixel_avx2(px: &mut Px) {
-    let (w, c) = (px.w, px.w.c);
-    let (lo, hi, z) = px.rq.bounds();
-    let rq = Rq256::new(lo, hi, z);
-    let zp16 = _mm256_set1_epi16(w.a_zp as i16);
-    let inp = px.input.as_ptr();
-    let mut c0 = 0;
-    while c0 < c {
-        // 32 channels per step: 2 x 16 widened to i16, 4 ymm i32 accumulators.
-        let n = (c - c0).min(32);
-        let mut acc = [_mm256_setzero_si256(); 4];
-        for &(t, off) in px.taps {
-            // SAFETY: a full block reads 32 valid bytes; a partial one copies its `n`
-            // valid bytes into a bounce buffer first. Weights are padded.
-            unsafe {
-                let src = inp.add(off + c0);
-                let (xa, xb) = if n == 32 {
-                    (
-                        _mm_loadu_si128(src.cast()),
-                        _mm_loadu_si128(src.add(16).cast()),
-                    )
-                } else {
-                    let mut tmp = [0u8; 32];
-                    std::ptr::copy_nonoverlapping(src, tmp.as_mut_ptr(), n);
-                    (
-                        _mm_loadu_si128(tmp.as_ptr().cast()),
-                        _mm_loadu_si128(tmp.as_ptr().add(16).cast()),
-                    )
-                };
-                let wp = w.w16.as_ptr().add(t * w.cp + c0);
-                let p0 = _mm256_mullo_epi16(
-                    _mm256_sub_epi16(_mm256_cvtepu8_epi16(xa), zp16),
-                    _mm256_loadu_si256(wp.cast()),
-                );
-                let p1 = _mm256_mullo_epi16(
-                    _mm256_sub_epi16(_mm256_cvtepu8_epi16(xb), zp16),
-                    _mm256_loadu_si256(wp.add(16).cast()),
-                );
-                acc[0] =
-                    _mm256_add_epi32(acc[0], _mm256_cvtepi16_epi32(_mm256_castsi256_si128(p0)));
-                acc[1] = _mm256_add_epi32(
-                    acc[1],
-                    _mm256_cvtepi16_epi32(_mm256_extracti128_si256::<1>(p0)),
-                );
-                acc[2] =
-                    _mm256_add_epi32(acc[2], _mm256_cvtepi16_epi32(_mm256_castsi256_si128(p1)));
-                acc[3] = _mm256_add_epi32(
-                    acc[3],
-                    _mm256_cvtepi16_epi32(_mm256_extracti128_si256::<1>(p1)),
-                );
+mod y512 {
+    use super::*;
+    use crate::requant::Rq256;
+    use std::arch::x86_64::*;
+
+    ymm_common!("avx512f,avx512bw,avx512vl,avx512vnni,avx2");
+
+    /// # Safety
+    /// `off + n` bytes are inside the input.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2")]
+    unsafe fn load(cx: &Ctx, off: usize, ok: bool, n: usize, zpv: V) -> V {
+        let m = if ok { lanes64(n) as u32 } else { 0 };
+        // SAFETY: the masked load touches the `n` valid bytes at most.
+        unsafe { _mm256_mask_loadu_epi8(zpv, m, cx.inp.add(off).cast()) }
+    }
+
+    /// # Safety
+    /// `w8` holds `W` bytes.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2")]
+    unsafe fn dot(acc: V, x: V, w8: *const i8, _w16: *const i16) -> V {
+        // SAFETY: caller.
+        _mm256_dpbusd_epi32(acc, x, unsafe { _mm256_loadu_si256(w8.cast()) })
+    }
+
+    /// # Safety
+    /// `out` holds `s.n` bytes; see `requant`.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2")]
+    unsafe fn store(a: &[V; 4], s: &Seg, out: *mut u8) {
+        // SAFETY: caller; the mask writes the `n` valid channels only.
+        unsafe { _mm256_mask_storeu_epi8(out.cast(), lanes64(s.n) as u32, requant(a, s)) }
+    }
+
+    dw_body!("avx512f,avx512bw,avx512vl,avx512vnni,avx2");
+}
+
+/// ymm with VEX `vpdpbusd` (AVX-VNNI).
+#[cfg(target_arch = "x86_64")]
+mod yvnni {
+    use super::*;
+    use crate::requant::Rq256;
+    use std::arch::x86_64::*;
+
+    ymm_common!("avx2,avxvnni");
+    ymm_unmasked!("avx2,avxvnni");
+
+    /// # Safety
+    /// `w8` holds `W` bytes.
+    #[inline]
+    #[target_feature(enable = "avx2,avxvnni")]
+    unsafe fn dot(acc: V, x: V, w8: *const i8, _w16: *const i16) -> V {
+        // SAFETY: caller.
+        _mm256_dpbusd_avx_epi32(acc, x, unsafe { _mm256_loadu_si256(w8.cast()) })
+    }
+
+    dw_body!("avx2,avxvnni");
+}
+
+/// ymm AVX2: `vpdpbusd` as two exact `vpmaddwd` (even and odd bytes of each pair).
+#[cfg(target_arch = "x86_64")]
+mod yavx2 {
+    use super::*;
+    use crate::requant::Rq256;
+    use std::arch::x86_64::*;
+
+    ymm_common!("avx2");
+    ymm_unmasked!("avx2");
+
+    /// # Safety
+    /// `w16` holds `W` i16 (even then odd halves).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn dot(acc: V, x: V, _w8: *const i8, w16: *const i16) -> V {
+        // u8 in i16 lanes times s8 in i16: products and pair sums are exact in i32.
+        let even = _mm256_and_si256(x, _mm256_set1_epi16(0xff));
+        let odd = _mm256_srli_epi16::<8>(x);
+        // SAFETY: caller.
+        let (we, wo) = unsafe {
+            (
+                _mm256_loadu_si256(w16.cast()),
+                _mm256_loadu_si256(w16.add(W / 2).cast()),
+            )
+        };
+        let s = _mm256_add_epi32(_mm256_madd_epi16(even, we), _mm256_madd_epi16(odd, wo));
+        _mm256_add_epi32(acc, s)
+    }
+
+    dw_body!("avx2");
+}
+
+/// The reference loop: per pixel, channel and tap inside the image.
+fn pixels_scalar(
+    input: &[u8],
+    iv: Nhwc,
+    w: &QDwWeights,
+    rq: &QRequant,
+    out: &mut [u8],
+    os: usize,
+    (oh, ow): (usize, usize),
+    pixels: Range<usize>,
+) {
+    let g = w.geom;
+    let taps = g.kh * g.kw;
+    let zp = w.a_zp as i32;
+    for (i, q) in pixels.enumerate() {
+        let (b, rem) = (q / (oh * ow), q % (oh * ow));
+        let (oy, ox) = (rem / ow, rem % ow);
+        for ch in 0..w.c {
+            let mut acc = w.bias[ch];
+            for ky in 0..g.kh {
+                let iy = (oy * g.sh + ky * g.dh) as isize - g.ph as isize;
+                if iy < 0 || iy as usize >= iv.h {
+                    continue;
+                }
+                for kx in 0..g.kw {
+                    let ix = (ox * g.sw + kx * g.dw) as isize - g.pw as isize;
+                    if ix < 0 || ix as usize >= iv.w {
+                        continue;
+                    }
+                    let pix = (b * iv.h + iy as usize) * iv.w + ix as usize;
+                    let x = input[pix * iv.stride + ch] as i32 - zp;
+                    acc = acc.wrapping_add(x * w.w[ch * taps + ky * g.kw + kx] as i32);
+                }
             }
+            out[i * os + ch] = rq.apply(acc, ch);
         }
-        for (q, a) in acc.iter().enumerate() {
-            let ch = c0 + 8 * q;
-            if ch >= c {
-                break;
-            }
-            let k = (c - ch).min(8);
-            // SAFETY: bias and multipliers are padded to whole blocks; the store writes
-            // the `k` valid channels only.
-            unsafe {
-                let bias = _mm256_loadu_si256(w.bias.as_ptr().add(ch).cast());
-                let mult = _mm256_loadu_ps(px.rq.mult_padded().as_ptr().add(ch));
-                let v = rq.requant(_mm256_add_epi32(*a, bias), mult);
-                crate::qgemm_u8s8::store_low_bytes(px.out.as_mut_ptr().add(ch), v, k);
-            }
-        }
-        c0 += 32;
     }
 }
 
@@ -281,48 +851,72 @@ pub fn qdwconv_u8s8(
         out.len() >= (npix - 1) * out_view.stride + w.c,
         "qdw output too short"
     );
-    let mut taps: Vec<(usize, usize)> = Vec::with_capacity(g.kh * g.kw);
-    let c = w.c;
-    for (i, q) in pixels.enumerate() {
-        let (b, rem) = (q / (oh * ow), q % (oh * ow));
-        let (oy, ox) = (rem / ow, rem % ow);
-        taps.clear();
-        for ky in 0..g.kh {
-            let iy = (oy * g.sh + ky * g.dh) as isize - g.ph as isize;
-            if iy < 0 || iy as usize >= in_view.h {
-                continue;
-            }
-            for kx in 0..g.kw {
-                let ix = (ox * g.sw + kx * g.dw) as isize - g.pw as isize;
-                if ix < 0 || ix as usize >= in_view.w {
-                    continue;
-                }
-                let pix = (b * in_view.h + iy as usize) * in_view.w + ix as usize;
-                taps.push((ky * g.kw + kx, pix * in_view.stride));
-            }
-        }
-        let o = i * out_view.stride;
-        let mut px = Px {
-            taps: &taps,
+    if path == QPath::Scalar || g.kh > MAX_KH {
+        pixels_scalar(
             input,
+            in_view,
             w,
             rq,
-            out: &mut out[o..o + c],
+            out,
+            out_view.stride,
+            (oh, ow),
+            pixels,
+        );
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        let (lo, hi, ozp) = rq.bounds();
+        let cx = Ctx {
+            inp: input.as_ptr(),
+            in_len: input.len(),
+            ih: in_view.h,
+            iw: in_view.w,
+            is: in_view.stride,
+            os: out_view.stride,
+            c: w.c,
+            g,
+            zp: w.a_zp,
+            mult: rq.mult_padded().as_ptr(),
+            lo,
+            hi,
+            ozp,
         };
-        match path.vector_class() {
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => {
-                // SAFETY: the path is supported (asserted), so AVX-512F/BW/VL are; every
-                // tap offset is a pixel of the checked input view with `c` channels, and
-                // `out` is a `c`-byte slice.
-                unsafe { pixel_avx512(&mut px) }
+        let c = w.c;
+        let mut q = pixels.start;
+        while q < pixels.end {
+            let (b, rem) = (q / (oh * ow), q % (oh * ow));
+            let (oy, ox0) = (rem / ow, rem % ow);
+            let ox1 = ow.min(ox0 + (pixels.end - q));
+            // SAFETY: pixel `q` of the range is inside `out` (length checked above).
+            let o = unsafe { out.as_mut_ptr().add((q - pixels.start) * out_view.stride) };
+            let mut c0 = 0;
+            while c0 < c {
+                // SAFETY: the path is supported (asserted), so are its features; the
+                // views were checked against the slices; `o` holds the segment's
+                // `ox1 - ox0` pixels; blocks start below `c`.
+                unsafe {
+                    match path {
+                        QPath::Avx512Vnni if c - c0 > 32 => {
+                            z512::block_row(&cx, &w.z, c0, b, oy, ox0, ox1, o);
+                            c0 += 64;
+                        }
+                        QPath::Avx512Vnni => {
+                            y512::block_row(&cx, &w.y, c0, b, oy, ox0, ox1, o);
+                            c0 += 32;
+                        }
+                        QPath::AvxVnni => {
+                            yvnni::block_row(&cx, &w.y, c0, b, oy, ox0, ox1, o);
+                            c0 += 32;
+                        }
+                        _ => {
+                            yavx2::block_row(&cx, &w.y, c0, b, oy, ox0, ox1, o);
+                            c0 += 32;
+                        }
+                    }
+                }
             }
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => {
-                // SAFETY: as above, with AVX2.
-                unsafe { pixel_avx2(&mut px) }
-            }
-            _ => pixel_scalar(&mut px),
+            q += ox1 - ox0;
         }
     }
 }
@@ -352,6 +946,20 @@ mod tests {
             (6, 6, 100, 3, 1, 2, 2),
             (3, 3, 200, 5, 1, 2, 1),
             (2, 2, 2, 3, 1, 1, 1),
+            (6, 19, 16, 3, 1, 1, 1),
+            (7, 21, 24, 3, 2, 1, 1),
+            (5, 17, 58, 3, 1, 1, 1),
+            (6, 13, 72, 5, 2, 2, 1),
+            (7, 11, 120, 5, 1, 2, 1),
+            (5, 12, 130, 3, 2, 1, 1),
+            (6, 10, 48, 5, 1, 0, 1),
+            (9, 9, 40, 3, 2, 0, 1),
+            (3, 14, 97, 5, 1, 1, 1),
+            (1, 1, 33, 5, 1, 2, 1),
+            (8, 15, 7, 3, 1, 3, 1),
+            (6, 9, 66, 7, 1, 3, 1),
+            (5, 16, 35, 3, 3, 1, 1),
+            (8, 18, 29, 3, 1, 1, 3),
         ];
         for &(h, wd, c, k, s, p, d) in &shapes {
             for &n in &[1usize, 2] {
@@ -359,7 +967,13 @@ mod tests {
                 let mut geom = ConvGeom::square(k, s, p);
                 geom.dh = d;
                 geom.dw = d;
-                let (oh, ow) = geom.output_size(h, wd).unwrap();
+                if case % 8 == 5 {
+                    // A non-square window with its own vertical stride.
+                    geom.kh = k - 2;
+                    geom.sh = 1 + s % 2;
+                    geom.ph = p.min(geom.kh);
+                }
+                let (oh, ow) = geom.output_size(h, wd).expect("test shape fits");
                 let iv = Nhwc {
                     n,
                     h,
@@ -381,9 +995,9 @@ mod tests {
                     test_bytes(iv.min_len(), case)
                 };
                 let wt = if case % 5 == 2 {
-                    vec![-127i8; c * k * k]
+                    vec![-127i8; c * geom.kh * geom.kw]
                 } else {
-                    test_weights(c * k * k, case + 3)
+                    test_weights(c * geom.kh * geom.kw, case + 3)
                 };
                 let bias: Vec<i32> = (0..c).map(|o| (o as i32 - 30) * 331).collect();
                 let mult: Vec<f32> = (0..c)
