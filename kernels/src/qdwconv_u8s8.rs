@@ -104,6 +104,30 @@ pub struct QDwWeights {
     z: Packed,
     /// 32-channel blocks (ymm).
     y: Packed,
+    /// The weights replicated to 64 (zmm) and 32 (ymm) lanes for the flat sweep, when
+    /// `c` divides that width.
+    fz: Option<Packed>,
+    fy: Option<Packed>,
+}
+
+/// The packing of `w` replicated `width / c` times, when `c < width` divides `width`.
+fn replicated(
+    w: &[i8],
+    c: usize,
+    geom: ConvGeom,
+    bias: &[i32],
+    a_zp: u8,
+    width: usize,
+) -> Option<Packed> {
+    if c == 0 || c >= width || !width.is_multiple_of(c) {
+        return None;
+    }
+    let taps = geom.kh * geom.kw;
+    let wr: Vec<i8> = (0..width)
+        .flat_map(|v| w[(v % c) * taps..(v % c + 1) * taps].iter().copied())
+        .collect();
+    let br: Vec<i32> = (0..width).map(|v| bias[v % c]).collect();
+    Some(Packed::new(&wr, width, geom, &br, a_zp, width))
 }
 
 impl QDwWeights {
@@ -120,6 +144,8 @@ impl QDwWeights {
             bias: bias.to_vec(),
             z: Packed::new(w, c, geom, bias, a_zp, 64),
             y: Packed::new(w, c, geom, bias, a_zp, 32),
+            fz: replicated(w, c, geom, bias, a_zp, 64),
+            fy: replicated(w, c, geom, bias, a_zp, 32),
         }
     }
 }
@@ -165,9 +191,127 @@ struct Seg<'a> {
     out: *mut u8,
 }
 
+/// The flat sweep of one vector width (small channel counts), instantiated like
+/// `dw_body`; also expects `load_px`.
+macro_rules! dw_flat {
+    ($feat:literal) => {
+        /// The flat sweep, for `c` dividing `W` with dense views, stride 1 and no
+        /// dilation: a vector holds `W / c` consecutive pixels of a row, so one unaligned
+        /// load per tap feeds all of them (`pk` replicates the weights `W / c` times).
+        /// Pixels outside the image read the zero point through the lane range.
+        ///
+        /// # Safety
+        /// As `block_row`; `pk` is the replicated packing; `cx.is == cx.os == cx.c`.
+        #[target_feature(enable = $feat)]
+        pub(super) unsafe fn flat_row(
+            cx: &Ctx,
+            pk: &Packed,
+            b: usize,
+            oy: usize,
+            ox0: usize,
+            ox1: usize,
+            out: *mut u8,
+        ) {
+            let (g, c) = (cx.g, cx.c);
+            let mut mrep = [0f32; W];
+            // SAFETY: `c` multipliers exist.
+            let m = unsafe { std::slice::from_raw_parts(cx.mult, c) };
+            for chunk in mrep.chunks_exact_mut(c) {
+                chunk.copy_from_slice(m);
+            }
+            // SAFETY: `mrep` holds `W` values.
+            let pm = unsafe { permuted_mult(mrep.as_ptr()) };
+            let mut rows = [(0, false); MAX_KH];
+            let iy0 = (oy * g.sh) as isize - g.ph as isize;
+            for (ky, r) in rows.iter_mut().enumerate().take(g.kh) {
+                let iy = iy0 + (ky * g.dh) as isize;
+                let iyc = (iy.max(0) as usize).min(cx.ih - 1);
+                *r = (
+                    (b * cx.ih + iyc) * cx.iw * c,
+                    iy >= 0 && (iy as usize) < cx.ih,
+                );
+            }
+            let s = Seg {
+                cx,
+                w8: pk.q8.as_ptr(),
+                w16: pk.q16.as_ptr(),
+                bias: pk.bias.as_ptr(),
+                mult: pm.as_ptr(),
+                c0: 0,
+                n: W,
+                rows,
+                ox0,
+                out,
+            };
+            // SAFETY: forwarded.
+            unsafe {
+                match g.kh {
+                    3 if g.kw == 3 => flat_sweep::<3>(&s, ox1),
+                    5 if g.kw == 5 => flat_sweep::<5>(&s, ox1),
+                    _ => flat_sweep::<0>(&s, ox1),
+                }
+            }
+        }
+
+        #[inline]
+        #[target_feature(enable = $feat)]
+        unsafe fn flat_sweep<const K: usize>(s: &Seg, ox1: usize) {
+            let cx = s.cx;
+            let (c, g) = (cx.c, cx.g);
+            let (kh, kw) = if K > 0 { (K, K) } else { (g.kh, g.kw) };
+            let groups = kh.div_ceil(4);
+            let px = W / c;
+            let full = lane_range(0, W);
+            let zpv = splat(cx.zp);
+            let mut ox = s.ox0;
+            while ox < ox1 {
+                // SAFETY: the bias holds `W` values.
+                let mut acc = unsafe { bias4(s.bias) };
+                for kx in 0..kw {
+                    let ix = ox as isize + kx as isize - g.pw as isize;
+                    // Pixels `ix + lo..ix + hi` of the vector are inside the row.
+                    let cm = if ix >= 0 && ix as usize + px <= cx.iw {
+                        full
+                    } else {
+                        let lo = (-ix).clamp(0, px as isize) as usize;
+                        let hi = (cx.iw as isize - ix).clamp(0, px as isize) as usize;
+                        lane_range(lo * c, hi * c)
+                    };
+                    let col = cx.inp.wrapping_offset(ix * c as isize);
+                    for gr in 0..groups {
+                        let mut r = [zero(); 4];
+                        for (k, rv) in r.iter_mut().enumerate() {
+                            let ky = 4 * gr + k;
+                            if ky < kh {
+                                let (ro, row_ok) = s.rows[ky];
+                                // SAFETY: the lanes of the mask are pixels of the row.
+                                *rv = unsafe {
+                                    load_px(col.wrapping_add(ro), lanes_if(cm, row_ok), zpv)
+                                };
+                            }
+                        }
+                        let x = ilv(r);
+                        let wo = (kx * groups + gr) * 4 * W;
+                        for (q, aq) in acc.iter_mut().enumerate() {
+                            // SAFETY: (kx, gr, q) is inside the packing.
+                            *aq = unsafe {
+                                dot(*aq, x[q], s.w8.add(wo + q * W), s.w16.add(wo + q * W))
+                            };
+                        }
+                    }
+                }
+                let n = px.min(ox1 - ox);
+                // SAFETY: pixels `ox..ox + n` are in the segment (dense output).
+                unsafe { store(&acc, s, s.out.add((ox - s.ox0) * c), n * c) };
+                ox += px;
+            }
+        }
+    };
+}
+
 /// The block sweep of one vector width, instantiated per path with its target features.
 /// Expects in scope: `W`, `PT`, type `V` and the functions `zero`, `splat`, `load`,
-/// `ilv`, `dot`, `store` (see the `z512` module).
+/// `ilv`, `dot`, `bias4`, `permuted_mult`, `store` (see the `z512` module).
 macro_rules! dw_body {
     ($feat:literal) => {
         /// Sweeps one output-row segment `ox0..ox1` of one block (`c0`, `n` channels).
@@ -299,7 +443,7 @@ macro_rules! dw_body {
             }
             for (p, a) in acc.iter().enumerate() {
                 // SAFETY: pixel `ox + p` is in the segment, whose outputs `out` holds.
-                unsafe { store(a, s, s.out.add((ox + p - s.ox0) * cx.os + s.c0)) };
+                unsafe { store(a, s, s.out.add((ox + p - s.ox0) * cx.os + s.c0), s.n) };
             }
         }
 
@@ -411,6 +555,36 @@ mod z512 {
         unsafe { _mm512_mask_loadu_epi8(zpv, m, cx.inp.add(off).cast()) }
     }
 
+    /// Which lanes a flat load reads: a byte mask.
+    type Lm = u64;
+
+    /// Lanes `lo..hi`.
+    #[inline]
+    fn lane_range(lo: usize, hi: usize) -> Lm {
+        lanes64(hi) & !lanes64(lo)
+    }
+
+    /// `m`, or no lane unless `ok`.
+    #[inline]
+    fn lanes_if(m: Lm, ok: bool) -> Lm {
+        if ok {
+            m
+        } else {
+            0
+        }
+    }
+
+    /// The lanes `m` from `p`, the zero point elsewhere.
+    ///
+    /// # Safety
+    /// The lanes of `m` are inside the input (`p` itself may lie outside it).
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+    unsafe fn load_px(p: *const u8, m: Lm, zp: V) -> V {
+        // SAFETY: the masked load touches the lanes of `m` only.
+        unsafe { _mm512_mask_loadu_epi8(zp, m, p.cast()) }
+    }
+
     #[inline]
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
     fn ilv(r: [V; 4]) -> [V; 4] {
@@ -492,13 +666,13 @@ mod z512 {
         _mm512_dpbusd_epi32(acc, x, unsafe { _mm512_loadu_si512(w8.cast()) })
     }
 
-    /// Requantises one pixel's accumulators and stores its `n` channels at `out`.
+    /// Requantises one pixel's accumulators and stores their first `n` lanes at `out`.
     ///
     /// # Safety
-    /// `out` holds `s.n` bytes; the block's bias and multipliers hold `W` values.
+    /// `out` holds `n <= W` bytes; the block's multipliers hold `W` values.
     #[inline]
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
-    unsafe fn store(a: &[V; 4], s: &Seg, out: *mut u8) {
+    unsafe fn store(a: &[V; 4], s: &Seg, out: *mut u8, n: usize) {
         let cx = s.cx;
         let (lo, hi, zp) = (
             _mm512_set1_ps(cx.lo),
@@ -521,11 +695,12 @@ mod z512 {
             _mm512_packs_epi32(y[0], y[1]),
             _mm512_packs_epi32(y[2], y[3]),
         );
-        // SAFETY: caller; the mask writes the `n` valid channels only.
-        unsafe { _mm512_mask_storeu_epi8(out.cast(), lanes64(s.n), v) }
+        // SAFETY: caller; the mask writes the `n` valid lanes only.
+        unsafe { _mm512_mask_storeu_epi8(out.cast(), lanes64(n), v) }
     }
 
     dw_body!("avx512f,avx512bw,avx512vl,avx512vnni");
+    dw_flat!("avx512f,avx512bw,avx512vl,avx512vnni");
 }
 
 /// What the ymm modules share: 32-channel blocks, interleave and requantisation.
@@ -662,14 +837,60 @@ macro_rules! ymm_unmasked {
             }
         }
 
+        /// Which lanes a flat load reads: the range `lo..hi`.
+        type Lm = (usize, usize);
+
+        /// Lanes `lo..hi`.
+        #[inline]
+        fn lane_range(lo: usize, hi: usize) -> Lm {
+            (lo, hi)
+        }
+
+        /// `m`, or no lane unless `ok`.
+        #[inline]
+        fn lanes_if(m: Lm, ok: bool) -> Lm {
+            if ok {
+                m
+            } else {
+                (0, 0)
+            }
+        }
+
+        /// The lanes `m` from `p`, the zero point elsewhere.
+        ///
         /// # Safety
-        /// `out` holds `s.n` bytes; see `requant`.
+        /// The lanes of `m` are inside the input (`p` itself may lie outside it).
         #[inline]
         #[target_feature(enable = $feat)]
-        unsafe fn store(a: &[V; 4], s: &Seg, out: *mut u8) {
+        unsafe fn load_px(p: *const u8, (lo, hi): Lm, zp: V) -> V {
+            if lo == 0 && hi == W {
+                // SAFETY: caller: all `W` lanes are inside the input.
+                unsafe { _mm256_loadu_si256(p.cast()) }
+            } else if lo >= hi {
+                zp
+            } else {
+                let mut t = [0u8; W];
+                // SAFETY: `t` holds `W` bytes; caller: `p + lo..p + hi` is readable.
+                unsafe {
+                    _mm256_storeu_si256(t.as_mut_ptr().cast(), zp);
+                    std::ptr::copy_nonoverlapping(
+                        p.wrapping_add(lo),
+                        t.as_mut_ptr().add(lo),
+                        hi - lo,
+                    );
+                    _mm256_loadu_si256(t.as_ptr().cast())
+                }
+            }
+        }
+
+        /// # Safety
+        /// `out` holds `n <= W` bytes; see `requant`.
+        #[inline]
+        #[target_feature(enable = $feat)]
+        unsafe fn store(a: &[V; 4], s: &Seg, out: *mut u8, n: usize) {
             // SAFETY: caller.
             let v = unsafe { requant(a, s) };
-            if s.n == W {
+            if n == W {
                 // SAFETY: caller: `W` bytes.
                 unsafe { _mm256_storeu_si256(out.cast(), v) }
             } else {
@@ -677,7 +898,7 @@ macro_rules! ymm_unmasked {
                 // SAFETY: `t` holds `W` bytes; `out` holds `n`.
                 unsafe {
                     _mm256_storeu_si256(t.as_mut_ptr().cast(), v);
-                    std::ptr::copy_nonoverlapping(t.as_ptr(), out, s.n);
+                    std::ptr::copy_nonoverlapping(t.as_ptr(), out, n);
                 }
             }
         }
@@ -693,6 +914,8 @@ mod y512 {
 
     ymm_common!("avx512f,avx512bw,avx512vl,avx512vnni,avx2");
 
+    /// The block's `n` channels at `off`, or the zero point where `!ok` or past `n`.
+    ///
     /// # Safety
     /// `off + n` bytes are inside the input.
     #[inline]
@@ -713,12 +936,12 @@ mod y512 {
     }
 
     /// # Safety
-    /// `out` holds `s.n` bytes; see `requant`.
+    /// `out` holds `n <= W` bytes; see `requant`.
     #[inline]
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni,avx2")]
-    unsafe fn store(a: &[V; 4], s: &Seg, out: *mut u8) {
-        // SAFETY: caller; the mask writes the `n` valid channels only.
-        unsafe { _mm256_mask_storeu_epi8(out.cast(), lanes64(s.n) as u32, requant(a, s)) }
+    unsafe fn store(a: &[V; 4], s: &Seg, out: *mut u8, n: usize) {
+        // SAFETY: caller; the mask writes the `n` valid lanes only.
+        unsafe { _mm256_mask_storeu_epi8(out.cast(), lanes64(n) as u32, requant(a, s)) }
     }
 
     dw_body!("avx512f,avx512bw,avx512vl,avx512vnni,avx2");
@@ -744,6 +967,7 @@ mod yvnni {
     }
 
     dw_body!("avx2,avxvnni");
+    dw_flat!("avx2,avxvnni");
 }
 
 /// ymm AVX2: `vpdpbusd` as two exact `vpmaddwd` (even and odd bytes of each pair).
@@ -776,6 +1000,7 @@ mod yavx2 {
     }
 
     dw_body!("avx2");
+    dw_flat!("avx2");
 }
 
 /// The reference loop: per pixel, channel and tap inside the image.
@@ -883,6 +1108,13 @@ pub fn qdwconv_u8s8(
             ozp,
         };
         let c = w.c;
+        // The flat sweep: small channel counts, dense views, stride 1, no dilation.
+        let flat_ok = in_view.stride == c && out_view.stride == c && g.sw == 1 && g.dw == 1;
+        let flat = match path {
+            QPath::Avx512Vnni => w.fz.as_ref(),
+            _ => w.fy.as_ref(),
+        }
+        .filter(|_| flat_ok);
         let mut q = pixels.start;
         while q < pixels.end {
             let (b, rem) = (q / (oh * ow), q % (oh * ow));
@@ -890,6 +1122,18 @@ pub fn qdwconv_u8s8(
             let ox1 = ow.min(ox0 + (pixels.end - q));
             // SAFETY: pixel `q` of the range is inside `out` (length checked above).
             let o = unsafe { out.as_mut_ptr().add((q - pixels.start) * out_view.stride) };
+            if let Some(pk) = flat {
+                // SAFETY: as below; the flat conditions were checked just above.
+                unsafe {
+                    match path {
+                        QPath::Avx512Vnni => z512::flat_row(&cx, pk, b, oy, ox0, ox1, o),
+                        QPath::AvxVnni => yvnni::flat_row(&cx, pk, b, oy, ox0, ox1, o),
+                        _ => yavx2::flat_row(&cx, pk, b, oy, ox0, ox1, o),
+                    }
+                }
+                q += ox1 - ox0;
+                continue;
+            }
             let mut c0 = 0;
             while c0 < c {
                 // SAFETY: the path is supported (asserted), so are its features; the
@@ -960,6 +1204,13 @@ mod tests {
             (6, 9, 66, 7, 1, 3, 1),
             (5, 16, 35, 3, 3, 1, 1),
             (8, 18, 29, 3, 1, 1, 3),
+            (5, 23, 16, 3, 1, 1, 1),
+            (4, 9, 8, 5, 1, 2, 1),
+            (6, 11, 32, 3, 1, 1, 1),
+            (3, 7, 4, 3, 1, 0, 1),
+            (5, 13, 16, 5, 1, 2, 1),
+            (7, 6, 16, 3, 1, 1, 1),
+            (4, 5, 1, 3, 1, 1, 1),
         ];
         for &(h, wd, c, k, s, p, d) in &shapes {
             for &n in &[1usize, 2] {
@@ -974,19 +1225,21 @@ mod tests {
                     geom.ph = p.min(geom.kh);
                 }
                 let (oh, ow) = geom.output_size(h, wd).expect("test shape fits");
+                // Dense views in two cases of three (the flat sweep needs them).
+                let strided = case % 3 == 0;
                 let iv = Nhwc {
                     n,
                     h,
                     w: wd,
                     c,
-                    stride: c + (case as usize % 4),
+                    stride: c + if strided { 1 + case as usize % 3 } else { 0 },
                 };
                 let ov = Nhwc {
                     n,
                     h: oh,
                     w: ow,
                     c,
-                    stride: c + (case as usize % 3),
+                    stride: c + if strided && case % 2 == 0 { 2 } else { 0 },
                 };
                 let a_zp = zps[case as usize % 4];
                 let x = if case % 7 == 3 {
