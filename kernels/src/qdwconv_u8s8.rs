@@ -1226,7 +1226,7 @@ mod tests {
                 }
                 let (oh, ow) = geom.output_size(h, wd).expect("test shape fits");
                 // Dense views in two cases of three (the flat sweep needs them).
-                let strided = case % 3 == 0;
+                let strided = case.is_multiple_of(3);
                 let iv = Nhwc {
                     n,
                     h,
@@ -1239,7 +1239,7 @@ mod tests {
                     h: oh,
                     w: ow,
                     c,
-                    stride: c + if strided && case % 2 == 0 { 2 } else { 0 },
+                    stride: c + if strided && case.is_multiple_of(2) { 2 } else { 0 },
                 };
                 let a_zp = zps[case as usize % 4];
                 let x = if case % 7 == 3 {
