@@ -37,6 +37,7 @@ pub mod peak;
 pub mod pool_f16;
 pub mod pool_f32;
 pub mod qconv_igemm_u8s8;
+pub mod qconv_stem_u8s8;
 pub mod qdwconv_u8s8;
 pub mod qeltwise_u8;
 pub mod qgemm_u8s8;

@@ -23,6 +23,7 @@
 // long argument lists.
 #![allow(clippy::incompatible_msrv, clippy::too_many_arguments)]
 
+use crate::qconv_stem_u8s8::{qconv_stem_u8s8, QStemWeights};
 use crate::qgemm_u8s8::{run_row_tile, QPackedB, QMR};
 use crate::qpath::QPath;
 use crate::requant::QRequant;
@@ -41,6 +42,8 @@ pub struct QConvWeights {
     /// Packed weights and folded bias (`segs = kh * kw`, `seg_k = ic`).
     pub packed: QPackedB,
     pad_row: Vec<u8>,
+    /// The stem kernel's packing, for AVX-512 VNNI and few input channels.
+    stem: Option<QStemWeights>,
 }
 
 impl QConvWeights {
@@ -66,6 +69,8 @@ impl QConvWeights {
             oc,
             packed,
             pad_row: vec![a_zp; ic.max(1)],
+            stem: (path == QPath::Avx512Vnni && QStemWeights::eligible(geom, ic, oc))
+                .then(|| QStemWeights::from_oihw(w_oihw, oc, ic, geom, bias, a_zp)),
         }
     }
 }
@@ -107,6 +112,11 @@ pub fn qconv2d_igemm_u8s8(
         out.len() >= (npix - 1) * out_view.stride + out_view.c,
         "qconv output too short"
     );
+    if let Some(st) = &w.stem {
+        if qconv_stem_u8s8(path, input, in_view, st, rq, out, out_view, pixels.clone()) {
+            return;
+        }
+    }
     let taps = g.kh * g.kw;
     let pad = w.pad_row.as_ptr();
     let mut ptrs = vec![pad; taps * QMR];
