@@ -43,7 +43,7 @@ pub struct QConvWeights {
     pub packed: QPackedB,
     pad_row: Vec<u8>,
     /// The stem kernel's packing, for AVX-512 VNNI and few input channels.
-    stem: Option<QStemWeights>,
+    stem: Option<Box<QStemWeights>>,
 }
 
 impl QConvWeights {
@@ -70,7 +70,7 @@ impl QConvWeights {
             packed,
             pad_row: vec![a_zp; ic.max(1)],
             stem: (path == QPath::Avx512Vnni && QStemWeights::eligible(geom, ic, oc))
-                .then(|| QStemWeights::from_oihw(w_oihw, oc, ic, geom, bias, a_zp)),
+                .then(|| Box::new(QStemWeights::from_oihw(w_oihw, oc, ic, geom, bias, a_zp))),
         }
     }
 }

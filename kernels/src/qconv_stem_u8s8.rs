@@ -294,7 +294,12 @@ mod tests {
                     .map(|o| 0.004 / (ic * k * k) as f32 * (1.0 + (o % 5) as f32 * 0.2))
                     .collect();
                 let ozp = zps[(case as usize + 1) % 4];
-                let rq = QRequant::new(&mult, ozp, if case.is_multiple_of(2) { ozp } else { 0 }, 255);
+                let rq = QRequant::new(
+                    &mult,
+                    ozp,
+                    if case.is_multiple_of(2) { ozp } else { 0 },
+                    255,
+                );
                 let mut want = vec![0x5Au8; ov.min_len()];
                 qconv2d_u8s8_ref(&x, iv, a_zp, &wt, oc, 1, geom, &bias, &rq, &mut want, ov);
                 for path in QPath::supported() {

@@ -27,11 +27,19 @@
 //! masked loads/stores (AVX-512) or full-width reads that stay inside the input slice
 //! (extra lanes meet zero weights) with a bounce buffer at its very end (AVX2).
 //!
-//! Paths: `Avx512Vnni` runs zmm blocks and, for a tail of at most 32 channels (and for
-//! small layers such as 16 channels), the ymm code with EVEX `vpdpbusd`; `AvxVnni` the
-//! ymm code with VEX `vpdpbusd`; `Avx2` the ymm code with `vpdpbusd` emulated by two
-//! `vpmaddwd` on the even and odd bytes (u8 in i16 x s8 weights pre-widened to i16, exact);
-//! `Scalar` the reference loop. The epilogue is the shared requantisation (`requant`).
+//! Flat sweep: when `c` divides the vector width (16 or 32 channels on zmm, 16 on ymm),
+//! the views are dense and the stride is 1 without dilation, a vector holds `W / c`
+//! consecutive pixels of a row, and one unaligned load per tap feeds all of them (the
+//! weights are packed replicated `W / c` times); pixels outside the row read the zero
+//! point through the lane range. This keeps a 16-channel layer from running 16 of 64
+//! lanes.
+//!
+//! Paths: `Avx512Vnni` runs zmm blocks and, for a tail of at most 32 channels, the ymm
+//! code with EVEX `vpdpbusd`; `AvxVnni` the ymm code with VEX `vpdpbusd`; `Avx2` the
+//! ymm code with `vpdpbusd` emulated by two `vpmaddwd` on the even and odd bytes (u8 in
+//! i16 x s8 weights pre-widened to i16, exact); `Scalar` the reference loop, also used
+//! for windows taller than [`MAX_KH`] rows. The epilogue is the shared requantisation
+//! (`requant`).
 
 // AVX-512 intrinsics and the `avx512*` / `avxvnni` target features are stable since
 // Rust 1.89, above the workspace's declared rust-version (1.80): this module needs
@@ -97,6 +105,13 @@ pub struct QDwWeights {
     pub c: usize,
     /// Input zero point.
     pub a_zp: u8,
+    /// The packings, boxed so the plan's kernel enum stays small.
+    p: Box<Packs>,
+}
+
+/// Every packing of one layer's weights.
+#[derive(Clone, Debug)]
+struct Packs {
     /// `[c][kh * kw]` as given (the scalar path).
     w: Vec<i8>,
     bias: Vec<i32>,
@@ -140,12 +155,14 @@ impl QDwWeights {
             geom,
             c,
             a_zp,
-            w: w.to_vec(),
-            bias: bias.to_vec(),
-            z: Packed::new(w, c, geom, bias, a_zp, 64),
-            y: Packed::new(w, c, geom, bias, a_zp, 32),
-            fz: replicated(w, c, geom, bias, a_zp, 64),
-            fy: replicated(w, c, geom, bias, a_zp, 32),
+            p: Box::new(Packs {
+                w: w.to_vec(),
+                bias: bias.to_vec(),
+                z: Packed::new(w, c, geom, bias, a_zp, 64),
+                y: Packed::new(w, c, geom, bias, a_zp, 32),
+                fz: replicated(w, c, geom, bias, a_zp, 64),
+                fy: replicated(w, c, geom, bias, a_zp, 32),
+            }),
         }
     }
 }
@@ -167,8 +184,8 @@ struct Ctx {
     ozp: i32,
 }
 
-/// Kernel rows the SIMD sweep handles (taller windows run the scalar loop).
-const MAX_KH: usize = 8;
+/// Kernel rows the SIMD sweeps handle (taller windows run the scalar loop).
+pub const MAX_KH: usize = 8;
 
 /// One channel block sweeping one output-row segment.
 struct Seg<'a> {
@@ -1021,7 +1038,7 @@ fn pixels_scalar(
         let (b, rem) = (q / (oh * ow), q % (oh * ow));
         let (oy, ox) = (rem / ow, rem % ow);
         for ch in 0..w.c {
-            let mut acc = w.bias[ch];
+            let mut acc = w.p.bias[ch];
             for ky in 0..g.kh {
                 let iy = (oy * g.sh + ky * g.dh) as isize - g.ph as isize;
                 if iy < 0 || iy as usize >= iv.h {
@@ -1034,7 +1051,7 @@ fn pixels_scalar(
                     }
                     let pix = (b * iv.h + iy as usize) * iv.w + ix as usize;
                     let x = input[pix * iv.stride + ch] as i32 - zp;
-                    acc = acc.wrapping_add(x * w.w[ch * taps + ky * g.kw + kx] as i32);
+                    acc = acc.wrapping_add(x * w.p.w[ch * taps + ky * g.kw + kx] as i32);
                 }
             }
             out[i * os + ch] = rq.apply(acc, ch);
@@ -1111,8 +1128,8 @@ pub fn qdwconv_u8s8(
         // The flat sweep: small channel counts, dense views, stride 1, no dilation.
         let flat_ok = in_view.stride == c && out_view.stride == c && g.sw == 1 && g.dw == 1;
         let flat = match path {
-            QPath::Avx512Vnni => w.fz.as_ref(),
-            _ => w.fy.as_ref(),
+            QPath::Avx512Vnni => w.p.fz.as_ref(),
+            _ => w.p.fy.as_ref(),
         }
         .filter(|_| flat_ok);
         let mut q = pixels.start;
@@ -1142,19 +1159,19 @@ pub fn qdwconv_u8s8(
                 unsafe {
                     match path {
                         QPath::Avx512Vnni if c - c0 > 32 => {
-                            z512::block_row(&cx, &w.z, c0, b, oy, ox0, ox1, o);
+                            z512::block_row(&cx, &w.p.z, c0, b, oy, ox0, ox1, o);
                             c0 += 64;
                         }
                         QPath::Avx512Vnni => {
-                            y512::block_row(&cx, &w.y, c0, b, oy, ox0, ox1, o);
+                            y512::block_row(&cx, &w.p.y, c0, b, oy, ox0, ox1, o);
                             c0 += 32;
                         }
                         QPath::AvxVnni => {
-                            yvnni::block_row(&cx, &w.y, c0, b, oy, ox0, ox1, o);
+                            yvnni::block_row(&cx, &w.p.y, c0, b, oy, ox0, ox1, o);
                             c0 += 32;
                         }
                         _ => {
-                            yavx2::block_row(&cx, &w.y, c0, b, oy, ox0, ox1, o);
+                            yavx2::block_row(&cx, &w.p.y, c0, b, oy, ox0, ox1, o);
                             c0 += 32;
                         }
                     }
@@ -1211,6 +1228,7 @@ mod tests {
             (5, 13, 16, 5, 1, 2, 1),
             (7, 6, 16, 3, 1, 1, 1),
             (4, 5, 1, 3, 1, 1, 1),
+            (10, 12, 5, 9, 1, 4, 1),
         ];
         for &(h, wd, c, k, s, p, d) in &shapes {
             for &n in &[1usize, 2] {
@@ -1239,7 +1257,11 @@ mod tests {
                     h: oh,
                     w: ow,
                     c,
-                    stride: c + if strided && case.is_multiple_of(2) { 2 } else { 0 },
+                    stride: c + if strided && case.is_multiple_of(2) {
+                        2
+                    } else {
+                        0
+                    },
                 };
                 let a_zp = zps[case as usize % 4];
                 let x = if case % 7 == 3 {
