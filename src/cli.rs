@@ -73,6 +73,12 @@ struct CalibrateArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// Cross-layer equalisation of ReLU / linear conv pairs before calibrating.
+    #[arg(long)]
+    equalize: bool,
+    /// Empirical bias correction of every int8 convolution on the calibration images.
+    #[arg(long)]
+    bias_correct: bool,
 }
 
 #[derive(Args)]
@@ -320,6 +326,8 @@ fn calibrate(a: CalibrateArgs) -> Result<()> {
         weights,
         keep_float: a.keep_float.clone(),
         threads: a.threads.unwrap_or_else(default_threads),
+        equalize: a.equalize,
+        bias_correct: a.bias_correct,
     };
     let qm = edgelpr::quant::calibrate(
         &model,

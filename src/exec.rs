@@ -298,6 +298,23 @@ impl Executor {
         Some(self.gather(r))
     }
 
+    /// Tensor `t`'s uint8 codes (dense NHWC) after a run of an int8 plan built with
+    /// `keep_all`; `None` unless `t` is stored as uint8.
+    pub fn read_tensor_u8(&self, t: crate::ir::TensorId) -> Option<Vec<u8>> {
+        let r = self.plan.tensors.iter().find(|(id, _)| *id == t)?.1;
+        if r.elem != Elem::U8 {
+            return None;
+        }
+        let v = r.view;
+        let bytes: &[u8] = bytemuck::cast_slice(&self.arena);
+        let mut out = Vec::with_capacity(v.pixels() * v.c);
+        for p in 0..v.pixels() {
+            let s = r.offset + p * v.stride;
+            out.extend_from_slice(&bytes[s..s + v.c]);
+        }
+        Some(out)
+    }
+
     /// Copies named output `name` (an `[n, 1, 1, d]` vector output) into `out` (`n * d`).
     pub fn read_into(&self, name: &str, out: &mut [f32]) -> Result<()> {
         let r = self

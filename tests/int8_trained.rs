@@ -35,7 +35,13 @@ fn load(files: &[PathBuf], norm: &InputNorm) -> Vec<f32> {
     out
 }
 
-fn recall1(model: &Model, precision: Precision, ds: &Dataset, norm: InputNorm) -> f64 {
+fn recall1(
+    model: &Model,
+    precision: Precision,
+    ds: &Dataset,
+    db_size: usize,
+    norm: InputNorm,
+) -> f64 {
     let emb = ModelEmbedder::new(
         model,
         EngineOptions {
@@ -49,7 +55,7 @@ fn recall1(model: &Model, precision: Precision, ds: &Dataset, norm: InputNorm) -
         ..EvalOptions::default()
     };
     let p = Protocol::Split {
-        db_size: 600,
+        db_size,
         gap: 200,
         pos_dist: 5.0,
     };
@@ -61,16 +67,31 @@ fn recall1(model: &Model, precision: Precision, ds: &Dataset, norm: InputNorm) -
 }
 
 fn run(file: &str, keep_float: &[&str], min_r1: f64, min_cos: f64) {
-    run_with(file, keep_float, quant::Method::default(), min_r1, min_cos)
+    let opts = CalibOptions {
+        keep_float: keep_float.iter().map(|s| s.to_string()).collect(),
+        ..Default::default()
+    };
+    if let Some(r) = run_opts(file, opts, false) {
+        assert!(r.r1_06.1 >= min_r1, "{file}: int8 R@1 {}", r.r1_06.1);
+        assert!(r.cos >= min_cos, "{file}: mean cosine {}", r.cos);
+    }
 }
 
-fn run_with(file: &str, keep_float: &[&str], method: quant::Method, min_r1: f64, min_cos: f64) {
+/// What [`run_opts`] measured: `(f32, int8)` R@1 on 06 (and on 05 when asked), and the
+/// int8-vs-f32 mean cosine on every 4th frame of 06.
+struct Measured {
+    r1_06: (f64, f64),
+    r1_05: Option<(f64, f64)>,
+    cos: f64,
+}
+
+fn run_opts(file: &str, opts: CalibOptions, with_05: bool) -> Option<Measured> {
     let t = "int8_trained";
     let (Some(data), Some(trained)) = (
         shared("EDGELPR_DATA", "data", t),
         shared("EDGELPR_TRAINED", "trained", t),
     ) else {
-        return;
+        return None;
     };
     let model = Model::load(trained.join(file)).unwrap_or_else(|e| panic!("{e}"));
     let norm = InputNorm::from_metadata(model.metadata()).unwrap();
@@ -89,9 +110,7 @@ fn run_with(file: &str, keep_float: &[&str], method: quant::Method, min_r1: f64,
         },
         &CalibOptions {
             threads: 2,
-            method,
-            keep_float: keep_float.iter().map(|s| s.to_string()).collect(),
-            ..Default::default()
+            ..opts.clone()
         },
         &mut |_, _| {},
     )
@@ -138,17 +157,62 @@ fn run_with(file: &str, keep_float: &[&str], method: quant::Method, min_r1: f64,
         }
     }
     let mean_cos = sum / n as f64;
-    let spec: DatasetSpec = format!("kitti-bev:{}", data.join("kitti_bev/06").display())
-        .parse()
-        .unwrap();
-    let ds = Dataset::open(&spec).unwrap_or_else(|e| panic!("{e}"));
-    let r_f = recall1(&model, Precision::F32, &ds, norm);
-    let r_q = recall1(&q, Precision::Int8, &ds, norm);
+    let r1 = |seq: &str, db: usize| {
+        let spec: DatasetSpec = format!("kitti-bev:{}", data.join("kitti_bev").join(seq).display())
+            .parse()
+            .unwrap();
+        let ds = Dataset::open(&spec).unwrap_or_else(|e| panic!("{e}"));
+        (
+            recall1(&model, Precision::F32, &ds, db, norm),
+            recall1(&q, Precision::Int8, &ds, db, norm),
+        )
+    };
+    let r1_06 = r1("06", 600);
+    let r1_05 = with_05.then(|| r1("05", 1000));
     println!(
-        "{file} ({method}, keep-float {keep_float:?}): calibration {secs:.1} s; KITTI 06 R@1 f32 {r_f:.4} int8 {r_q:.4}; int8 vs f32 cosine mean {mean_cos:.4} min {worst:.4} over {n} frames"
+        "{file} ({}, keep-float {:?}, equalize {}, bias-correct {}): calibration {secs:.1} s; KITTI 06 R@1 f32 {:.4} int8 {:.4}; 05 R@1 {}; int8 vs f32 cosine mean {mean_cos:.4} min {worst:.4} over {n} frames of 06",
+        opts.method,
+        opts.keep_float,
+        opts.equalize,
+        opts.bias_correct,
+        r1_06.0,
+        r1_06.1,
+        r1_05.map_or("-".to_string(), |(a, b)| format!("f32 {a:.4} int8 {b:.4}")),
     );
-    assert!(r_q >= min_r1, "{file}: int8 R@1 {r_q}");
-    assert!(mean_cos >= min_cos, "{file}: mean cosine {mean_cos}");
+    Some(Measured {
+        r1_06,
+        r1_05,
+        cos: mean_cos,
+    })
+}
+
+/// Equalisation and bias correction on and off, every range method, both models,
+/// KITTI 05 and 06 (prints only; slow): `cargo test --release --test int8_trained
+/// options_table -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn options_table() {
+    let only = std::env::var("TABLE_MODEL").ok();
+    for file in [
+        "shufflenet_v2_kitti00.safetensors",
+        "mobilenet_v3_large_kitti00.safetensors",
+    ] {
+        if only.as_deref().is_some_and(|m| !file.contains(m)) {
+            continue;
+        }
+        for (equalize, bias_correct) in [(false, false), (true, false), (false, true), (true, true)]
+        {
+            run_opts(
+                file,
+                CalibOptions {
+                    equalize,
+                    bias_correct,
+                    ..Default::default()
+                },
+                true,
+            );
+        }
+    }
 }
 
 #[test]
@@ -171,7 +235,14 @@ fn method_sweep() {
         "mobilenet_v3_large_kitti00.safetensors",
     ] {
         for m in ["mse", "minmax", "percentile", "percentile:99.9", "kl"] {
-            run_with(file, &[], m.parse().unwrap(), 0.0, 0.0);
+            run_opts(
+                file,
+                CalibOptions {
+                    method: m.parse().unwrap(),
+                    ..Default::default()
+                },
+                true,
+            );
         }
     }
 }

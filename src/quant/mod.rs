@@ -1,8 +1,10 @@
 //! Static post-training int8 quantisation: calibration statistics, range choice, the
 //! quantised model ([`QuantModel`]) and its int8 plan ([`qplan`]).
 
+pub mod bias_correct;
 pub mod calib;
 pub mod collect;
+pub mod equalize;
 pub mod qmodel;
 pub mod qplan;
 

@@ -25,6 +25,10 @@ pub struct QLayer {
     pub weight: Vec<i8>,
     /// Per output channel, > 0.
     pub scale: Vec<f32>,
+    /// The f32 bias the int8 kernel quantises instead of the graph's, when calibration
+    /// changed it ([`super::bias_correct`]; also set after [`super::equalize`], so
+    /// that a file records it): the graph keeps the float network's own.
+    pub bias: Option<Vec<f32>>,
 }
 
 /// How weight scales are chosen.
@@ -77,6 +81,10 @@ pub struct QuantModel {
     pub samples: usize,
     /// Weight scale choice.
     pub weight_scales: WeightScales,
+    /// Whether cross-layer equalisation rewrote the float weights ([`super::equalize`]).
+    pub equalized: bool,
+    /// Whether the biases were corrected ([`super::bias_correct`]).
+    pub bias_corrected: bool,
 }
 
 /// Calibration settings.
@@ -90,7 +98,15 @@ pub struct CalibOptions {
     pub keep_float: Vec<String>,
     /// Threads for the f32 statistics runs.
     pub threads: usize,
+    /// Cross-layer equalisation of the float graph before the statistics
+    /// ([`super::equalize`]).
+    pub equalize: bool,
+    /// Empirical bias correction after the ranges are fixed ([`super::bias_correct`]).
+    pub bias_correct: bool,
 }
+
+/// Sweeps of cross-layer equalisation.
+pub const EQUALIZE_SWEEPS: usize = 20;
 
 /// The int8 graph of an optimised graph: every convolution with a fused residual
 /// becomes `conv` (no activation) into a new tensor `<name>.preadd`, then
@@ -146,7 +162,7 @@ pub fn calibrate(
     opts: &CalibOptions,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<QuantModel> {
-    let g = int8_graph(model.graph());
+    let mut g = int8_graph(model.graph());
     for k in &opts.keep_float {
         if !g
             .nodes
@@ -165,6 +181,9 @@ pub fn calibrate(
                 convs.join(", ")
             )));
         }
+    }
+    if opts.equalize {
+        super::equalize::equalize(&mut g, &opts.keep_float, EQUALIZE_SWEEPS);
     }
     let stats = collect_stats_graph(&g, images, opts.threads.max(1), progress)?;
     let nt = g.tensors.len();
@@ -223,13 +242,14 @@ pub fn calibrate(
             if opts.keep_float.contains(&n.name) {
                 continue;
             }
-            layers.insert(
-                n.name.clone(),
-                quantise_weights(&c.weight, c.oc, opts.weights),
-            );
+            let mut l = quantise_weights(&c.weight, c.oc, opts.weights);
+            if opts.equalize || opts.bias_correct {
+                l.bias = Some(c.bias.clone().unwrap_or_else(|| vec![0.0; c.oc]));
+            }
+            layers.insert(n.name.clone(), l);
         }
     }
-    Ok(QuantModel {
+    let mut qm = QuantModel {
         graph: g,
         act,
         layers,
@@ -237,7 +257,13 @@ pub fn calibrate(
         method: opts.method.to_string(),
         samples: stats.samples,
         weight_scales: opts.weights,
-    })
+        equalized: opts.equalize,
+        bias_corrected: opts.bias_correct,
+    };
+    if opts.bias_correct {
+        super::bias_correct::bias_correct(&mut qm, images, opts.threads.max(1), &mut |_, _| {})?;
+    }
+    Ok(qm)
 }
 
 /// Per-output-channel symmetric s8 quantisation of `w` (`oc` rows).
@@ -253,7 +279,11 @@ pub fn quantise_weights(w: &[f32], oc: usize, mode: WeightScales) -> QLayer {
                 .clamp(-127.0, 127.0) as i8
         })
         .collect();
-    QLayer { weight, scale }
+    QLayer {
+        weight,
+        scale,
+        bias: None,
+    }
 }
 
 impl QuantModel {
@@ -281,6 +311,7 @@ impl QuantModel {
                         shape,
                         weight: l.weight.clone(),
                         scale: l.scale.clone(),
+                        bias: l.bias.clone(),
                     }
                 })
                 .collect(),
@@ -292,6 +323,8 @@ impl QuantModel {
             calibration_method: self.method.clone(),
             calibration_samples: self.samples,
             weight_scales: self.weight_scales.name().to_string(),
+            equalize: self.equalized,
+            bias_correct: self.bias_corrected,
         }
     }
 
@@ -347,6 +380,7 @@ impl QuantModel {
                 QLayer {
                     weight: l.weight.clone(),
                     scale: l.scale.clone(),
+                    bias: l.bias.clone(),
                 },
             );
         }
@@ -374,6 +408,8 @@ impl QuantModel {
             method: t.calibration_method.clone(),
             samples: t.calibration_samples,
             weight_scales: t.weight_scales.parse()?,
+            equalized: t.equalize,
+            bias_corrected: t.bias_correct,
         })
     }
 }

@@ -172,7 +172,11 @@ pub fn conv_kernel(
         rq_out.zero_point,
         c.act == Activation::Relu,
     );
-    let bias = quantise_bias(c.bias.as_deref(), a.scale, &layer.scale);
+    let bias = quantise_bias(
+        layer.bias.as_deref().or(c.bias.as_deref()),
+        a.scale,
+        &layer.scale,
+    );
     let w = if c.groups == c.ic && c.groups == c.oc && c.ic > 1 {
         QConvW::Depthwise(QDwWeights::from_oihw(
             &layer.weight,

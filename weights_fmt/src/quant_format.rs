@@ -18,8 +18,13 @@ pub const SCALE_RANGE: std::ops::RangeInclusive<f32> = 1e-10..=1e10;
 
 /// `__metadata__` key holding the format version.
 pub const FORMAT_KEY: &str = "edgelpr_quant_format";
-/// The version this crate reads and writes.
+/// The version this crate writes for files without stored biases (and reads).
 pub const FORMAT_VERSION: &str = "1";
+/// The version written when some layer stores its own bias (`q.<layer>.bias`, after
+/// cross-layer equalisation or bias correction): a version-1 reader would quietly use
+/// the source model's biases instead, so it must refuse such a file. This crate reads
+/// both.
+pub const FORMAT_VERSION_BIASES: &str = "2";
 /// Prefix of every quantisation tensor and metadata key (never a torchvision key).
 pub const PREFIX: &str = "q.";
 
@@ -35,6 +40,9 @@ pub struct QuantLayer {
     pub weight: Vec<i8>,
     /// `shape[0]` finite positive scales.
     pub scale: Vec<f32>,
+    /// `shape[0]` f32 biases replacing the source model's (BN-folded) ones, when
+    /// calibration changed them (equalisation, bias correction).
+    pub bias: Option<Vec<f32>>,
 }
 
 /// Everything a quantised file adds to its source model.
@@ -58,6 +66,12 @@ pub struct QuantTables {
     pub calibration_samples: usize,
     /// Weight scale choice: `mse` or `maxabs`.
     pub weight_scales: String,
+    /// Whether cross-layer equalisation was applied (metadata `calibration_equalize`,
+    /// absent = false).
+    pub equalize: bool,
+    /// Whether the biases were corrected (metadata `calibration_bias_correct`, absent =
+    /// false).
+    pub bias_correct: bool,
 }
 
 fn join(v: &[String]) -> String {
@@ -93,6 +107,13 @@ impl QuantTables {
                 vec![l.scale.len()],
                 &l.scale,
             ));
+            if let Some(b) = &l.bias {
+                t.push(OwnedTensor::from_f32(
+                    format!("{PREFIX}{}.bias", l.name),
+                    vec![b.len()],
+                    b,
+                ));
+            }
         }
         let n = self.act_names.len();
         t.push(OwnedTensor::from_f32(
@@ -107,7 +128,20 @@ impl QuantTables {
             self.act_zero_point.clone(),
         ));
         let mut m = BTreeMap::new();
-        m.insert(FORMAT_KEY.to_string(), FORMAT_VERSION.to_string());
+        let version = if self.layers.iter().any(|l| l.bias.is_some()) {
+            FORMAT_VERSION_BIASES
+        } else {
+            FORMAT_VERSION
+        };
+        m.insert(FORMAT_KEY.to_string(), version.to_string());
+        m.insert(
+            "calibration_equalize".to_string(),
+            self.equalize.to_string(),
+        );
+        m.insert(
+            "calibration_bias_correct".to_string(),
+            self.bias_correct.to_string(),
+        );
         m.insert("arch".to_string(), self.arch.clone());
         m.insert(
             "calibration_method".to_string(),
@@ -137,12 +171,23 @@ impl QuantTables {
                 .ok_or_else(|| bad(None, format!("__metadata__ has no `{k}`")))
         };
         let version = get(FORMAT_KEY)?;
-        if version != FORMAT_VERSION {
+        if version != FORMAT_VERSION && version != FORMAT_VERSION_BIASES {
             return Err(bad(
                 None,
-                format!("{FORMAT_KEY} = {version:?}; this build reads version {FORMAT_VERSION}"),
+                format!(
+                    "{FORMAT_KEY} = {version:?}; this build reads versions {FORMAT_VERSION} and {FORMAT_VERSION_BIASES}"
+                ),
             ));
         }
+        let flag = |k: &str| -> Result<bool, WeightError> {
+            match meta.get(k).map(|s| s.trim()) {
+                None | Some("false") => Ok(false),
+                Some("true") => Ok(true),
+                Some(o) => Err(bad(None, format!("{k} = {o:?} (expected true or false)"))),
+            }
+        };
+        let equalize = flag("calibration_equalize")?;
+        let bias_correct = flag("calibration_bias_correct")?;
         let weight_scales = get("weight_scales")?.clone();
         if weight_scales != "mse" && weight_scales != "maxabs" {
             return Err(bad(
@@ -206,11 +251,25 @@ impl QuantTables {
                 ));
             }
             let scale = scales(&format!("{PREFIX}{l}.scale"), w.shape[0])?;
+            let bk = format!("{PREFIX}{l}.bias");
+            let bias = if file.tensor(&bk).is_ok() {
+                if version == FORMAT_VERSION {
+                    return Err(bad(
+                        Some(&bk),
+                        format!("a stored bias needs {FORMAT_KEY} = {FORMAT_VERSION_BIASES}"),
+                    ));
+                }
+                tensor(&bk, Dtype::F32)?;
+                Some(file.f32_tensor(&bk, &[w.shape[0]])?)
+            } else {
+                None
+            };
             layers.push(QuantLayer {
                 name: l,
                 shape: w.shape.to_vec(),
                 weight,
                 scale,
+                bias,
             });
         }
         let act_names = split(get(&format!("{PREFIX}act.names"))?);
@@ -238,6 +297,8 @@ impl QuantTables {
             calibration_method: get("calibration_method")?.clone(),
             calibration_samples,
             weight_scales,
+            equalize,
+            bias_correct,
         })
     }
 }
@@ -254,6 +315,7 @@ mod tests {
                 shape: vec![2, 1, 1, 1],
                 weight: vec![5, -127],
                 scale: vec![0.5, 0.25],
+                bias: None,
             }],
             act_names: vec!["input".into(), "conv1".into()],
             act_scale: vec![1.0 / 255.0, 0.1],
@@ -263,6 +325,8 @@ mod tests {
             calibration_method: "mse".into(),
             calibration_samples: 4,
             weight_scales: "mse".into(),
+            equalize: false,
+            bias_correct: false,
         }
     }
 
@@ -316,12 +380,45 @@ mod tests {
             "{e}"
         );
         let e = QuantTables::read(&file(&t, |_, m| {
-            m.insert(FORMAT_KEY.into(), "2".into());
+            m.insert(FORMAT_KEY.into(), "3".into());
         }))
         .unwrap_err();
         assert!(
             matches!(e.kind, WeightErrorKind::BadQuant(_)) && e.to_string().contains("version"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn stored_biases_and_calibration_flags_round_trip_as_version_2() {
+        let mut t = tables();
+        t.layers[0].bias = Some(vec![0.5, -2.0]);
+        t.equalize = true;
+        t.bias_correct = true;
+        let (_, m) = t.to_tensors();
+        assert_eq!(m[FORMAT_KEY], FORMAT_VERSION_BIASES);
+        assert_eq!(QuantTables::read(&file(&t, |_, _| {})).unwrap(), t);
+        assert_eq!(tables().to_tensors().1[FORMAT_KEY], FORMAT_VERSION);
+
+        let e = QuantTables::read(&file(&t, |_, m| {
+            m.insert(FORMAT_KEY.into(), FORMAT_VERSION.into());
+        }))
+        .unwrap_err();
+        assert_eq!(e.tensor.as_deref(), Some("q.conv1.bias"), "{e}");
+        let e = QuantTables::read(&file(&t, |ts, _| {
+            for x in ts.iter_mut().filter(|x| x.name == "q.conv1.bias") {
+                *x = OwnedTensor::from_f32("q.conv1.bias", vec![3], &[1.0, 1.0, 1.0]);
+            }
+        }))
+        .unwrap_err();
+        assert!(
+            matches!(e.kind, WeightErrorKind::ShapeMismatch { .. }),
+            "{e}"
+        );
+        let e = QuantTables::read(&file(&t, |_, m| {
+            m.insert("calibration_equalize".into(), "yes".into());
+        }))
+        .unwrap_err();
+        assert!(matches!(e.kind, WeightErrorKind::BadQuant(_)), "{e}");
     }
 }
