@@ -4,6 +4,7 @@
 //!
 //! ```sh
 //! cargo run --example compare_precisions --release -- [MODEL] [SEQUENCE_DIR] [INT8_MODEL]
+//!     [--method M] [--equalize] [--bias-correct] [--every N] [--no-f16]
 //! ```
 //!
 //! Defaults (run from the repository root): the trained ShuffleNetV2
@@ -11,8 +12,11 @@
 //! (`$EDGELPR_DATA` or `../shared/data`, `kitti_bev/06`, split protocol with database
 //! 600, gap 200, 5 m). `INT8_MODEL` is a file from `edgelpr calibrate`; without it the
 //! example calibrates `MODEL` itself, on 64 evenly spaced frames of KITTI 05 (when the
-//! sequence is 06 and 05 sits beside it; else of the sequence itself). A precision the
-//! engine cannot run is reported and skipped. Needs the `png` feature (default).
+//! sequence is 06 and 05 sits beside it; else of the sequence itself), with the range
+//! method and the equalisation / bias-correction options given (else the defaults).
+//! `--every N` embeds every Nth frame only (the cosines; R@1 needs every frame).
+//! A precision the engine cannot run is reported and skipped. Needs the `png` feature
+//! (default).
 
 use edgelpr::dataset::{Dataset, DatasetSpec};
 use edgelpr::eval::split_protocol;
@@ -47,6 +51,7 @@ fn calibrate_on_another_sequence(
     model: &Model,
     seq: &std::path::Path,
     s: usize,
+    opts: &CalibOptions,
 ) -> Result<Model, Error> {
     let sibling = seq.with_file_name("05");
     let calib_seq = if seq.file_name().and_then(|n| n.to_str()) == Some("06") && sibling.exists() {
@@ -73,14 +78,17 @@ fn calibrate_on_another_sequence(
         },
         &CalibOptions {
             threads: 2,
-            ..Default::default()
+            ..opts.clone()
         },
         &mut |_, _| {},
     )?;
     println!(
-        "int8: calibrated on {n} frames of {} in {:.1} s (mse ranges)",
+        "int8: calibrated on {n} frames of {} in {:.1} s ({} ranges, equalize {}, bias correction {})",
         calib_seq.display(),
-        t.elapsed().as_secs_f64()
+        t.elapsed().as_secs_f64(),
+        opts.method,
+        opts.equalize,
+        opts.bias_correct
     );
     Ok(model.clone().with_quant(q))
 }
@@ -93,7 +101,34 @@ fn main() {
 }
 
 fn run() -> Result<(), Error> {
-    let args: Vec<PathBuf> = std::env::args_os().skip(1).map(PathBuf::from).collect();
+    let mut opts = CalibOptions::default();
+    let (mut every, mut f16) = (1usize, true);
+    let mut args: Vec<PathBuf> = Vec::new();
+    let mut it = std::env::args().skip(1);
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--equalize" => opts.equalize = true,
+            "--no-equalize" => opts.equalize = false,
+            "--bias-correct" => opts.bias_correct = true,
+            "--no-bias-correct" => opts.bias_correct = false,
+            "--no-f16" => f16 = false,
+            "--method" => {
+                opts.method = it
+                    .next()
+                    .unwrap_or_default()
+                    .parse()
+                    .map_err(Error::input)?
+            }
+            "--every" => {
+                every = it
+                    .next()
+                    .and_then(|v| v.parse().ok())
+                    .filter(|&v| v > 0)
+                    .ok_or_else(|| Error::input("--every needs a positive count"))?
+            }
+            _ => args.push(PathBuf::from(a)),
+        }
+    }
     let model_path = args.first().cloned().unwrap_or_else(|| {
         shared("EDGELPR_TRAINED", "trained").join("shufflenet_v2_kitti00.safetensors")
     });
@@ -108,14 +143,15 @@ fn run() -> Result<(), Error> {
     let s = model.input_size();
     let int8_model = match &int8_path {
         Some(p) => Model::load(p)?,
-        None => calibrate_on_another_sequence(&model, &seq, s)?,
+        None => calibrate_on_another_sequence(&model, &seq, s, &opts)?,
     };
     let t = Instant::now();
     let frames: Vec<GrayImage> = (0..ds.len())
+        .step_by(every)
         .map(|i| ds.load_bev(i, &Default::default(), (s, s)))
         .collect::<Result<_, _>>()?;
     println!(
-        "{}: {} frames loaded in {:.1} s; model {} (d = {})",
+        "{}: {} frames (every {every}) loaded in {:.1} s; model {} (d = {})",
         seq.display(),
         frames.len(),
         t.elapsed().as_secs_f64(),
@@ -127,6 +163,9 @@ fn run() -> Result<(), Error> {
 
     let mut reference: Option<Vec<f32>> = None;
     for precision in [Precision::F32, Precision::F16, Precision::Int8] {
+        if precision == Precision::F16 && !f16 {
+            continue;
+        }
         let m = if precision == Precision::Int8 {
             &int8_model
         } else {
@@ -150,12 +189,15 @@ fn run() -> Result<(), Error> {
             desc.extend(pipeline.embed_image(f)?);
         }
         let ms = 1e3 * t.elapsed().as_secs_f64() / frames.len() as f64;
-        let r = split_protocol(&desc, d, ds.poses_xy(), db, 200, 5.0, Storage::F32)
-            .map_err(Error::input)?;
-        let mut line = format!(
-            "{precision:>4}: {ms:.2} ms/frame, R@1 {:.3} ({} queries with a match)",
-            r.recall_at[0].1, r.queries_with_match
-        );
+        let mut line = format!("{precision:>4}: {ms:.2} ms/frame");
+        if every == 1 {
+            let r = split_protocol(&desc, d, ds.poses_xy(), db, 200, 5.0, Storage::F32)
+                .map_err(Error::input)?;
+            line += &format!(
+                ", R@1 {:.3} ({} queries with a match)",
+                r.recall_at[0].1, r.queries_with_match
+            );
+        }
         match &reference {
             None => reference = Some(desc),
             Some(f32s) => {

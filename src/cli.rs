@@ -73,11 +73,13 @@ struct CalibrateArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
-    /// Cross-layer equalisation of ReLU / linear conv pairs before calibrating.
-    #[arg(long)]
+    /// Cross-layer equalisation of ReLU / linear conv pairs before calibrating
+    /// (`--equalize=false` to skip).
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
     equalize: bool,
-    /// Empirical bias correction of every int8 convolution on the calibration images.
-    #[arg(long)]
+    /// Empirical bias correction of every int8 convolution on the calibration images
+    /// (`--bias-correct=false` to skip).
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
     bias_correct: bool,
 }
 

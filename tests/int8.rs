@@ -36,8 +36,16 @@ fn calibrated(name: &str) -> (Model, quant::QuantModel) {
             h: s,
             w: s,
         },
+        // Plain PTQ: these checks are about the int8 engine, and the calibration images
+        // (synthetic BEV-like RGB) are not distributed like the test images (grey
+        // noise), which is where bias correction, fitted to the calibration set's
+        // means, does harm (tiny MobileNetV3 min cosine 0.91 -> 0.82; equalisation
+        // alone: tiny ShuffleNetV2 0.994 -> 0.989). Its effect on real data is in
+        // tests/int8_trained.rs and BENCHMARKS.md.
         &CalibOptions {
             threads: 1,
+            equalize: false,
+            bias_correct: false,
             ..CalibOptions::default()
         },
         &mut |_, _| {},
@@ -152,6 +160,67 @@ fn int8_needs_a_quantised_model() {
     .err()
     .unwrap();
     assert!(err.message.contains("calibrate"), "{}", err.message);
+}
+
+/// The default calibration (equalisation + bias correction) stores every int8 layer's
+/// bias: the file is version 2, records both options, and runs bit-identically to the
+/// in-memory model; with the stored biases dropped it would not.
+#[test]
+fn equalised_bias_corrected_file_round_trips() {
+    let name = "tiny_mobilenet_v3_large";
+    let m = Model::load(path(name)).unwrap();
+    let s = m.input_size();
+    let data = bev_like_input(4, s, 7);
+    let qm = quant::calibrate(
+        &m,
+        Images {
+            data: &data,
+            n: 4,
+            c: 3,
+            h: s,
+            w: s,
+        },
+        &CalibOptions::default(),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    assert!(qm.equalized && qm.bias_corrected);
+    let src = WeightFile::open(path(name)).unwrap();
+    let (t, meta) = quant::quantised_file(&src, &m, &qm);
+    assert_eq!(meta["edgelpr_quant_format"], "2");
+    assert_eq!(meta["calibration_equalize"], "true");
+    assert_eq!(meta["calibration_bias_correct"], "true");
+    let load = |t: &[OwnedTensor], meta: &BTreeMap<String, String>| {
+        Model::from_weights(
+            &WeightFile::from_bytes("q.safetensors", serialize_safetensors(t, meta).unwrap())
+                .unwrap(),
+            &Default::default(),
+        )
+    };
+    let loaded = load(&t, &meta).unwrap();
+    let q = loaded.quant().unwrap();
+    assert!(q.equalized && q.bias_corrected);
+    let x = gray(2, s, 5);
+    let mem = embed(
+        &m.clone().with_quant(qm.clone()),
+        Precision::Int8,
+        2,
+        1,
+        None,
+        &x,
+    );
+    assert_eq!(mem, embed(&loaded, Precision::Int8, 2, 1, None, &x));
+    let mut meta1 = meta.clone();
+    meta1.insert("edgelpr_quant_format".into(), "1".into());
+    let e = load(&t, &meta1).unwrap_err();
+    assert!(e.message.contains(".bias"), "{}", e.message);
+    let no_bias: Vec<_> = t
+        .iter()
+        .filter(|x| !x.name.ends_with(".bias") || !x.name.starts_with("q."))
+        .cloned()
+        .collect();
+    let stale = load(&no_bias, &meta).unwrap();
+    assert_ne!(mem, embed(&stale, Precision::Int8, 2, 1, None, &x));
 }
 
 #[test]

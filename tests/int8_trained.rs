@@ -25,9 +25,19 @@ fn pngs(dir: &Path) -> Vec<PathBuf> {
 }
 
 fn load(files: &[PathBuf], norm: &InputNorm) -> Vec<f32> {
+    load_sized(files, norm, 151)
+}
+
+/// The images of `files`, resized to `size x size`, normalised.
+fn load_sized(files: &[PathBuf], norm: &InputNorm, size: usize) -> Vec<f32> {
     let mut out = Vec::new();
     for f in files {
         let img = load_png(f).unwrap();
+        let img = if (img.w, img.h) == (size, size) {
+            img
+        } else {
+            edgelpr::image::resize_bilinear(&img, size, size)
+        };
         let mut v = vec![0.0; img.w * img.h];
         norm.apply_into(&img, &mut v);
         out.extend(v);
@@ -77,11 +87,10 @@ fn run(file: &str, keep_float: &[&str], min_r1: f64, min_cos: f64) {
     }
 }
 
-/// What [`run_opts`] measured: `(f32, int8)` R@1 on 06 (and on 05 when asked), and the
-/// int8-vs-f32 mean cosine on every 4th frame of 06.
+/// What [`run_opts`] measured: `(f32, int8)` R@1 on 06 and the int8-vs-f32 mean cosine
+/// on every 4th frame of 06 (R@1 on 05, when asked, is printed).
 struct Measured {
     r1_06: (f64, f64),
-    r1_05: Option<(f64, f64)>,
     cos: f64,
 }
 
@@ -181,7 +190,6 @@ fn run_opts(file: &str, opts: CalibOptions, with_05: bool) -> Option<Measured> {
     );
     Some(Measured {
         r1_06,
-        r1_05,
         cos: mean_cos,
     })
 }
@@ -225,7 +233,29 @@ fn trained_mobilenet_v3_int8_on_kitti06() {
     run("mobilenet_v3_large_kitti00.safetensors", &[], 0.80, 0.95);
 }
 
-/// Every range method on both models (prints only): `cargo test --release --test
+/// The default calibration (equalisation + bias correction) on the trained MobileNetV3:
+/// int8-vs-f32 cosine >= 0.999 on KITTI 06 (0.9915 without either; measured 0.9996)
+/// and Recall@1 within a point of f32 (measured 0.815 vs 0.822; 0.815 without).
+#[test]
+fn trained_mobilenet_v3_default_calibration_stays_close_to_f32() {
+    let Some(r) = run_opts(
+        "mobilenet_v3_large_kitti00.safetensors",
+        CalibOptions::default(),
+        false,
+    ) else {
+        return;
+    };
+    assert!(r.cos >= 0.999, "mean cosine {}", r.cos);
+    assert!(
+        r.r1_06.1 >= r.r1_06.0 - 0.01,
+        "KITTI 06 R@1 int8 {} f32 {}",
+        r.r1_06.1,
+        r.r1_06.0
+    );
+}
+
+/// Every range method on both models, without equalisation or bias correction (prints
+/// only): `cargo test --release --test
 /// int8_trained -- --ignored --nocapture`.
 #[test]
 #[ignore]
@@ -234,11 +264,13 @@ fn method_sweep() {
         "shufflenet_v2_kitti00.safetensors",
         "mobilenet_v3_large_kitti00.safetensors",
     ] {
-        for m in ["mse", "minmax", "percentile", "percentile:99.9", "kl"] {
+        for m in ["mse", "minmax", "percentile", "kl"] {
             run_opts(
                 file,
                 CalibOptions {
                     method: m.parse().unwrap(),
+                    equalize: false,
+                    bias_correct: false,
                     ..Default::default()
                 },
                 true,
@@ -378,5 +410,141 @@ fn sensitivity() {
     rows.sort_by(|a, b| b.0.partial_cmp(&a.0).unwrap());
     for (c, name) in rows.iter().take(12) {
         println!("keep {name:<28} mean cos {c:.4}");
+    }
+}
+
+/// Where the int8 error of a model comes from (prints only): mean cosine to f32 on
+/// every 8th frame of KITTI 06 with bias correction on, then with groups of layers kept
+/// in float (stem, depthwise, squeeze-excitation, hardswish convolutions, the rest),
+/// then each single layer kept in float (the 12 best). `SENS_MODEL` is the weight file
+/// (default the trained MobileNetV3), calibrated on 64 frames of KITTI 05 resized to its
+/// input: `SENS_MODEL=../shared/fixtures/mobilenet_v3_large.safetensors cargo test
+/// --release --test int8_trained group_sensitivity -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn group_sensitivity() {
+    let t = "group_sensitivity";
+    let (Some(data), Some(trained)) = (
+        shared("EDGELPR_DATA", "data", t),
+        shared("EDGELPR_TRAINED", "trained", t),
+    ) else {
+        return;
+    };
+    let path = std::env::var_os("SENS_MODEL")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| trained.join("mobilenet_v3_large_kitti00.safetensors"));
+    let model = Model::load(&path).unwrap();
+    let s = model.input_size();
+    let norm = InputNorm::from_metadata(model.metadata()).unwrap();
+    let cal = pngs(&data.join("kitti_bev/05/imgs"));
+    let pick: Vec<PathBuf> = (0..64).map(|i| cal[i * cal.len() / 64].clone()).collect();
+    let x = load_sized(&pick, &norm, s);
+    let images = Images {
+        data: &x,
+        n: 64,
+        c: 1,
+        h: s,
+        w: s,
+    };
+    let frames: Vec<PathBuf> = pngs(&data.join("kitti_bev/06/imgs"))
+        .into_iter()
+        .step_by(8)
+        .collect();
+    let xs = load_sized(&frames, &norm, s);
+    let n = frames.len();
+    let opts = |p| EngineOptions {
+        threads: 2,
+        precision: p,
+        ..EngineOptions::new(s)
+    };
+    let reference = ModelEmbedder::new(&model, opts(Precision::F32))
+        .embed_batch(&xs, n, s, s)
+        .unwrap();
+    let d = model.descriptor_dim();
+    let cos = |q: &quant::QuantModel| -> f64 {
+        let m = model.clone().with_quant(q.clone());
+        let z = ModelEmbedder::new(&m, opts(Precision::Int8))
+            .embed_batch(&xs, n, s, s)
+            .unwrap();
+        reference
+            .chunks(d)
+            .zip(z.chunks(d))
+            .map(|(u, v)| u.iter().zip(v).map(|(p, q)| (p * q) as f64).sum::<f64>())
+            .sum::<f64>()
+            / n as f64
+    };
+    let cal = |bias_correct| {
+        quant::calibrate(
+            &model,
+            images,
+            &CalibOptions {
+                threads: 2,
+                bias_correct,
+                ..Default::default()
+            },
+            &mut |_, _| {},
+        )
+        .unwrap()
+    };
+    let plain = cal(false);
+    println!(
+        "{}: plain mean cos {:.4} over {n} frames of 06",
+        path.display(),
+        cos(&plain)
+    );
+    let qm = cal(true);
+    println!("bias-corrected: mean cos {:.4}", cos(&qm));
+    let float = |pred: &dyn Fn(&edgelpr::ir::Node, &edgelpr::ir::ConvOp) -> bool| {
+        let mut q = qm.clone();
+        for node in &qm.graph.nodes {
+            if let edgelpr::ir::Op::Conv(c) = &node.op {
+                if pred(node, c) {
+                    q.layers.remove(&node.name);
+                    q.keep_float.push(node.name.clone());
+                }
+            }
+        }
+        cos(&q)
+    };
+    use edgelpr_kernels::Activation;
+    let stem = qm
+        .graph
+        .nodes
+        .iter()
+        .find(|n| matches!(n.op, edgelpr::ir::Op::Conv(_)))
+        .unwrap()
+        .name
+        .clone();
+    println!("  stem float: {:.4}", float(&|n, _| n.name == stem));
+    println!(
+        "  depthwise float: {:.4}",
+        float(&|_, c| c.groups == c.ic && c.ic > 1)
+    );
+    println!(
+        "  SE fc float: {:.4}",
+        float(&|n, _| n.name.contains(".fc"))
+    );
+    println!(
+        "  hardswish convs float: {:.4}",
+        float(&|_, c| c.act == Activation::Hardswish)
+    );
+    println!(
+        "  linear (project) convs float: {:.4}",
+        float(&|_, c| c.act == Activation::None)
+    );
+    println!(
+        "  relu convs float: {:.4}",
+        float(&|n, c| c.act == Activation::Relu && !n.name.contains(".fc"))
+    );
+    let mut rows = Vec::new();
+    for name in qm.layers.keys() {
+        let mut q = qm.clone();
+        q.layers.remove(name);
+        q.keep_float.push(name.clone());
+        rows.push((cos(&q), name.clone()));
+    }
+    rows.sort_by(|a, b| b.0.partial_cmp(&a.0).unwrap());
+    for (c, name) in rows.iter().take(12) {
+        println!("  keep {name:<28} mean cos {c:.4}");
     }
 }

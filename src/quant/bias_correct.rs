@@ -14,7 +14,11 @@
 //!
 //! Layers are corrected one at a time in execution order, the int8 network being
 //! re-run after each, so that a layer's `Mq` already reflects the corrections upstream
-//! (one int8 pass over the images per quantised layer, one f32 pass in all).
+//! (one int8 pass over the images per quantised layer, one f32 pass in all). The
+//! cheaper fixed-point alternative, correcting every layer at once from one int8 pass
+//! and repeating, diverges: each layer also compensates for the upstream shift that the
+//! upstream layers remove in the same step (on the tiny MobileNetV3 fixture the summed
+//! mean error went from 33.5 to 1284 in four such sweeps, and to 0 layer by layer).
 
 use super::collect::Images;
 use super::qmodel::QuantModel;
@@ -359,11 +363,22 @@ mod tests {
             h: 64,
             w: 64,
         };
-        let plain = calibrate(&m, images, &CalibOptions::default(), &mut |_, _| {}).unwrap();
+        let plain = calibrate(
+            &m,
+            images,
+            &CalibOptions {
+                equalize: false,
+                bias_correct: false,
+                ..Default::default()
+            },
+            &mut |_, _| {},
+        )
+        .unwrap();
         let fixed = calibrate(
             &m,
             images,
             &CalibOptions {
+                equalize: false,
                 bias_correct: true,
                 ..Default::default()
             },

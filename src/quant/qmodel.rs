@@ -87,8 +87,11 @@ pub struct QuantModel {
     pub bias_corrected: bool,
 }
 
-/// Calibration settings.
-#[derive(Clone, Debug, Default)]
+/// Calibration settings. The default: MSE ranges, MSE weight scales, nothing kept in
+/// float, cross-layer equalisation and bias correction on (measured in BENCHMARKS.md:
+/// together they bring both trained models' KITTI 05 / 06 Recall@1 within a point of
+/// f32 and raise every model's int8-vs-f32 cosine).
+#[derive(Clone, Debug)]
 pub struct CalibOptions {
     /// Activation range method.
     pub method: Method,
@@ -103,6 +106,19 @@ pub struct CalibOptions {
     pub equalize: bool,
     /// Empirical bias correction after the ranges are fixed ([`super::bias_correct`]).
     pub bias_correct: bool,
+}
+
+impl Default for CalibOptions {
+    fn default() -> Self {
+        CalibOptions {
+            method: Method::default(),
+            weights: WeightScales::default(),
+            keep_float: Vec::new(),
+            threads: 1,
+            equalize: true,
+            bias_correct: true,
+        }
+    }
 }
 
 /// Sweeps of cross-layer equalisation.

@@ -46,6 +46,10 @@ pub struct Lowered {
 /// Whether node `n` runs quantised (`Some(true)`), in float (`Some(false)`), or
 /// follows its first input (data movement).
 fn mode(qm: &QuantModel, n: &Node) -> Option<bool> {
+    let dbg = std::env::var("DBG_FLOAT").unwrap_or_default();
+    if dbg.split(',').any(|k| k == n.op.kind()) {
+        return Some(false);
+    }
     match &n.op {
         Op::Conv(_) => Some(qm.layers.contains_key(&n.name)),
         Op::Add(a) => Some(matches!(a, Activation::None | Activation::Relu)),
