@@ -242,8 +242,7 @@ fn layer_error(qm: &QuantModel, k: usize, mq: &[f64], mf: &[f64]) -> Vec<f64> {
         .collect()
 }
 
-/// What [`bias_correct`] did: per corrected layer, its name and the largest
-/// `|E[pre_q - pre_f]|` removed, relative to that layer's largest `|bias|` (or 1).
+/// What [`bias_correct`] did, per corrected layer in execution order.
 #[derive(Clone, Debug, Default)]
 pub struct BiasReport {
     /// `(layer, largest correction, largest |bias| before)`.

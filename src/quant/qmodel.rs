@@ -7,7 +7,9 @@
 //! (so the pre-add tensors get statistics of their own), picks each tensor's range with
 //! a [`Method`], then gives every group of tensors joined by pure data movement (slice,
 //! concat, interleave, shuffle, max pool) one common range, so that those ops copy
-//! bytes and never requantise.
+//! bytes and never requantise. Optionally (both on by default) the float graph is
+//! first equalised ([`super::equalize`]) and the int8 biases are corrected afterwards
+//! ([`super::bias_correct`]).
 
 use super::calib::{weight_scales, Method, QParams};
 use super::collect::{collect_stats_graph, Images};
