@@ -137,6 +137,14 @@ struct CalibrateArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// Cross-layer equalisation of ReLU / linear conv pairs before calibrating
+    /// (`--equalize=false` to skip).
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    equalize: bool,
+    /// Empirical bias correction of every int8 convolution on the calibration images
+    /// (`--bias-correct=false` to skip).
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    bias_correct: bool,
 }
 
 #[derive(Args)]
@@ -393,6 +401,8 @@ fn calibrate(a: CalibrateArgs) -> Result<()> {
         keep_float: a.keep_float.clone(),
         threads: a.threads.unwrap_or_else(default_threads),
         auto_keep: a.auto_keep,
+        equalize: a.equalize,
+        bias_correct: a.bias_correct,
     };
     let qm = edgelpr::quant::calibrate(
         &model,

@@ -263,7 +263,7 @@ mod tests {
                 for &(k, s) in &[(3usize, 1usize), (3, 2), (5, 1), (5, 2), (7, 1)] {
                     case += 1;
                     let mut geom = ConvGeom::square(k, s, k / 2);
-                    if k == 3 && s == 1 && case % 3 == 0 {
+                    if k == 3 && s == 1 && case.is_multiple_of(3) {
                         // Dilated: the per-pixel (any geometry) path.
                         (geom.dh, geom.dw, geom.ph, geom.pw) = (2, 2, 2, 2);
                     }

@@ -7,7 +7,9 @@
 //! (so the pre-add tensors get statistics of their own), picks each tensor's range with
 //! a [`Method`], then gives every group of tensors joined by pure data movement (slice,
 //! concat, interleave, shuffle, max pool) one common range, so that those ops copy
-//! bytes and never requantise.
+//! bytes and never requantise. Optionally (both on by default) the float graph is
+//! first equalised ([`super::equalize`]) and the int8 biases are corrected afterwards
+//! ([`super::bias_correct`]).
 
 use super::calib::{weight_scales, Method, QParams};
 use super::collect::{collect_stats_graph, Images};
@@ -25,6 +27,10 @@ pub struct QLayer {
     pub weight: Vec<i8>,
     /// Per output channel, > 0.
     pub scale: Vec<f32>,
+    /// The f32 bias the int8 kernel quantises instead of the graph's, when calibration
+    /// changed it ([`super::bias_correct`]; also set after [`super::equalize`], so
+    /// that a file records it): the graph keeps the float network's own.
+    pub bias: Option<Vec<f32>>,
 }
 
 /// How weight scales are chosen.
@@ -77,10 +83,17 @@ pub struct QuantModel {
     pub samples: usize,
     /// Weight scale choice.
     pub weight_scales: WeightScales,
+    /// Whether cross-layer equalisation rewrote the float weights ([`super::equalize`]).
+    pub equalized: bool,
+    /// Whether the biases were corrected ([`super::bias_correct`]).
+    pub bias_corrected: bool,
 }
 
-/// Calibration settings.
-#[derive(Clone, Debug, Default)]
+/// Calibration settings. The default: MSE ranges, MSE weight scales, nothing kept in
+/// float, cross-layer equalisation and bias correction on (measured in BENCHMARKS.md:
+/// together they bring both trained models' KITTI 05 / 06 Recall@1 within a point of
+/// f32 and raise every model's int8-vs-f32 cosine).
+#[derive(Clone, Debug)]
 pub struct CalibOptions {
     /// Activation range method.
     pub method: Method,
@@ -94,7 +107,29 @@ pub struct CalibOptions {
     /// [`super::report`] on (up to [`AUTO_KEEP_IMAGES`] of) the calibration images,
     /// whose move to float helps the descriptor most.
     pub auto_keep: usize,
+    /// Cross-layer equalisation of the float graph before the statistics
+    /// ([`super::equalize`]).
+    pub equalize: bool,
+    /// Empirical bias correction after the ranges are fixed ([`super::bias_correct`]).
+    pub bias_correct: bool,
 }
+
+impl Default for CalibOptions {
+    fn default() -> Self {
+        CalibOptions {
+            method: Method::default(),
+            weights: WeightScales::default(),
+            keep_float: Vec::new(),
+            threads: 1,
+            auto_keep: 0,
+            equalize: true,
+            bias_correct: true,
+        }
+    }
+}
+
+/// Sweeps of cross-layer equalisation.
+pub const EQUALIZE_SWEEPS: usize = 20;
 
 /// Calibration images the `auto_keep` sensitivity ranking evaluates on (evenly spaced).
 pub const AUTO_KEEP_IMAGES: usize = 16;
@@ -155,7 +190,7 @@ pub fn calibrate(
     opts: &CalibOptions,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<QuantModel> {
-    let g = int8_graph(model.graph());
+    let mut g = int8_graph(model.graph());
     for k in &opts.keep_float {
         if !g
             .nodes
@@ -174,6 +209,9 @@ pub fn calibrate(
                 convs.join(", ")
             )));
         }
+    }
+    if opts.equalize {
+        super::equalize::equalize(&mut g, &opts.keep_float, EQUALIZE_SWEEPS);
     }
     let convs = g
         .nodes
@@ -256,10 +294,11 @@ pub fn calibrate(
             if opts.keep_float.contains(&n.name) {
                 continue;
             }
-            layers.insert(
-                n.name.clone(),
-                quantise_weights(&c.weight, c.oc, opts.weights),
-            );
+            let mut l = quantise_weights(&c.weight, c.oc, opts.weights);
+            if opts.equalize || opts.bias_correct {
+                l.bias = Some(c.bias.clone().unwrap_or_else(|| vec![0.0; c.oc]));
+            }
+            layers.insert(n.name.clone(), l);
         }
     }
     let mut qm = QuantModel {
@@ -270,6 +309,8 @@ pub fn calibrate(
         method: opts.method.to_string(),
         samples: stats.samples,
         weight_scales: opts.weights,
+        equalized: opts.equalize,
+        bias_corrected: opts.bias_correct,
     };
     if opts.auto_keep > 0 {
         let (data, n) = super::report::subsample(&images, AUTO_KEEP_IMAGES);
@@ -285,6 +326,10 @@ pub fn calibrate(
             qm.layers.remove(&name);
             qm.keep_float.push(name);
         }
+    }
+    // Last, so the corrections see the final split between int8 and float layers.
+    if opts.bias_correct {
+        super::bias_correct::bias_correct(&mut qm, images, opts.threads.max(1), &mut |_, _| {})?;
     }
     Ok(qm)
 }
@@ -302,7 +347,11 @@ pub fn quantise_weights(w: &[f32], oc: usize, mode: WeightScales) -> QLayer {
                 .clamp(-127.0, 127.0) as i8
         })
         .collect();
-    QLayer { weight, scale }
+    QLayer {
+        weight,
+        scale,
+        bias: None,
+    }
 }
 
 impl QuantModel {
@@ -330,6 +379,7 @@ impl QuantModel {
                         shape,
                         weight: l.weight.clone(),
                         scale: l.scale.clone(),
+                        bias: l.bias.clone(),
                     }
                 })
                 .collect(),
@@ -341,6 +391,8 @@ impl QuantModel {
             calibration_method: self.method.clone(),
             calibration_samples: self.samples,
             weight_scales: self.weight_scales.name().to_string(),
+            equalize: self.equalized,
+            bias_correct: self.bias_corrected,
         }
     }
 
@@ -396,6 +448,7 @@ impl QuantModel {
                 QLayer {
                     weight: l.weight.clone(),
                     scale: l.scale.clone(),
+                    bias: l.bias.clone(),
                 },
             );
         }
@@ -423,6 +476,8 @@ impl QuantModel {
             method: t.calibration_method.clone(),
             samples: t.calibration_samples,
             weight_scales: t.weight_scales.parse()?,
+            equalized: t.equalize,
+            bias_corrected: t.bias_correct,
         })
     }
 }

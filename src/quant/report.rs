@@ -126,6 +126,8 @@ fn variant(qm: &QuantModel, only: Option<&str>) -> QuantModel {
         method: qm.method.clone(),
         samples: qm.samples,
         weight_scales: qm.weight_scales,
+        equalized: qm.equalized,
+        bias_corrected: qm.bias_corrected,
     }
 }
 
