@@ -36,6 +36,10 @@ fn images(data: &[f32], n: usize, s: usize) -> Images<'_> {
     }
 }
 
+/// Plain PTQ (no equalisation, no bias correction): on the tiny random models with
+/// synthetic calibration images bias correction fits the calibration set's means and
+/// dominates the error (see `tests/int8.rs`), which would hide what these tests look
+/// for, the report's ranking.
 fn calibrated(m: &Model, cal: &[f32], auto_keep: usize) -> edgelpr::Result<QuantModel> {
     let s = m.input_size();
     quant::calibrate(
@@ -44,6 +48,8 @@ fn calibrated(m: &Model, cal: &[f32], auto_keep: usize) -> edgelpr::Result<Quant
         &CalibOptions {
             threads: 1,
             auto_keep,
+            equalize: false,
+            bias_correct: false,
             ..CalibOptions::default()
         },
         &mut |_, _| {},

@@ -180,11 +180,63 @@ fn find(p: &mut [usize], mut x: usize) -> usize {
     x
 }
 
-/// Calibrates `model` on `images`: statistics, ranges, shared ranges, weights, and with
-/// `opts.auto_keep` the sensitivity ranking that moves to float the layers whose move
-/// helps the descriptor most.
-/// `progress(done, total)` as in [`collect_stats_graph`], then once per ranked variant.
+/// Calibrates `model` on `images`: equalisation, statistics, ranges, shared ranges,
+/// weights, bias correction (as `opts` asks). With `opts.auto_keep`, the model is
+/// calibrated once, the sensitivity report ([`super::report`], on up to
+/// [`AUTO_KEEP_IMAGES`] of the images) ranks its layers by how much moving each to
+/// float helps the descriptor, and the model is calibrated again with the first
+/// `auto_keep` of them kept in float, so that equalisation and bias correction are
+/// computed for the final split between int8 and float layers.
+/// `progress(done, total)` as in [`collect_stats_graph`], per calibration pass.
 pub fn calibrate(
+    model: &Model,
+    images: Images,
+    opts: &CalibOptions,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<QuantModel> {
+    if opts.auto_keep == 0 {
+        return calibrate_once(model, images, opts, progress);
+    }
+    let convs = model
+        .graph()
+        .nodes
+        .iter()
+        .filter(|n| matches!(n.op, Op::Conv(_)) && !opts.keep_float.contains(&n.name))
+        .count();
+    if opts.auto_keep > convs {
+        return Err(Error::input(format!(
+            "--auto-keep {}: the model has only {convs} convolutions to quantise{}",
+            opts.auto_keep,
+            if opts.keep_float.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    " besides the {} kept by --keep-float",
+                    opts.keep_float.len()
+                )
+            }
+        )));
+    }
+    let first = CalibOptions {
+        auto_keep: 0,
+        ..opts.clone()
+    };
+    let qm = calibrate_once(model, images, &first, progress)?;
+    let (data, n) = super::report::subsample(&images, AUTO_KEEP_IMAGES);
+    let eval = Images {
+        data: &data,
+        n,
+        ..images
+    };
+    let report = super::report::sensitivity(&qm, eval, opts.threads, progress)?;
+    let mut keep = first;
+    keep.keep_float
+        .extend(super::report::most_sensitive(&report, opts.auto_keep)?);
+    calibrate_once(model, images, &keep, progress)
+}
+
+/// One calibration pass of [`calibrate`] (`opts.auto_keep` is not looked at).
+fn calibrate_once(
     model: &Model,
     images: Images,
     opts: &CalibOptions,
@@ -213,31 +265,7 @@ pub fn calibrate(
     if opts.equalize {
         super::equalize::equalize(&mut g, &opts.keep_float, EQUALIZE_SWEEPS);
     }
-    let convs = g
-        .nodes
-        .iter()
-        .filter(|n| matches!(n.op, Op::Conv(_)) && !opts.keep_float.contains(&n.name))
-        .count();
-    if opts.auto_keep > convs {
-        return Err(Error::input(format!(
-            "--auto-keep {}: the model has only {convs} convolutions to quantise{}",
-            opts.auto_keep,
-            if opts.keep_float.is_empty() {
-                String::new()
-            } else {
-                format!(
-                    " besides the {} kept by --keep-float",
-                    opts.keep_float.len()
-                )
-            }
-        )));
-    }
-    // Ranking runs `layers + 2` variants after the `2 n` statistics runs.
-    let extra = if opts.auto_keep > 0 { convs + 2 } else { 0 };
-    let stats_total = 2 * images.n;
-    let stats = collect_stats_graph(&g, images, opts.threads.max(1), &mut |d, _| {
-        progress(d, stats_total + extra)
-    })?;
+    let stats = collect_stats_graph(&g, images, opts.threads.max(1), progress)?;
     let nt = g.tensors.len();
     let mut act: Vec<QParams> = (0..nt)
         .map(|t| match &stats.hist[t] {
@@ -312,22 +340,6 @@ pub fn calibrate(
         equalized: opts.equalize,
         bias_corrected: opts.bias_correct,
     };
-    if opts.auto_keep > 0 {
-        let (data, n) = super::report::subsample(&images, AUTO_KEEP_IMAGES);
-        let eval = Images {
-            data: &data,
-            n,
-            ..images
-        };
-        let report = super::report::sensitivity(&qm, eval, opts.threads, &mut |d, _| {
-            progress(stats_total + d, stats_total + extra)
-        })?;
-        for name in super::report::most_sensitive(&report, opts.auto_keep)? {
-            qm.layers.remove(&name);
-            qm.keep_float.push(name);
-        }
-    }
-    // Last, so the corrections see the final split between int8 and float layers.
     if opts.bias_correct {
         super::bias_correct::bias_correct(&mut qm, images, opts.threads.max(1), &mut |_, _| {})?;
     }
