@@ -8,6 +8,9 @@ so the best median is the least disturbed), and ratios are taken between those.
 
 Usage (peers need the venv described in peers.py's header):
   python3 benches/compare_peers.py --venv /path/to/peers-venv [--rounds 3] [--threads 1,2]
+With --quantised DIR, EdgeLPR runs DIR/<model>.int8.safetensors (`edgelpr calibrate`
+output, which also holds the float weights), so --precisions may include int8 and
+--peers ort-int8,torch-int8.
 Prints a Markdown table (and the raw JSON lines to stderr).
 """
 import argparse, json, os, subprocess, sys
@@ -34,6 +37,7 @@ def main():
     ap.add_argument("--peers", default="ort-f32,torch-f32,ncnn-f32")
     ap.add_argument("--precisions", default="f32,f16")
     ap.add_argument("--edgelpr", default=os.path.join(ROOT, "target", "release", "edgelpr"))
+    ap.add_argument("--quantised", help="directory of <model>.int8.safetensors files for EdgeLPR")
     a = ap.parse_args()
     best = {}
     def keep(key, ms):
@@ -42,15 +46,18 @@ def main():
         for t in a.threads.split(","):
             for m in MODELS:
                 w = os.path.join(SHARED, "fixtures", m + ".safetensors")
-                for r in run_json([a.edgelpr, "bench", "--model", w, "--threads", t, "--batch", a.batches,
+                ours = os.path.join(a.quantised, m + ".int8.safetensors") if a.quantised else w
+                for r in run_json([a.edgelpr, "bench", "--model", ours, "--threads", t, "--batch", a.batches,
                                    "--precision", a.precisions, "--seconds", "2", "--json"]):
                     keep((m, "edgelpr-" + r["precision"], r["batch"], int(t)), r["latency_ms"])
                 for r in run_json([os.path.join(a.venv, "bin", "python"), os.path.join(SHARED, "bench", "peers.py"),
                                    "--weights", w, "--threads", t, "--batches", a.batches, "--only", a.peers]):
                     keep((m, r["runtime"], r["batch"], int(t)), r["latency_ms"])
     runtimes = ["edgelpr-" + p for p in a.precisions.split(",")] + a.peers.split(",")
-    print("| model | threads | batch | " + " | ".join(f"{r} ms" for r in runtimes) + " | edgelpr-f32 / ort-f32 |")
-    print("|---" * (4 + len(runtimes)) + "|")
+    int8 = "edgelpr-int8" in runtimes and "ort-int8" in runtimes
+    print("| model | threads | batch | " + " | ".join(f"{r} ms" for r in runtimes) + " | edgelpr-f32 / ort-f32 |"
+          + (" edgelpr-int8 / ort-int8 |" if int8 else ""))
+    print("|---" * (4 + len(runtimes) + int8) + "|")
     for m in MODELS:
         for t in [int(x) for x in a.threads.split(",")]:
             for b in [int(x) for x in a.batches.split(",")]:
@@ -58,7 +65,11 @@ def main():
                 ours, ort = best.get((m, "edgelpr-f32", b, t)), best.get((m, "ort-f32", b, t))
                 ratio = f"{ours / ort:.2f}" if ours and ort else "-"
                 cells = " | ".join(f"{v:.2f}" if v else "-" for v in vals)
-                print(f"| {m} | {t} | {b} | {cells} | {ratio} |")
+                row = f"| {m} | {t} | {b} | {cells} | {ratio} |"
+                if int8:
+                    q, o = best.get((m, "edgelpr-int8", b, t)), best.get((m, "ort-int8", b, t))
+                    row += f" {q / o:.2f} |" if q and o else " - |"
+                print(row)
 
 
 if __name__ == "__main__":
