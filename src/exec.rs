@@ -7,6 +7,7 @@
 use crate::error::{Error, Result};
 use crate::plan::{ConvW, DwW, Elem, GemmW, Kernel, Plan, QConvW, Region, Step};
 use crate::quant::qplan::{dequantize, quantize};
+use crate::spin::SpinPool;
 use edgelpr_kernels::channels::interleave2;
 use edgelpr_kernels::conv_igemm_f16::conv2d_igemm_f16;
 use edgelpr_kernels::conv_igemm_f32::conv2d_igemm_f32_panels;
@@ -40,7 +41,6 @@ use edgelpr_kernels::qpath::{LutPath, QPath};
 use edgelpr_kernels::qpool_u8::{qglobal_avgpool_u8, qmaxpool_u8};
 use edgelpr_kernels::{Epilogue, Isa, Nhwc};
 use half::f16;
-use rayon::prelude::*;
 use std::ops::Range;
 use std::sync::Arc;
 
@@ -56,9 +56,8 @@ pub struct Executor {
     /// int8 SE multipliers: allocated once, never per run.
     scratch: Vec<f32>,
     /// Worker threads; `None` for one thread, which runs every step on the caller's
-    /// thread (no hand-off, so a single-threaded executor can itself be one task of
-    /// an outer pool).
-    pool: Option<rayon::ThreadPool>,
+    /// thread (so a single-threaded executor can itself be one task of an outer pool).
+    pool: Option<SpinPool>,
     threads: usize,
 }
 
@@ -153,10 +152,7 @@ impl Executor {
         let threads = threads.max(1);
         let pool = if threads > 1 {
             Some(
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads)
-                    .thread_name(|i| format!("edgelpr-{i}"))
-                    .build()
+                SpinPool::new(threads)
                     .map_err(|e| Error::input(format!("cannot start {threads} threads: {e}")))?,
             )
         } else {
@@ -286,6 +282,10 @@ impl Executor {
         let threads = self.threads;
         let (isa, half, qpath, lut) = (o.isa, plan.half, plan.qpath, plan.lut);
         let scratch = &mut self.scratch;
+        let par = Par {
+            threads,
+            pool: self.pool.as_ref(),
+        };
         let mut run_all = || {
             for (i, step) in plan.steps.iter().enumerate() {
                 let t0 = times.as_ref().map(|_| std::time::Instant::now());
@@ -293,14 +293,14 @@ impl Executor {
                 // the arena and disjoint from its input spans; steps run one after
                 // another, so during a step nothing else touches these regions; the
                 // arena outlives this loop (it is `self.arena`, borrowed mutably).
-                unsafe { run_step(step, arena, threads, isa, half, qpath, lut, scratch) };
+                unsafe { run_step(step, arena, par, isa, half, qpath, lut, scratch) };
                 if let (Some(t), Some(t0)) = (times.as_deref_mut(), t0) {
                     t[i] += t0.elapsed().as_secs_f64();
                 }
             }
         };
         match &self.pool {
-            Some(pool) => pool.install(run_all),
+            Some(pool) => pool.session(run_all),
             None => run_all(),
         }
         Ok(())
@@ -506,7 +506,8 @@ const MIN_PARALLEL_ELEMS: usize = 16 * 1024;
 /// Runs `f` over `threads` disjoint pixel ranges covering `0..pixels` (`c` values
 /// each; a caller may pass rows of pixels as the units), or once over all of them when the step is too small to split; never with
 /// an empty range.
-fn par_pixels(pixels: usize, c: usize, threads: usize, f: impl Fn(Range<usize>) + Sync + Send) {
+fn par_pixels(par: Par, pixels: usize, c: usize, f: impl Fn(Range<usize>) + Sync) {
+    let threads = par.threads;
     if pixels == 0 {
         return;
     }
@@ -519,7 +520,7 @@ fn par_pixels(pixels: usize, c: usize, threads: usize, f: impl Fn(Range<usize>) 
         .step_by(per)
         .map(|s| s..(s + per).min(pixels))
         .collect();
-    run_tasks(tasks, f);
+    run_tasks(par, tasks, f);
 }
 
 /// Pixels `r` of a tensor (`x` with view `v`) as a slice from the first of them and a
@@ -539,12 +540,33 @@ fn sub_view(v: Nhwc, r: &Range<usize>) -> Nhwc {
     }
 }
 
+/// The Winograd scratch as a pointer tasks may share (each slices its own part).
+#[derive(Clone, Copy)]
+struct ScratchPtr(*mut f32);
+// SAFETY: only used to hand disjoint slices to the tasks of one step.
+unsafe impl Send for ScratchPtr {}
+// SAFETY: as above.
+unsafe impl Sync for ScratchPtr {}
+
+impl ScratchPtr {
+    /// The pointer (a method, so closures capture the wrapper, not the raw field).
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// The threads a step may use: their count, and the pool behind them (`None` for one).
+#[derive(Clone, Copy)]
+struct Par<'a> {
+    threads: usize,
+    pool: Option<&'a SpinPool>,
+}
+
 /// Runs `tasks` on the pool (inline when there is only one).
-fn run_tasks<T: Send>(tasks: Vec<T>, run: impl Fn(T) + Sync + Send) {
-    if tasks.len() == 1 {
-        tasks.into_iter().for_each(run);
-    } else {
-        tasks.into_par_iter().for_each(run);
+fn run_tasks<T: Clone + Sync>(par: Par, tasks: Vec<T>, run: impl Fn(T) + Sync) {
+    match par.pool {
+        Some(pool) if tasks.len() > 1 => pool.run(tasks.len(), &|i| run(tasks[i].clone())),
+        _ => tasks.into_iter().for_each(run),
     }
 }
 
@@ -558,13 +580,14 @@ fn run_tasks<T: Send>(tasks: Vec<T>, run: impl Fn(T) + Sync + Send) {
 unsafe fn run_step(
     step: &Step,
     arena: ArenaPtr,
-    threads: usize,
+    par: Par,
     isa: Isa,
     half: HalfPath,
     qpath: QPath,
     lut: LutPath,
     scratch: &mut [f32],
 ) {
+    let threads = par.threads;
     let out = step.output;
     let ov = out.view;
     let iv = |i: usize| step.inputs[i].view;
@@ -620,14 +643,9 @@ unsafe fn run_step(
                     }
                 }
             };
-            let parts = chunks(ov.pixels(), threads, 8);
-            if parts.len() == 1 {
-                run(0..ov.pixels());
-            } else {
-                parts.into_par_iter().for_each(run);
-            }
+            run_tasks(par, chunks(ov.pixels(), threads, 8), run);
         }
-        Kernel::QAdd(p) => par_pixels(ov.pixels(), ov.c, threads, |r| {
+        Kernel::QAdd(p) => par_pixels(par, ov.pixels(), ov.c, |r| {
             let ((a, av), (b, bv)) = (sub(input8(0), iv(0), &r), sub(input8(1), iv(1), &r));
             // SAFETY: tasks own disjoint pixel ranges of the output span.
             let o = unsafe { arena.pixels_mut::<u8>(out, r.start, r.len()) };
@@ -664,7 +682,7 @@ unsafe fn run_step(
             let (x, xv) = (input8(0), iv(0));
             let hw = xv.h * xv.w;
             // Tasks stay inside one image: each image has its own multipliers.
-            par_pixels(ov.pixels(), ov.c, threads, |r| {
+            par_pixels(par, ov.pixels(), ov.c, |r| {
                 let mut p = r.start;
                 while p < r.end {
                     let b = p / hw;
@@ -711,19 +729,19 @@ unsafe fn run_step(
             }
         }
         Kernel::MaxPool(geom) if u8 => qmaxpool_u8(input8(0), iv(0), *geom, whole_out8(), ov),
-        Kernel::CopyChannels(ch0) if u8 => par_pixels(ov.pixels(), iv(0).c, threads, |r| {
+        Kernel::CopyChannels(ch0) if u8 => par_pixels(par, ov.pixels(), iv(0).c, |r| {
             let (x, xv) = sub(input8(0), iv(0), &r);
             // SAFETY: tasks own disjoint pixel ranges of the output span.
             let o = unsafe { arena.pixels_mut::<u8>(out, r.start, r.len()) };
             copy_channels_u8(x, xv, o, sub_view(ov, &r), *ch0)
         }),
-        Kernel::Shuffle(groups) if u8 => par_pixels(ov.pixels(), ov.c, threads, |r| {
+        Kernel::Shuffle(groups) if u8 => par_pixels(par, ov.pixels(), ov.c, |r| {
             let (x, xv) = sub(input8(0), iv(0), &r);
             // SAFETY: as above.
             let o = unsafe { arena.pixels_mut::<u8>(out, r.start, r.len()) };
             channel_shuffle_u8(x, xv, *groups, o, sub_view(ov, &r))
         }),
-        Kernel::Interleave if u8 => par_pixels(ov.pixels(), ov.c, threads, |r| {
+        Kernel::Interleave if u8 => par_pixels(par, ov.pixels(), ov.c, |r| {
             let ((a, av), (b, bv)) = (sub(input8(0), iv(0), &r), sub(input8(1), iv(1), &r));
             // SAFETY: as above.
             let o = unsafe { arena.pixels_mut::<u8>(out, r.start, r.len()) };
@@ -758,7 +776,7 @@ unsafe fn run_step(
                 // write the same values.
                 unsafe { conv2d_igemm_f32_panels(isa, x, x_v, w, &ep, o, o_len, ov, px, pn) };
             };
-            run_tasks(tasks, run);
+            run_tasks(par, tasks, run);
         }
         Kernel::Stem { w, bias, act } => {
             let (x, x_v) = (input(0), iv(0));
@@ -782,7 +800,7 @@ unsafe fn run_step(
                 };
                 conv_stem_f32(isa, x, x_v, w, &ep, o, ov, px);
             };
-            run_tasks(chunks(ov.pixels(), threads, 8), run);
+            run_tasks(par, chunks(ov.pixels(), threads, 8), run);
         }
         Kernel::Pointwise {
             w: GemmW::F32(w),
@@ -818,7 +836,7 @@ unsafe fn run_step(
                     gemm_f32_panels(isa, npix, a, x_v.stride, w, &ep, o, o_len, ov.stride, pn)
                 };
             };
-            run_tasks(tasks, run);
+            run_tasks(par, tasks, run);
         }
         Kernel::Conv { bias, act, .. }
         | Kernel::Pointwise { bias, act, .. }
@@ -890,12 +908,7 @@ unsafe fn run_step(
                     }
                 }
             };
-            let parts = chunks(ov.pixels(), threads, 8);
-            if parts.len() == 1 {
-                run(0..ov.pixels());
-            } else {
-                parts.into_par_iter().for_each(run);
-            }
+            run_tasks(par, chunks(ov.pixels(), threads, 8), run);
         }
         Kernel::Winograd { w, bias, act } => {
             let rows = ov.n * ov.h;
@@ -945,16 +958,21 @@ unsafe fn run_step(
             if parts.len() == 1 {
                 run((0..rows, &mut scratch[..per]));
             } else {
-                parts
-                    .into_par_iter()
-                    .zip(scratch.par_chunks_mut(per))
-                    .for_each(run);
+                let base = ScratchPtr(scratch.as_mut_ptr());
+                let indexed: Vec<(usize, Range<usize>)> = parts.into_iter().enumerate().collect();
+                run_tasks(par, indexed, |(i, range)| {
+                    // SAFETY: task `i` (at most `threads` of them) alone uses scratch
+                    // slice `i`, `per` values from `i * per`, inside `scratch`.
+                    let scr =
+                        unsafe { std::slice::from_raw_parts_mut(base.get().add(i * per), per) };
+                    run((range, scr))
+                });
             }
         }
         Kernel::MaxPool(geom) if f16 => {
             maxpool_f16(half, input16(0), iv(0), *geom, whole_out16(), ov)
         }
-        Kernel::MaxPool(geom) => par_pixels(ov.n * ov.h, ov.w * ov.c, threads, |rows| {
+        Kernel::MaxPool(geom) => par_pixels(par, ov.n * ov.h, ov.w * ov.c, |rows| {
             // SAFETY: tasks own disjoint bands of output rows.
             let o = unsafe { arena.pixels_mut::<f32>(out, rows.start * ov.w, rows.len() * ov.w) };
             maxpool_f32_rows(isa, input(0), iv(0), *geom, o, ov, rows)
@@ -973,7 +991,7 @@ unsafe fn run_step(
             whole_out16(),
             ov,
         ),
-        Kernel::Add(act) => par_pixels(ov.pixels(), ov.c, threads, |r| {
+        Kernel::Add(act) => par_pixels(par, ov.pixels(), ov.c, |r| {
             let ((a, av), (b, bv)) = (sub(input(0), iv(0), &r), sub(input(1), iv(1), &r));
             // SAFETY: tasks own disjoint pixel ranges of the output span.
             let o = unsafe { arena.pixels_mut::<f32>(out, r.start, r.len()) };
@@ -982,7 +1000,7 @@ unsafe fn run_step(
         Kernel::CopyChannels(ch0) if f16 => {
             copy_channels_f16(input16(0), iv(0), whole_out16(), ov, *ch0)
         }
-        Kernel::CopyChannels(ch0) => par_pixels(ov.pixels(), iv(0).c, threads, |r| {
+        Kernel::CopyChannels(ch0) => par_pixels(par, ov.pixels(), iv(0).c, |r| {
             let (x, xv) = sub(input(0), iv(0), &r);
             // SAFETY: as for `Add`.
             let o = unsafe { arena.pixels_mut::<f32>(out, r.start, r.len()) };
@@ -991,7 +1009,7 @@ unsafe fn run_step(
         Kernel::Shuffle(groups) if f16 => {
             channel_shuffle_f16(input16(0), iv(0), *groups, whole_out16(), ov)
         }
-        Kernel::Shuffle(groups) => par_pixels(ov.pixels(), ov.c, threads, |r| {
+        Kernel::Shuffle(groups) => par_pixels(par, ov.pixels(), ov.c, |r| {
             let (x, xv) = sub(input(0), iv(0), &r);
             // SAFETY: as for `Add`.
             let o = unsafe { arena.pixels_mut::<f32>(out, r.start, r.len()) };
@@ -1000,7 +1018,7 @@ unsafe fn run_step(
         Kernel::Interleave if f16 => {
             interleave2(input16(0), iv(0), input16(1), iv(1), whole_out16(), ov)
         }
-        Kernel::Interleave => par_pixels(ov.pixels(), ov.c, threads, |r| {
+        Kernel::Interleave => par_pixels(par, ov.pixels(), ov.c, |r| {
             let ((a, av), (b, bv)) = (sub(input(0), iv(0), &r), sub(input(1), iv(1), &r));
             // SAFETY: as for `Add`.
             let o = unsafe { arena.pixels_mut::<f32>(out, r.start, r.len()) };
@@ -1019,7 +1037,7 @@ unsafe fn run_step(
             // Tasks stay inside one image: each image has its own channel scales.
             let (x, xv, s, lds) = (input(0), iv(0), input(1), iv(1).stride);
             let hw = xv.h * xv.w;
-            par_pixels(ov.pixels(), ov.c, threads, |r| {
+            par_pixels(par, ov.pixels(), ov.c, |r| {
                 let mut p = r.start;
                 while p < r.end {
                     let b = p / hw;

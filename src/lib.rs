@@ -114,6 +114,7 @@ pub mod plan;
 pub mod pointcloud;
 pub mod quant;
 pub mod retrieval;
+mod spin;
 
 /// Fuzz-target bodies shared by `fuzz/` and `tests/fuzz_replay.rs` (see FUZZING.md).
 #[doc(hidden)]
