@@ -39,7 +39,7 @@ use edgelpr_kernels::qeltwise_u8::{
 use edgelpr_kernels::qgemm_u8s8::qgemm_u8s8;
 use edgelpr_kernels::qpath::{LutPath, QPath};
 use edgelpr_kernels::qpool_u8::{qglobal_avgpool_u8, qmaxpool_u8};
-use edgelpr_kernels::{Epilogue, Isa, Nhwc};
+use edgelpr_kernels::{Activation, Epilogue, Isa, Nhwc};
 use half::f16;
 use std::ops::Range;
 use std::sync::Arc;
@@ -570,6 +570,53 @@ fn run_tasks<T: Clone + Sync>(par: Par, tasks: Vec<T>, run: impl Fn(T) + Sync) {
     }
 }
 
+/// Runs an f32 GEMM-like step (a pointwise or implicit-GEMM convolution with
+/// `shape = (k, panels, nr)`) as the (pixel range x panel range) tasks of
+/// [`gemm_tasks`]: `kernel(pixels, panels, epilogue, out, out_len)` per task, with
+/// `out` the raw start of the task's first output pixel and the epilogue's residual
+/// sliced to the same pixels.
+///
+/// # Safety
+/// As [`run_step`] for `step`; `kernel` writes only the given panels' channels of
+/// the given pixels through `out` (tasks then write disjoint values).
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_like_f32(
+    par: Par,
+    arena: ArenaPtr,
+    step: &Step,
+    isa: Isa,
+    (k, panels, nr): (usize, usize, usize),
+    bias: &Option<Vec<f32>>,
+    act: Activation,
+    kernel: impl Fn(Range<usize>, Range<usize>, &Epilogue, *mut f32, usize) + Sync,
+) {
+    let out = step.output;
+    let residual = step.inputs.get(1).copied();
+    let tasks = gemm_tasks(
+        out.view.pixels(),
+        k,
+        panels,
+        nr,
+        tile_rows(isa, nr),
+        par.threads,
+    );
+    run_tasks(par, tasks, |(px, pn): (Range<usize>, Range<usize>)| {
+        if px.is_empty() {
+            return;
+        }
+        let npix = px.len();
+        let (o, o_len) = arena.pixels_raw::<f32>(out, px.start, npix);
+        // SAFETY: the residual is a sub-span of an input span, only read (caller).
+        let res = unsafe { arena.pixels::<f32>(residual, px.start, npix) };
+        let ep = Epilogue {
+            bias: bias.as_deref(),
+            act,
+            residual: res,
+        };
+        kernel(px, pn, &ep, o, o_len);
+    });
+}
+
 /// Runs one step.
 ///
 /// # Safety
@@ -752,31 +799,19 @@ unsafe fn run_step(
             bias,
             act,
         } => {
-            let panels = w.packed.first().map_or(0, |p| p.panels());
-            let nr = w.packed.first().map_or(1, |p| p.nr);
             let (x, x_v) = (input(0), iv(0));
-            let residual = step.inputs.get(1).copied();
-            let k = w.packed.first().map_or(0, |p| p.k);
-            let tasks = gemm_tasks(ov.pixels(), k, panels, nr, tile_rows(isa, nr), threads);
-            let run = |(px, pn): (Range<usize>, Range<usize>)| {
-                if px.is_empty() {
-                    return;
-                }
-                let npix = px.len();
-                let (o, o_len) = arena.pixels_raw::<f32>(out, px.start, npix);
-                // SAFETY: the residual is a sub-span of an input span.
-                let res = unsafe { arena.pixels::<f32>(residual, px.start, npix) };
-                let ep = Epilogue {
-                    bias: bias.as_deref(),
-                    act: *act,
-                    residual: res,
-                };
-                // SAFETY: `o` is inside the step's output span (written by this step
-                // alone) and tasks cover disjoint (pixel, panel) blocks, so no two
-                // write the same values.
-                unsafe { conv2d_igemm_f32_panels(isa, x, x_v, w, &ep, o, o_len, ov, px, pn) };
+            let p = w.packed.first();
+            let shape = (
+                p.map_or(0, |p| p.k),
+                p.map_or(0, |p| p.panels()),
+                p.map_or(1, |p| p.nr),
+            );
+            let kernel = |px, pn, ep: &Epilogue, o, o_len| {
+                // SAFETY: `o` is this task's share of the output (see gemm_like_f32).
+                unsafe { conv2d_igemm_f32_panels(isa, x, x_v, w, ep, o, o_len, ov, px, pn) }
             };
-            run_tasks(par, tasks, run);
+            // SAFETY: the caller's contract for this step (forwarded).
+            unsafe { gemm_like_f32(par, arena, step, isa, shape, bias, *act, kernel) };
         }
         Kernel::Stem { w, bias, act } => {
             let (x, x_v) = (input(0), iv(0));
@@ -808,35 +843,15 @@ unsafe fn run_step(
             act,
         } => {
             let (x, x_v) = (input(0), iv(0));
-            let residual = step.inputs.get(1).copied();
-            let tasks = gemm_tasks(
-                ov.pixels(),
-                w.k,
-                w.panels(),
-                w.nr,
-                tile_rows(isa, w.nr),
-                threads,
-            );
-            let run = |(px, pn): (Range<usize>, Range<usize>)| {
-                if px.is_empty() {
-                    return;
-                }
-                let npix = px.len();
-                let (o, o_len) = arena.pixels_raw::<f32>(out, px.start, npix);
-                // SAFETY: the residual is a sub-span of an input span.
-                let res = unsafe { arena.pixels::<f32>(residual, px.start, npix) };
-                let ep = Epilogue {
-                    bias: bias.as_deref(),
-                    act: *act,
-                    residual: res,
-                };
+            let shape = (w.k, w.panels(), w.nr);
+            let kernel = |px: Range<usize>, pn, ep: &Epilogue, o, o_len| {
                 let a = &x[px.start * x_v.stride..];
-                // SAFETY: as for the convolution above.
-                unsafe {
-                    gemm_f32_panels(isa, npix, a, x_v.stride, w, &ep, o, o_len, ov.stride, pn)
-                };
+                let n = px.len();
+                // SAFETY: `o` is this task's share of the output (see gemm_like_f32).
+                unsafe { gemm_f32_panels(isa, n, a, x_v.stride, w, ep, o, o_len, ov.stride, pn) }
             };
-            run_tasks(par, tasks, run);
+            // SAFETY: the caller's contract for this step (forwarded).
+            unsafe { gemm_like_f32(par, arena, step, isa, shape, bias, *act, kernel) };
         }
         Kernel::Conv { bias, act, .. }
         | Kernel::Pointwise { bias, act, .. }
