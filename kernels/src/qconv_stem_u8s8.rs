@@ -29,7 +29,8 @@ use std::ops::Range;
 /// Largest `kw * ic` (bytes of one kernel row).
 const MAX_ROW: usize = 16;
 
-/// Stem weights packed for [`qconv_stem_u8s8`].
+/// Stem weights packed for the int8 stem kernel (run through
+/// [`crate::qconv_igemm_u8s8::qconv2d_igemm_u8s8`], which dispatches to it).
 #[derive(Clone, Debug)]
 pub struct QStemWeights {
     geom: ConvGeom,
