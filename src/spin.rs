@@ -1,7 +1,8 @@
 //! A fork-join pool for the steps of one inference: `threads - 1` workers that spin
 //! between the steps of a run instead of sleeping, so a step's tasks start on every
-//! thread within a few hundred nanoseconds (a worker woken from sleep takes tens of
-//! microseconds, the length of a small step). Between runs the workers park.
+//! thread without a wake-up. With rayon, whose idle workers go to sleep, the ~100 short
+//! steps of MobileNetV3 barely ran faster on 2 threads than on 1 (5.7 -> 5.4 ms), and
+//! this pool took them to 3.9 ms (BENCHMARKS.md). Between runs the workers park.
 //!
 //! Protocol: [`SpinPool::run`] publishes a job (a task count and a `Fn(usize)`) behind
 //! an atomic pointer and bumps a generation counter; the caller and the workers claim
