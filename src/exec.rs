@@ -323,14 +323,8 @@ impl Executor {
             return Some(self.gather(r));
         }
         let q = *self.plan.tensor_q.get(t)?;
-        let v = r.view;
-        let bytes: &[u8] = bytemuck::cast_slice(&self.arena);
-        let mut out = Vec::with_capacity(v.pixels() * v.c);
-        for p in 0..v.pixels() {
-            let s = r.offset + p * v.stride;
-            out.extend(bytes[s..s + v.c].iter().map(|&b| dequantize(b, q)));
-        }
-        Some(out)
+        let codes = self.read_tensor_u8(t)?;
+        Some(codes.into_iter().map(|b| dequantize(b, q)).collect())
     }
 
     /// Tensor `t`'s uint8 codes (dense NHWC) after a run of an int8 plan built with
@@ -496,8 +490,9 @@ fn gemm_tasks(
     tasks
 }
 
-/// Multiply-accumulates below which a GEMM-like step runs as one task (a task costs a
-/// few microseconds to hand over; the SE block's 1-pixel convolutions are smaller).
+/// Multiply-accumulates below which a GEMM-like step runs as one task: the small 1-pixel
+/// convolutions of MobileNetV3's SE blocks (the smallest, 72 -> 24 channels, is 1728
+/// MACs) are not worth handing to another thread. A judgement, not a tuned value.
 const MIN_PARALLEL_MACS: usize = 64 * 1024;
 
 /// Output elements below which an elementwise step runs on one thread.
@@ -516,11 +511,32 @@ fn par_pixels(par: Par, pixels: usize, c: usize, f: impl Fn(Range<usize>) + Sync
         return;
     }
     let per = pixels.div_ceil(threads);
-    let tasks: Vec<Range<usize>> = (0..pixels)
-        .step_by(per)
-        .map(|s| s..(s + per).min(pixels))
-        .collect();
-    run_tasks(par, tasks, f);
+    let range = |i: usize| i * per..((i + 1) * per).min(pixels);
+    match par.pool {
+        // Task `i` is computed where it runs: no task list per step.
+        Some(pool) => pool.run(pixels.div_ceil(per), &|i| f(range(i))),
+        None => (0..pixels.div_ceil(per)).for_each(|i| f(range(i))),
+    }
+}
+
+/// [`par_pixels`] for a per-image operation: `f(image, range)` with every range inside
+/// one image of `hw` pixels (a task's range is cut at image boundaries).
+fn par_image_pixels(
+    par: Par,
+    pixels: usize,
+    hw: usize,
+    c: usize,
+    f: impl Fn(usize, Range<usize>) + Sync,
+) {
+    par_pixels(par, pixels, c, |r| {
+        let mut p = r.start;
+        while p < r.end {
+            let b = p / hw.max(1);
+            let q = p..r.end.min((b + 1) * hw);
+            p = q.end;
+            f(b, q);
+        }
+    })
 }
 
 /// Pixels `r` of a tensor (`x` with view `v`) as a slice from the first of them and a
@@ -727,30 +743,13 @@ unsafe fn run_step(
             }
             let mult = &*mult;
             let (x, xv) = (input8(0), iv(0));
-            let hw = xv.h * xv.w;
-            // Tasks stay inside one image: each image has its own multipliers.
-            par_pixels(par, ov.pixels(), ov.c, |r| {
-                let mut p = r.start;
-                while p < r.end {
-                    let b = p / hw;
-                    let q = p..r.end.min((b + 1) * hw);
-                    let (xs, xsv) = sub(x, xv, &q);
-                    // SAFETY: tasks own disjoint pixel ranges of the output span.
-                    let o = unsafe { arena.pixels_mut::<u8>(out, q.start, q.len()) };
-                    let m = &mult[b * c..];
-                    qscale_channels_u8(
-                        qpath,
-                        xs,
-                        xsv,
-                        *x_zp,
-                        m,
-                        c,
-                        (*out_zp, 0, 255),
-                        o,
-                        sub_view(ov, &q),
-                    );
-                    p = q.end;
-                }
+            // Each image has its own multipliers.
+            par_image_pixels(par, ov.pixels(), xv.h * xv.w, ov.c, |b, q| {
+                let (xs, xsv) = sub(x, xv, &q);
+                // SAFETY: tasks own disjoint pixel ranges of the output span.
+                let o = unsafe { arena.pixels_mut::<u8>(out, q.start, q.len()) };
+                let (m, oq) = (&mult[b * c..], (*out_zp, 0, 255));
+                qscale_channels_u8(qpath, xs, xsv, *x_zp, m, c, oq, o, sub_view(ov, &q))
             })
         }
         Kernel::Quantize(q) => {
@@ -813,30 +812,6 @@ unsafe fn run_step(
             // SAFETY: the caller's contract for this step (forwarded).
             unsafe { gemm_like_f32(par, arena, step, isa, shape, bias, *act, kernel) };
         }
-        Kernel::Stem { w, bias, act } => {
-            let (x, x_v) = (input(0), iv(0));
-            let residual = step.inputs.get(1).copied();
-            let run = |px: Range<usize>| {
-                if px.is_empty() {
-                    return;
-                }
-                // SAFETY: chunks are disjoint pixel ranges of the output span; the
-                // residual is a sub-span of an input span.
-                let (o, res) = unsafe {
-                    (
-                        arena.pixels_mut::<f32>(out, px.start, px.len()),
-                        arena.pixels::<f32>(residual, px.start, px.len()),
-                    )
-                };
-                let ep = Epilogue {
-                    bias: bias.as_deref(),
-                    act: *act,
-                    residual: res,
-                };
-                conv_stem_f32(isa, x, x_v, w, &ep, o, ov, px);
-            };
-            run_tasks(par, chunks(ov.pixels(), threads, 8), run);
-        }
         Kernel::Pointwise {
             w: GemmW::F32(w),
             bias,
@@ -855,7 +830,8 @@ unsafe fn run_step(
         }
         Kernel::Conv { bias, act, .. }
         | Kernel::Pointwise { bias, act, .. }
-        | Kernel::Depthwise { bias, act, .. } => {
+        | Kernel::Depthwise { bias, act, .. }
+        | Kernel::Stem { bias, act, .. } => {
             let residual = step.inputs.get(1).copied();
             let run = |range: Range<usize>| {
                 if range.is_empty() {
@@ -919,6 +895,7 @@ unsafe fn run_step(
                         Kernel::Depthwise { w: DwW::F32(w), .. } => {
                             dwconv_f32(isa, x, x_v, w, &ep, o, ov, range)
                         }
+                        Kernel::Stem { w, .. } => conv_stem_f32(isa, x, x_v, w, &ep, o, ov, range),
                         _ => unreachable!("f32 dense and pointwise convs have their own arms"),
                     }
                 }
@@ -1049,20 +1026,13 @@ unsafe fn run_step(
             ov,
         ),
         Kernel::Scale => {
-            // Tasks stay inside one image: each image has its own channel scales.
+            // Each image has its own channel scales.
             let (x, xv, s, lds) = (input(0), iv(0), input(1), iv(1).stride);
-            let hw = xv.h * xv.w;
-            par_pixels(par, ov.pixels(), ov.c, |r| {
-                let mut p = r.start;
-                while p < r.end {
-                    let b = p / hw;
-                    let q = p..r.end.min((b + 1) * hw);
-                    let (xs, xsv) = sub(x, xv, &q);
-                    // SAFETY: as for `Add`.
-                    let o = unsafe { arena.pixels_mut::<f32>(out, q.start, q.len()) };
-                    scale_channels_f32(isa, xs, xsv, &s[b * lds..], lds, o, sub_view(ov, &q));
-                    p = q.end;
-                }
+            par_image_pixels(par, ov.pixels(), xv.h * xv.w, ov.c, |b, q| {
+                let (xs, xsv) = sub(x, xv, &q);
+                // SAFETY: as for `Add`.
+                let o = unsafe { arena.pixels_mut::<f32>(out, q.start, q.len()) };
+                scale_channels_f32(isa, xs, xsv, &s[b * lds..], lds, o, sub_view(ov, &q))
             })
         }
         Kernel::L2Norm => {
