@@ -45,6 +45,14 @@ fn load_sized(files: &[PathBuf], norm: &InputNorm, size: usize) -> Vec<f32> {
     out
 }
 
+/// The calibration set of every test here: 64 evenly spaced KITTI 05 BEV frames,
+/// normalised and resized to `size`.
+fn calibration_frames(data: &Path, norm: &InputNorm, size: usize) -> Vec<f32> {
+    let cal = pngs(&data.join("kitti_bev/05/imgs"));
+    let pick: Vec<PathBuf> = (0..64).map(|i| cal[i * cal.len() / 64].clone()).collect();
+    load_sized(&pick, norm, size)
+}
+
 fn recall1(
     model: &Model,
     precision: Precision,
@@ -104,9 +112,7 @@ fn run_opts(file: &str, opts: CalibOptions, with_05: bool) -> Option<Measured> {
     };
     let model = Model::load(trained.join(file)).unwrap_or_else(|e| panic!("{e}"));
     let norm = InputNorm::from_metadata(model.metadata()).unwrap();
-    let cal = pngs(&data.join("kitti_bev/05/imgs"));
-    let pick: Vec<PathBuf> = (0..64).map(|i| cal[i * cal.len() / 64].clone()).collect();
-    let x = load(&pick, &norm);
+    let x = calibration_frames(&data, &norm, 151);
     let t0 = std::time::Instant::now();
     let qm = quant::calibrate(
         &model,
@@ -296,9 +302,7 @@ fn sensitivity() {
     };
     let model = Model::load(trained.join("mobilenet_v3_large_kitti00.safetensors")).unwrap();
     let norm = InputNorm::from_metadata(model.metadata()).unwrap();
-    let cal = pngs(&data.join("kitti_bev/05/imgs"));
-    let pick: Vec<PathBuf> = (0..64).map(|i| cal[i * cal.len() / 64].clone()).collect();
-    let x = load(&pick, &norm);
+    let x = calibration_frames(&data, &norm, 151);
     let qm = quant::calibrate(
         &model,
         Images {
@@ -437,9 +441,7 @@ fn group_sensitivity() {
     let model = Model::load(&path).unwrap();
     let s = model.input_size();
     let norm = InputNorm::from_metadata(model.metadata()).unwrap();
-    let cal = pngs(&data.join("kitti_bev/05/imgs"));
-    let pick: Vec<PathBuf> = (0..64).map(|i| cal[i * cal.len() / 64].clone()).collect();
-    let x = load_sized(&pick, &norm, s);
+    let x = calibration_frames(&data, &norm, s);
     let images = Images {
         data: &x,
         n: 64,
