@@ -17,6 +17,7 @@
 #![allow(clippy::too_many_arguments)]
 
 pub mod activation;
+pub mod amx;
 pub mod channels;
 pub mod conv_igemm_f16;
 pub mod conv_igemm_f32;
