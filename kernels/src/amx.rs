@@ -13,6 +13,9 @@
 //! [`amx_int8_usable`] and [`amx_bf16_usable`] check CPUID and make that request once.
 //! Other operating systems report AMX as unusable.
 //!
+//! `EDGELPR_ISA=avx512` (or lower) keeps plans off AMX ([`amx_allowed`]); unset or
+//! `amx` allows it.
+//!
 //! Tile state is per thread: a kernel loads its configuration with [`load_config`]
 //! before its first tile instruction and calls [`release`] when it is done, so a
 //! preempted thread does not carry 8 KB of tile state.
@@ -119,6 +122,19 @@ pub fn amx_bf16_usable() -> bool {
     #[cfg(not(target_arch = "x86_64"))]
     {
         false
+    }
+}
+
+/// Whether `EDGELPR_ISA` lets plans use AMX: when it is unset (no cap) or `amx`.
+/// `avx512` caps the kernels at AVX-512 *without* tiles (so the VNNI and FMA paths stay
+/// testable on an AMX machine); lower caps exclude AMX anyway.
+pub fn amx_allowed() -> bool {
+    match std::env::var(crate::isa::ISA_ENV) {
+        Ok(v) => {
+            let v = v.trim();
+            v.is_empty() || v.eq_ignore_ascii_case("amx")
+        }
+        Err(_) => true,
     }
 }
 

@@ -93,9 +93,11 @@ impl FromStr for Isa {
         match s.trim().to_ascii_lowercase().as_str() {
             "scalar" | "portable" => Ok(Isa::Scalar),
             "avx2" => Ok(Isa::Avx2),
-            "avx512" => Ok(Isa::Avx512),
+            // AMX is AVX-512 plus matrix tiles; the vector kernels run their AVX-512
+            // code (see `crate::amx::amx_allowed`).
+            "avx512" | "amx" => Ok(Isa::Avx512),
             other => Err(format!(
-                "unknown ISA `{other}` (expected scalar, avx2 or avx512)"
+                "unknown ISA `{other}` (expected scalar, avx2, avx512 or amx)"
             )),
         }
     }
@@ -109,6 +111,7 @@ mod tests {
     fn parse_and_order() {
         assert_eq!("AVX2".parse::<Isa>(), Ok(Isa::Avx2));
         assert!("sse".parse::<Isa>().is_err());
+        assert_eq!("amx".parse::<Isa>(), Ok(Isa::Avx512));
         assert!(Isa::Scalar < Isa::Avx512);
         assert!(Isa::Scalar.is_supported());
         assert_eq!(Isa::supported()[0], Isa::Scalar);
