@@ -2,15 +2,19 @@
 //! output pixels across a rayon thread pool.
 //!
 //! Nothing is allocated per run: the arena is allocated when the [`Executor`] is built
-//! and every activation lives in it at the offset the planner chose.
+//! and every activation lives in it at the offset the planner chose; each step's task
+//! list is computed then too, and every thread owns a workspace (kernel scratch: row
+//! pointers, widened tiles, Winograd transforms) sized for the largest need of any
+//! step. Kernels take that scratch as arguments and never allocate
+//! (`tests/no_alloc.rs` counts).
 
 use crate::error::{Error, Result};
 use crate::plan::{ConvW, DwW, Elem, GemmW, Kernel, Plan, QConvW, Region, Step};
 use crate::quant::qplan::{dequantize, quantize};
 use crate::spin::SpinPool;
 use edgelpr_kernels::channels::interleave2;
-use edgelpr_kernels::conv_igemm_f16::conv2d_igemm_f16;
-use edgelpr_kernels::conv_igemm_f32::conv2d_igemm_f32_panels;
+use edgelpr_kernels::conv_igemm_f16::{conv2d_igemm_f16, conv2d_igemm_f16_scratch_len};
+use edgelpr_kernels::conv_igemm_f32::{conv2d_igemm_f32_panels, conv2d_igemm_f32_scratch_len};
 use edgelpr_kernels::conv_stem_f32::conv_stem_f32;
 use edgelpr_kernels::conv_winograd_f32::{
     conv2d_winograd_f16, conv2d_winograd_f32, winograd_scratch_len, WINOGRAD_TILE,
@@ -26,12 +30,12 @@ use edgelpr_kernels::eltwise_f32::{
     scale_channels_f32,
 };
 use edgelpr_kernels::epilogue_f16::EpilogueF16;
-use edgelpr_kernels::gemm_f16::gemm_f16;
+use edgelpr_kernels::gemm_f16::{gemm_f16, gemm_f16_scratch_len};
 use edgelpr_kernels::gemm_f32::{gemm_f32_panels, tile_rows};
 use edgelpr_kernels::isa_f16::HalfPath;
 use edgelpr_kernels::pool_f16::{global_avgpool_f16, maxpool_f16};
 use edgelpr_kernels::pool_f32::{global_avgpool_f32, maxpool_f32_rows};
-use edgelpr_kernels::qconv_igemm_u8s8::qconv2d_igemm_u8s8;
+use edgelpr_kernels::qconv_igemm_u8s8::{qconv2d_igemm_scratch_len, qconv2d_igemm_u8s8};
 use edgelpr_kernels::qdwconv_u8s8::qdwconv_u8s8;
 use edgelpr_kernels::qeltwise_u8::{
     channel_shuffle_u8, copy_channels_u8, lut_u8_inplace, qadd_u8, qscale_channels_u8,
@@ -52,13 +56,74 @@ const MIN_PIXELS_PER_TASK: usize = 32;
 pub struct Executor {
     plan: Arc<Plan>,
     arena: Vec<Line>,
-    /// Winograd working memory (`threads` slices of `scratch.len() / threads`), also the
-    /// int8 SE multipliers: allocated once, never per run.
-    scratch: Vec<f32>,
+    /// Each step's tasks for this executor's thread count (entry `i` is step `i`'s;
+    /// empty for steps that split their work as they run, or not at all).
+    tasks: Vec<Vec<Task>>,
+    /// One workspace per thread (index 0 is the caller's): allocated once, never per run.
+    workspaces: Vec<Workspace>,
     /// Worker threads; `None` for one thread, which runs every step on the caller's
     /// thread (so a single-threaded executor can itself be one task of an outer pool).
     pool: Option<SpinPool>,
     threads: usize,
+}
+
+/// One task of a step: a range of output pixels (output rows for Winograd) and, for
+/// the GEMM-like f32 steps, a range of weight panels (empty otherwise).
+type Task = (Range<usize>, Range<usize>);
+
+/// One thread's kernel scratch, sized in [`Executor::new`] for the largest need of any
+/// step: tasks running on different threads never share one, and the tasks of one
+/// thread run one after another.
+struct Workspace {
+    /// Row-pointer slots of the implicit GEMMs, kept as addresses (`usize`) so the
+    /// executor stays `Send`; handed to kernels as pointer slices by [`Workspace::ptrs`].
+    ptrs: Vec<usize>,
+    /// Values: Winograd transforms, f16 gather and widening tiles, the int8 pooling
+    /// sums (as `i32`) and SE multipliers.
+    vals: Vec<f32>,
+}
+
+impl Workspace {
+    /// The pointer slots as `*const T` (kernels overwrite them before reading), and
+    /// the values.
+    fn parts<T>(&mut self) -> (&mut [*const T], &mut [f32]) {
+        let (p, n) = (self.ptrs.as_mut_ptr().cast::<*const T>(), self.ptrs.len());
+        // SAFETY: `usize` and `*const T` (T: Sized) have the same size and alignment,
+        // and every bit pattern is a valid raw pointer; the slice borrows `self.ptrs`
+        // mutably for its lifetime.
+        (
+            unsafe { std::slice::from_raw_parts_mut(p, n) },
+            &mut self.vals,
+        )
+    }
+
+    /// Bytes held.
+    fn bytes(&self) -> usize {
+        self.ptrs.len() * std::mem::size_of::<usize>() + self.vals.len() * 4
+    }
+}
+
+/// The workspaces as a pointer the tasks of a step may share (each uses its thread's).
+#[derive(Clone, Copy)]
+struct Workspaces(*mut Workspace, usize);
+// SAFETY: only dereferenced through `Workspaces::get`, whose callers hand workspace `t`
+// to thread `t` alone.
+unsafe impl Send for Workspaces {}
+// SAFETY: as above.
+unsafe impl Sync for Workspaces {}
+
+impl Workspaces {
+    /// Thread `t`'s workspace.
+    ///
+    /// # Safety
+    /// Only thread `t` (the pool's index for it; 0 for the caller's) uses workspace `t`
+    /// while the returned borrow lives, and the executor's workspaces outlive it.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn get<'a>(self, t: usize) -> &'a mut Workspace {
+        assert!(t < self.1, "thread {t} has no workspace");
+        // SAFETY: `t` is in bounds; exclusivity is the caller's guarantee.
+        unsafe { &mut *self.0.add(t) }
+    }
 }
 
 /// One cache line of arena: the arena is a `Vec` of these, so every planned offset
@@ -159,40 +224,38 @@ impl Executor {
             None
         };
         let arena = zeroed_arena(plan.arena_len.div_ceil(64))?;
-        let per_thread = plan
+        let isa = plan.options.isa;
+        let tasks: Vec<Vec<Task>> = plan
             .steps
             .iter()
-            .filter_map(|s| match &s.kernel {
-                Kernel::Winograd { w, .. } => {
-                    let rows = s.output.view.n * s.output.view.h;
-                    let largest_chunk = winograd_parts(rows, threads)
-                        .iter()
-                        .map(|r| r.len())
-                        .max()
-                        .unwrap_or(rows);
-                    Some(winograd_scratch_len(w, s.inputs[0].view, largest_chunk))
-                }
-                _ => None,
+            .map(|s| step_tasks(s, isa, threads))
+            .collect();
+        let (ptrs, vals) = plan
+            .steps
+            .iter()
+            .zip(&tasks)
+            .map(|(s, t)| scratch_len(s, t, &plan))
+            .fold((0, 0), |(p, v), (sp, sv)| (p.max(sp), v.max(sv)));
+        let workspaces = (0..threads)
+            .map(|_| Workspace {
+                ptrs: vec![0; ptrs],
+                vals: vec![0.0; vals],
             })
-            .max()
-            .unwrap_or(0);
-        // The int8 SE step's per-image, per-channel multipliers live in the same
-        // buffer (its steps run alone, never beside a Winograd step).
-        let qscale = plan
-            .steps
-            .iter()
-            .filter(|s| matches!(s.kernel, Kernel::QScale { .. }))
-            .map(|s| s.inputs[1].view.n * s.inputs[1].view.c)
-            .max()
-            .unwrap_or(0);
-        let scratch = vec![0.0f32; (per_thread * threads).max(qscale.div_ceil(threads) * threads)];
+            .collect();
         Ok(Executor {
             plan,
             arena,
-            scratch,
+            tasks,
+            workspaces,
             pool,
             threads,
         })
+    }
+
+    /// Bytes of kernel scratch this executor holds (all threads' workspaces), besides
+    /// the plan's activation arena.
+    pub fn workspace_bytes(&self) -> usize {
+        self.workspaces.iter().map(Workspace::bytes).sum()
     }
 
     /// The plan this executor runs.
@@ -281,10 +344,11 @@ impl Executor {
         }
         let threads = self.threads;
         let (isa, half, qpath, lut) = (o.isa, plan.half, plan.qpath, plan.lut);
-        let scratch = &mut self.scratch;
+        let tasks = &self.tasks;
         let par = Par {
             threads,
             pool: self.pool.as_ref(),
+            ws: Workspaces(self.workspaces.as_mut_ptr(), self.workspaces.len()),
         };
         let mut run_all = || {
             for (i, step) in plan.steps.iter().enumerate() {
@@ -292,8 +356,9 @@ impl Executor {
                 // SAFETY: `build_plan` checked that every step's output span is inside
                 // the arena and disjoint from its input spans; steps run one after
                 // another, so during a step nothing else touches these regions; the
-                // arena outlives this loop (it is `self.arena`, borrowed mutably).
-                unsafe { run_step(step, arena, par, isa, half, qpath, lut, scratch) };
+                // arena outlives this loop (it is `self.arena`, borrowed mutably), and so
+                // do the workspaces (`self.workspaces`, one per thread of `par`).
+                unsafe { run_step(step, &tasks[i], arena, par, isa, half, qpath, lut) };
                 if let (Some(t), Some(t0)) = (times.as_deref_mut(), t0) {
                     t[i] += t0.elapsed().as_secs_f64();
                 }
@@ -419,6 +484,74 @@ fn zeroed_arena(lines: usize) -> Result<Vec<Line>> {
     // `[Line; lines]` (what `Vec<Line>` with capacity `lines` uses), and all-zero bytes
     // are valid `Line`s.
     Ok(unsafe { Vec::from_raw_parts(p, lines, lines) })
+}
+
+/// Step `s`'s tasks on `threads` threads (see [`Executor::tasks`](Executor)): computed
+/// once, when the executor is built. Steps whose arm in [`run_step`] splits its work as
+/// it runs ([`par_pixels`]) or runs whole get none.
+fn step_tasks(s: &Step, isa: Isa, threads: usize) -> Vec<Task> {
+    let ov = s.output.view;
+    let pixels = |tasks: Vec<Range<usize>>| tasks.into_iter().map(|r| (r, 0..0)).collect();
+    match &s.kernel {
+        Kernel::Conv {
+            w: ConvW::F32(w), ..
+        } => {
+            let p = w.packed.first();
+            let (k, panels, nr) = (
+                p.map_or(0, |p| p.k),
+                p.map_or(0, |p| p.panels()),
+                p.map_or(1, |p| p.nr),
+            );
+            gemm_tasks(ov.pixels(), k, panels, nr, tile_rows(isa, nr), threads)
+        }
+        Kernel::Pointwise {
+            w: GemmW::F32(w), ..
+        } => gemm_tasks(
+            ov.pixels(),
+            w.k,
+            w.panels(),
+            w.nr,
+            tile_rows(isa, w.nr),
+            threads,
+        ),
+        Kernel::QConv { .. }
+        | Kernel::Conv { .. }
+        | Kernel::Pointwise { .. }
+        | Kernel::Depthwise { .. }
+        | Kernel::Stem { .. } => pixels(chunks(ov.pixels(), threads, 8)),
+        Kernel::Winograd { .. } => pixels(winograd_parts(ov.n * ov.h, threads)),
+        _ => Vec::new(),
+    }
+}
+
+/// The scratch one thread needs for step `s` run as `tasks`: `(pointer slots, f32
+/// values)`.
+fn scratch_len(s: &Step, tasks: &[Task], plan: &Plan) -> (usize, usize) {
+    let iv = s.inputs[0].view;
+    match &s.kernel {
+        Kernel::Conv {
+            w: ConvW::F32(w), ..
+        } => conv2d_igemm_f32_scratch_len(plan.options.isa, w, iv),
+        Kernel::Conv {
+            w: ConvW::F16(w), ..
+        } => (0, conv2d_igemm_f16_scratch_len(w)),
+        Kernel::Pointwise {
+            w: GemmW::F16(w), ..
+        } => (0, gemm_f16_scratch_len(plan.half, w.k)),
+        Kernel::QConv {
+            w: QConvW::Dense(w),
+            ..
+        } => (qconv2d_igemm_scratch_len(w), 0),
+        Kernel::Winograd { w, .. } => {
+            let rows = tasks.iter().map(|(r, _)| r.len()).max().unwrap_or(0);
+            (0, winograd_scratch_len(w, iv, rows))
+        }
+        // The per-channel sums (as i32) of one image.
+        Kernel::QGap { .. } => (0, iv.c),
+        // The per-image, per-channel multipliers.
+        Kernel::QScale { .. } => (0, s.inputs[1].view.n * s.inputs[1].view.c),
+        _ => (0, 0),
+    }
 }
 
 /// Splits `0..total` into at most `threads * 4` chunks of at least
@@ -556,41 +689,35 @@ fn sub_view(v: Nhwc, r: &Range<usize>) -> Nhwc {
     }
 }
 
-/// The Winograd scratch as a pointer tasks may share (each slices its own part).
-#[derive(Clone, Copy)]
-struct ScratchPtr(*mut f32);
-// SAFETY: only used to hand disjoint slices to the tasks of one step.
-unsafe impl Send for ScratchPtr {}
-// SAFETY: as above.
-unsafe impl Sync for ScratchPtr {}
-
-impl ScratchPtr {
-    /// The pointer (a method, so closures capture the wrapper, not the raw field).
-    fn get(self) -> *mut f32 {
-        self.0
-    }
-}
-
-/// The threads a step may use: their count, and the pool behind them (`None` for one).
+/// The threads a step may use: their count, the pool behind them (`None` for one),
+/// and their workspaces (one per thread).
 #[derive(Clone, Copy)]
 struct Par<'a> {
     threads: usize,
     pool: Option<&'a SpinPool>,
+    ws: Workspaces,
 }
 
-/// Runs `tasks` on the pool (inline when there is only one).
-fn run_tasks<T: Clone + Sync>(par: Par, tasks: Vec<T>, run: impl Fn(T) + Sync) {
+/// Runs a step's `tasks` on the pool (inline when there is only one), each with the
+/// workspace of the thread running it.
+fn run_tasks(par: Par, tasks: &[Task], run: impl Fn(&Task, &mut Workspace) + Sync) {
+    let ws = par.ws;
+    // SAFETY (both calls): the pool runs a thread's tasks one after another and names
+    // each thread by its own index below its thread count, which is the number of
+    // workspaces (`Executor::new`); the caller's thread is 0, and with no pool every
+    // task runs on it.
     match par.pool {
-        Some(pool) if tasks.len() > 1 => pool.run(tasks.len(), &|i| run(tasks[i].clone())),
-        _ => tasks.into_iter().for_each(run),
+        Some(pool) if tasks.len() > 1 => {
+            pool.run_on(tasks.len(), &|i, t| run(&tasks[i], unsafe { ws.get(t) }))
+        }
+        _ => tasks.iter().for_each(|t| run(t, unsafe { ws.get(0) })),
     }
 }
 
-/// Runs an f32 GEMM-like step (a pointwise or implicit-GEMM convolution with
-/// `shape = (k, panels, nr)`) as the (pixel range x panel range) tasks of
-/// [`gemm_tasks`]: `kernel(pixels, panels, epilogue, out, out_len)` per task, with
-/// `out` the raw start of the task's first output pixel and the epilogue's residual
-/// sliced to the same pixels.
+/// Runs an f32 GEMM-like step (a pointwise or implicit-GEMM convolution) as its
+/// (pixel range x panel range) `tasks` (from [`gemm_tasks`]): `kernel(pixels, panels,
+/// epilogue, out, out_len, workspace)` per task, with `out` the raw start of the task's
+/// first output pixel and the epilogue's residual sliced to the same pixels.
 ///
 /// # Safety
 /// As [`run_step`] for `step`; `kernel` writes only the given panels' channels of
@@ -600,26 +727,18 @@ unsafe fn gemm_like_f32(
     par: Par,
     arena: ArenaPtr,
     step: &Step,
-    isa: Isa,
-    (k, panels, nr): (usize, usize, usize),
+    tasks: &[Task],
     bias: &Option<Vec<f32>>,
     act: Activation,
-    kernel: impl Fn(Range<usize>, Range<usize>, &Epilogue, *mut f32, usize) + Sync,
+    kernel: impl Fn(Range<usize>, Range<usize>, &Epilogue, *mut f32, usize, &mut Workspace) + Sync,
 ) {
     let out = step.output;
     let residual = step.inputs.get(1).copied();
-    let tasks = gemm_tasks(
-        out.view.pixels(),
-        k,
-        panels,
-        nr,
-        tile_rows(isa, nr),
-        par.threads,
-    );
-    run_tasks(par, tasks, |(px, pn): (Range<usize>, Range<usize>)| {
+    run_tasks(par, tasks, |(px, pn), ws| {
         if px.is_empty() {
             return;
         }
+        let (px, pn) = (px.clone(), pn.clone());
         let npix = px.len();
         let (o, o_len) = arena.pixels_raw::<f32>(out, px.start, npix);
         // SAFETY: the residual is a sub-span of an input span, only read (caller).
@@ -629,7 +748,7 @@ unsafe fn gemm_like_f32(
             act,
             residual: res,
         };
-        kernel(px, pn, &ep, o, o_len);
+        kernel(px, pn, &ep, o, o_len, ws);
     });
 }
 
@@ -637,20 +756,20 @@ unsafe fn gemm_like_f32(
 ///
 /// # Safety
 /// The step's output span is inside the arena behind `arena` and disjoint from every
-/// input span, no other code accesses those spans while this runs, and `scratch`
-/// holds `threads` disjoint slices of at least the plan's Winograd scratch length.
+/// input span, no other code accesses those spans while this runs, `tasks` are the
+/// step's (from [`step_tasks`] for `par.threads`), and `par.ws` holds one workspace per
+/// thread of `par`, each sized by [`scratch_len`] for this step, used by nothing else.
 #[allow(clippy::too_many_arguments)]
 unsafe fn run_step(
     step: &Step,
+    tasks: &[Task],
     arena: ArenaPtr,
     par: Par,
     isa: Isa,
     half: HalfPath,
     qpath: QPath,
     lut: LutPath,
-    scratch: &mut [f32],
 ) {
-    let threads = par.threads;
     let out = step.output;
     let ov = out.view;
     let iv = |i: usize| step.inputs[i].view;
@@ -675,15 +794,17 @@ unsafe fn run_step(
         Kernel::QConv { w, rq, lut: table } => {
             let x = input8(0);
             let x_v = iv(0);
-            let run = |range: Range<usize>| {
+            let run = |(range, _): &Task, ws: &mut Workspace| {
                 if range.is_empty() {
                     return;
                 }
-                let npix = range.len();
+                let (range, npix) = (range.clone(), range.len());
                 // SAFETY: chunks are disjoint pixel ranges of the output span.
                 let o = unsafe { arena.pixels_mut::<u8>(out, range.start, npix) };
                 match w {
-                    QConvW::Dense(w) => qconv2d_igemm_u8s8(qpath, x, x_v, w, rq, o, ov, range),
+                    QConvW::Dense(w) => {
+                        qconv2d_igemm_u8s8(qpath, x, x_v, w, rq, o, ov, range, ws.parts().0)
+                    }
                     QConvW::Depthwise(w) => qdwconv_u8s8(qpath, x, x_v, w, rq, o, ov, range),
                     QConvW::Pointwise(w) => qgemm_u8s8(
                         qpath,
@@ -706,7 +827,7 @@ unsafe fn run_step(
                     }
                 }
             };
-            run_tasks(par, chunks(ov.pixels(), threads, 8), run);
+            run_tasks(par, tasks, run);
         }
         Kernel::QAdd(p) => par_pixels(par, ov.pixels(), ov.c, |r| {
             let ((a, av), (b, bv)) = (sub(input8(0), iv(0), &r), sub(input8(1), iv(1), &r));
@@ -718,15 +839,13 @@ unsafe fn run_step(
             in_zp,
             mult,
             out_zp,
-        } => qglobal_avgpool_u8(
-            input8(0),
-            iv(0),
-            *in_zp,
-            *mult,
-            (*out_zp, 0, 255),
-            whole_out8(),
-            ov.stride,
-        ),
+        } => {
+            // SAFETY: this step runs whole on the caller's thread (0).
+            let ws = unsafe { par.ws.get(0) };
+            let sums = bytemuck::cast_slice_mut(&mut ws.vals[..]);
+            let (o, q) = (whole_out8(), (*out_zp, 0, 255));
+            qglobal_avgpool_u8(input8(0), iv(0), *in_zp, *mult, q, o, ov.stride, sums)
+        }
         Kernel::QScale {
             x_zp,
             s_zp,
@@ -735,7 +854,9 @@ unsafe fn run_step(
         } => {
             let (s, sv) = (input8(1), iv(1));
             let c = sv.c;
-            let mult = &mut scratch[..sv.n * c];
+            // SAFETY: the multipliers are computed on the caller's thread (0) and only
+            // read by the tasks below, which use no workspace.
+            let mult = &mut unsafe { par.ws.get(0) }.vals[..sv.n * c];
             for b in 0..sv.n {
                 for ch in 0..c {
                     mult[b * c + ch] = *k * (s[b * sv.stride + ch] as i32 - *s_zp as i32) as f32;
@@ -799,18 +920,13 @@ unsafe fn run_step(
             act,
         } => {
             let (x, x_v) = (input(0), iv(0));
-            let p = w.packed.first();
-            let shape = (
-                p.map_or(0, |p| p.k),
-                p.map_or(0, |p| p.panels()),
-                p.map_or(1, |p| p.nr),
-            );
-            let kernel = |px, pn, ep: &Epilogue, o, o_len| {
+            let kernel = |px, pn, ep: &Epilogue, o, o_len, ws: &mut Workspace| {
+                let (p, r) = ws.parts();
                 // SAFETY: `o` is this task's share of the output (see gemm_like_f32).
-                unsafe { conv2d_igemm_f32_panels(isa, x, x_v, w, ep, o, o_len, ov, px, pn) }
+                unsafe { conv2d_igemm_f32_panels(isa, x, x_v, w, ep, o, o_len, ov, px, pn, p, r) }
             };
             // SAFETY: the caller's contract for this step (forwarded).
-            unsafe { gemm_like_f32(par, arena, step, isa, shape, bias, *act, kernel) };
+            unsafe { gemm_like_f32(par, arena, step, tasks, bias, *act, kernel) };
         }
         Kernel::Pointwise {
             w: GemmW::F32(w),
@@ -818,26 +934,25 @@ unsafe fn run_step(
             act,
         } => {
             let (x, x_v) = (input(0), iv(0));
-            let shape = (w.k, w.panels(), w.nr);
-            let kernel = |px: Range<usize>, pn, ep: &Epilogue, o, o_len| {
+            let kernel = |px: Range<usize>, pn, ep: &Epilogue, o, o_len, _: &mut Workspace| {
                 let a = &x[px.start * x_v.stride..];
                 let n = px.len();
                 // SAFETY: `o` is this task's share of the output (see gemm_like_f32).
                 unsafe { gemm_f32_panels(isa, n, a, x_v.stride, w, ep, o, o_len, ov.stride, pn) }
             };
             // SAFETY: the caller's contract for this step (forwarded).
-            unsafe { gemm_like_f32(par, arena, step, isa, shape, bias, *act, kernel) };
+            unsafe { gemm_like_f32(par, arena, step, tasks, bias, *act, kernel) };
         }
         Kernel::Conv { bias, act, .. }
         | Kernel::Pointwise { bias, act, .. }
         | Kernel::Depthwise { bias, act, .. }
         | Kernel::Stem { bias, act, .. } => {
             let residual = step.inputs.get(1).copied();
-            let run = |range: Range<usize>| {
+            let run = |(range, _): &Task, ws: &mut Workspace| {
                 if range.is_empty() {
                     return;
                 }
-                let npix = range.len();
+                let (range, npix) = (range.clone(), range.len());
                 let x_v = iv(0);
                 let bias = bias.as_deref();
                 if f16 {
@@ -859,7 +974,7 @@ unsafe fn run_step(
                     match &step.kernel {
                         Kernel::Conv {
                             w: ConvW::F16(w), ..
-                        } => conv2d_igemm_f16(half, x, x_v, w, &ep, o, ov, range),
+                        } => conv2d_igemm_f16(half, x, x_v, w, &ep, o, ov, range, &mut ws.vals),
                         Kernel::Depthwise { w: DwW::F16(w), .. } => {
                             dwconv_f16(half, x, x_v, w, &ep, o, ov, range)
                         }
@@ -874,6 +989,7 @@ unsafe fn run_step(
                             &ep,
                             o,
                             ov.stride,
+                            &mut ws.vals,
                         ),
                         _ => unreachable!("f16 step with f32 weights"),
                     }
@@ -900,18 +1016,15 @@ unsafe fn run_step(
                     }
                 }
             };
-            run_tasks(par, chunks(ov.pixels(), threads, 8), run);
+            run_tasks(par, tasks, run);
         }
         Kernel::Winograd { w, bias, act } => {
-            let rows = ov.n * ov.h;
-            let parts = winograd_parts(rows, threads);
-            let per = scratch.len() / threads.max(1);
-            debug_assert!(parts.len() <= threads);
             let residual = step.inputs.get(1).copied();
-            let run = |(range, scr): (Range<usize>, &mut [f32])| {
+            run_tasks(par, tasks, |(range, _), ws| {
                 if range.is_empty() {
                     return;
                 }
+                let (range, scr) = (range.clone(), &mut ws.vals[..]);
                 let p0 = range.start * ov.w;
                 let npix = range.len() * ov.w;
                 if f16 {
@@ -946,20 +1059,7 @@ unsafe fn run_step(
                     residual: res,
                 };
                 conv2d_winograd_f32(isa, x, iv(0), w, &ep, o, ov, range, scr);
-            };
-            if parts.len() == 1 {
-                run((0..rows, &mut scratch[..per]));
-            } else {
-                let base = ScratchPtr(scratch.as_mut_ptr());
-                let indexed: Vec<(usize, Range<usize>)> = parts.into_iter().enumerate().collect();
-                run_tasks(par, indexed, |(i, range)| {
-                    // SAFETY: task `i` (at most `threads` of them) alone uses scratch
-                    // slice `i`, `per` values from `i * per`, inside `scratch`.
-                    let scr =
-                        unsafe { std::slice::from_raw_parts_mut(base.get().add(i * per), per) };
-                    run((range, scr))
-                });
-            }
+            });
         }
         Kernel::MaxPool(geom) if f16 => {
             maxpool_f16(half, input16(0), iv(0), *geom, whole_out16(), ov)

@@ -4,7 +4,7 @@
 //! steps of MobileNetV3 barely ran faster on 2 threads than on 1 (5.7 -> 5.4 ms), and
 //! this pool took them to 3.9 ms (BENCHMARKS.md). Between runs the workers park.
 //!
-//! Protocol: [`SpinPool::run`] publishes a job (a task count and a `Fn(usize)`) behind
+//! Protocol: [`SpinPool::run`] publishes a job (a task count and a `Fn(task, thread)`) behind
 //! an atomic pointer and bumps a generation counter; the caller and the workers claim
 //! task indices with `fetch_add` until they run out; the caller waits until every task
 //! is done, withdraws the job, then waits until no worker still holds it (a worker
@@ -14,6 +14,10 @@
 //!
 //! A task that panics is caught on the thread that ran it; the run finishes the other
 //! tasks and then panics on the caller's thread.
+//!
+//! Every task is told which thread runs it (0 for the caller, `1..threads` for the
+//! workers), so a caller can give each thread its own working memory: tasks on one
+//! thread run one after another, never beside each other. A run allocates nothing.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::ptr;
@@ -26,9 +30,9 @@ use std::time::{Duration, Instant};
 /// is over (then it parks until the next run).
 const SPIN: Duration = Duration::from_micros(200);
 
-/// One parallel loop: `n` tasks of `f`.
+/// One parallel loop: `n` tasks of `f(task, thread)`.
 struct Job<'a> {
-    f: &'a (dyn Fn(usize) + Sync),
+    f: &'a (dyn Fn(usize, usize) + Sync),
     n: usize,
     next: AtomicUsize,
     done: AtomicUsize,
@@ -36,14 +40,14 @@ struct Job<'a> {
 }
 
 impl Job<'_> {
-    /// Claims and runs tasks until none is left.
-    fn work(&self) {
+    /// Claims and runs tasks until none is left, as thread `thread`.
+    fn work(&self, thread: usize) {
         loop {
             let i = self.next.fetch_add(1, SeqCst);
             if i >= self.n {
                 return;
             }
-            if catch_unwind(AssertUnwindSafe(|| (self.f)(i))).is_err() {
+            if catch_unwind(AssertUnwindSafe(|| (self.f)(i, thread))).is_err() {
                 self.panicked.store(true, SeqCst);
             }
             self.done.fetch_add(1, SeqCst);
@@ -63,6 +67,8 @@ struct Shared {
     running: AtomicBool,
     /// The pool is being dropped.
     stop: AtomicBool,
+    /// Workers that have started running [`worker`].
+    started: AtomicUsize,
 }
 
 /// The pool; see the module docs. Owned by one executor, used by one caller at a time.
@@ -80,6 +86,7 @@ impl SpinPool {
             holders: AtomicUsize::new(0),
             running: AtomicBool::new(false),
             stop: AtomicBool::new(false),
+            started: AtomicUsize::new(0),
         });
         let mut pool = SpinPool {
             shared,
@@ -90,8 +97,13 @@ impl SpinPool {
             // On error `pool` drops here and stops the workers already started.
             let h = std::thread::Builder::new()
                 .name(format!("edgelpr-{i}"))
-                .spawn(move || worker(&s))?;
+                .spawn(move || worker(&s, i))?;
             pool.workers.push(h);
+        }
+        // Wait until every worker runs: a thread's start-up (the runtime's per-thread
+        // set-up allocates) then happens here, not during the first inferences.
+        while pool.shared.started.load(SeqCst) < pool.workers.len() {
+            std::thread::yield_now();
         }
         Ok(pool)
     }
@@ -123,11 +135,17 @@ impl SpinPool {
     /// Runs `f(0) .. f(n - 1)` on the pool's threads and returns when all are done.
     /// Panics (on the caller's thread) if a task panicked.
     pub(crate) fn run(&self, n: usize, f: &(dyn Fn(usize) + Sync)) {
+        self.run_on(n, &|i, _| f(i))
+    }
+
+    /// [`SpinPool::run`] with `f(task, thread)`: `thread`, below the thread count the
+    /// pool was made with, is the thread running the task (0 for the caller's).
+    pub(crate) fn run_on(&self, n: usize, f: &(dyn Fn(usize, usize) + Sync)) {
         if n == 0 {
             return;
         }
         if n == 1 || self.workers.is_empty() {
-            (0..n).for_each(f);
+            (0..n).for_each(|i| f(i, 0));
             return;
         }
         let job = Job {
@@ -146,7 +164,7 @@ impl SpinPool {
         }
         s.job.store(&job as *const Job as *mut (), SeqCst);
         s.generation.fetch_add(1, SeqCst);
-        job.work();
+        job.work(0);
         while job.done.load(SeqCst) < n {
             std::hint::spin_loop();
         }
@@ -173,8 +191,10 @@ impl Drop for SpinPool {
     }
 }
 
-/// A worker: spin for new jobs while a run is on, park otherwise.
-fn worker(s: &Shared) {
+/// Worker `id` (its thread index for tasks): spin for new jobs while a run is on, park
+/// otherwise.
+fn worker(s: &Shared, id: usize) {
+    s.started.fetch_add(1, SeqCst);
     let mut seen = s.generation.load(SeqCst);
     let mut idle_since = Instant::now();
     loop {
@@ -203,7 +223,7 @@ fn worker(s: &Shared) {
             // reach zero before the job goes out of scope, and this worker announced
             // itself in `holders` before loading the pointer (module docs), so the
             // job is alive until the `fetch_sub` below.
-            unsafe { (*p).work() };
+            unsafe { (*p).work(id) };
         }
         s.holders.fetch_sub(1, SeqCst);
         idle_since = Instant::now();
@@ -237,6 +257,27 @@ mod tests {
             });
             assert_eq!(sum.load(SeqCst), 4950);
         }
+    }
+
+    /// Tasks learn their thread; no two tasks run on the same thread at once.
+    #[test]
+    fn each_thread_runs_its_tasks_one_at_a_time() {
+        let pool = SpinPool::new(3).unwrap();
+        let busy: Vec<AtomicBool> = (0..3).map(|_| AtomicBool::new(false)).collect();
+        let used: Vec<AtomicU32> = (0..3).map(|_| AtomicU32::new(0)).collect();
+        pool.session(|| {
+            for _ in 0..200 {
+                pool.run_on(12, &|_, t| {
+                    assert!(!busy[t].swap(true, SeqCst), "thread {t} runs two tasks");
+                    used[t].fetch_add(1, SeqCst);
+                    std::hint::spin_loop();
+                    busy[t].store(false, SeqCst);
+                });
+            }
+        });
+        assert_eq!(used.iter().map(|u| u.load(SeqCst)).sum::<u32>(), 2400);
+        // The caller always takes part (it claims tasks as soon as the job is out).
+        assert!(used[0].load(SeqCst) > 0);
     }
 
     #[test]

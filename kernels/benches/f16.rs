@@ -3,14 +3,18 @@
 //! `Gelem/s` reads as GFLOP/s. Single thread.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use edgelpr_kernels::conv_igemm_f16::{conv2d_igemm_f16, ConvWeightsF16};
-use edgelpr_kernels::conv_igemm_f32::{conv2d_igemm_f32, ConvWeights};
+use edgelpr_kernels::conv_igemm_f16::{
+    conv2d_igemm_f16, conv2d_igemm_f16_scratch_len, ConvWeightsF16,
+};
+use edgelpr_kernels::conv_igemm_f32::{
+    conv2d_igemm_f32, conv2d_igemm_f32_scratch_len, ConvWeights,
+};
 use edgelpr_kernels::conv_ref::test_values;
 use edgelpr_kernels::dwconv_f16::{dwconv_f16, DwWeightsF16};
 use edgelpr_kernels::dwconv_f32::{dwconv_f32, DwWeights};
 use edgelpr_kernels::epilogue_f16::testing::to_f16;
 use edgelpr_kernels::epilogue_f16::EpilogueF16;
-use edgelpr_kernels::gemm_f16::{gemm_f16, PackedBF16};
+use edgelpr_kernels::gemm_f16::{gemm_f16, gemm_f16_scratch_len, PackedBF16};
 use edgelpr_kernels::gemm_f32::{gemm_f32, PackedB};
 use edgelpr_kernels::isa_f16::HalfPath;
 use edgelpr_kernels::{Activation, ConvGeom, Epilogue, Isa, Nhwc};
@@ -43,10 +47,13 @@ fn bench_gemm(c: &mut Criterion) {
             let b = PackedBF16::from_out_in(&w, n, k, path);
             let ep = EpilogueF16::new(Some(&bias), Activation::Relu);
             let mut out = vec![f16::ZERO; m * n];
+            let scr = &mut vec![0.0; gemm_f16_scratch_len(path, k)];
             g.bench_with_input(
                 BenchmarkId::new(format!("f16_{path}"), &shape),
                 &(),
-                |bch, _| bch.iter(|| gemm_f16(path, m, black_box(&a), k, &b, &ep, &mut out, n)),
+                |bch, _| {
+                    bch.iter(|| gemm_f16(path, m, black_box(&a), k, &b, &ep, &mut out, n, scr))
+                },
             );
         }
         let isa = f32_isa();
@@ -83,6 +90,7 @@ fn bench_conv(c: &mut Criterion) {
             let cw = ConvWeightsF16::from_oihw(&w, ch, ch, 1, geom, path);
             let ep = EpilogueF16::new(Some(&bias), Activation::Relu);
             let mut out = vec![f16::ZERO; v.min_len()];
+            let mut scratch = vec![0.0; conv2d_igemm_f16_scratch_len(&cw)];
             g.bench_with_input(
                 BenchmarkId::new(format!("f16_{path}"), &shape),
                 &(),
@@ -97,6 +105,7 @@ fn bench_conv(c: &mut Criterion) {
                             &mut out,
                             v,
                             0..v.pixels(),
+                            &mut scratch,
                         )
                     })
                 },
@@ -106,6 +115,8 @@ fn bench_conv(c: &mut Criterion) {
         let cw = ConvWeights::from_oihw(&w, ch, ch, 1, geom, isa);
         let ep = Epilogue::new(Some(&bias), Activation::Relu);
         let mut out = vec![0f32; v.min_len()];
+        let (ptrs_len, rows_len) = conv2d_igemm_f32_scratch_len(isa, &cw, v);
+        let (mut ptrs, mut rows) = (vec![std::ptr::null(); ptrs_len], vec![0.0; rows_len]);
         g.bench_with_input(
             BenchmarkId::new(format!("f32_{isa}"), &shape),
             &(),
@@ -120,6 +131,8 @@ fn bench_conv(c: &mut Criterion) {
                         &mut out,
                         v,
                         0..v.pixels(),
+                        &mut ptrs,
+                        &mut rows,
                     )
                 })
             },

@@ -35,7 +35,9 @@
 //! | r18_l4_3x3      | ResNet18 | 3x3 s1, 8x8x512               | 64     | 4608 | 512 |
 
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use edgelpr_kernels::conv_igemm_f32::{conv2d_igemm_f32, ConvWeights};
+use edgelpr_kernels::conv_igemm_f32::{
+    conv2d_igemm_f32, conv2d_igemm_f32_scratch_len, ConvWeights,
+};
 use edgelpr_kernels::conv_ref::test_values;
 use edgelpr_kernels::gemm_f32::{gemm_f32, PackedB};
 use edgelpr_kernels::peak::measure_fma_peak_gflops;
@@ -118,6 +120,8 @@ fn bench_conv(c: &mut Criterion) {
         let mut out = vec![0.0f32; ov.min_len()];
         for isa in Isa::supported() {
             let cw = ConvWeights::from_oihw(&wt, oc, ic, 1, geom, isa);
+            let (ptrs_len, rows_len) = conv2d_igemm_f32_scratch_len(isa, &cw, iv);
+            let (mut ptrs, mut rows) = (vec![std::ptr::null(); ptrs_len], vec![0.0; rows_len]);
             group.bench_function(BenchmarkId::from_parameter(isa), |bch| {
                 bch.iter(|| {
                     conv2d_igemm_f32(
@@ -129,6 +133,8 @@ fn bench_conv(c: &mut Criterion) {
                         &mut out,
                         ov,
                         0..ov.pixels(),
+                        &mut ptrs,
+                        &mut rows,
                     )
                 })
             });

@@ -8,10 +8,14 @@
 //! Run: `cargo bench -p edgelpr-kernels --bench qgemm`.
 
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use edgelpr_kernels::conv_igemm_f32::{conv2d_igemm_f32, ConvWeights};
+use edgelpr_kernels::conv_igemm_f32::{
+    conv2d_igemm_f32, conv2d_igemm_f32_scratch_len, ConvWeights,
+};
 use edgelpr_kernels::conv_ref::test_values;
 use edgelpr_kernels::gemm_f32::{gemm_f32, PackedB};
-use edgelpr_kernels::qconv_igemm_u8s8::{qconv2d_igemm_u8s8, QConvWeights};
+use edgelpr_kernels::qconv_igemm_u8s8::{
+    qconv2d_igemm_scratch_len, qconv2d_igemm_u8s8, QConvWeights,
+};
 use edgelpr_kernels::qgemm_u8s8::{qgemm_u8s8, test_bytes, test_weights, QPackedB};
 use edgelpr_kernels::qpath::QPath;
 use edgelpr_kernels::requant::QRequant;
@@ -88,9 +92,10 @@ fn bench_conv3x3(c: &mut Criterion) {
     let mut out = vec![0u8; ov.min_len()];
     for path in QPath::supported() {
         let cw = QConvWeights::from_oihw(&wt, oc, ic, geom, &bias, 128, path);
+        let p = &mut vec![std::ptr::null(); qconv2d_igemm_scratch_len(&cw)];
         g.bench_with_input(BenchmarkId::new(path.name(), &name), &(), |bch, _| {
             bch.iter(|| {
-                qconv2d_igemm_u8s8(path, black_box(&x), iv, &cw, &rq, &mut out, ov, 0..h * w);
+                qconv2d_igemm_u8s8(path, black_box(&x), iv, &cw, &rq, &mut out, ov, 0..h * w, p);
                 black_box(&out);
             })
         });
@@ -100,13 +105,27 @@ fn bench_conv3x3(c: &mut Criterion) {
     let wf = test_values(oc * ic * 9, 8, 0.1);
     let cwf = ConvWeights::from_oihw(&wf, oc, ic, 1, geom, isa);
     let mut of = vec![0f32; ov.min_len()];
+    let (ptrs_len, rows_len) = conv2d_igemm_f32_scratch_len(isa, &cwf, iv);
+    let (mut ptrs, mut rows) = (vec![std::ptr::null(); ptrs_len], vec![0.0; rows_len]);
     let ep = Epilogue::none();
     g.bench_with_input(
         BenchmarkId::new(format!("f32_{isa}"), &name),
         &(),
         |bch, _| {
             bch.iter(|| {
-                conv2d_igemm_f32(isa, black_box(&xf), iv, &cwf, &ep, &mut of, ov, 0..h * w);
+                let (p, r) = (&mut ptrs, &mut rows);
+                conv2d_igemm_f32(
+                    isa,
+                    black_box(&xf),
+                    iv,
+                    &cwf,
+                    &ep,
+                    &mut of,
+                    ov,
+                    0..h * w,
+                    p,
+                    r,
+                );
                 black_box(&of);
             })
         },

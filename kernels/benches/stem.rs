@@ -13,7 +13,9 @@
 //!   ResNet18            256x256  1 -> 64  7x7 s2  relu       (BEV image, weights summed)
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use edgelpr_kernels::conv_igemm_f32::{conv2d_igemm_f32, ConvWeights};
+use edgelpr_kernels::conv_igemm_f32::{
+    conv2d_igemm_f32, conv2d_igemm_f32_scratch_len, ConvWeights,
+};
 use edgelpr_kernels::conv_ref::test_values;
 use edgelpr_kernels::conv_stem_f32::{conv_stem_f32, StemWeights};
 use edgelpr_kernels::{Activation, ConvGeom, Epilogue, Isa, Nhwc};
@@ -50,6 +52,8 @@ fn bench_stem(cr: &mut Criterion) {
         group.throughput(Throughput::Elements((2 * k * k * ic * oc * oh * ow) as u64));
         for isa in Isa::supported() {
             let igemm = ConvWeights::from_oihw(&wt, oc, ic, 1, geom, isa);
+            let (ptrs_len, rows_len) = conv2d_igemm_f32_scratch_len(isa, &igemm, iv);
+            let (mut ptrs, mut rows) = (vec![std::ptr::null(); ptrs_len], vec![0.0; rows_len]);
             let id = format!("{net}/{ic}to{oc}_k{k}s2");
             group.bench_with_input(
                 BenchmarkId::new(format!("{id}/direct"), isa),
@@ -84,6 +88,8 @@ fn bench_stem(cr: &mut Criterion) {
                             &mut out,
                             ov,
                             0..ov.pixels(),
+                            &mut ptrs,
+                            &mut rows,
                         );
                         black_box(&out);
                     })

@@ -5,7 +5,9 @@
 //! so criterion's `elem/s` reads as FLOP/s and the two kernels compare directly.
 
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use edgelpr_kernels::conv_igemm_f32::{conv2d_igemm_f32, ConvWeights};
+use edgelpr_kernels::conv_igemm_f32::{
+    conv2d_igemm_f32, conv2d_igemm_f32_scratch_len, ConvWeights,
+};
 use edgelpr_kernels::conv_ref::test_values;
 use edgelpr_kernels::conv_winograd_f32::{
     conv2d_winograd_f32, winograd_scratch_len, Variant, WinogradWeights,
@@ -54,9 +56,23 @@ fn bench(c: &mut Criterion) {
             }
             let geom = ConvGeom::square(3, 1, 1);
             let w = ConvWeights::from_oihw(&wt, oc, ic, 1, geom, isa);
+            let (ptrs_len, rows_len) = conv2d_igemm_f32_scratch_len(isa, &w, iv);
+            let (mut ptrs, mut rows) = (vec![std::ptr::null(); ptrs_len], vec![0.0; rows_len]);
             g.bench_function(BenchmarkId::new("igemm", isa), |b| {
                 b.iter(|| {
-                    conv2d_igemm_f32(isa, black_box(&x), iv, &w, &ep, &mut out, ov, 0..hw * hw)
+                    let (p, r) = (&mut ptrs, &mut rows);
+                    conv2d_igemm_f32(
+                        isa,
+                        black_box(&x),
+                        iv,
+                        &w,
+                        &ep,
+                        &mut out,
+                        ov,
+                        0..hw * hw,
+                        p,
+                        r,
+                    )
                 })
             });
         }

@@ -7,8 +7,12 @@
 //! `cargo run --release -p edgelpr-kernels --example f16_kernels [rounds]`
 //! (`EDGELPR_ISA=avx2` caps both precisions to AVX2 / F16C).
 
-use edgelpr_kernels::conv_igemm_f16::{conv2d_igemm_f16, ConvWeightsF16};
-use edgelpr_kernels::conv_igemm_f32::{conv2d_igemm_f32, ConvWeights};
+use edgelpr_kernels::conv_igemm_f16::{
+    conv2d_igemm_f16, conv2d_igemm_f16_scratch_len, ConvWeightsF16,
+};
+use edgelpr_kernels::conv_igemm_f32::{
+    conv2d_igemm_f32, conv2d_igemm_f32_scratch_len, ConvWeights,
+};
 use edgelpr_kernels::conv_ref::test_values;
 use edgelpr_kernels::conv_winograd_f32::{
     conv2d_winograd_f16, conv2d_winograd_f32, winograd_scratch_len, Variant, WinogradWeights,
@@ -17,7 +21,7 @@ use edgelpr_kernels::dwconv_f16::{dwconv_f16, DwWeightsF16};
 use edgelpr_kernels::dwconv_f32::{dwconv_f32, DwWeights};
 use edgelpr_kernels::epilogue_f16::testing::to_f16;
 use edgelpr_kernels::epilogue_f16::EpilogueF16;
-use edgelpr_kernels::gemm_f16::{gemm_f16, PackedBF16};
+use edgelpr_kernels::gemm_f16::{gemm_f16, gemm_f16_scratch_len, PackedBF16};
 use edgelpr_kernels::gemm_f32::{gemm_f32, PackedB};
 use edgelpr_kernels::isa_f16::HalfPath;
 use edgelpr_kernels::{Activation, ConvGeom, Epilogue, Isa, Nhwc};
@@ -102,12 +106,13 @@ fn main() {
         for path in paths(isa) {
             let b = PackedBF16::from_out_in(&w, n, k, path);
             let mut out = vec![f16::ZERO; m * n];
+            let mut scratch = vec![0.0; gemm_f16_scratch_len(path, k)];
             let (a, bias) = (&a, &bias);
             cands.push((
                 format!("f16_{path}"),
                 Box::new(move || {
                     let ep = EpilogueF16::new(Some(bias), Activation::Relu);
-                    gemm_f16(path, m, black_box(a), k, &b, &ep, &mut out, n)
+                    gemm_f16(path, m, black_box(a), k, &b, &ep, &mut out, n, &mut scratch)
                 }),
             ));
         }
@@ -146,6 +151,7 @@ fn main() {
         for path in paths(isa) {
             let cw = ConvWeightsF16::from_oihw(&w, oc, ic, 1, geom, path);
             let mut out = vec![f16::ZERO; ov.min_len()];
+            let mut scratch = vec![0.0; conv2d_igemm_f16_scratch_len(&cw)];
             let (x, bias) = (&x, &bias);
             cands.push((
                 format!("f16_{path} igemm"),
@@ -160,6 +166,7 @@ fn main() {
                         &mut out,
                         ov,
                         0..ov.pixels(),
+                        &mut scratch,
                     )
                 }),
             ));
@@ -200,6 +207,8 @@ fn main() {
         }
         let cw = ConvWeights::from_oihw(&w, oc, ic, 1, geom, isa);
         let mut out = vec![0f32; ov.min_len()];
+        let (ptrs_len, rows_len) = conv2d_igemm_f32_scratch_len(isa, &cw, iv);
+        let (mut ptrs, mut rows) = (vec![std::ptr::null(); ptrs_len], vec![0.0; rows_len]);
         let (x32, bias) = (&x32, &bias);
         cands.push((
             format!("f32_{isa} igemm"),
@@ -214,6 +223,8 @@ fn main() {
                     &mut out,
                     ov,
                     0..ov.pixels(),
+                    &mut ptrs,
+                    &mut rows,
                 )
             }),
         ));

@@ -6,8 +6,8 @@
 //! (`k = tap * icg + ic`), in f16 panels for the plan's [`HalfPath`].
 //!
 //! For each tile of `MR` output pixels the kernel gathers the tile's A rows (`MR x K`,
-//! one `icg` run per tap, a zero run where the tap falls in the padding) into a
-//! per-call buffer, then sweeps every panel of output channels over it, so the gather
+//! one `icg` run per tap, a zero run where the tap falls in the padding) into the
+//! caller's scratch (the kernel allocates nothing), then sweeps every panel of output channels over it, so the gather
 //! (and widening) is paid once per pixel tile, not once per panel. The f32-compute
 //! paths widen while gathering and run the f32 convolution's tile driver and
 //! microkernels with f16 panels (`gemm_f32::run_tiles`, L2 panel blocking, 14x32 /
@@ -90,8 +90,9 @@ impl ConvWeightsF16 {
 /// `out = f16(epilogue(conv(input, w)))`.
 ///
 /// `out` starts at the first pixel of the range (element `pixels.start * out_view.stride`
-/// of the full output); the epilogue's residual is indexed the same way. Allocates one
-/// `MR x K` gather buffer per call.
+/// of the full output); the epilogue's residual is indexed the same way. `scratch` holds
+/// the `MR x K` gather buffer (and its widened copy on the f32-compute paths): at least
+/// [`conv2d_igemm_f16_scratch_len`] values, contents ignored.
 pub fn conv2d_igemm_f16(
     path: HalfPath,
     input: &[f16],
@@ -101,6 +102,7 @@ pub fn conv2d_igemm_f16(
     out: &mut [f16],
     out_view: Nhwc,
     pixels: Range<usize>,
+    scratch: &mut [f32],
 ) {
     let g = w.geom;
     let (oh, ow) = g
@@ -128,6 +130,13 @@ pub fn conv2d_igemm_f16(
     let icg = w.icg;
     let taps = g.kh * g.kw;
     let kk = taps * icg;
+    assert!(
+        scratch.len() >= conv2d_igemm_f16_scratch_len(w),
+        "conv_f16 scratch too short"
+    );
+    let tile = PackedBF16::mr_for(path) * kk;
+    let (halves, widened) = scratch.split_at_mut(tile.div_ceil(2));
+    let a16 = &mut bytemuck::cast_slice_mut::<f32, f16>(halves)[..tile];
     // Hands output pixel `q`'s A row (`K` values, tap-major) to `put` in runs:
     // `put(offset in the row, Some(input values))`, or `(offset, None)` for one tap in
     // the padding. With a dense input (pixel stride == channels, so one group) and no
@@ -173,7 +182,6 @@ pub fn conv2d_igemm_f16(
         #[cfg(target_arch = "x86_64")]
         {
             let mr = PackedBF16::mr_for(path);
-            let mut a16 = vec![f16::ZERO; mr * kk];
             let mut i = 0;
             while i < npix {
                 let rows = (npix - i).min(mr);
@@ -209,11 +217,10 @@ pub fn conv2d_igemm_f16(
         }
         return;
     };
-    let mr = family.mr();
+    debug_assert_eq!(family.mr() * kk, tile);
     // Gathered in f16 (plain copies), then the whole tile widened in one call: per-run
     // conversion calls cost more than the conversion itself for the 3-channel stems.
-    let mut a16 = vec![f16::ZERO; mr * kk];
-    let mut a32 = vec![0f32; mr * kk];
+    let a32 = &mut widened[..tile];
     let mut ptrs = [std::ptr::null::<f32>(); MAX_MR];
     for (gi, packed) in w.packed.iter().enumerate() {
         let og = out_all.shifted(gi * w.ocg);
@@ -252,6 +259,18 @@ pub fn conv2d_igemm_f16(
             )
         };
     }
+}
+
+/// The f32 scratch [`conv2d_igemm_f16`] needs for weights `w`: one `MR x K` tile of
+/// gathered halves, plus its widened f32 copy on the f32-compute paths.
+pub fn conv2d_igemm_f16_scratch_len(w: &ConvWeightsF16) -> usize {
+    let tile = PackedBF16::mr_for(w.path) * w.geom.kh * w.geom.kw * w.icg;
+    tile.div_ceil(2)
+        + if family_for(w.path).is_some() {
+            tile
+        } else {
+            0
+        }
 }
 
 /// Scalar reference: widens the input and residual, rounds the weights to half (as
@@ -371,6 +390,8 @@ mod tests {
                 for path in HalfPath::supported() {
                     let cw = ConvWeightsF16::from_oihw(&wt, oc, ic, groups, geom, path);
                     let mut got = vec![fill; ov.min_len()];
+                    // Junk scratch of the size asked for: the kernel must overwrite it.
+                    let mut scratch = vec![f32::NAN; conv2d_igemm_f16_scratch_len(&cw)];
                     // Three ranges, as three threads would run them.
                     let total = ov.pixels();
                     let cuts = [0, total / 3, total * 2 / 3 + 1, total];
@@ -387,7 +408,8 @@ mod tests {
                             residual: ep.residual.map(|(r, rs)| (&r[lo * rs..], rs)),
                             ..ep
                         };
-                        conv2d_igemm_f16(path, &x, iv, &cw, &part_ep, part, ov, lo..hi);
+                        let scr = &mut scratch;
+                        conv2d_igemm_f16(path, &x, iv, &cw, &part_ep, part, ov, lo..hi, scr);
                         rest = tail;
                         done = hi;
                     }

@@ -10,6 +10,9 @@
 //! indirection idea, computed per tile instead of stored, once for all the output
 //! channels of the tile). The microkernels are the GEMM's ([`crate::ukernel_f32`]), with
 //! one tap per kernel position; the epilogue is fused.
+//!
+//! The kernel allocates nothing: the caller passes the row-pointer slots and the
+//! merged-row copies (see below) as scratch, sized by [`conv2d_igemm_f32_scratch_len`].
 
 use crate::gemm_f32::{run_tiles, tile_out, PackedB};
 use crate::ukernel_f32::Family;
@@ -72,11 +75,33 @@ impl ConvWeights {
     }
 }
 
+/// The scratch [`conv2d_igemm_f32`] needs for weights `w` on `isa` over inputs laid out
+/// as `in_view`: `(row-pointer slots, f32 values)` (the values are for merged kernel
+/// rows that cross the padding; 0 when rows are not merged).
+pub fn conv2d_igemm_f32_scratch_len(isa: Isa, w: &ConvWeights, in_view: Nhwc) -> (usize, usize) {
+    let nr = w.packed.first().map_or(PackedB::nr_for(isa), |p| p.nr);
+    let mr = Family::for_panels(isa, nr).mr();
+    let g = w.geom;
+    if merges_rows(w, in_view) {
+        (g.kh * mr, mr * g.kh * g.kw * w.icg)
+    } else {
+        (g.kh * g.kw * mr, 0)
+    }
+}
+
+/// Whether the `kw` taps of a kernel row run as one (see `conv2d_igemm_f32_panels`).
+fn merges_rows(w: &ConvWeights, in_view: Nhwc) -> bool {
+    let g = w.geom;
+    g.dw == 1 && g.kw > 1 && in_view.stride == w.icg && w.groups == 1 && w.icg < 32
+}
+
 /// Computes output pixels `pixels` (flattened over `n * oh * ow`) of
 /// `out = epilogue(conv(input, w))`.
 ///
 /// `out` starts at the first pixel of the range (element `pixels.start * out_view.stride`
-/// of the full output); the epilogue's residual is indexed the same way.
+/// of the full output); the epilogue's residual is indexed the same way. `ptrs` and
+/// `rows` are scratch of at least [`conv2d_igemm_f32_scratch_len`] elements (contents
+/// ignored and overwritten).
 pub fn conv2d_igemm_f32(
     isa: Isa,
     input: &[f32],
@@ -86,6 +111,8 @@ pub fn conv2d_igemm_f32(
     out: &mut [f32],
     out_view: Nhwc,
     pixels: Range<usize>,
+    ptrs: &mut [*const f32],
+    rows: &mut [f32],
 ) {
     let panels = w.packed.first().map_or(0, |p| p.panels());
     // SAFETY: `out` is a unique borrow; its length is checked inside.
@@ -101,13 +128,16 @@ pub fn conv2d_igemm_f32(
             out_view,
             pixels,
             0..panels,
+            ptrs,
+            rows,
         )
     }
 }
 
 /// [`conv2d_igemm_f32`] for the output channels of panels `panels` of every group only
 /// (channels `g * ocg + panels.start * nr ..`), through a raw output pointer, so that
-/// threads can compute disjoint channel blocks of the same pixels.
+/// threads can compute disjoint channel blocks of the same pixels (each with its own
+/// scratch).
 ///
 /// # Safety
 /// `out` is valid for reads and writes of `out_len` values; while this runs, no other
@@ -123,6 +153,8 @@ pub unsafe fn conv2d_igemm_f32_panels(
     out_view: Nhwc,
     pixels: Range<usize>,
     panels: Range<usize>,
+    ptrs: &mut [*const f32],
+    scratch: &mut [f32],
 ) {
     let g = w.geom;
     let (oh, ow) = g
@@ -164,16 +196,23 @@ pub unsafe fn conv2d_igemm_f32_panels(
     // padding get a copy of the window with zeros, in `scratch`. Only for few input
     // channels, where the per-tap pointer reloads dominate (measured: the 7x7x3 stem
     // 43 -> 127 GFLOP/s on AVX-512; no gain at 64+ channels, which pay the copies).
-    let merge = g.dw == 1 && g.kw > 1 && in_view.stride == icg && w.groups == 1 && icg < 32;
+    let merge = merges_rows(w, in_view);
     let (taps, kc) = if merge {
         (g.kh, g.kw * icg)
     } else {
         (g.kh * g.kw, icg)
     };
     // One pointer per (tap, tile row): computed once per row tile, reused by every
-    // panel. Allocated once per call, not per tile.
-    let mut ptrs = vec![zero; taps * mr];
-    let mut scratch = vec![0.0f32; if merge { mr * g.kh * kc } else { 0 }];
+    // panel; the caller's scratch (`conv2d_igemm_f32_scratch_len`).
+    let (want_ptrs, want_rows) = conv2d_igemm_f32_scratch_len(isa, w, in_view);
+    debug_assert_eq!(want_ptrs, taps * mr);
+    assert!(
+        ptrs.len() >= want_ptrs && scratch.len() >= want_rows,
+        "conv scratch too short"
+    );
+    let ptrs = &mut ptrs[..want_ptrs];
+    ptrs.fill(zero);
+    let scratch = &mut scratch[..want_rows];
     for (gi, packed) in w.packed.iter().enumerate() {
         assert!(packed.nr == nr && packed.k == taps * kc && packed.n == w.ocg);
         assert_eq!(
@@ -241,7 +280,7 @@ pub unsafe fn conv2d_igemm_f32_panels(
                     taps,
                     kc,
                     &og,
-                    &mut ptrs,
+                    ptrs,
                     panels.clone(),
                     fill,
                 )
@@ -271,7 +310,7 @@ pub unsafe fn conv2d_igemm_f32_panels(
                     taps,
                     kc,
                     &og,
-                    &mut ptrs,
+                    ptrs,
                     panels.clone(),
                     fill,
                 )
@@ -360,6 +399,7 @@ mod tests {
         for isa in Isa::supported() {
             let cw = ConvWeights::from_oihw(&wt, oc, ic, groups, geom, isa);
             assert_eq!(cw.oc(), oc);
+            let mut scratch = scratch_for(isa, &cw, iv);
             for cuts in &splits {
                 let mut got = vec![0.25; ov.min_len()];
                 for win in cuts.windows(2) {
@@ -369,7 +409,8 @@ mod tests {
                         ..ep
                     };
                     let out = &mut got[lo * out_stride..];
-                    conv2d_igemm_f32(isa, &x, iv, &cw, &ep_part, out, ov, lo..hi);
+                    let (p, r) = &mut scratch;
+                    conv2d_igemm_f32(isa, &x, iv, &cw, &ep_part, out, ov, lo..hi, p, r);
                 }
                 let e = max_rel_err(&got, &want);
                 assert!(
@@ -382,7 +423,8 @@ mod tests {
             // Channel blocks: one panel at a time over two pixel halves, written
             // through the raw entry point, must equal the whole call bit for bit.
             let mut whole = vec![0.25; ov.min_len()];
-            conv2d_igemm_f32(isa, &x, iv, &cw, &ep, &mut whole, ov, 0..total);
+            let (p, r) = &mut scratch;
+            conv2d_igemm_f32(isa, &x, iv, &cw, &ep, &mut whole, ov, 0..total, p, r);
             let mut got = vec![0.25; ov.min_len()];
             let panels = cw.packed[0].panels();
             for (lo, hi) in [(0, total / 2), (total / 2, total)] {
@@ -405,6 +447,8 @@ mod tests {
                             ov,
                             lo..hi,
                             p..p + 1,
+                            &mut scratch.0,
+                            &mut scratch.1,
                         )
                     };
                 }
@@ -489,7 +533,52 @@ mod tests {
         let x = vec![1.0; iv.min_len()];
         for isa in Isa::supported() {
             let mut out: Vec<f32> = vec![];
-            conv2d_igemm_f32(isa, &x, iv, &cw, &Epilogue::none(), &mut out, ov, 5..5);
+            let (p, r) = &mut scratch_for(isa, &cw, iv);
+            conv2d_igemm_f32(
+                isa,
+                &x,
+                iv,
+                &cw,
+                &Epilogue::none(),
+                &mut out,
+                ov,
+                5..5,
+                p,
+                r,
+            );
         }
+    }
+
+    /// Scratch too short for the weights is refused, not overrun.
+    #[test]
+    #[should_panic(expected = "conv scratch too short")]
+    fn short_scratch_is_refused() {
+        let geom = ConvGeom::square(3, 1, 1);
+        let iv = Nhwc::dense(1, 4, 4, 2);
+        let ov = Nhwc::dense(1, 4, 4, 3);
+        let cw = ConvWeights::from_oihw(&[1.0; 54], 3, 2, 1, geom, Isa::Scalar);
+        let x = vec![1.0; iv.min_len()];
+        let (mut p, mut r) = scratch_for(Isa::Scalar, &cw, iv);
+        p.pop();
+        let mut out = vec![0.0; ov.min_len()];
+        let ep = Epilogue::none();
+        conv2d_igemm_f32(
+            Isa::Scalar,
+            &x,
+            iv,
+            &cw,
+            &ep,
+            &mut out,
+            ov,
+            0..16,
+            &mut p,
+            &mut r,
+        );
+    }
+
+    /// Scratch of the size the kernel asks for, filled with junk it must not depend on.
+    fn scratch_for(isa: Isa, cw: &ConvWeights, iv: Nhwc) -> (Vec<*const f32>, Vec<f32>) {
+        let (p, r) = conv2d_igemm_f32_scratch_len(isa, cw, iv);
+        (vec![std::ptr::null(); p], vec![f32::NAN; r])
     }
 }

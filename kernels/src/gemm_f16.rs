@@ -376,7 +376,8 @@ pub(crate) unsafe fn row_block_fp16(
 /// like C with its own stride. `b` must have been packed for `path`.
 ///
 /// The f32-compute paths widen each tile of `MR` A rows once into an `MR * k` f32
-/// buffer (allocated once per call) that every panel of the block reuses.
+/// buffer that every panel of the block reuses: `scratch`, the caller's, at least
+/// [`gemm_f16_scratch_len`] values (contents ignored), so the kernel allocates nothing.
 pub fn gemm_f16(
     path: HalfPath,
     m: usize,
@@ -386,8 +387,15 @@ pub fn gemm_f16(
     ep: &EpilogueF16,
     c: &mut [f16],
     ldc: usize,
+    scratch: &mut [f32],
 ) {
-    gemm_f16_kc(path, m, a, lda, b, ep, c, ldc, KC_F16)
+    gemm_f16_kc(path, m, a, lda, b, ep, c, ldc, KC_F16, scratch)
+}
+
+/// The f32 scratch [`gemm_f16`] needs on `path` for a reduction of `k`: one widened
+/// tile of A (none on the native f16 path, which reads A in place).
+pub fn gemm_f16_scratch_len(path: HalfPath, k: usize) -> usize {
+    family_for(path).map_or(0, |f| f.mr() * k)
 }
 
 /// [`gemm_f16`] with an explicit half-accumulation chunk for the native path (the
@@ -403,6 +411,7 @@ pub fn gemm_f16_kc(
     c: &mut [f16],
     ldc: usize,
     kc: usize,
+    scratch: &mut [f32],
 ) {
     let (k, n) = (b.k, b.n);
     assert!(lda >= k && ldc >= n, "gemm_f16: stride too small");
@@ -439,7 +448,8 @@ pub fn gemm_f16_kc(
         return;
     };
     let mr = family.mr();
-    let mut abuf = vec![0f32; mr * k];
+    assert!(scratch.len() >= mr * k, "gemm_f16 scratch too short");
+    let abuf = &mut scratch[..mr * k];
     let mut ptrs = [std::ptr::null::<f32>(); MAX_MR];
     // SAFETY: `family` runs on this CPU (the path was asserted supported) and matches
     // the packing's panel width; `fill` points row `r` at `k` widened values of
@@ -509,6 +519,30 @@ mod tests {
     use crate::epilogue_f16::testing::{rel_err_f16, to_f16};
     use crate::Activation;
 
+    /// Scratch of the size the kernel asks for, filled with junk it must overwrite.
+    fn scratch(path: HalfPath, k: usize) -> Vec<f32> {
+        vec![f32::NAN; gemm_f16_scratch_len(path, k)]
+    }
+
+    /// Scratch too short for the reduction is refused, not overrun.
+    #[test]
+    fn short_scratch_is_refused() {
+        for path in HalfPath::supported() {
+            let need = gemm_f16_scratch_len(path, 9);
+            if need == 0 {
+                continue;
+            }
+            let packed = PackedBF16::pack_with(9, 5, path, |kk, j| (kk + j) as f32);
+            let (a, mut c) = (vec![f16::ONE; 4 * 9], vec![f16::ZERO; 4 * 5]);
+            let r = std::panic::catch_unwind(move || {
+                let ep = EpilogueF16::none();
+                let short = &mut vec![0.0; need - 1];
+                gemm_f16(path, 4, &a, 9, &packed, &ep, &mut c, 5, short)
+            });
+            assert!(r.is_err(), "{path}");
+        }
+    }
+
     const ACTS: [Activation; 4] = [
         Activation::None,
         Activation::Relu,
@@ -565,7 +599,17 @@ mod tests {
         for path in HalfPath::supported() {
             let packed = PackedBF16::pack_with(k, n, path, |kk, j| b[kk * n + j]);
             let mut got = vec![fill; m * ldc];
-            gemm_f16(path, m, &a, lda, &packed, &ep, &mut got, ldc);
+            gemm_f16(
+                path,
+                m,
+                &a,
+                lda,
+                &packed,
+                &ep,
+                &mut got,
+                ldc,
+                &mut scratch(path, k),
+            );
             let e = rel_err_f16(&got, &want);
             assert!(
                 e <= bound(path, k),
@@ -646,16 +690,17 @@ mod tests {
                 residual: Some((&res, n)),
             };
             let mut whole = vec![f16::ZERO; m * n];
-            gemm_f16(path, m, &a, k, &packed, &ep, &mut whole, n);
+            let scr = &mut scratch(path, k);
+            gemm_f16(path, m, &a, k, &packed, &ep, &mut whole, n, scr);
             let mut split = vec![f16::ZERO; m * n];
             let mid = 13;
             let (lo, hi) = split.split_at_mut(mid * n);
-            gemm_f16(path, mid, &a, k, &packed, &ep, lo, n);
+            gemm_f16(path, mid, &a, k, &packed, &ep, lo, n, scr);
             let ep_hi = EpilogueF16 {
                 residual: Some((&res[mid * n..], n)),
                 ..ep
             };
-            gemm_f16(path, m - mid, &a[mid * k..], k, &packed, &ep_hi, hi, n);
+            gemm_f16(path, m - mid, &a[mid * k..], k, &packed, &ep_hi, hi, n, scr);
             assert_eq!(whole, split, "{path}");
         }
     }
@@ -688,7 +733,8 @@ mod tests {
                 };
                 for kc in [8usize, 16, 32, 64, 128, 256, 4608] {
                     let mut got = vec![f16::ZERO; m * n];
-                    gemm_f16_kc(path, m, &a, k, &packed, &ep, &mut got, n, kc);
+                    let scr = &mut scratch(path, k);
+                    gemm_f16_kc(path, m, &a, k, &packed, &ep, &mut got, n, kc, scr);
                     line += &format!(" kc{kc}={:.1e}", rel_err_f16(&got, &want));
                 }
             }

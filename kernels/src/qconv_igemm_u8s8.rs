@@ -7,8 +7,9 @@
 //! [`QPackedB`] with one K segment per tap (`seg_k = in_ch`, tap-major), so each tap's A
 //! row is simply the input pixel under it. No im2col buffer: for each tile of
 //! [`QMR`] output pixels the kernel builds the `taps x QMR` row pointers (the
-//! indirection XNNPACK stores, here computed per tile into one buffer allocated per
-//! call), then runs the GEMM microkernels of `qgemm_u8s8` over every column panel.
+//! indirection XNNPACK stores, here computed per tile into the caller's scratch, sized
+//! by [`qconv2d_igemm_scratch_len`]: the kernel allocates nothing), then runs the GEMM
+//! microkernels of `qgemm_u8s8` over every column panel.
 //!
 //! Padding: a tap that falls outside the image points at a row filled with the input
 //! zero point, which contributes `(a_zp - a_zp) * w = 0` once the packed bias has folded
@@ -75,10 +76,16 @@ impl QConvWeights {
     }
 }
 
+/// Row-pointer slots [`qconv2d_igemm_u8s8`] needs as scratch for weights `w`.
+pub fn qconv2d_igemm_scratch_len(w: &QConvWeights) -> usize {
+    w.geom.kh * w.geom.kw * QMR
+}
+
 /// Computes output pixels `pixels` of `out = requant(conv(input - a_zp, w) + bias)`.
 ///
 /// `out` starts at the first pixel of the range (element `pixels.start *
-/// out_view.stride` of the full output).
+/// out_view.stride` of the full output). `ptrs` is scratch of at least
+/// [`qconv2d_igemm_scratch_len`] slots (contents ignored and overwritten).
 pub fn qconv2d_igemm_u8s8(
     path: QPath,
     input: &[u8],
@@ -88,6 +95,7 @@ pub fn qconv2d_igemm_u8s8(
     out: &mut [u8],
     out_view: Nhwc,
     pixels: Range<usize>,
+    ptrs: &mut [*const u8],
 ) {
     path.assert_supported();
     let g = w.geom;
@@ -119,7 +127,9 @@ pub fn qconv2d_igemm_u8s8(
     }
     let taps = g.kh * g.kw;
     let pad = w.pad_row.as_ptr();
-    let mut ptrs = vec![pad; taps * QMR];
+    assert!(ptrs.len() >= taps * QMR, "qconv scratch too short");
+    let ptrs = &mut ptrs[..taps * QMR];
+    ptrs.fill(pad);
     let mut i = 0;
     while i < npix {
         let rows = (npix - i).min(QMR);
@@ -156,7 +166,7 @@ pub fn qconv2d_igemm_u8s8(
                 path,
                 &w.packed,
                 rq,
-                &ptrs,
+                ptrs,
                 rows,
                 out.as_mut_ptr().add(i * out_view.stride),
                 out_view.stride,
@@ -297,8 +307,9 @@ mod tests {
                     let mid = total / 2 + 1;
                     let mid = mid.min(total);
                     let (lo_half, hi_half) = got.split_at_mut((mid * ov.stride).min(ov.min_len()));
-                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, lo_half, ov, 0..mid);
-                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, hi_half, ov, mid..total);
+                    let p = &mut scratch_for(&cw);
+                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, lo_half, ov, 0..mid, p);
+                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, hi_half, ov, mid..total, p);
                     assert_eq!(
                         got,
                         want,
@@ -330,10 +341,31 @@ mod tests {
                 for path in QPath::supported() {
                     let cw = QConvWeights::from_oihw(&wt, oc, ic, geom, &bias, a_zp, path);
                     let mut got = vec![0u8; ov.min_len()];
-                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, &mut got, ov, 0..ov.pixels());
+                    let p = &mut scratch_for(&cw);
+                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, &mut got, ov, 0..ov.pixels(), p);
                     assert_eq!(got, want, "a_zp {a_zp} x {xv} w {wv} path {path}");
                 }
             }
         }
+    }
+
+    /// Scratch of the size the kernel asks for (null slots: it must not read them).
+    pub(crate) fn scratch_for(w: &QConvWeights) -> Vec<*const u8> {
+        vec![std::ptr::null(); qconv2d_igemm_scratch_len(w)]
+    }
+
+    /// Scratch too short for the weights is refused, not overrun.
+    #[test]
+    #[should_panic(expected = "qconv scratch too short")]
+    fn short_scratch_is_refused() {
+        let geom = ConvGeom::square(3, 1, 1);
+        let (iv, ov) = (Nhwc::dense(1, 4, 4, 2), Nhwc::dense(1, 4, 4, 3));
+        let (wt, bias) = (vec![1i8; 54], vec![0i32; 3]);
+        let cw = QConvWeights::from_oihw(&wt, 3, 2, geom, &bias, 0, QPath::Scalar);
+        let rq = QRequant::new(&[0.01; 3], 0, 0, 255);
+        let mut p = scratch_for(&cw);
+        p.pop();
+        let (x, mut out) = (vec![1u8; iv.min_len()], vec![0u8; ov.min_len()]);
+        qconv2d_igemm_u8s8(QPath::Scalar, &x, iv, &cw, &rq, &mut out, ov, 0..16, &mut p);
     }
 }

@@ -240,7 +240,9 @@ unsafe fn stem_avx512<const NB: usize>(
 
 #[cfg(test)]
 mod tests {
-    use crate::qconv_igemm_u8s8::{qconv2d_igemm_u8s8, qconv2d_u8s8_ref, QConvWeights};
+    use crate::qconv_igemm_u8s8::{
+        qconv2d_igemm_scratch_len, qconv2d_igemm_u8s8, qconv2d_u8s8_ref, QConvWeights,
+    };
     use crate::qgemm_u8s8::{test_bytes, test_weights};
     use crate::qpath::QPath;
     use crate::requant::QRequant;
@@ -309,8 +311,9 @@ mod tests {
                     let total = ov.pixels();
                     let mid = (total / 2).max(1).min(total);
                     let (a, b) = got.split_at_mut((mid * ov.stride).min(ov.min_len()));
-                    qconv2d_igemm_u8s8(path, &x, iv, &w, &rq, a, ov, 0..mid);
-                    qconv2d_igemm_u8s8(path, &x, iv, &w, &rq, b, ov, mid..total);
+                    let mut ptrs = vec![std::ptr::null(); qconv2d_igemm_scratch_len(&w)];
+                    qconv2d_igemm_u8s8(path, &x, iv, &w, &rq, a, ov, 0..mid, &mut ptrs);
+                    qconv2d_igemm_u8s8(path, &x, iv, &w, &rq, b, ov, mid..total, &mut ptrs);
                     assert_eq!(
                         got,
                         want,

@@ -55,7 +55,9 @@ pub fn qmaxpool_u8(input: &[u8], in_view: Nhwc, geom: ConvGeom, out: &mut [u8], 
 /// `out[b][ch] = requant(sum over pixels (x - in_zp))` with the per-tensor multiplier
 /// `mult = in_scale / (h * w * out_scale)`; `out` is `n x c`, row stride `ldo`.
 ///
-/// Sums are i32 (exact up to 8.4M pixels per image); rounding is [`requantize_ref`].
+/// Sums are i32 (exact up to 8.4M pixels per image), kept in the caller's scratch
+/// `sums` (at least `c` values; contents ignored): the kernel allocates nothing.
+/// Rounding is [`requantize_ref`].
 pub fn qglobal_avgpool_u8(
     input: &[u8],
     in_view: Nhwc,
@@ -64,13 +66,15 @@ pub fn qglobal_avgpool_u8(
     (out_zp, qmin, qmax): (u8, u8, u8),
     out: &mut [u8],
     ldo: usize,
+    sums: &mut [i32],
 ) {
     in_view.check(input.len(), "qglobal_avgpool input");
     let c = in_view.c;
     let hw = in_view.h * in_view.w;
     assert!(ldo >= c && out.len() >= in_view.n.saturating_sub(1) * ldo + c);
     assert!(mult.is_finite() && qmin <= qmax);
-    let mut sum = vec![0i32; c];
+    assert!(sums.len() >= c, "qglobal_avgpool scratch too short");
+    let sum = &mut sums[..c];
     let corr = (hw as i32).wrapping_mul(in_zp as i32);
     for b in 0..in_view.n {
         sum.fill(0);
@@ -80,7 +84,7 @@ pub fn qglobal_avgpool_u8(
                 *s = s.wrapping_add(x as i32);
             }
         }
-        for (o, &s) in out[b * ldo..b * ldo + c].iter_mut().zip(&sum) {
+        for (o, &s) in out[b * ldo..b * ldo + c].iter_mut().zip(&*sum) {
             *o = requantize_ref(s.wrapping_sub(corr), mult, out_zp as i32, qmin, qmax);
         }
     }
@@ -145,7 +149,9 @@ mod tests {
             let (in_scale, out_scale, out_zp) = (0.1f32, 0.05f32, 60u8);
             let mult = in_scale / ((h * w) as f32 * out_scale);
             let mut out = vec![0u8; (n - 1) * 21 + c];
-            qglobal_avgpool_u8(&x, iv, zp, mult, (out_zp, 0, 255), &mut out, 21);
+            // Junk scratch, longer than needed: the kernel must reset its sums.
+            let sums = &mut vec![i32::MIN; c + 3];
+            qglobal_avgpool_u8(&x, iv, zp, mult, (out_zp, 0, 255), &mut out, 21, sums);
             for b in 0..n {
                 for ch in 0..c {
                     let s: i32 = (0..h * w)
