@@ -8,6 +8,7 @@ use crate::models::{self, Family};
 use crate::passes::{self, PassReport};
 use crate::plan::{build_plan, build_qplan, Plan, PlanOptions};
 use crate::quant::QuantModel;
+use crate::spin::SpinPool;
 use edgelpr_kernels::{Isa, Nhwc};
 use edgelpr_weights::quant_format::{QuantTables, PREFIX as QUANT_PREFIX};
 use edgelpr_weights::{KeyMap, WeightFile};
@@ -328,8 +329,10 @@ pub struct Descriptors {
 pub struct Engine {
     /// One executor per shard; a single one unless the batch is micro-batched.
     shards: Vec<Executor>,
-    /// Runs the shards side by side (micro-batched engines on several threads).
-    pool: Option<rayon::ThreadPool>,
+    /// Runs the shards side by side (micro-batched engines on several threads; shard
+    /// `i` is task `i`): a spin pool, as inside an executor, which allocates nothing per
+    /// run.
+    pool: Option<SpinPool>,
     /// Images per [`Engine::run`].
     batch: usize,
     /// Descriptor dimension.
@@ -340,12 +343,40 @@ pub struct Engine {
     l2: Vec<f32>,
 }
 
-/// One shard's part of a micro-batched run: its executor, its images, and its rows of
-/// the raw and L2-normalised descriptors.
-type ShardWork<'a> = (
-    (&'a mut Executor, &'a [f32]),
-    (&'a mut [f32], &'a mut [f32]),
-);
+/// Pointers the tasks of one micro-batched run share: the shard executors and the
+/// engine's raw and L2-normalised descriptor rows. Task `i` alone uses shard `i` and
+/// its images' rows (see `Engine::run_timed`).
+#[derive(Clone, Copy)]
+struct ShardPtrs(*mut Executor, *mut f32, *mut f32);
+// SAFETY: only dereferenced by the tasks of one run, each on its own shard and rows.
+unsafe impl Send for ShardPtrs {}
+// SAFETY: as above.
+unsafe impl Sync for ShardPtrs {}
+
+impl ShardPtrs {
+    /// Shard `i` and rows `imgs` (`d` values each) of the raw and L2 descriptors.
+    ///
+    /// # Safety
+    /// Shard `i` exists, `imgs` lies inside the batch the descriptor vectors hold, all
+    /// three outlive the borrows, and nothing else uses shard `i` or those rows while
+    /// the borrows live.
+    unsafe fn take<'a>(
+        self,
+        i: usize,
+        imgs: std::ops::Range<usize>,
+        d: usize,
+    ) -> (&'a mut Executor, &'a mut [f32], &'a mut [f32]) {
+        let (at, len) = (imgs.start * d, imgs.len() * d);
+        // SAFETY: guaranteed by the caller.
+        unsafe {
+            (
+                &mut *self.0.add(i),
+                std::slice::from_raw_parts_mut(self.1.add(at), len),
+                std::slice::from_raw_parts_mut(self.2.add(at), len),
+            )
+        }
+    }
+}
 
 /// Whether a batched run goes image by image: networks built of depthwise-separable
 /// blocks (ShuffleNetV2, MobileNetV3) are bound by activation traffic, and one image's
@@ -413,10 +444,7 @@ impl Engine {
                 .collect::<Result<Vec<_>>>()?;
             let pool = if n > 1 {
                 Some(
-                    rayon::ThreadPoolBuilder::new()
-                        .num_threads(n)
-                        .thread_name(|i| format!("edgelpr-shard-{i}"))
-                        .build()
+                    SpinPool::new(n)
                         .map_err(|e| Error::input(format!("cannot start {n} threads: {e}")))?,
                 )
             } else {
@@ -462,6 +490,12 @@ impl Engine {
     /// Activation memory of all executors, bytes.
     pub fn arena_bytes(&self) -> usize {
         self.shards.iter().map(|e| e.plan().arena_bytes()).sum()
+    }
+
+    /// Kernel scratch of all executors' threads, bytes (allocated with the engine,
+    /// besides the arenas; see [`Executor::workspace_bytes`]).
+    pub fn workspace_bytes(&self) -> usize {
+        self.shards.iter().map(Executor::workspace_bytes).sum()
     }
 
     /// Runs on an NCHW input (`batch x in_channels x height x width`).
@@ -526,30 +560,40 @@ impl Engine {
                 times,
             );
         };
-        // The first shard records the step times, if asked.
+        // The first shard records the step times, if asked; the first error wins.
         let times = std::sync::Mutex::new(times);
-        let work = |(i, ((ex, x), (raw, l2))): (usize, ShardWork)| {
-            if i == 0 {
-                let mut t = times
-                    .lock()
-                    .map_err(|_| Error::input("profiling lock poisoned"))?;
-                shard(ex, x, raw, l2, t.as_deref_mut())
+        let failed: std::sync::Mutex<Option<Error>> = std::sync::Mutex::new(None);
+        let n = self.shards.len();
+        let ptrs = ShardPtrs(
+            self.shards.as_mut_ptr(),
+            self.raw.as_mut_ptr(),
+            self.l2.as_mut_ptr(),
+        );
+        let work = |i: usize, _thread: usize| {
+            let imgs = (i * per).min(self.batch)..((i + 1) * per).min(self.batch);
+            // SAFETY: the pool runs each task index `i < n` once, and the shards' image
+            // ranges are disjoint and inside the batch, so shard `i` and these rows are
+            // this task's alone while it runs.
+            let (ex, raw, l2) = unsafe { ptrs.take(i, imgs.clone(), d) };
+            let x = &input_nchw[imgs.start * img..imgs.end * img];
+            let r = if i == 0 {
+                match times.lock() {
+                    Ok(mut t) => shard(ex, x, raw, l2, t.as_deref_mut()),
+                    Err(_) => Err(Error::input("profiling lock poisoned")),
+                }
             } else {
                 shard(ex, x, raw, l2, None)
+            };
+            if let (Err(e), Ok(mut f)) = (r, failed.lock()) {
+                f.get_or_insert(e);
             }
         };
-        use rayon::prelude::*;
-        let parts = self
-            .shards
-            .par_iter_mut()
-            .zip(input_nchw.par_chunks(per * img))
-            .zip(
-                self.raw
-                    .par_chunks_mut(per * d)
-                    .zip(self.l2.par_chunks_mut(per * d)),
-            )
-            .enumerate();
-        pool.install(|| parts.try_for_each(work))
+        pool.session(|| pool.run_on(n, &work));
+        match failed.into_inner() {
+            Ok(None) => Ok(()),
+            Ok(Some(e)) => Err(e),
+            Err(_) => Err(Error::input("shard error lock poisoned")),
+        }
     }
 
     /// Runs once, returning each plan step's wall time in seconds (see
