@@ -35,6 +35,8 @@ pub struct Measurement {
     pub gmacs: f64,
     /// The plan's activation arena.
     pub arena_bytes: usize,
+    /// The executors' per-thread kernel scratch ([`Engine::workspace_bytes`]).
+    pub workspace_bytes: usize,
 }
 
 /// Deterministic BEV-like input: sparse points of random intensity, replicated to 3
@@ -89,6 +91,7 @@ pub fn measure(model: &Model, cfg: &BenchConfig) -> Result<Measurement> {
         runs: times.len(),
         gmacs: macs / median / 1e9,
         arena_bytes: engine.arena_bytes(),
+        workspace_bytes: engine.workspace_bytes(),
     })
 }
 

@@ -602,11 +602,12 @@ fn inspect(a: InspectArgs) -> Result<()> {
     let macs = model.graph().macs(size, size);
     let engine = Engine::new(&model, EngineOptions::new(size))?;
     let arena = engine.plan().arena_bytes();
+    let workspace = engine.workspace_bytes();
     let unshared = engine.plan().unshared_len;
     let unused = model.unused_tensors();
     if a.json {
         println!(
-            "{{\"model\":\"{}\",\"family\":\"{}\",\"input_size\":{size},\"descriptor_dim\":{},\"params_total\":{},\"params_backbone\":{},\"params_head\":{},\"weights_f32_bytes\":{},\"weights_f16_bytes\":{},\"weights_int8_bytes\":{},\"macs\":{macs},\"arena_bytes_batch1\":{arena},\"activations_unshared_bytes_batch1\":{unshared},\"unused_tensors\":{}}}",
+            "{{\"model\":\"{}\",\"family\":\"{}\",\"input_size\":{size},\"descriptor_dim\":{},\"params_total\":{},\"params_backbone\":{},\"params_head\":{},\"weights_f32_bytes\":{},\"weights_f16_bytes\":{},\"weights_int8_bytes\":{},\"macs\":{macs},\"arena_bytes_batch1\":{arena},\"workspace_bytes_batch1\":{workspace},\"activations_unshared_bytes_batch1\":{unshared},\"unused_tensors\":{}}}",
             json_escape(&a.model.display().to_string()),
             model.family(),
             model.descriptor_dim(),
@@ -641,9 +642,10 @@ fn inspect(a: InspectArgs) -> Result<()> {
         macs as f64 / 1e9
     );
     println!(
-        "arena           {:.2} MB activations at batch 1 ({:.2} MB without liveness reuse)",
+        "arena           {:.2} MB activations at batch 1 ({:.2} MB without liveness reuse), {:.1} KB kernel scratch",
         mib(arena),
-        mib(unshared)
+        mib(unshared),
+        workspace as f64 / 1024.0
     );
     let r = model.pass_report();
     println!(
@@ -836,13 +838,14 @@ fn run_bench(a: BenchArgs) -> Result<()> {
                 let m = bench::measure(model, &cfg)?;
                 if a.json {
                     println!(
-                        "{{\"model\":\"{}\",\"precision\":\"{precision}\",\"batch\":{batch},\"threads\":{threads},\"latency_ms\":{:.4},\"throughput_img_s\":{:.3},\"size\":{size},\"isa\":\"{isa}\",\"runs\":{},\"gmac_per_s\":{:.3},\"arena_bytes\":{},\"peak_gflops_per_core\":{peak:.1},\"peak_fraction\":{}}}",
+                        "{{\"model\":\"{}\",\"precision\":\"{precision}\",\"batch\":{batch},\"threads\":{threads},\"latency_ms\":{:.4},\"throughput_img_s\":{:.3},\"size\":{size},\"isa\":\"{isa}\",\"runs\":{},\"gmac_per_s\":{:.3},\"arena_bytes\":{},\"workspace_bytes\":{},\"peak_gflops_per_core\":{peak:.1},\"peak_fraction\":{}}}",
                         json_escape(label),
                         m.latency_ms,
                         m.throughput,
                         m.runs,
                         m.gmacs,
                         m.arena_bytes,
+                        m.workspace_bytes,
                         peak_fraction(precision, m.gmacs, peak, threads)
                     );
                 } else {
@@ -861,19 +864,28 @@ fn run_bench(a: BenchArgs) -> Result<()> {
     if !a.json {
         println!();
         println!(
-            "{:<22} {:>5} {:>6} {:>12} {:>14} {:>9} {:>7} {:>10}",
-            "model", "prec", "batch", "latency ms", "throughput/s", "GMAC/s", "% peak", "arena MB"
+            "{:<22} {:>5} {:>6} {:>12} {:>14} {:>9} {:>7} {:>10} {:>10}",
+            "model",
+            "prec",
+            "batch",
+            "latency ms",
+            "throughput/s",
+            "GMAC/s",
+            "% peak",
+            "arena MB",
+            "scratch KB"
         );
         for (label, p, b, m) in &rows {
             println!(
-                "{label:<22} {p:>5} {b:>6} {:>12.2} {:>14.1} {:>9.1} {:>7} {:>10.2}",
+                "{label:<22} {p:>5} {b:>6} {:>12.2} {:>14.1} {:>9.1} {:>7} {:>10.2} {:>10.1}",
                 m.latency_ms,
                 m.throughput,
                 m.gmacs,
                 peak_fraction(p, m.gmacs, peak, threads)
                     .parse::<f64>()
                     .map_or("-".to_string(), |f| format!("{:.1}%", 100.0 * f)),
-                mib(m.arena_bytes)
+                mib(m.arena_bytes),
+                m.workspace_bytes as f64 / 1024.0
             );
         }
     }

@@ -1,5 +1,5 @@
 //! The executor: runs a [`Plan`]'s steps over one arena, splitting each convolution's
-//! output pixels across a rayon thread pool.
+//! output pixels across a thread pool (a spin pool, `spin.rs`).
 //!
 //! Nothing is allocated per run: the arena is allocated when the [`Executor`] is built
 //! and every activation lives in it at the offset the planner chose; each step's task
@@ -76,7 +76,7 @@ type Task = (Range<usize>, Range<usize>);
 /// thread run one after another.
 struct Workspace {
     /// Row-pointer slots of the implicit GEMMs, kept as addresses (`usize`) so the
-    /// executor stays `Send`; handed to kernels as pointer slices by [`Workspace::ptrs`].
+    /// executor stays `Send`; handed to kernels as pointer slices by [`Workspace::parts`].
     ptrs: Vec<usize>,
     /// Values: Winograd transforms, f16 gather and widening tiles, the int8 pooling
     /// sums (as `i32`) and SE multipliers.
@@ -486,8 +486,8 @@ fn zeroed_arena(lines: usize) -> Result<Vec<Line>> {
     Ok(unsafe { Vec::from_raw_parts(p, lines, lines) })
 }
 
-/// Step `s`'s tasks on `threads` threads (see [`Executor::tasks`](Executor)): computed
-/// once, when the executor is built. Steps whose arm in [`run_step`] splits its work as
+/// Step `s`'s tasks on `threads` threads (the executor's `tasks`): computed once, when
+/// the executor is built. Steps whose arm in [`run_step`] splits its work as
 /// it runs ([`par_pixels`]) or runs whole get none.
 fn step_tasks(s: &Step, isa: Isa, threads: usize) -> Vec<Task> {
     let ov = s.output.view;

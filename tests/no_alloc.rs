@@ -2,7 +2,9 @@
 //! allocator wraps the system one; after a warm-up run, `Engine::embed_into` (run plus
 //! copying the descriptors into caller buffers) must make zero allocations on any
 //! thread (the caller's, the executor's spin-pool workers, the shard workers) for the
-//! three architectures in f32, f16 and int8, on 1 and 2 threads, at batch 1 and 3.
+//! three architectures in f32, f16 and int8, on 1 and 2 threads, at batch 1 and 5 (two
+//! uneven shards; enough pixels for ResNet's Winograd layers at 64x64). The runs must
+//! cover every kernel that takes scratch.
 //!
 //! The counter is process-wide, so this file holds a single `#[test]`: no other test
 //! thread of this binary allocates while the counter is armed.
@@ -126,11 +128,14 @@ fn inference_allocates_nothing_after_warm_up() {
     assert_eq!(n, 1, "the counting allocator does not count");
     let size = 64;
     let mut failures = Vec::new();
+    // (precision, kernel) pairs the runs covered: every kernel that needs scratch must
+    // be among them, or the zero would prove nothing about it.
+    let mut covered = std::collections::BTreeSet::new();
     for arch in ["shufflenet_v2", "mobilenet_v3_large", "resnet18"] {
         let m = model(arch, size);
         for precision in [Precision::F32, Precision::F16, Precision::Int8] {
             for threads in [1, 2] {
-                for batch in [1, 3] {
+                for batch in [1, 5] {
                     let mut e = Engine::new(
                         &m,
                         EngineOptions {
@@ -145,6 +150,9 @@ fn inference_allocates_nothing_after_warm_up() {
                     let d = m.descriptor_dim();
                     let (mut raw, mut l2) = (vec![0.0; batch * d], vec![0.0; batch * d]);
                     e.embed_into(&x, &mut raw, &mut l2).unwrap();
+                    for s in &e.plan().steps {
+                        covered.insert((precision.name(), s.kernel.name()));
+                    }
                     let (n, sites) = allocations(|| {
                         for _ in 0..3 {
                             e.embed_into(&x, &mut raw, &mut l2).unwrap();
@@ -167,4 +175,19 @@ fn inference_allocates_nothing_after_warm_up() {
         }
     }
     assert!(failures.is_empty(), "{}", failures.join("\n\n"));
+    for need in [
+        ("f32", "conv_igemm"),
+        ("f32", "winograd"),
+        ("f16", "conv_igemm"),
+        ("f16", "gemm"),
+        ("f16", "winograd"),
+        ("int8", "qconv_igemm"),
+        ("int8", "qgap"),
+        ("int8", "qscale"),
+    ] {
+        assert!(
+            covered.contains(&need),
+            "no {need:?} step was run: {covered:?}"
+        );
+    }
 }

@@ -1,11 +1,16 @@
 //! The C API from C, compiled with the system C compiler against the static library
-//! cargo built for this test run: `tests/c/api_smoke.c` (every function, error paths
-//! included, `-Wall -Wextra -Werror`), the `examples/c/embed_scan.c` example, and the
-//! header through a C++ compiler. Skipped with a message when there is no `cc` (a
-//! failure under `CI=true`).
+//! of this source tree: `tests/c/api_smoke.c` (every function, error paths included,
+//! `-Wall -Wextra -Werror`), the `examples/c/embed_scan.c` example, and the header
+//! through a C++ compiler. Skipped with a message when there is no `cc` (a failure
+//! under `CI=true`).
+//!
+//! `cargo test` builds the crate for its Rust tests but does not promise an up-to-date
+//! `libedgelpr_capi.a`: on a fresh target directory there may be none, and after an
+//! edit the one there may be stale. So the tests build it first ([`static_lib`]).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::OnceLock;
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -15,11 +20,57 @@ fn ci() -> bool {
     std::env::var("CI").as_deref() == Ok("true")
 }
 
-/// `target/<profile>/`, where cargo put `libedgelpr_capi.a` for this test binary
-/// (`target/<profile>/deps/c_api-HASH`).
-fn lib_dir() -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    exe.parent().and_then(Path::parent).unwrap().to_path_buf()
+/// `libedgelpr_capi.a`, built now (once per test binary) by `cargo build -p
+/// edgelpr-capi --lib` with this test binary's target directory, target triple and
+/// profile: the binary is `<target-dir>/[<triple>/]<dir>/deps/c_api-HASH`, where
+/// `<dir>` is `debug` for the test profile (`cargo test`), `release` for the bench
+/// profile (`cargo test --release`), else the profile's own name. With the same
+/// profile the crates the tests already compiled are reused: only the archive is made.
+fn static_lib() -> &'static Path {
+    static LIB: OnceLock<PathBuf> = OnceLock::new();
+    LIB.get_or_init(|| {
+        let exe = std::env::current_exe().unwrap();
+        let out = exe.parent().and_then(Path::parent).unwrap().to_path_buf();
+        let profile = match out.file_name().and_then(|n| n.to_str()) {
+            Some("debug") => "test",
+            Some("release") => "bench",
+            Some(other) => other,
+            None => panic!("no profile directory above {}", exe.display()),
+        };
+        let mut target_dir = out.parent().unwrap().to_path_buf();
+        let mut triple = None;
+        // Cargo marks the target directory's root; below it, a cross build's triple.
+        if !target_dir.join("CACHEDIR.TAG").exists() {
+            triple = target_dir.file_name().map(|t| t.to_owned());
+            target_dir = target_dir.parent().unwrap().to_path_buf();
+        }
+        let mut cmd = Command::new(env!("CARGO"));
+        cmd.args([
+            "build",
+            "--quiet",
+            "--lib",
+            "-p",
+            "edgelpr-capi",
+            "--profile",
+            profile,
+        ])
+        .arg("--manifest-path")
+        .arg(repo().join("Cargo.toml"))
+        .arg("--target-dir")
+        .arg(&target_dir);
+        if let Some(t) = &triple {
+            cmd.arg("--target").arg(t);
+        }
+        let o = cmd.output().unwrap();
+        assert!(
+            o.status.success(),
+            "{cmd:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let lib = out.join("libedgelpr_capi.a");
+        assert!(lib.is_file(), "{cmd:?} made no {}", lib.display());
+        lib
+    })
 }
 
 fn compiler(var: &str, default: &str, test: &str) -> Option<String> {
@@ -37,14 +88,13 @@ fn compiler(var: &str, default: &str, test: &str) -> Option<String> {
 /// Compiles `src` into `out` against the static library; panics with the compiler's
 /// output on failure.
 fn build_c(cc: &str, src: &Path, out: &Path) {
-    let lib = lib_dir().join("libedgelpr_capi.a");
-    assert!(lib.is_file(), "{} was not built", lib.display());
+    let lib = static_lib();
     let o = Command::new(cc)
         .args(["-std=c11", "-Wall", "-Wextra", "-Werror", "-O1"])
         .arg(src)
         .arg("-I")
         .arg(repo().join("include"))
-        .arg(&lib)
+        .arg(lib)
         .args(["-lpthread", "-ldl", "-lm", "-o"])
         .arg(out)
         .output()
