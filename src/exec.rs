@@ -132,7 +132,7 @@ impl Workspaces {
 #[repr(C, align(64))]
 struct Line([u8; 64]);
 
-/// A raw arena pointer that may cross into rayon tasks.
+/// A raw arena pointer that may cross into pool tasks.
 #[derive(Clone, Copy)]
 struct ArenaPtr(*mut u8);
 // SAFETY: the pointer is only dereferenced through `region`/`region_mut`, whose callers

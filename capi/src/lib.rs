@@ -99,6 +99,9 @@ pub struct EdgelprEngine {
     input_len: usize,
     /// `batch * d`.
     output_len: usize,
+    /// The raw (un-normalised) descriptors of the last `edgelpr_engine_embed`, which
+    /// C does not receive: kept so that embedding allocates nothing.
+    raw: Vec<f32>,
 }
 
 /// A descriptor index (opaque to C).
@@ -535,6 +538,7 @@ pub unsafe extern "C" fn edgelpr_engine_create(
             norm,
             input_len,
             output_len,
+            raw: vec![0.0; output_len],
         }));
         Ok(())
     })
@@ -587,8 +591,7 @@ pub unsafe extern "C" fn edgelpr_engine_embed(
         let input = slice(input, input_len, "input")?;
         need(out_len, e.output_len, "out")?;
         let out = slice_mut(out, e.output_len, "out")?;
-        let d = e.engine.embed(input)?;
-        out.copy_from_slice(&d.l2);
+        e.engine.embed_into(input, &mut e.raw, out)?;
         Ok(())
     })
 }
