@@ -29,7 +29,7 @@ use edgelpr_kernels::epilogue_f16::EpilogueF16;
 use edgelpr_kernels::gemm_f16::gemm_f16;
 use edgelpr_kernels::gemm_f32::{gemm_f32_panels, tile_rows};
 use edgelpr_kernels::isa_f16::HalfPath;
-use edgelpr_kernels::pool_f16::{global_avgpool_f16, maxpool_f16};
+use edgelpr_kernels::pool_f16::{global_avgpool_f16, maxpool_f16_rows};
 use edgelpr_kernels::pool_f32::{global_avgpool_f32, maxpool_f32_rows};
 use edgelpr_kernels::qconv_igemm_u8s8::qconv2d_igemm_u8s8;
 use edgelpr_kernels::qdwconv_u8s8::qdwconv_u8s8;
@@ -961,9 +961,11 @@ unsafe fn run_step(
                 });
             }
         }
-        Kernel::MaxPool(geom) if f16 => {
-            maxpool_f16(half, input16(0), iv(0), *geom, whole_out16(), ov)
-        }
+        Kernel::MaxPool(geom) if f16 => par_pixels(par, ov.n * ov.h, ov.w * ov.c, |rows| {
+            // SAFETY: tasks own disjoint bands of output rows.
+            let o = unsafe { arena.pixels_mut::<f16>(out, rows.start * ov.w, rows.len() * ov.w) };
+            maxpool_f16_rows(half, input16(0), iv(0), *geom, o, ov, rows)
+        }),
         Kernel::MaxPool(geom) => par_pixels(par, ov.n * ov.h, ov.w * ov.c, |rows| {
             // SAFETY: tasks own disjoint bands of output rows.
             let o = unsafe { arena.pixels_mut::<f32>(out, rows.start * ov.w, rows.len() * ov.w) };
@@ -973,58 +975,64 @@ unsafe fn run_step(
             global_avgpool_f16(half, input16(0), iv(0), whole_out16(), ov.stride)
         }
         Kernel::GlobalAvgPool => global_avgpool_f32(isa, input(0), iv(0), whole_out(), ov.stride),
-        Kernel::Add(act) if f16 => add_f16(
-            half,
-            input16(0),
-            iv(0),
-            input16(1),
-            iv(1),
-            *act,
-            whole_out16(),
-            ov,
-        ),
+        Kernel::Add(act) if f16 => par_pixels(par, ov.pixels(), ov.c, |r| {
+            let ((a, av), (b, bv)) = (sub(input16(0), iv(0), &r), sub(input16(1), iv(1), &r));
+            // SAFETY: tasks own disjoint pixel ranges of the output span.
+            let o = unsafe { arena.pixels_mut::<f16>(out, r.start, r.len()) };
+            add_f16(half, a, av, b, bv, *act, o, sub_view(ov, &r))
+        }),
         Kernel::Add(act) => par_pixels(par, ov.pixels(), ov.c, |r| {
             let ((a, av), (b, bv)) = (sub(input(0), iv(0), &r), sub(input(1), iv(1), &r));
             // SAFETY: tasks own disjoint pixel ranges of the output span.
             let o = unsafe { arena.pixels_mut::<f32>(out, r.start, r.len()) };
             add_f32(isa, a, av, b, bv, *act, o, sub_view(ov, &r))
         }),
-        Kernel::CopyChannels(ch0) if f16 => {
-            copy_channels_f16(input16(0), iv(0), whole_out16(), ov, *ch0)
-        }
+        Kernel::CopyChannels(ch0) if f16 => par_pixels(par, ov.pixels(), iv(0).c, |r| {
+            let (x, xv) = sub(input16(0), iv(0), &r);
+            // SAFETY: as for `Add`.
+            let o = unsafe { arena.pixels_mut::<f16>(out, r.start, r.len()) };
+            copy_channels_f16(x, xv, o, sub_view(ov, &r), *ch0)
+        }),
         Kernel::CopyChannels(ch0) => par_pixels(par, ov.pixels(), iv(0).c, |r| {
             let (x, xv) = sub(input(0), iv(0), &r);
             // SAFETY: as for `Add`.
             let o = unsafe { arena.pixels_mut::<f32>(out, r.start, r.len()) };
             copy_channels_f32(x, xv, o, sub_view(ov, &r), *ch0)
         }),
-        Kernel::Shuffle(groups) if f16 => {
-            channel_shuffle_f16(input16(0), iv(0), *groups, whole_out16(), ov)
-        }
+        Kernel::Shuffle(groups) if f16 => par_pixels(par, ov.pixels(), ov.c, |r| {
+            let (x, xv) = sub(input16(0), iv(0), &r);
+            // SAFETY: as for `Add`.
+            let o = unsafe { arena.pixels_mut::<f16>(out, r.start, r.len()) };
+            channel_shuffle_f16(x, xv, *groups, o, sub_view(ov, &r))
+        }),
         Kernel::Shuffle(groups) => par_pixels(par, ov.pixels(), ov.c, |r| {
             let (x, xv) = sub(input(0), iv(0), &r);
             // SAFETY: as for `Add`.
             let o = unsafe { arena.pixels_mut::<f32>(out, r.start, r.len()) };
             channel_shuffle_f32(isa, x, xv, *groups, o, sub_view(ov, &r))
         }),
-        Kernel::Interleave if f16 => {
-            interleave2(input16(0), iv(0), input16(1), iv(1), whole_out16(), ov)
-        }
+        Kernel::Interleave if f16 => par_pixels(par, ov.pixels(), ov.c, |r| {
+            let ((a, av), (b, bv)) = (sub(input16(0), iv(0), &r), sub(input16(1), iv(1), &r));
+            // SAFETY: as for `Add`.
+            let o = unsafe { arena.pixels_mut::<f16>(out, r.start, r.len()) };
+            interleave2(a, av, b, bv, o, sub_view(ov, &r))
+        }),
         Kernel::Interleave => par_pixels(par, ov.pixels(), ov.c, |r| {
             let ((a, av), (b, bv)) = (sub(input(0), iv(0), &r), sub(input(1), iv(1), &r));
             // SAFETY: as for `Add`.
             let o = unsafe { arena.pixels_mut::<f32>(out, r.start, r.len()) };
             interleave2(a, av, b, bv, o, sub_view(ov, &r))
         }),
-        Kernel::Scale if f16 => scale_channels_f16(
-            half,
-            input16(0),
-            iv(0),
-            input16(1),
-            iv(1).stride,
-            whole_out16(),
-            ov,
-        ),
+        Kernel::Scale if f16 => {
+            // Each image has its own channel scales.
+            let (x, xv, s, lds) = (input16(0), iv(0), input16(1), iv(1).stride);
+            par_image_pixels(par, ov.pixels(), xv.h * xv.w, ov.c, |b, q| {
+                let (xs, xsv) = sub(x, xv, &q);
+                // SAFETY: as for `Add`.
+                let o = unsafe { arena.pixels_mut::<f16>(out, q.start, q.len()) };
+                scale_channels_f16(half, xs, xsv, &s[b * lds..], lds, o, sub_view(ov, &q))
+            })
+        }
         Kernel::Scale => {
             // Each image has its own channel scales.
             let (x, xv, s, lds) = (input(0), iv(0), input(1), iv(1).stride);

@@ -660,42 +660,53 @@ fn descriptors_are_bit_identical_across_runs_and_thread_counts() {
 
 /// At 128x128 the steps are large enough to be split across threads (elementwise
 /// steps by pixels, with per-image SE scales; late convolutions by output channels):
-/// still the same bits as one thread. Batch 3 is planned whole (taps kept, so the
-/// depthwise networks are not micro-batched) and per image equals batch 1.
+/// still the same bits as one thread, in f32 and in f16. Batch 3 is planned whole (taps
+/// kept, so the depthwise networks are not micro-batched) and per image equals batch 1.
 #[test]
 fn split_steps_are_bit_identical_to_one_thread() {
-    let run_taps = |m: &Model, x: &[f32], batch: usize, threads: usize| {
-        let opts = EngineOptions {
+    use edgelpr::Precision;
+    let opts =
+        |batch: usize, threads: usize, precision: Precision, keep_taps: bool| EngineOptions {
             batch,
             threads,
-            keep_taps: true,
+            keep_taps,
+            precision,
             ..EngineOptions::new(128)
         };
-        let mut e = Engine::new(m, opts).unwrap_or_else(|e| panic!("{e}"));
-        assert_eq!(e.shards(), 1);
+    let embed = |m: &Model, x: &[f32], o: EngineOptions| {
+        let mut e = Engine::new(m, o).unwrap_or_else(|e| panic!("{e}"));
+        if o.keep_taps {
+            assert_eq!(e.shards(), 1);
+        }
         e.embed(x).unwrap_or_else(|e| panic!("{e}"))
     };
     for name in TINY {
         let m = tiny(name);
         let x = bev(3, 3, 128, 128, 5);
-        let want = run_taps(&m, &x, 3, 1);
-        for threads in [2, 3] {
-            let got = run_taps(&m, &x, 3, threads);
-            assert_eq!(bits(&got.raw), bits(&want.raw), "{name}: {threads} threads");
+        for precision in [Precision::F32, Precision::F16] {
+            let want = embed(&m, &x, opts(3, 1, precision, true));
+            for threads in [2, 3] {
+                let got = embed(&m, &x, opts(3, threads, precision, true));
+                assert_eq!(
+                    bits(&got.raw),
+                    bits(&want.raw),
+                    "{name} {precision}: {threads} threads"
+                );
+            }
+            let d = want.raw.len() / 3;
+            let last = &x[2 * 3 * 128 * 128..];
+            let one = embed(&m, last, opts(1, 2, precision, false));
+            assert_eq!(
+                bits(&one.raw),
+                bits(&want.raw[2 * d..]),
+                "{name} {precision}: image 3 alone"
+            );
+            assert_eq!(
+                bits(&embed(&m, last, opts(1, 1, precision, false)).raw),
+                bits(&one.raw),
+                "{name} {precision}: batch 1"
+            );
         }
-        let d = want.raw.len() / 3;
-        let last = &x[2 * 3 * 128 * 128..];
-        let one = run(&m, last, 1, 128, 2);
-        assert_eq!(
-            bits(&one.raw),
-            bits(&want.raw[2 * d..]),
-            "{name}: image 3 alone"
-        );
-        assert_eq!(
-            bits(&run(&m, last, 1, 128, 1).raw),
-            bits(&one.raw),
-            "{name}: batch 1"
-        );
     }
 }
 

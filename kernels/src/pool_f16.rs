@@ -30,19 +30,52 @@ pub fn maxpool_f16(
     out: &mut [f16],
     out_view: Nhwc,
 ) {
+    maxpool_f16_rows(
+        path,
+        input,
+        in_view,
+        geom,
+        out,
+        out_view,
+        0..out_view.n * out_view.h,
+    )
+}
+
+/// [`maxpool_f16`] for output rows `rows` only (flattened over `n * oh`): `out` starts
+/// at the first pixel of row `rows.start`, so threads can each pool a band of rows.
+pub fn maxpool_f16_rows(
+    path: HalfPath,
+    input: &[f16],
+    in_view: Nhwc,
+    geom: ConvGeom,
+    out: &mut [f16],
+    out_view: Nhwc,
+    rows: std::ops::Range<usize>,
+) {
     let (oh, ow) = geom.output_size(in_view.h, in_view.w).expect("window fits");
     assert_eq!(
         (out_view.n, out_view.h, out_view.w, out_view.c),
         (in_view.n, oh, ow, in_view.c)
     );
+    assert!(
+        rows.end <= out_view.n * oh,
+        "maxpool_f16: rows beyond the output"
+    );
     in_view.check(input.len(), "maxpool_f16 input");
-    out_view.check(out.len(), "maxpool_f16 output");
     path.assert_supported();
-    if in_view.c == 0 {
+    if in_view.c == 0 || rows.is_empty() {
         return;
     }
-    // SAFETY: the views were checked against the slices above; the path (and so the
-    // ISA it maps to) was asserted supported.
+    let band = Nhwc {
+        n: 1,
+        h: 1,
+        w: rows.len() * ow,
+        c: out_view.c,
+        stride: out_view.stride,
+    };
+    band.check(out.len(), "maxpool_f16 output");
+    // SAFETY: the input view and the band of output rows were checked against the
+    // slices above; the path (and so the ISA it maps to) was asserted supported.
     unsafe {
         crate::pool_f32::maxpool_entry(
             path.isa(),
@@ -51,7 +84,7 @@ pub fn maxpool_f16(
             geom,
             out.as_mut_ptr(),
             out_view,
-            0..out_view.n * oh,
+            rows,
         )
     }
 }
@@ -119,6 +152,15 @@ mod tests {
                 let mut got = vec![f16::ZERO; ov.min_len()];
                 maxpool_f16(path, &x, iv, g, &mut got, ov);
                 assert_eq!(got, to_f16(&want), "{path}");
+                // Bands of rows (as threads pool them) give the same values.
+                let rows = 2 * oh;
+                let mut bands = vec![f16::ZERO; ov.min_len()];
+                for r0 in (0..rows).step_by(3) {
+                    let r = r0..(r0 + 3).min(rows);
+                    let o = &mut bands[r0 * ow * ov.stride..r.end * ow * ov.stride];
+                    maxpool_f16_rows(path, &x, iv, g, o, ov, r);
+                }
+                assert_eq!(bands, got, "{path} bands");
             }
         }
     }
