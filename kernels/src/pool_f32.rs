@@ -8,6 +8,13 @@
 //! tails, and both give bit-identical results to their scalar references
 //! ([`maxpool_f32_ref`], [`global_avgpool_f32_ref`]): max is exact, and the average
 //! keeps one accumulator per channel summed in pixel order.
+//!
+//! Max pool tiling: per output row, the window rows inside the image are found once;
+//! output pixels whose window columns are all inside the image run a branch-free
+//! window (3x3 unrolled, its three row maxima independent, then combined) and only the
+//! border pixels check each tap. Ties keep the first tap in (row, column) order (so
+//! +0 / -0 come out as in the reference) and the last NaN wins; that selection
+//! composes over consecutive groups of taps, so the row-wise split gives the same bits.
 
 use crate::simd::{ld, lde, simd_entry, ste, Vf};
 use crate::ukernel_f32::TileElem;
@@ -146,13 +153,32 @@ unsafe fn maxpool_impl<V: Vf, E: TileElem>(
     let c = iv.c;
     let full = c / V::W * V::W;
     let m = V::mask(c - full);
+    // Output columns whose window columns all lie inside the image: `ox_lo..ox_hi`.
+    let span = (g.kw - 1) * g.dw;
+    let ox_lo = g.pw.div_ceil(g.sw).min(ov.w);
+    let ox_hi = if iv.w + g.pw >= span + 1 {
+        ((iv.w + g.pw - span - 1) / g.sw + 1).clamp(ox_lo, ov.w)
+    } else {
+        ox_lo
+    };
     for row in rows.clone() {
         let (b, oy) = (row / ov.h, row % ov.h);
         // Window rows and columns inside the image, as (first tap, taps).
         let iy0 = (oy * g.sh) as isize - g.ph as isize;
-        for ox in 0..ov.w {
+        let o_row = out.add((row - rows.start) * ov.w * ov.stride);
+        // The window rows inside the image: `ky0..ky1`.
+        let ky0 = if iy0 < 0 {
+            ((-iy0) as usize).div_ceil(g.dh)
+        } else {
+            0
+        };
+        let ky1 = (0..g.kh)
+            .rev()
+            .find(|&ky| iy0 + ((ky * g.dh) as isize) < iv.h as isize)
+            .map_or(0, |k| k + 1);
+        let generic = |ox: usize| {
             let ix0 = (ox * g.sw) as isize - g.pw as isize;
-            let o = out.add(((row - rows.start) * ov.w + ox) * ov.stride);
+            let o = o_row.add(ox * ov.stride);
             let mut c0 = 0;
             while c0 < full {
                 let v = window::<V, E, false>(inp, iv, g, b, iy0, ix0, c0, m);
@@ -163,8 +189,100 @@ unsafe fn maxpool_impl<V: Vf, E: TileElem>(
                 let v = window::<V, E, true>(inp, iv, g, b, iy0, ix0, c0, m);
                 ste::<V, E, true>(v, o.add(c0), m);
             }
+        };
+        if ky0 >= ky1 {
+            // No window row inside the image (padding taller than the image).
+            (0..ov.w).for_each(|ox| generic(ox));
+            continue;
+        }
+        (0..ox_lo).for_each(|ox| generic(ox));
+        let first_row = inp
+            .add(((b * iv.h) as isize + iy0 + (ky0 * g.dh) as isize) as usize * iv.w * iv.stride);
+        let win = Win {
+            rows: ky1 - ky0,
+            ystep: g.dh * iv.w * iv.stride,
+            xstep: g.dw * iv.stride,
+            kw: g.kw,
+        };
+        for ox in ox_lo..ox_hi {
+            let x = first_row.add((ox * g.sw - g.pw) * iv.stride);
+            let o = o_row.add(ox * ov.stride);
+            let mut c0 = 0;
+            if g.kw == 3 {
+                while c0 < full {
+                    let v = interior::<V, E, false, 3>(x.add(c0), win, m);
+                    ste::<V, E, false>(v, o.add(c0), m);
+                    c0 += V::W;
+                }
+                if c0 < c {
+                    let v = interior::<V, E, true, 3>(x.add(c0), win, m);
+                    ste::<V, E, true>(v, o.add(c0), m);
+                }
+            } else {
+                while c0 < full {
+                    let v = interior::<V, E, false, 0>(x.add(c0), win, m);
+                    ste::<V, E, false>(v, o.add(c0), m);
+                    c0 += V::W;
+                }
+                if c0 < c {
+                    let v = interior::<V, E, true, 0>(x.add(c0), win, m);
+                    ste::<V, E, true>(v, o.add(c0), m);
+                }
+            }
+        }
+        (ox_hi..ov.w).for_each(|ox| generic(ox));
+    }
+}
+
+/// The in-image part of a window whose columns all lie inside the image.
+#[derive(Clone, Copy)]
+struct Win {
+    /// Window rows inside the image (at least 1).
+    rows: usize,
+    /// Elements between window rows and between window columns.
+    ystep: usize,
+    xstep: usize,
+    /// Window columns (when the kernel is not specialised for them).
+    kw: usize,
+}
+
+/// The max over the taps of `w` from `x` (the first in-image row's first column,
+/// channel `c0`), in the reference's order (rows, then columns); `KW` is the window
+/// width when specialised, 0 for `w.kw`. Starting from the first tap instead of -inf
+/// gives the same bits: the first tap always wins against -inf, or ties with it.
+///
+/// # Safety
+/// Every tap `x + ky * ystep + kx * xstep` (`ky < rows`, `kx < kw`) is a valid pixel.
+#[inline(always)]
+unsafe fn interior<V: Vf, E: TileElem, const T: bool, const KW: usize>(
+    x: *const E,
+    w: Win,
+    m: V::M,
+) -> V {
+    if KW == 3 && w.rows == 3 {
+        // Three independent row maxima, then their max: half the dependency chain of
+        // the sequential scan and the same result, since the selection (the first
+        // maximum in scan order, or the last NaN) composes over consecutive groups.
+        let row = |r: *const E| {
+            let a = lde::<V, E, T>(r, m);
+            let b = lde::<V, E, T>(r.add(w.xstep), m).pool_max(a);
+            lde::<V, E, T>(r.add(2 * w.xstep), m).pool_max(b)
+        };
+        let (r0, r1, r2) = (row(x), row(x.add(w.ystep)), row(x.add(2 * w.ystep)));
+        return r2.pool_max(r1.pool_max(r0));
+    }
+    let kw = if KW > 0 { KW } else { w.kw };
+    let mut acc = lde::<V, E, T>(x, m);
+    for kx in 1..kw {
+        acc = lde::<V, E, T>(x.add(kx * w.xstep), m).pool_max(acc);
+    }
+    for ky in 1..w.rows {
+        let r = x.add(ky * w.ystep);
+        for kx in 0..kw {
+            acc = lde::<V, E, T>(r.add(kx * w.xstep), m).pool_max(acc);
         }
     }
+    acc
 }
 
 /// The max over one window of channels `c0..c0 + W`.
@@ -390,7 +508,7 @@ mod tests {
         ];
         let mut seed = 0;
         for g in geoms {
-            for &(h, w) in &[(1usize, 1usize), (2, 3), (5, 7), (16, 16), (33, 7)] {
+            for &(h, w) in &[(1usize, 1usize), (2, 3), (5, 7), (16, 16), (33, 7), (6, 41)] {
                 for &c in &CHANS {
                     seed += 1;
                     let Some((oh, ow)) = g.output_size(h, w) else {
@@ -413,6 +531,15 @@ mod tests {
                     let mut x = test_values(iv.min_len(), seed as u32, 1.0);
                     if seed % 4 == 0 {
                         x[seed % iv.min_len()] = f32::NAN;
+                    }
+                    if seed % 3 == 1 {
+                        // Ties of +0 and -0 (equal, different bits): the first tap in
+                        // (row, column) order must win, as in the reference.
+                        for (i, v) in x.iter_mut().enumerate() {
+                            if i % 3 != 2 {
+                                *v = if (i / 3) % 2 == 0 { 0.0 } else { -0.0 };
+                            }
+                        }
                     }
                     let mut want = vec![9.0; ov.min_len() + 20];
                     maxpool_f32_ref(&x, iv, g, &mut want, ov);
