@@ -5,33 +5,23 @@
 //! (tap-major, channels contiguous, zero-padded to [`DW_CHANNEL_PAD`] like the f32
 //! packing).
 //!
-//! The f32-accumulating paths (`Scalar`, `F16c`, `Avx512`) run the f32 depthwise
-//! kernel ([`crate::dwconv_f32`]: channel blocks sweeping row bands, 4-pixel register
-//! tiles over a branch-free interior) instantiated for half input, weights, residual
-//! and output: every load widens (`vcvtph2ps`), the single store narrows, the math is
-//! f32 as in the f32 kernel.
-//!
-//! `Avx512Fp16` sums the (at most 25) taps natively in half, 32 channels per zmm, one
-//! pixel at a time over a per-pixel list of the taps inside the image. Measured in
-//! `f16_dwconv_matches_reference` (He-uniform weights, fan-in 9 or 25): native half
-//! accumulation stays within 2e-3 of the f32 reference; see that test's output.
+//! Every path runs the f32 depthwise kernel ([`crate::dwconv_f32`]: channel blocks
+//! sweeping row bands, 4-pixel register tiles over a branch-free interior)
+//! instantiated for half input, weights, residual and output: every load widens
+//! (`vcvtph2ps`), the single store narrows, the math is f32 as in the f32 kernel.
+//! `Avx512Fp16` runs the AVX-512 instantiation: a native-half kernel (`vfmadd231ph`,
+//! 32 channels per zmm, one pixel at a time) measured 2.0-2.5x slower than it on
+//! ShuffleNetV2's depthwise shapes (BENCHMARKS.md), and less accurate.
 
 // Kernel signatures mirror the f32 kernels: raw slices, views, strides, a range.
 #![allow(clippy::too_many_arguments)]
-// The AVX-512 (Rust 1.89) and AVX512-FP16 (1.94) intrinsics are newer than the
-// workspace's declared `rust-version` (1.80); this crate needs the toolchain it is
-// built with (1.95), and the MSRV bump belongs to the workspace manifest.
-#![allow(clippy::incompatible_msrv)]
 
 use crate::dwconv_f32::{dw_entry, Ctx, DW_CHANNEL_PAD};
 use crate::epilogue_f16::EpilogueF16;
 use crate::isa_f16::HalfPath;
-use crate::{Activation, ConvGeom, Nhwc};
+use crate::{ConvGeom, Nhwc};
 use half::f16;
 use std::ops::Range;
-
-/// Largest window the kernel supports (`kh * kw`), for the on-stack tap list.
-pub const MAX_TAPS: usize = 49;
 
 /// Depthwise weights packed as f16 `[tap][cpad]`, `cpad = c` rounded up to
 /// [`DW_CHANNEL_PAD`].
@@ -51,10 +41,6 @@ impl DwWeightsF16 {
     /// Packs PyTorch f32 weights `[c][1][kh][kw]`, rounding to half.
     pub fn from_oihw(w: &[f32], c: usize, geom: ConvGeom) -> DwWeightsF16 {
         let taps = geom.kh * geom.kw;
-        assert!(
-            taps <= MAX_TAPS,
-            "depthwise window larger than {MAX_TAPS} taps"
-        );
         assert_eq!(w.len(), c * taps);
         let cpad = c.div_ceil(DW_CHANNEL_PAD) * DW_CHANNEL_PAD;
         let mut data = vec![f16::ZERO; taps * cpad];
@@ -68,67 +54,6 @@ impl DwWeightsF16 {
             c,
             cpad,
             data,
-        }
-    }
-}
-
-/// One pixel's work: the valid taps as (input element offset, weight element offset).
-struct Pixel<'a> {
-    taps: &'a [(usize, usize)],
-    bias: Option<*const f32>,
-    res: Option<*const f16>,
-    act: Activation,
-}
-
-#[cfg(target_arch = "x86_64")]
-mod x86 {
-    use super::Pixel;
-    use crate::convert_f16::x86::*;
-    use crate::epilogue_f16::x86::act16;
-    use half::f16;
-    use std::arch::x86_64::*;
-
-    /// Native: 32 channels per zmm, taps summed in half, epilogue in f32.
-    ///
-    /// # Safety
-    /// Every `x + tap.0 .. + c`, `w + tap.1 .. + c`, bias/res and `dst` valid for `c`;
-    /// AVX512-FP16 available.
-    #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512vl")]
-    pub unsafe fn pixel_fp16(c: usize, px: &Pixel, x: *const f16, w: *const f16, dst: *mut f16) {
-        let mut c0 = 0;
-        while c0 < c {
-            let l = (c - c0).min(32);
-            let m = if l == 32 { u32::MAX } else { (1u32 << l) - 1 };
-            // SAFETY: the masked loads touch lanes `c0..c0 + l` only, which are inside
-            // every range (caller contract).
-            unsafe {
-                let mut acc = _mm512_setzero_ph();
-                for &(xo, wo) in px.taps {
-                    let xv = _mm512_maskz_loadu_epi16(m, x.add(xo + c0) as *const i16);
-                    let wv = _mm512_maskz_loadu_epi16(m, w.add(wo + c0) as *const i16);
-                    acc = _mm512_fmadd_ph(_mm512_castsi512_ph(xv), _mm512_castsi512_ph(wv), acc);
-                }
-                let bits = _mm512_castph_si512(acc);
-                let halves = [
-                    _mm512_cvtph_ps(_mm512_castsi512_si256(bits)),
-                    _mm512_cvtph_ps(_mm512_extracti64x4_epi64::<1>(bits)),
-                ];
-                for (hi, mut v) in halves.into_iter().enumerate() {
-                    let o = c0 + 16 * hi;
-                    let ll = l.saturating_sub(16 * hi).min(16);
-                    if ll == 0 {
-                        break;
-                    }
-                    if let Some(b) = px.bias {
-                        v = _mm512_add_ps(v, ld_f16(b.add(o), ll));
-                    }
-                    if let Some(r) = px.res {
-                        v = _mm512_add_ps(v, ld_h16(r.add(o), ll));
-                    }
-                    st_h16(dst.add(o), act16(v, px.act), ll);
-                }
-            }
-            c0 += l;
         }
     }
 }
@@ -164,80 +89,34 @@ pub fn dwconv_f16(
     assert!(w.cpad >= c && w.data.len() == g.kh * g.kw * w.cpad);
     ep.check(pixels.len(), c);
     let isa = match path {
-        HalfPath::Scalar => Some(crate::Isa::Scalar),
-        HalfPath::F16c => Some(crate::Isa::Avx2),
-        HalfPath::Avx512 => Some(crate::Isa::Avx512),
-        HalfPath::Avx512Fp16 => None,
+        HalfPath::Scalar => crate::Isa::Scalar,
+        HalfPath::F16c => crate::Isa::Avx2,
+        HalfPath::Avx512 | HalfPath::Avx512Fp16 => crate::Isa::Avx512,
     };
-    if let Some(isa) = isa {
-        let ctx = Ctx {
-            inp: input.as_ptr(),
-            ih: in_view.h,
-            iw: in_view.w,
-            is: in_view.stride,
-            wts: w.data.as_ptr(),
-            cpad: w.cpad,
-            c,
-            g,
-            oh,
-            ow,
-            bias: ep.bias.map_or(std::ptr::null(), |b| b.as_ptr()),
-            has_bias: ep.bias.is_some(),
-            res: ep.residual.map_or(std::ptr::null(), |(r, _)| r.as_ptr()),
-            rs: ep.residual.map_or(0, |(_, rs)| rs),
-            has_res: ep.residual.is_some(),
-            act: ep.act,
-            out: out.as_mut_ptr(),
-            os: out_view.stride,
-        };
-        // SAFETY: the asserts above (input view, output extent, weights, and
-        // `ep.check` for bias and residual) bound every access the kernel makes; the
-        // path (so `isa`) was asserted supported.
-        unsafe { dw_entry(isa, &ctx, pixels) };
-        return;
-    }
-    let mut taps = [(0usize, 0usize); MAX_TAPS];
-    for (i, q) in pixels.enumerate() {
-        let (b, rem) = (q / (oh * ow), q % (oh * ow));
-        let (oy, ox) = (rem / ow, rem % ow);
-        let mut nt = 0;
-        for ky in 0..g.kh {
-            let iy = (oy * g.sh + ky * g.dh) as isize - g.ph as isize;
-            if iy < 0 || iy as usize >= in_view.h {
-                continue;
-            }
-            for kx in 0..g.kw {
-                let ix = (ox * g.sw + kx * g.dw) as isize - g.pw as isize;
-                if ix < 0 || ix as usize >= in_view.w {
-                    continue;
-                }
-                let at = ((b * in_view.h + iy as usize) * in_view.w + ix as usize) * in_view.stride;
-                taps[nt] = (at, (ky * g.kw + kx) * w.cpad);
-                nt += 1;
-            }
-        }
-        let px = Pixel {
-            taps: &taps[..nt],
-            bias: ep.bias.map(|bv| bv.as_ptr()),
-            // SAFETY: the residual was checked to cover pixel `i` of `c` channels.
-            res: ep.residual.map(|(r, rs)| unsafe { r.as_ptr().add(i * rs) }),
-            act: ep.act,
-        };
-        let (x, wp) = (input.as_ptr(), w.data.as_ptr());
-        let dst = out[i * out_view.stride..i * out_view.stride + c].as_mut_ptr();
-        // SAFETY: every tap offset is a pixel inside the checked input view with `c`
-        // channels, every weight offset a row of `c` inside `w.data`; bias (checked
-        // >= c), residual and `dst` cover `c` channels; the path is supported.
-        #[cfg(target_arch = "x86_64")]
-        unsafe {
-            x86::pixel_fp16(c, &px, x, wp, dst)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            let _ = (&px, x, wp, dst);
-            unreachable!("AVX512-FP16 exists only on x86-64 (the path was asserted)");
-        }
-    }
+    let ctx = Ctx {
+        inp: input.as_ptr(),
+        ih: in_view.h,
+        iw: in_view.w,
+        is: in_view.stride,
+        wts: w.data.as_ptr(),
+        cpad: w.cpad,
+        c,
+        g,
+        oh,
+        ow,
+        bias: ep.bias.map_or(std::ptr::null(), |b| b.as_ptr()),
+        has_bias: ep.bias.is_some(),
+        res: ep.residual.map_or(std::ptr::null(), |(r, _)| r.as_ptr()),
+        rs: ep.residual.map_or(0, |(_, rs)| rs),
+        has_res: ep.residual.is_some(),
+        act: ep.act,
+        out: out.as_mut_ptr(),
+        os: out_view.stride,
+    };
+    // SAFETY: the asserts above (input view, output extent, weights, and
+    // `ep.check` for bias and residual) bound every access the kernel makes; the
+    // path (so `isa`) was asserted supported.
+    unsafe { dw_entry(isa, &ctx, pixels) };
 }
 
 #[cfg(test)]
@@ -246,6 +125,7 @@ mod tests {
     use crate::conv_igemm_f16::conv2d_f16_ref;
     use crate::conv_ref::test_values;
     use crate::epilogue_f16::testing::{rel_err_f16, to_f16};
+    use crate::Activation;
 
     const ACTS: [Activation; 4] = [
         Activation::None,
@@ -317,14 +197,7 @@ mod tests {
                         };
                         dwconv_f16(path, &x, iv, &dw, &ep_hi, hi, ov, mid..total);
                         let e = rel_err_f16(&got, &want);
-                        // Native half sums of 49 taps measured 2.6e-3; 9 and 25 taps
-                        // stay within the 2e-3 of the f32-accumulating paths.
-                        let bound = if path == HalfPath::Avx512Fp16 && k * k > 25 {
-                            4e-3
-                        } else {
-                            2e-3
-                        };
-                        assert!(e <= bound, "h{h} w{w} c{c} k{k} s{s} {path}: {e}");
+                        assert!(e <= 2e-3, "h{h} w{w} c{c} k{k} s{s} {path}: {e}");
                         match worst.iter_mut().find(|w| w.0 == path && w.1 == k) {
                             Some(w) => w.2 = w.2.max(e),
                             None => worst.push((path, k, e)),

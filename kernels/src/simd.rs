@@ -370,11 +370,19 @@ mod x86 {
         }
         #[inline(always)]
         unsafe fn load_hm(p: *const f16, m: __m256i) -> Self {
-            // No 16-bit masked load in AVX2: copy the mask's lanes (a prefix).
-            let n = _mm256_movemask_ps(_mm256_castsi256_ps(m)).count_ones() as usize;
-            let mut t = [0u16; 8];
-            std::ptr::copy_nonoverlapping(p.cast::<u16>(), t.as_mut_ptr(), n);
-            V256(_mm256_cvtph_ps(_mm_loadu_si128(t.as_ptr().cast())))
+            // No 16-bit masked load in AVX2, and a stack copy stalls on store
+            // forwarding: the mask's prefix of `n` halves is `n / 2` masked 32-bit
+            // lanes plus, for odd `n`, the last half blended into its lane.
+            let n = _mm256_movemask_ps(_mm256_castsi256_ps(m)).count_ones() as i32;
+            let pairs = _mm_cmpgt_epi32(_mm_set1_epi32(n / 2), _mm_setr_epi32(0, 1, 2, 3));
+            let mut h = _mm_maskload_epi32(p.cast::<i32>(), pairs);
+            if n & 1 == 1 {
+                let last = _mm_set1_epi16(p.add(n as usize - 1).cast::<i16>().read_unaligned());
+                let lanes = _mm_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7);
+                let sel = _mm_cmpeq_epi16(lanes, _mm_set1_epi16(n as i16 - 1));
+                h = _mm_blendv_epi8(h, last, sel);
+            }
+            V256(_mm256_cvtph_ps(h))
         }
         #[inline(always)]
         unsafe fn store_h(self, p: *mut f16) {
@@ -383,11 +391,18 @@ mod x86 {
         }
         #[inline(always)]
         unsafe fn store_hm(self, p: *mut f16, m: __m256i) {
-            let n = _mm256_movemask_ps(_mm256_castsi256_ps(m)).count_ones() as usize;
-            let mut t = [0u16; 8];
+            // As `load_hm`: `n / 2` masked 32-bit lanes, then the odd last half.
+            let n = _mm256_movemask_ps(_mm256_castsi256_ps(m)).count_ones() as i32;
             let h = _mm256_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(self.0);
-            _mm_storeu_si128(t.as_mut_ptr().cast(), h);
-            std::ptr::copy_nonoverlapping(t.as_ptr(), p.cast::<u16>(), n);
+            let pairs = _mm_cmpgt_epi32(_mm_set1_epi32(n / 2), _mm_setr_epi32(0, 1, 2, 3));
+            _mm_maskstore_epi32(p.cast::<i32>(), pairs, h);
+            if n & 1 == 1 {
+                // Move half `n - 1` to lane 0 (bytes 2n - 2, 2n - 1).
+                let b = (2 * n - 2) as i16;
+                let ctrl = _mm_set1_epi16(b | ((b + 1) << 8));
+                let last = _mm_extract_epi16::<0>(_mm_shuffle_epi8(h, ctrl)) as u16;
+                p.add(n as usize - 1).cast::<u16>().write_unaligned(last);
+            }
         }
         #[inline(always)]
         unsafe fn add(self, o: Self) -> Self {
@@ -588,3 +603,60 @@ macro_rules! simd_entry {
     };
 }
 pub(crate) use simd_entry;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Masked half loads and stores touch exactly the mask's lanes, on every path.
+    #[test]
+    fn masked_half_loads_and_stores_keep_to_their_lanes() {
+        #[inline(always)]
+        fn check<V: Vf>() {
+            let src: Vec<f16> = (0..V::W).map(|i| f16::from_f32(i as f32 + 0.5)).collect();
+            for n in 0..=V::W {
+                // SAFETY: `src` holds `W >= n` halves; the mask covers lanes `..n`.
+                unsafe {
+                    let m = V::mask(n);
+                    let mut got = [7.0f32; 16];
+                    V::load_hm(src.as_ptr(), m).store(got.as_mut_ptr());
+                    for (i, &g) in got[..V::W].iter().enumerate() {
+                        let want = if i < n { i as f32 + 0.5 } else { 0.0 };
+                        assert_eq!(g, want, "load, {n} lanes of {}", V::W);
+                    }
+                    let mut dst = vec![f16::from_f32(-1.0); V::W + 2];
+                    V::load_h(src.as_ptr()).store_hm(dst[1..].as_mut_ptr(), m);
+                    for (i, &d) in dst.iter().enumerate() {
+                        let want = if (1..=n).contains(&i) {
+                            i as f32 - 0.5
+                        } else {
+                            -1.0
+                        };
+                        assert_eq!(d.to_f32(), want, "store, {n} lanes of {}", V::W);
+                    }
+                }
+            }
+        }
+        check::<Portable>();
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx2,fma,f16c")]
+            unsafe fn avx2() {
+                check::<V256>()
+            }
+            #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma,f16c")]
+            unsafe fn avx512() {
+                check::<V512>()
+            }
+            // SAFETY: each runs only when the CPU has its features.
+            unsafe {
+                if crate::Isa::Avx2.is_supported() {
+                    avx2();
+                }
+                if crate::Isa::Avx512.is_supported() {
+                    avx512();
+                }
+            }
+        }
+    }
+}
