@@ -156,7 +156,7 @@ unsafe fn maxpool_impl<V: Vf, E: TileElem>(
     // Output columns whose window columns all lie inside the image: `ox_lo..ox_hi`.
     let span = (g.kw - 1) * g.dw;
     let ox_lo = g.pw.div_ceil(g.sw).min(ov.w);
-    let ox_hi = if iv.w + g.pw >= span + 1 {
+    let ox_hi = if iv.w + g.pw > span {
         ((iv.w + g.pw - span - 1) / g.sw + 1).clamp(ox_lo, ov.w)
     } else {
         ox_lo
@@ -192,10 +192,10 @@ unsafe fn maxpool_impl<V: Vf, E: TileElem>(
         };
         if ky0 >= ky1 {
             // No window row inside the image (padding taller than the image).
-            (0..ov.w).for_each(|ox| generic(ox));
+            (0..ov.w).for_each(&generic);
             continue;
         }
-        (0..ox_lo).for_each(|ox| generic(ox));
+        (0..ox_lo).for_each(&generic);
         let first_row = inp
             .add(((b * iv.h) as isize + iy0 + (ky0 * g.dh) as isize) as usize * iv.w * iv.stride);
         let win = Win {
@@ -230,7 +230,7 @@ unsafe fn maxpool_impl<V: Vf, E: TileElem>(
                 }
             }
         }
-        (ox_hi..ov.w).for_each(|ox| generic(ox));
+        (ox_hi..ov.w).for_each(generic);
     }
 }
 
