@@ -3,9 +3,9 @@
 //! Max pool follows PyTorch (`nn.MaxPool2d`, `ceil_mode=False`; padded positions count
 //! as -inf, NaN propagates) and runs the f32 max-pool kernel on widened halves
 //! (`crate::pool_f32`); the maximum of halves is exact, so every path agrees bit for
-//! bit. Global average pool accumulates each channel **in f32** over all pixels of
-//! an image (in pixel order, 64-channel blocks widened with the path's conversion),
-//! divides once and rounds once: summing 4096 pixels in half would lose ~6 bits.
+//! bit. Global average pool runs the f32 kernel on widened halves too: each channel
+//! accumulates **in f32** over all pixels of an image (in pixel order), is scaled by
+//! `1 / hw` once and rounded once: summing 4096 pixels in half would lose ~6 bits.
 
 // Kernel signatures mirror the f32 kernels: raw slices, views, strides, a range.
 #![allow(clippy::too_many_arguments)]
@@ -14,12 +14,9 @@
 // built with (1.95), and the MSRV bump belongs to the workspace manifest.
 #![allow(clippy::incompatible_msrv)]
 
-use crate::convert_f16::{f16_to_f32, f32_to_f16};
 use crate::isa_f16::HalfPath;
 use crate::{ConvGeom, Nhwc};
 use half::f16;
-
-const BLK: usize = 64;
 
 /// `out = maxpool(input)`; `out` is `[n, oh, ow, c]` with its own stride.
 pub fn maxpool_f16(
@@ -99,28 +96,15 @@ pub fn global_avgpool_f16(
 ) {
     in_view.check(input.len(), "global_avgpool_f16 input");
     let c = in_view.c;
-    let hw = in_view.h * in_view.w;
     assert!(ldo >= c && out.len() >= in_view.n.saturating_sub(1) * ldo + c);
-    let inv = 1.0 / hw as f32;
-    let (mut acc, mut tmp) = ([0f32; BLK], [0f32; BLK]);
-    for b in 0..in_view.n {
-        let mut c0 = 0;
-        while c0 < c {
-            let l = (c - c0).min(BLK);
-            let acc = &mut acc[..l];
-            acc.fill(0.0);
-            for p in 0..hw {
-                let at = (b * hw + p) * in_view.stride + c0;
-                let t = &mut tmp[..l];
-                f16_to_f32(path, &input[at..at + l], t);
-                for (d, &x) in acc.iter_mut().zip(t.iter()) {
-                    *d += x;
-                }
-            }
-            acc.iter_mut().for_each(|d| *d *= inv);
-            f32_to_f16(path, acc, &mut out[b * ldo + c0..b * ldo + c0 + l]);
-            c0 += l;
-        }
+    path.assert_supported();
+    if c == 0 || in_view.n == 0 {
+        return;
+    }
+    // SAFETY: the view and the output rows were checked above; the path (and so the
+    // ISA it maps to) was asserted supported.
+    unsafe {
+        crate::pool_f32::avgpool_entry(path.isa(), input.as_ptr(), in_view, out.as_mut_ptr(), ldo)
     }
 }
 
@@ -188,6 +172,13 @@ mod tests {
         for path in HalfPath::supported() {
             let mut got = vec![f16::ZERO; 2 * 80];
             global_avgpool_f16(path, &x, iv, &mut got, 80);
+            // The f32 kernel of the same ISA on the widened halves, rounded once.
+            let mut same_isa = vec![0.0; 2 * 80];
+            global_avgpool_f32(path.isa(), &x32, iv, &mut same_isa, 80);
+            for b in 0..2 {
+                let at = b * 80..b * 80 + 70;
+                assert_eq!(got[at.clone()], to_f16(&same_isa[at]), "{path}");
+            }
             for b in 0..2 {
                 for ch in 0..70 {
                     let (g, w) = (got[b * 80 + ch].to_f32(), want[b * 80 + ch]);

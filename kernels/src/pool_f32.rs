@@ -16,7 +16,7 @@
 //! +0 / -0 come out as in the reference) and the last NaN wins; that selection
 //! composes over consecutive groups of taps, so the row-wise split gives the same bits.
 
-use crate::simd::{ld, lde, simd_entry, ste, Vf};
+use crate::simd::{lde, ste, Vf};
 use crate::ukernel_f32::TileElem;
 use crate::{ConvGeom, Isa, Nhwc};
 
@@ -375,17 +375,45 @@ pub fn global_avgpool_f32(isa: Isa, input: &[f32], in_view: Nhwc, out: &mut [f32
     unsafe { avgpool_entry(isa, input.as_ptr(), in_view, out.as_mut_ptr(), ldo) }
 }
 
-simd_entry! {
-    unsafe fn avgpool_entry(inp: *const f32, iv: Nhwc, out: *mut f32, ldo: usize) => avgpool_impl
+/// Global average pooling of `E` tensors (f32, or f16 for [`crate::pool_f16`]: sums
+/// and the mean in f32, one rounding at the store) with the kernel compiled for `isa`.
+///
+/// # Safety
+/// `isa` is supported by this CPU; `inp` is valid for the view `iv`, `out` for `iv.n`
+/// rows of `iv.c` values `ldo` apart.
+pub(crate) unsafe fn avgpool_entry<E: TileElem>(
+    isa: Isa,
+    inp: *const E,
+    iv: Nhwc,
+    out: *mut E,
+    ldo: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma,f16c")]
+    unsafe fn avx512<E: TileElem>(inp: *const E, iv: Nhwc, out: *mut E, ldo: usize) {
+        // SAFETY: forwarded contract.
+        unsafe { avgpool_impl::<crate::simd::V512, E>(inp, iv, out, ldo) }
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn avx2<E: TileElem>(inp: *const E, iv: Nhwc, out: *mut E, ldo: usize) {
+        // SAFETY: forwarded contract.
+        unsafe { avgpool_impl::<crate::simd::V256, E>(inp, iv, out, ldo) }
+    }
+    // SAFETY: forwarded contract; `isa` selects the features the callee enables.
+    unsafe {
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => avx512(inp, iv, out, ldo),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => avx2(inp, iv, out, ldo),
+            _ => avgpool_impl::<crate::simd::Portable, E>(inp, iv, out, ldo),
+        }
+    }
 }
 
 #[inline(always)]
-unsafe fn avgpool_impl<V: Vf, const P: usize>(
-    inp: *const f32,
-    iv: Nhwc,
-    out: *mut f32,
-    ldo: usize,
-) {
+unsafe fn avgpool_impl<V: Vf, E: TileElem>(inp: *const E, iv: Nhwc, out: *mut E, ldo: usize) {
     let c = iv.c;
     let hw = iv.h * iv.w;
     let inv = V::splat(1.0 / hw as f32);
@@ -397,28 +425,28 @@ unsafe fn avgpool_impl<V: Vf, const P: usize>(
         let mut c0 = 0;
         // Four vectors of channels at a time: four independent add chains per pixel.
         while c0 + 4 * V::W <= full {
-            let acc = col_sums::<V, 4, false>(src.add(c0), iv.stride, hw, m);
+            let acc = col_sums::<V, E, 4, false>(src.add(c0), iv.stride, hw, m);
             for (j, a) in acc.iter().enumerate() {
-                a.mul(inv).store(dst.add(c0 + j * V::W));
+                ste::<V, E, false>(a.mul(inv), dst.add(c0 + j * V::W), m);
             }
             c0 += 4 * V::W;
         }
         while c0 < full {
-            let [a] = col_sums::<V, 1, false>(src.add(c0), iv.stride, hw, m);
-            a.mul(inv).store(dst.add(c0));
+            let [a] = col_sums::<V, E, 1, false>(src.add(c0), iv.stride, hw, m);
+            ste::<V, E, false>(a.mul(inv), dst.add(c0), m);
             c0 += V::W;
         }
         if c0 < c {
-            let [a] = col_sums::<V, 1, true>(src.add(c0), iv.stride, hw, m);
-            a.mul(inv).store_m(dst.add(c0), m);
+            let [a] = col_sums::<V, E, 1, true>(src.add(c0), iv.stride, hw, m);
+            ste::<V, E, true>(a.mul(inv), dst.add(c0), m);
         }
     }
 }
 
 /// Per-lane sums over `hw` pixels (pixel stride `stride`) of `N` consecutive vectors.
 #[inline(always)]
-unsafe fn col_sums<V: Vf, const N: usize, const T: bool>(
-    p: *const f32,
+unsafe fn col_sums<V: Vf, E: TileElem, const N: usize, const T: bool>(
+    p: *const E,
     stride: usize,
     hw: usize,
     m: V::M,
@@ -427,7 +455,7 @@ unsafe fn col_sums<V: Vf, const N: usize, const T: bool>(
     for px in 0..hw {
         let row = p.add(px * stride);
         for (j, a) in acc.iter_mut().enumerate() {
-            *a = a.add(ld::<V, T>(row.add(j * V::W), m));
+            *a = a.add(lde::<V, E, T>(row.add(j * V::W), m));
         }
     }
     acc
