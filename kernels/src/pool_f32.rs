@@ -8,8 +8,15 @@
 //! tails, and both give bit-identical results to their scalar references
 //! ([`maxpool_f32_ref`], [`global_avgpool_f32_ref`]): max is exact, and the average
 //! keeps one accumulator per channel summed in pixel order.
+//!
+//! Max pool tiling: per output row, the window rows inside the image are found once;
+//! output pixels whose window columns are all inside the image run a branch-free
+//! window (3x3 unrolled, its three row maxima independent, then combined) and only the
+//! border pixels check each tap. Ties keep the first tap in (row, column) order (so
+//! +0 / -0 come out as in the reference) and the last NaN wins; that selection
+//! composes over consecutive groups of taps, so the row-wise split gives the same bits.
 
-use crate::simd::{ld, lde, simd_entry, ste, Vf};
+use crate::simd::{lde, ste, Vf};
 use crate::ukernel_f32::TileElem;
 use crate::{ConvGeom, Isa, Nhwc};
 
@@ -146,13 +153,32 @@ unsafe fn maxpool_impl<V: Vf, E: TileElem>(
     let c = iv.c;
     let full = c / V::W * V::W;
     let m = V::mask(c - full);
+    // Output columns whose window columns all lie inside the image: `ox_lo..ox_hi`.
+    let span = (g.kw - 1) * g.dw;
+    let ox_lo = g.pw.div_ceil(g.sw).min(ov.w);
+    let ox_hi = if iv.w + g.pw > span {
+        ((iv.w + g.pw - span - 1) / g.sw + 1).clamp(ox_lo, ov.w)
+    } else {
+        ox_lo
+    };
     for row in rows.clone() {
         let (b, oy) = (row / ov.h, row % ov.h);
         // Window rows and columns inside the image, as (first tap, taps).
         let iy0 = (oy * g.sh) as isize - g.ph as isize;
-        for ox in 0..ov.w {
+        let o_row = out.add((row - rows.start) * ov.w * ov.stride);
+        // The window rows inside the image: `ky0..ky1`.
+        let ky0 = if iy0 < 0 {
+            ((-iy0) as usize).div_ceil(g.dh)
+        } else {
+            0
+        };
+        let ky1 = (0..g.kh)
+            .rev()
+            .find(|&ky| iy0 + ((ky * g.dh) as isize) < iv.h as isize)
+            .map_or(0, |k| k + 1);
+        let generic = |ox: usize| {
             let ix0 = (ox * g.sw) as isize - g.pw as isize;
-            let o = out.add(((row - rows.start) * ov.w + ox) * ov.stride);
+            let o = o_row.add(ox * ov.stride);
             let mut c0 = 0;
             while c0 < full {
                 let v = window::<V, E, false>(inp, iv, g, b, iy0, ix0, c0, m);
@@ -163,8 +189,100 @@ unsafe fn maxpool_impl<V: Vf, E: TileElem>(
                 let v = window::<V, E, true>(inp, iv, g, b, iy0, ix0, c0, m);
                 ste::<V, E, true>(v, o.add(c0), m);
             }
+        };
+        if ky0 >= ky1 {
+            // No window row inside the image (padding taller than the image).
+            (0..ov.w).for_each(&generic);
+            continue;
+        }
+        (0..ox_lo).for_each(&generic);
+        let first_row = inp
+            .add(((b * iv.h) as isize + iy0 + (ky0 * g.dh) as isize) as usize * iv.w * iv.stride);
+        let win = Win {
+            rows: ky1 - ky0,
+            ystep: g.dh * iv.w * iv.stride,
+            xstep: g.dw * iv.stride,
+            kw: g.kw,
+        };
+        for ox in ox_lo..ox_hi {
+            let x = first_row.add((ox * g.sw - g.pw) * iv.stride);
+            let o = o_row.add(ox * ov.stride);
+            let mut c0 = 0;
+            if g.kw == 3 {
+                while c0 < full {
+                    let v = interior::<V, E, false, 3>(x.add(c0), win, m);
+                    ste::<V, E, false>(v, o.add(c0), m);
+                    c0 += V::W;
+                }
+                if c0 < c {
+                    let v = interior::<V, E, true, 3>(x.add(c0), win, m);
+                    ste::<V, E, true>(v, o.add(c0), m);
+                }
+            } else {
+                while c0 < full {
+                    let v = interior::<V, E, false, 0>(x.add(c0), win, m);
+                    ste::<V, E, false>(v, o.add(c0), m);
+                    c0 += V::W;
+                }
+                if c0 < c {
+                    let v = interior::<V, E, true, 0>(x.add(c0), win, m);
+                    ste::<V, E, true>(v, o.add(c0), m);
+                }
+            }
+        }
+        (ox_hi..ov.w).for_each(generic);
+    }
+}
+
+/// The in-image part of a window whose columns all lie inside the image.
+#[derive(Clone, Copy)]
+struct Win {
+    /// Window rows inside the image (at least 1).
+    rows: usize,
+    /// Elements between window rows and between window columns.
+    ystep: usize,
+    xstep: usize,
+    /// Window columns (when the kernel is not specialised for them).
+    kw: usize,
+}
+
+/// The max over the taps of `w` from `x` (the first in-image row's first column,
+/// channel `c0`), in the reference's order (rows, then columns); `KW` is the window
+/// width when specialised, 0 for `w.kw`. Starting from the first tap instead of -inf
+/// gives the same bits: the first tap always wins against -inf, or ties with it.
+///
+/// # Safety
+/// Every tap `x + ky * ystep + kx * xstep` (`ky < rows`, `kx < kw`) is a valid pixel.
+#[inline(always)]
+unsafe fn interior<V: Vf, E: TileElem, const T: bool, const KW: usize>(
+    x: *const E,
+    w: Win,
+    m: V::M,
+) -> V {
+    if KW == 3 && w.rows == 3 {
+        // Three independent row maxima, then their max: half the dependency chain of
+        // the sequential scan and the same result, since the selection (the first
+        // maximum in scan order, or the last NaN) composes over consecutive groups.
+        let row = |r: *const E| {
+            let a = lde::<V, E, T>(r, m);
+            let b = lde::<V, E, T>(r.add(w.xstep), m).pool_max(a);
+            lde::<V, E, T>(r.add(2 * w.xstep), m).pool_max(b)
+        };
+        let (r0, r1, r2) = (row(x), row(x.add(w.ystep)), row(x.add(2 * w.ystep)));
+        return r2.pool_max(r1.pool_max(r0));
+    }
+    let kw = if KW > 0 { KW } else { w.kw };
+    let mut acc = lde::<V, E, T>(x, m);
+    for kx in 1..kw {
+        acc = lde::<V, E, T>(x.add(kx * w.xstep), m).pool_max(acc);
+    }
+    for ky in 1..w.rows {
+        let r = x.add(ky * w.ystep);
+        for kx in 0..kw {
+            acc = lde::<V, E, T>(r.add(kx * w.xstep), m).pool_max(acc);
         }
     }
+    acc
 }
 
 /// The max over one window of channels `c0..c0 + W`.
@@ -257,17 +375,45 @@ pub fn global_avgpool_f32(isa: Isa, input: &[f32], in_view: Nhwc, out: &mut [f32
     unsafe { avgpool_entry(isa, input.as_ptr(), in_view, out.as_mut_ptr(), ldo) }
 }
 
-simd_entry! {
-    unsafe fn avgpool_entry(inp: *const f32, iv: Nhwc, out: *mut f32, ldo: usize) => avgpool_impl
+/// Global average pooling of `E` tensors (f32, or f16 for [`crate::pool_f16`]: sums
+/// and the mean in f32, one rounding at the store) with the kernel compiled for `isa`.
+///
+/// # Safety
+/// `isa` is supported by this CPU; `inp` is valid for the view `iv`, `out` for `iv.n`
+/// rows of `iv.c` values `ldo` apart.
+pub(crate) unsafe fn avgpool_entry<E: TileElem>(
+    isa: Isa,
+    inp: *const E,
+    iv: Nhwc,
+    out: *mut E,
+    ldo: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma,f16c")]
+    unsafe fn avx512<E: TileElem>(inp: *const E, iv: Nhwc, out: *mut E, ldo: usize) {
+        // SAFETY: forwarded contract.
+        unsafe { avgpool_impl::<crate::simd::V512, E>(inp, iv, out, ldo) }
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn avx2<E: TileElem>(inp: *const E, iv: Nhwc, out: *mut E, ldo: usize) {
+        // SAFETY: forwarded contract.
+        unsafe { avgpool_impl::<crate::simd::V256, E>(inp, iv, out, ldo) }
+    }
+    // SAFETY: forwarded contract; `isa` selects the features the callee enables.
+    unsafe {
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => avx512(inp, iv, out, ldo),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => avx2(inp, iv, out, ldo),
+            _ => avgpool_impl::<crate::simd::Portable, E>(inp, iv, out, ldo),
+        }
+    }
 }
 
 #[inline(always)]
-unsafe fn avgpool_impl<V: Vf, const P: usize>(
-    inp: *const f32,
-    iv: Nhwc,
-    out: *mut f32,
-    ldo: usize,
-) {
+unsafe fn avgpool_impl<V: Vf, E: TileElem>(inp: *const E, iv: Nhwc, out: *mut E, ldo: usize) {
     let c = iv.c;
     let hw = iv.h * iv.w;
     let inv = V::splat(1.0 / hw as f32);
@@ -279,28 +425,28 @@ unsafe fn avgpool_impl<V: Vf, const P: usize>(
         let mut c0 = 0;
         // Four vectors of channels at a time: four independent add chains per pixel.
         while c0 + 4 * V::W <= full {
-            let acc = col_sums::<V, 4, false>(src.add(c0), iv.stride, hw, m);
+            let acc = col_sums::<V, E, 4, false>(src.add(c0), iv.stride, hw, m);
             for (j, a) in acc.iter().enumerate() {
-                a.mul(inv).store(dst.add(c0 + j * V::W));
+                ste::<V, E, false>(a.mul(inv), dst.add(c0 + j * V::W), m);
             }
             c0 += 4 * V::W;
         }
         while c0 < full {
-            let [a] = col_sums::<V, 1, false>(src.add(c0), iv.stride, hw, m);
-            a.mul(inv).store(dst.add(c0));
+            let [a] = col_sums::<V, E, 1, false>(src.add(c0), iv.stride, hw, m);
+            ste::<V, E, false>(a.mul(inv), dst.add(c0), m);
             c0 += V::W;
         }
         if c0 < c {
-            let [a] = col_sums::<V, 1, true>(src.add(c0), iv.stride, hw, m);
-            a.mul(inv).store_m(dst.add(c0), m);
+            let [a] = col_sums::<V, E, 1, true>(src.add(c0), iv.stride, hw, m);
+            ste::<V, E, true>(a.mul(inv), dst.add(c0), m);
         }
     }
 }
 
 /// Per-lane sums over `hw` pixels (pixel stride `stride`) of `N` consecutive vectors.
 #[inline(always)]
-unsafe fn col_sums<V: Vf, const N: usize, const T: bool>(
-    p: *const f32,
+unsafe fn col_sums<V: Vf, E: TileElem, const N: usize, const T: bool>(
+    p: *const E,
     stride: usize,
     hw: usize,
     m: V::M,
@@ -309,7 +455,7 @@ unsafe fn col_sums<V: Vf, const N: usize, const T: bool>(
     for px in 0..hw {
         let row = p.add(px * stride);
         for (j, a) in acc.iter_mut().enumerate() {
-            *a = a.add(ld::<V, T>(row.add(j * V::W), m));
+            *a = a.add(lde::<V, E, T>(row.add(j * V::W), m));
         }
     }
     acc
@@ -390,7 +536,7 @@ mod tests {
         ];
         let mut seed = 0;
         for g in geoms {
-            for &(h, w) in &[(1usize, 1usize), (2, 3), (5, 7), (16, 16), (33, 7)] {
+            for &(h, w) in &[(1usize, 1usize), (2, 3), (5, 7), (16, 16), (33, 7), (6, 41)] {
                 for &c in &CHANS {
                     seed += 1;
                     let Some((oh, ow)) = g.output_size(h, w) else {
@@ -413,6 +559,15 @@ mod tests {
                     let mut x = test_values(iv.min_len(), seed as u32, 1.0);
                     if seed % 4 == 0 {
                         x[seed % iv.min_len()] = f32::NAN;
+                    }
+                    if seed % 3 == 1 {
+                        // Ties of +0 and -0 (equal, different bits): the first tap in
+                        // (row, column) order must win, as in the reference.
+                        for (i, v) in x.iter_mut().enumerate() {
+                            if i % 3 != 2 {
+                                *v = if (i / 3) % 2 == 0 { 0.0 } else { -0.0 };
+                            }
+                        }
                     }
                     let mut want = vec![9.0; ov.min_len() + 20];
                     maxpool_f32_ref(&x, iv, g, &mut want, ov);
