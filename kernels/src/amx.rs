@@ -204,7 +204,6 @@ pub unsafe fn release() {
 /// `tileloadd tmm$t, [ptr + stride]`: loads the configured rows of tile `$t` from
 /// `$ptr` (`*const u8`-like), rows `$stride` bytes apart. Unsafe: every row must be
 /// readable and the tile configured.
-#[allow(unused_macros)]
 macro_rules! tile_load {
     ($t:literal, $ptr:expr, $stride:expr) => {
         std::arch::asm!(
@@ -218,7 +217,6 @@ macro_rules! tile_load {
 
 /// `tilestored [ptr + stride], tmm$t`: stores the configured rows of tile `$t`.
 /// Unsafe: every row must be writable and the tile configured.
-#[allow(unused_macros)]
 macro_rules! tile_store {
     ($t:literal, $ptr:expr, $stride:expr) => {
         std::arch::asm!(
@@ -231,7 +229,6 @@ macro_rules! tile_store {
 }
 
 /// `tilezero tmm$t`. Unsafe: the tile is configured.
-#[allow(unused_macros)]
 macro_rules! tile_zero {
     ($t:literal) => {
         std::arch::asm!(concat!("tilezero tmm", $t), options(nostack, nomem))
@@ -254,7 +251,6 @@ macro_rules! tile_dpbusd {
 /// `tdpbf16ps tmm$c, tmm$a, tmm$b`: `C[m][n] += sum_k A[m][2k..2k+2] x B[k][2n..2n+2]`
 /// on bf16 pairs, accumulated in f32. Unsafe: the three tiles are configured with
 /// compatible shapes.
-#[allow(unused_macros)]
 macro_rules! tile_dpbf16ps {
     ($c:literal, $a:literal, $b:literal) => {
         std::arch::asm!(

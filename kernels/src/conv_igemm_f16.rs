@@ -13,7 +13,9 @@
 //! microkernels with f16 panels (`gemm_f32::run_tiles`, L2 panel blocking, 14x32 /
 //! 6x16 / 4x8 tiles); the native path keeps the tile in f16 and broadcasts from it,
 //! its half accumulation chunked exactly as in GEMM ([`KC_F16`] steps of the full K,
-//! across tap boundaries).
+//! across tap boundaries). The AMX path hands the gathered runs straight to
+//! [`crate::gemm_f16_amx`], which splits them into its bf16 tile buffer (no f16
+//! gather buffer).
 
 // Kernel signatures mirror the f32 kernels: raw slices, views, strides, a range.
 #![allow(clippy::too_many_arguments)]
@@ -169,6 +171,32 @@ pub fn conv2d_igemm_f16(
             }
         }
     };
+    #[cfg(target_arch = "x86_64")]
+    if path == HalfPath::AmxBf16x3 {
+        for (gi, packed) in w.packed.iter().enumerate() {
+            let bx = packed.amx.as_ref().expect("AmxBf16x3 packing");
+            let rows = |q: usize, put: &mut dyn FnMut(usize, Option<&[f16]>)| {
+                gather(pixels.start + q, gi * icg, put)
+            };
+            // SAFETY: the path is supported; `gather` hands each row's `K` values
+            // once, in runs of input values or `icg` zeros; output and epilogue were
+            // checked for `npix` pixels of `oc` channels and this group's channels end
+            // at `(gi + 1) * ocg <= oc`.
+            unsafe {
+                crate::gemm_f16_amx::gemm_amx(
+                    npix,
+                    bx,
+                    &rows,
+                    icg,
+                    gi * w.ocg,
+                    ep,
+                    out_all.c,
+                    out_view.stride,
+                )
+            };
+        }
+        return;
+    }
     let Some(family) = family_for(path) else {
         #[cfg(target_arch = "x86_64")]
         {

@@ -212,7 +212,7 @@ pub fn f16_to_f32(path: HalfPath, src: &[f16], dst: &mut [f32]) {
             unsafe { x86::h2f_f16c(src.as_ptr(), dst.as_mut_ptr(), n) }
         }
         #[cfg(target_arch = "x86_64")]
-        HalfPath::Avx512 | HalfPath::Avx512Fp16 => {
+        HalfPath::Avx512 | HalfPath::Avx512Fp16 | HalfPath::AmxBf16x3 => {
             // SAFETY: lengths checked equal; AVX-512 asserted above.
             unsafe { x86::h2f_avx512(src.as_ptr(), dst.as_mut_ptr(), n) }
         }
@@ -237,7 +237,7 @@ pub fn f32_to_f16(path: HalfPath, src: &[f32], dst: &mut [f16]) {
             unsafe { x86::f2h_f16c(src.as_ptr(), dst.as_mut_ptr(), n) }
         }
         #[cfg(target_arch = "x86_64")]
-        HalfPath::Avx512 | HalfPath::Avx512Fp16 => {
+        HalfPath::Avx512 | HalfPath::Avx512Fp16 | HalfPath::AmxBf16x3 => {
             // SAFETY: lengths checked equal; AVX-512 asserted above.
             unsafe { x86::f2h_avx512(src.as_ptr(), dst.as_mut_ptr(), n) }
         }

@@ -166,7 +166,7 @@ pub fn dwconv_f16(
     let isa = match path {
         HalfPath::Scalar => Some(crate::Isa::Scalar),
         HalfPath::F16c => Some(crate::Isa::Avx2),
-        HalfPath::Avx512 => Some(crate::Isa::Avx512),
+        HalfPath::Avx512 | HalfPath::AmxBf16x3 => Some(crate::Isa::Avx512),
         HalfPath::Avx512Fp16 => None,
     };
     if let Some(isa) = isa {

@@ -126,7 +126,7 @@ pub(crate) unsafe fn store_row(
         HalfPath::F16c => unsafe { x86::store_row_f16c(acc, cols, bias, res, act, dst) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: forwarded caller contract; AVX-512 supported (caller).
-        HalfPath::Avx512 | HalfPath::Avx512Fp16 => unsafe {
+        HalfPath::Avx512 | HalfPath::Avx512Fp16 | HalfPath::AmxBf16x3 => unsafe {
             x86::store_row_avx512(acc, cols, bias, res, act, dst)
         },
         #[cfg(not(target_arch = "x86_64"))]

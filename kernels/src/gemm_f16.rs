@@ -12,6 +12,7 @@
 //! | `Avx512`     | 14x32 | the f32 AVX-512 microkernel, B rows widened by `vcvtph2ps` |
 //! | `F16c`       | 6x16  | the f32 AVX2 microkernel, B rows widened by `vcvtph2ps`  |
 //! | `Scalar`     | 4x8   | the portable f32 microkernel, `half` conversions         |
+//! | `AmxBf16x3`  | 32x32 | AMX `tdpbf16ps` on bf16 hi/lo splits, f32 tiles ([`crate::gemm_f16_amx`]) |
 //!
 //! The f32-accumulating paths run the f32 GEMM's microkernels and driver
 //! ([`crate::ukernel_f32`] with `f16` elements, the same L2 panel blocking): each tile
@@ -36,6 +37,7 @@
 #![allow(clippy::incompatible_msrv)]
 
 use crate::epilogue_f16::{store_row, EpilogueF16};
+use crate::gemm_f16_amx::AmxB;
 use crate::gemm_f32::{run_tiles, Panels, TileOut};
 use crate::isa_f16::HalfPath;
 use crate::ukernel_f32::{Family, MAX_MR};
@@ -80,10 +82,13 @@ pub struct PackedBF16 {
     pub nr: usize,
     /// The path this packing is laid out for.
     pub path: HalfPath,
-    /// `offset` padding halves, then `panels * k * nr` packed halves.
+    /// `offset` padding halves, then `panels * k * nr` packed halves (empty for
+    /// `AmxBf16x3`, which packs into `amx`).
     pub data: Vec<f16>,
     /// Index of panel 0 in `data`.
     pub offset: usize,
+    /// The bf16 hi/lo AMX packing, for `AmxBf16x3` only.
+    pub amx: Option<AmxB>,
 }
 
 /// A zeroed buffer of `len` halves whose element `offset` is 64-byte aligned.
@@ -102,19 +107,20 @@ impl Clone for PackedBF16 {
         PackedBF16 {
             data,
             offset,
+            amx: self.amx.clone(),
             ..*self
         }
     }
 }
 
 /// The f32 microkernel family an f32-accumulating path runs on (`None` for the
-/// native half path, which has its own kernel).
+/// native half path and the AMX path, which have their own kernels).
 pub(crate) fn family_for(path: HalfPath) -> Option<Family> {
     match path {
         HalfPath::Scalar => Some(Family::Scalar),
         HalfPath::F16c => Some(Family::Avx2),
         HalfPath::Avx512 => Some(Family::Avx512),
-        HalfPath::Avx512Fp16 => None,
+        HalfPath::Avx512Fp16 | HalfPath::AmxBf16x3 => None,
     }
 }
 
@@ -123,6 +129,7 @@ impl PackedBF16 {
     pub fn nr_for(path: HalfPath) -> usize {
         match family_for(path) {
             Some(f) => f.nr(),
+            None if path == HalfPath::AmxBf16x3 => 16,
             None => 64,
         }
     }
@@ -131,6 +138,7 @@ impl PackedBF16 {
     pub fn mr_for(path: HalfPath) -> usize {
         match family_for(path) {
             Some(f) => f.mr(),
+            None if path == HalfPath::AmxBf16x3 => 32,
             None => MR_MAX,
         }
     }
@@ -143,6 +151,17 @@ impl PackedBF16 {
         b: impl Fn(usize, usize) -> f32,
     ) -> PackedBF16 {
         let nr = Self::nr_for(path);
+        if path == HalfPath::AmxBf16x3 {
+            return PackedBF16 {
+                k,
+                n,
+                nr,
+                path,
+                data: Vec::new(),
+                offset: 0,
+                amx: Some(AmxB::pack_with(k, n, b)),
+            };
+        }
         let panels = n.div_ceil(nr);
         let (mut data, offset) = aligned_zeros(panels * k * nr);
         let packed = &mut data[offset..];
@@ -160,6 +179,7 @@ impl PackedBF16 {
             path,
             data,
             offset,
+            amx: None,
         }
     }
 
@@ -414,6 +434,18 @@ pub fn gemm_f16_kc(
     assert!(a.len() >= (m - 1) * lda + k, "gemm_f16: A too short");
     assert!(c.len() >= (m - 1) * ldc + n, "gemm_f16: C too short");
     let out = tile_out_f16(ep, m, n, c.as_mut_ptr(), ldc);
+    #[cfg(target_arch = "x86_64")]
+    if path == HalfPath::AmxBf16x3 {
+        let bx = b.amx.as_ref().expect("AmxBf16x3 packing");
+        let rows = |q: usize, put: &mut dyn FnMut(usize, Option<&[f16]>)| {
+            put(0, Some(&a[q * lda..q * lda + k]))
+        };
+        // SAFETY: the path is supported (AMX-BF16 usable, AVX-512 + BF16); rows
+        // `q < m` of A hold `k` halves (length checked); C and the epilogue were
+        // checked for `m` rows of `n` channels at stride `ldc`.
+        unsafe { crate::gemm_f16_amx::gemm_amx(m, bx, &rows, 0, 0, ep, out.c, ldc) };
+        return;
+    }
     let Some(family) = family_for(path) else {
         #[cfg(target_arch = "x86_64")]
         for i in (0..m).step_by(MR_MAX) {
@@ -578,9 +610,9 @@ mod tests {
 
     #[test]
     fn f16_gemm_matches_reference_over_shapes() {
-        // Rows around every tile height (4, 6, 8, 14), columns and K around every
-        // panel width (8, 16, 32, 64).
-        let ms = [1usize, 2, 3, 5, 6, 7, 8, 13, 14, 15, 29, 100];
+        // Rows around every tile height (4, 6, 8, 14, 16, 32), columns and K around
+        // every panel width (8, 16, 32, 64).
+        let ms = [1usize, 2, 3, 5, 6, 7, 8, 13, 14, 15, 16, 17, 29, 33, 100];
         let dims = [1usize, 2, 3, 7, 8, 15, 16, 17, 31, 32, 33, 64, 100];
         let mut case = 0;
         let mut worst: Vec<(HalfPath, f32, (usize, usize, usize))> = Vec::new();
@@ -699,7 +731,11 @@ mod tests {
     #[test]
     fn f16_from_out_in_is_transpose() {
         let w = test_values(6, 1, 1.0); // n=2, k=3
-        for path in HalfPath::ALL {
+                                        // The AMX packing has its own layout and test (`gemm_f16_amx`).
+        for path in HalfPath::ALL
+            .into_iter()
+            .filter(|&p| p != HalfPath::AmxBf16x3)
+        {
             let p = PackedBF16::from_out_in(&w, 2, 3, path);
             let nr = PackedBF16::nr_for(path);
             assert_eq!(p.nr, nr);

@@ -17,6 +17,7 @@
 // built with (1.95), and the MSRV bump belongs to the workspace manifest.
 #![allow(clippy::incompatible_msrv)]
 
+use crate::amx::{amx_allowed, amx_bf16_usable};
 use crate::Isa;
 use std::fmt;
 
@@ -31,6 +32,11 @@ pub enum HalfPath {
     Avx512,
     /// x86-64 AVX512-FP16: native half FMA (`vfmadd231ph`) with chunked f32 sums.
     Avx512Fp16,
+    /// x86-64 AMX-BF16 (+ AVX512-BF16): GEMMs and implicit-GEMM convolutions on the
+    /// tile unit, each f16 operand split exactly into bf16 `hi + lo` and multiplied as
+    /// `hi*hi + hi*lo + lo*hi` in f32 (`tdpbf16ps`, [`crate::gemm_f16_amx`]); every
+    /// other kernel runs its `Avx512` code.
+    AmxBf16x3,
 }
 
 /// Whether this CPU has AVX512-FP16 (with the F/BW/VL subsets its kernels also use).
@@ -48,21 +54,39 @@ pub fn has_avx512_fp16() -> bool {
     }
 }
 
+/// Whether this CPU has AVX512-BF16 (`vcvtneps2bf16`, the AMX path's A split).
+pub fn has_avx512_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 impl HalfPath {
     /// Every path, in increasing order.
-    pub const ALL: [HalfPath; 4] = [
+    pub const ALL: [HalfPath; 5] = [
         HalfPath::Scalar,
         HalfPath::F16c,
         HalfPath::Avx512,
         HalfPath::Avx512Fp16,
+        HalfPath::AmxBf16x3,
     ];
 
-    /// The best f16 path under an ISA cap: `Avx512` becomes `Avx512Fp16` when the CPU
-    /// has AVX512-FP16, `Avx2` means F16C (which [`Isa::detect`] requires for `Avx2`).
+    /// The best f16 path under an ISA cap: `Avx512` becomes `AmxBf16x3` when the CPU
+    /// and OS can run AMX-BF16 and [`amx_allowed`] (no `EDGELPR_ISA` cap below
+    /// `amx`), else `Avx512Fp16` when the CPU has AVX512-FP16; `Avx2` means F16C
+    /// (which [`Isa::detect`] requires for `Avx2`).
     pub fn best_for(isa: Isa) -> HalfPath {
         let p = match isa {
             Isa::Scalar => HalfPath::Scalar,
             Isa::Avx2 => HalfPath::F16c,
+            Isa::Avx512 if amx_allowed() && HalfPath::AmxBf16x3.is_supported() => {
+                HalfPath::AmxBf16x3
+            }
             Isa::Avx512 if has_avx512_fp16() => HalfPath::Avx512Fp16,
             Isa::Avx512 => HalfPath::Avx512,
         };
@@ -78,7 +102,7 @@ impl HalfPath {
         match self {
             HalfPath::Scalar => Isa::Scalar,
             HalfPath::F16c => Isa::Avx2,
-            HalfPath::Avx512 | HalfPath::Avx512Fp16 => Isa::Avx512,
+            HalfPath::Avx512 | HalfPath::Avx512Fp16 | HalfPath::AmxBf16x3 => Isa::Avx512,
         }
     }
 
@@ -86,6 +110,9 @@ impl HalfPath {
     pub fn is_supported(self) -> bool {
         match self {
             HalfPath::Avx512Fp16 => Isa::Avx512.is_supported() && has_avx512_fp16(),
+            HalfPath::AmxBf16x3 => {
+                Isa::Avx512.is_supported() && has_avx512_bf16() && amx_bf16_usable()
+            }
             p => p.isa().is_supported(),
         }
     }
@@ -98,13 +125,14 @@ impl HalfPath {
             .collect()
     }
 
-    /// Lower-case name (`scalar`, `f16c`, `avx512`, `avx512fp16`).
+    /// Lower-case name (`scalar`, `f16c`, `avx512`, `avx512fp16`, `amxbf16x3`).
     pub fn name(self) -> &'static str {
         match self {
             HalfPath::Scalar => "scalar",
             HalfPath::F16c => "f16c",
             HalfPath::Avx512 => "avx512",
             HalfPath::Avx512Fp16 => "avx512fp16",
+            HalfPath::AmxBf16x3 => "amxbf16x3",
         }
     }
 
@@ -137,7 +165,9 @@ mod tests {
             assert!(p.isa() <= isa, "{p} exceeds cap {isa}");
             assert!(p.is_supported());
         }
-        if Isa::Avx512.is_supported() && has_avx512_fp16() {
+        if HalfPath::AmxBf16x3.is_supported() && amx_allowed() {
+            assert_eq!(HalfPath::best_for(Isa::Avx512), HalfPath::AmxBf16x3);
+        } else if Isa::Avx512.is_supported() && has_avx512_fp16() {
             assert_eq!(HalfPath::best_for(Isa::Avx512), HalfPath::Avx512Fp16);
         }
         assert_eq!(HalfPath::supported()[0], HalfPath::Scalar);

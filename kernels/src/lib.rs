@@ -31,6 +31,7 @@ pub mod eltwise_f16;
 pub mod eltwise_f32;
 pub mod epilogue_f16;
 pub mod gemm_f16;
+pub mod gemm_f16_amx;
 pub mod gemm_f32;
 pub mod isa;
 pub mod isa_f16;
