@@ -859,14 +859,14 @@ unsafe fn run_step(
                     match &step.kernel {
                         Kernel::Conv {
                             w: ConvW::F16(w), ..
-                        } => conv2d_igemm_f16(half, x, x_v, w, &ep, o, ov, range),
+                        } => conv2d_igemm_f16(w.path, x, x_v, w, &ep, o, ov, range),
                         Kernel::Depthwise { w: DwW::F16(w), .. } => {
                             dwconv_f16(half, x, x_v, w, &ep, o, ov, range)
                         }
                         Kernel::Pointwise {
                             w: GemmW::F16(w), ..
                         } => gemm_f16(
-                            half,
+                            w.path,
                             npix,
                             &x[range.start * x_v.stride..],
                             x_v.stride,

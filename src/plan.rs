@@ -623,7 +623,8 @@ fn build_plan_inner(
     // MobileNetV3 fixture that takes the descriptor to 1.6e-2 relative error, past
     // the 1e-2 bound, and even on only its K <= 24 pointwise layers to 1.1e-2
     // (BENCHMARKS.md). The f32-accumulating AVX-512 path stays at 7.9e-3, near the
-    // f16-storage floor, so f16 plans use it on such CPUs too.
+    // f16-storage floor, so f16 plans use it on such CPUs too; with AMX-BF16 they use
+    // the exact bf16 hi/lo split path (5.2e-3).
     let half = match HalfPath::best_for(opts.isa) {
         HalfPath::Avx512Fp16 => HalfPath::Avx512,
         p => p,
@@ -712,8 +713,11 @@ fn build_plan_inner(
                 // Winograd streams its transformed weights (36 x ic x oc values for
                 // F(4x4)) once per call; below ~1024 output pixels per call that
                 // traffic outweighs the saved multiplies (measured on ResNet18: 15-30%
-                // faster at 64x64..16x16, slower at 8x8 for batch 1).
+                // faster at 64x64..16x16, slower at 8x8 for batch 1). f16 plans on
+                // AMX run 3x3 convs as AMX implicit GEMMs instead (ResNet18 batch 1 and
+                // 32 measured at least as fast, and f32-split weights, no transform).
                 let wino = opts.winograd
+                    && !(f16 && half == HalfPath::AmxBf16x3)
                     && winograd_applicable(&g1, c.groups)
                     && c.groups == 1
                     && opts.batch * ih * iw >= 1024;
@@ -721,7 +725,7 @@ fn build_plan_inner(
                     let w = if f16 { DwW::F16(DwWeightsF16::from_oihw(&weight, ic, g1)) } else { DwW::F32(DwWeights::from_oihw(&weight, ic, g1)) };
                     Kernel::Depthwise { w, bias, act }
                 } else if g1 == ConvGeom::square(1, 1, 0) && c.groups == 1 {
-                    let w = if f16 { GemmW::F16(PackedBF16::from_out_in(&weight, c.oc, ic, half)) } else { GemmW::F32(PackedB::from_out_in(&weight, c.oc, ic, opts.isa)) };
+                    let w = if f16 { GemmW::F16(PackedBF16::from_out_in(&weight, c.oc, ic, gemm_half(half, ic))) } else { GemmW::F32(PackedB::from_out_in(&weight, c.oc, ic, opts.isa)) };
                     Kernel::Pointwise { w, bias, act }
                 } else if let Some(v) = winograd_variant_for(ic, c.oc, ih, iw).filter(|_| wino) {
                     // f16: the same variant, transformed weights stored in half and
@@ -738,7 +742,8 @@ fn build_plan_inner(
                     Kernel::Stem { w: StemWeights::from_oihw(&weight, c.oc, ic, g1), bias, act }
                 } else {
                     let w = if f16 {
-                        ConvW::F16(ConvWeightsF16::from_oihw(&weight, c.oc, ic, c.groups, g1, half))
+                        let hp = gemm_half(half, ic / c.groups * g1.kh * g1.kw);
+                        ConvW::F16(ConvWeightsF16::from_oihw(&weight, c.oc, ic, c.groups, g1, hp))
                     } else {
                         ConvW::F32(ConvWeights::from_oihw(&weight, c.oc, ic, c.groups, g1, opts.isa))
                     };
@@ -749,7 +754,7 @@ fn build_plan_inner(
             Op::Linear { weight, bias } => {
                 let k = g.channels(n.inputs[0]);
                 let w = match opts.precision {
-                    Precision::F16 => GemmW::F16(PackedBF16::from_out_in(weight, out.view.c, k, half)),
+                    Precision::F16 => GemmW::F16(PackedBF16::from_out_in(weight, out.view.c, k, gemm_half(half, k))),
                     _ => GemmW::F32(PackedB::from_out_in(weight, out.view.c, k, opts.isa)),
                 };
                 let kernel = Kernel::Pointwise {
@@ -871,3 +876,18 @@ fn sum_over_input_channels(w: &[f32], oc: usize, ic: usize, taps: usize) -> Vec<
     }
     out
 }
+
+/// The f16 path of a GEMM or dense conv with reduction length `k` in a plan on `half`:
+/// on AMX, a K below [`AMX_MIN_K`] stays on the AVX-512 kernels.
+fn gemm_half(half: HalfPath, k: usize) -> HalfPath {
+    if half == HalfPath::AmxBf16x3 && k < AMX_MIN_K {
+        HalfPath::Avx512
+    } else {
+        half
+    }
+}
+
+/// Shortest K that f16 plans run on AMX: below it the per-row split and epilogue
+/// outweigh the tile products and the AVX-512 GEMM is faster (the kernel comparison
+/// at K = 16, BENCHMARKS.md).
+const AMX_MIN_K: usize = 32;

@@ -125,7 +125,8 @@ fn full_size_fixtures_match_pytorch() {
 
 /// f16 plans: per-row cosine to the f32 descriptors >= 0.9995 and within 1e-2 relative
 /// (max-abs) of the golden, on every f16 path the CPU has (the ISA cap selects it:
-/// scalar -> portable, avx2 -> F16C, avx512 -> AVX512-FP16 where present).
+/// scalar -> portable, avx2 -> F16C, avx512 -> the AMX-BF16 split path where usable,
+/// else f32-accumulating AVX-512; `EDGELPR_ISA=avx512` keeps the latter on AMX CPUs).
 fn check_f16(dir: &Path, model_file: &str, golden_file: &str, isa: Isa, golden_bound: f64) {
     let model = Model::load(dir.join(model_file)).unwrap_or_else(|e| panic!("{e}"));
     let g = WeightFile::open(dir.join(golden_file)).unwrap_or_else(|e| panic!("{e}"));

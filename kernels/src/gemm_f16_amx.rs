@@ -33,14 +33,16 @@
 //! many rows, so a 1-row GEMM runs 1-row tiles. Rows past the valid ones in a tail
 //! tile are zero and never stored.
 //!
-//! **Blocking.** The A buffer holds 32 chunks (K <= 1024, 128 KB on the stack); a
-//! longer K is swept in K blocks of 32 chunks, A repacked per block and N block. N
-//! goes in blocks of 256 columns whose C tiles are stored to a 32 x 256 f32 stack
-//! buffer: parked there between K blocks, and finished there for the epilogue
-//! (bias, residual, activation, one rounding to f16), which runs over whole rows of
-//! the block through [`store_row`]. The buffers are not zeroed: the packing writes
-//! every A row a tile reads (tail rows as zeros) and tile stores write every
-//! accumulator read. No heap allocation per call.
+//! **Blocking.** The A buffer holds one 32-row M block of up to 32 chunks (K <= 1024,
+//! 128 KB on the stack). N goes in blocks of 256 columns whose C tiles are stored to
+//! an f32 stack buffer, where the epilogue (bias, residual, activation, one rounding
+//! to f16) runs over whole rows through [`store_row`]. A longer K is swept in K
+//! blocks of 32 chunks, the C tiles parked in that buffer between them; then the N
+//! and K blocks go outside the M blocks of a 128-row super block (the buffer is
+//! 128 x 256), so each block of B is read once per 128 rows, not per 32: the deep
+//! ResNet layers' B (4608 x 512 x 4 bytes) streams from memory. The buffers are not
+//! zeroed: the packing writes every A row a tile reads (tail rows as zeros) and tile
+//! stores write every accumulator element read. No heap allocation per call.
 //!
 //! Tile state is per thread: every call loads its configuration and releases the
 //! tiles before it returns.
@@ -61,6 +63,8 @@ const KC_MAX: usize = 32;
 const KB_CHUNKS: usize = 32;
 /// Columns per N block (the accumulator buffer's width).
 const NB: usize = 256;
+/// Rows per M super block when K spans several K blocks (the accumulator's height).
+const MS: usize = 128;
 /// f32 per accumulator buffer row: `NB` plus one tile row of padding, so the 16 rows
 /// of a tile do not share 4 KB-aliased cache sets.
 const PR: usize = NB + T;
@@ -458,79 +462,94 @@ mod x86 {
         // A tile row a tile load reads is written by the packing below (tail rows as
         // zeros), and every accumulator element read was stored by a tile store.
         let mut abuf = MaybeUninit::<Aligned<[u16; KB_CHUNKS * A_CHUNK]>>::uninit();
-        let mut acc = MaybeUninit::<Aligned<[f32; 2 * T * PR]>>::uninit();
+        let mut acc = MaybeUninit::<Aligned<[f32; MS * PR]>>::uninit();
         let (abuf, acc) = (abuf.as_mut_ptr() as *mut u16, acc.as_mut_ptr() as *mut f32);
         let kblocks = chunks.div_ceil(KB_CHUNKS);
         // SAFETY: AMX usable (caller); the configuration is a valid palette-1 block.
         unsafe { load_config(&cfg) };
-        for m0 in (0..m).step_by(2 * T) {
-            let mrows = (m - m0).min(2 * T);
-            let rt = if mrows > T { 2 } else { 1 };
+        // One K block: 32-row M blocks, each packed once for all N blocks. Several:
+        // the N and K blocks go outside the M blocks of a super block, so each block of
+        // B is read once per `MS` rows (a B of 4608 x 512 is 9 MB, streamed from
+        // memory) at the cost of repacking A per N block.
+        let ms = if kblocks > 1 { MS } else { 2 * T };
+        for s0 in (0..m).step_by(ms) {
+            let s1 = (s0 + ms).min(m);
             for n0 in (0..n).step_by(NB) {
                 let (p0, p1) = (n0 / T, (n0 + NB).min(n).div_ceil(T));
                 for kb in 0..kblocks {
                     let c0 = kb * KB_CHUNKS;
                     let nch = (chunks - c0).min(KB_CHUNKS);
                     let (k0, kend) = (c0 * kc, (c0 + nch) * kc);
-                    // One K block: the A buffer holds it for every N block.
-                    if kblocks > 1 || n0 == 0 {
-                        for r in 0..mrows {
-                            let (t, rr) = (r / T, r % T);
-                            let mut put = |off: usize, run: Option<&[f16]>| {
-                                let len = run.map_or(zero_len, |s| s.len());
-                                let (lo, hi) = (off.max(k0), (off + len).min(kend).min(k));
-                                if lo < hi {
-                                    let src = run.map(|s| s[lo - off..].as_ptr());
-                                    // SAFETY: `lo - k0 .. hi - k0` lies in this block's
-                                    // chunks, the run is readable there, the CPU has
-                                    // AVX-512 + BF16 (caller).
-                                    unsafe { put_run(abuf, kc, t, rr, lo - k0, hi - lo, src) };
+                    for m0 in (s0..s1).step_by(2 * T) {
+                        let mrows = (s1 - m0).min(2 * T);
+                        let rt = if mrows > T { 2 } else { 1 };
+                        // With one K block and one M block per super block, the A
+                        // buffer still holds this block for every N block.
+                        if kblocks > 1 || n0 == 0 {
+                            for r in 0..mrows {
+                                let (t, rr) = (r / T, r % T);
+                                let mut put = |off: usize, run: Option<&[f16]>| {
+                                    let len = run.map_or(zero_len, |s| s.len());
+                                    let (lo, hi) = (off.max(k0), (off + len).min(kend).min(k));
+                                    if lo < hi {
+                                        let src = run.map(|s| s[lo - off..].as_ptr());
+                                        // SAFETY: `lo - k0 .. hi - k0` lies in this block's
+                                        // chunks, the run is readable there, the CPU has
+                                        // AVX-512 + BF16 (caller).
+                                        unsafe { put_run(abuf, kc, t, rr, lo - k0, hi - lo, src) };
+                                    }
+                                };
+                                rows(m0 + r, &mut put);
+                                if kend > k {
+                                    let z0 = k.max(k0);
+                                    // SAFETY: the K padding `z0..kend` of this block's chunks.
+                                    unsafe { put_run(abuf, kc, t, rr, z0 - k0, kend - z0, None) };
                                 }
-                            };
-                            rows(m0 + r, &mut put);
-                            if kend > k {
-                                let z0 = k.max(k0);
-                                // SAFETY: the K padding `z0..kend` of this block's chunks.
-                                unsafe { put_run(abuf, kc, t, rr, z0 - k0, kend - z0, None) };
+                            }
+                            // Rows past the last one in the block's row tiles: zeros.
+                            for r in mrows..rt * T {
+                                let (t, rr) = (r / T, r % T);
+                                // SAFETY: row `rr` of row tile `t`, this block's chunks.
+                                unsafe { put_run(abuf, kc, t, rr, 0, kend - k0, None) };
                             }
                         }
-                        // Rows past the last one in the block's row tiles: zeros.
-                        for r in mrows..rt * T {
-                            let (t, rr) = (r / T, r % T);
-                            // SAFETY: row `rr` of row tile `t`, this block's chunks.
-                            unsafe { put_run(abuf, kc, t, rr, 0, kend - k0, None) };
-                        }
-                    }
-                    let resume = kb > 0;
-                    let mut p = p0;
-                    while p < p1 {
-                        let ct = if p + 1 < p1 { 2 } else { 1 };
-                        // SAFETY: panels `p .. p + ct` exist; chunks `c0 .. c0 + nch`
-                        // of each and of the A buffer were written; `acc` columns
-                        // `(p - p0) * 16 .. + 16 ct <= NB` of 32 rows.
-                        unsafe {
-                            let bp = packed.add(p * pstride + c0 * 2 * blk);
-                            let ap = acc.add((p - p0) * T);
-                            match (rt, ct) {
-                                (2, 2) => block::<2, 2>(resume, nch, abuf, bp, pstride, blk, ap),
-                                (2, _) => block::<2, 1>(resume, nch, abuf, bp, pstride, blk, ap),
-                                (_, 2) => block::<1, 2>(resume, nch, abuf, bp, pstride, blk, ap),
-                                _ => block::<1, 1>(resume, nch, abuf, bp, pstride, blk, ap),
+                        let resume = kb > 0;
+                        let mut p = p0;
+                        while p < p1 {
+                            let ct = if p + 1 < p1 { 2 } else { 1 };
+                            // SAFETY: panels `p .. p + ct` exist; chunks `c0 .. c0 + nch`
+                            // of each and of the A buffer were written; `acc` columns
+                            // `(p - p0) * 16 .. + 16 ct <= NB` of rows
+                            // `m0 - s0 .. + 32 <= MS`.
+                            unsafe {
+                                let bp = packed.add(p * pstride + c0 * 2 * blk);
+                                let ap = acc.add((m0 - s0) * PR + (p - p0) * T);
+                                match (rt, ct) {
+                                    (2, 2) => {
+                                        block::<2, 2>(resume, nch, abuf, bp, pstride, blk, ap)
+                                    }
+                                    (2, _) => {
+                                        block::<2, 1>(resume, nch, abuf, bp, pstride, blk, ap)
+                                    }
+                                    (_, 2) => {
+                                        block::<1, 2>(resume, nch, abuf, bp, pstride, blk, ap)
+                                    }
+                                    _ => block::<1, 1>(resume, nch, abuf, bp, pstride, blk, ap),
+                                }
                             }
+                            p += ct;
                         }
-                        p += ct;
                     }
                 }
                 let cols = (n - n0).min(NB);
                 let ch = ch_base + n0;
-                for r in 0..mrows {
-                    let q = m0 + r;
-                    // SAFETY: `acc` row `r` holds `cols` finished sums; bias, residual
+                for q in s0..s1 {
+                    // SAFETY: `acc` row `q - s0` holds `cols` finished sums; bias, residual
                     // and `c` cover pixel `q`, channels `ch .. ch + cols` (caller).
                     unsafe {
                         store_row(
                             HalfPath::Avx512,
-                            acc.add(r * PR),
+                            acc.add((q - s0) * PR),
                             cols,
                             ep.bias.map(|bv| bv.as_ptr().add(ch)),
                             ep.residual.map(|(rv, rs)| rv.as_ptr().add(q * rs + ch)),
@@ -664,7 +683,8 @@ mod tests {
     /// remainder, each below 2^-14 of its product and of random sign, so at most a few
     /// times 2^-14 sqrt(K) of the typical output for these K: the bound is 1e-3. Shapes
     /// cover every block kind: 1-row and sub-16-row calls, row and column tails, more
-    /// than one N block (n > 256) and K block (k > 1024), K chunk padding.
+    /// than one N block (n > 256), K block (k > 1024) and M super block (m > 128), K
+    /// chunk padding.
     #[test]
     fn amx_gemm_matches_exact_weights() {
         if !HalfPath::AmxBf16x3.is_supported() {
@@ -679,7 +699,7 @@ mod tests {
         ];
         let mut case = 0u32;
         let mut worst = 0f32;
-        for &m in &[1usize, 5, 16, 17, 32, 47, 64] {
+        for &m in &[1usize, 5, 16, 17, 32, 47, 64, 150] {
             for &(k, n) in &[
                 (1usize, 3usize),
                 (3, 16),
