@@ -624,7 +624,7 @@ fn build_plan_inner(
     // the 1e-2 bound, and even on only its K <= 24 pointwise layers to 1.1e-2
     // (BENCHMARKS.md). The f32-accumulating AVX-512 path stays at 7.9e-3, near the
     // f16-storage floor, so f16 plans use it on such CPUs too; with AMX-BF16 they use
-    // the exact bf16 hi/lo split path (5.2e-3).
+    // the exact bf16 hi/lo split path (6.4e-3).
     let half = match HalfPath::best_for(opts.isa) {
         HalfPath::Avx512Fp16 => HalfPath::Avx512,
         p => p,
