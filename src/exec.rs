@@ -537,7 +537,7 @@ fn scratch_len(s: &Step, tasks: &[Task], plan: &Plan) -> (usize, usize) {
         } => (0, conv2d_igemm_f16_scratch_len(w)),
         Kernel::Pointwise {
             w: GemmW::F16(w), ..
-        } => (0, gemm_f16_scratch_len(plan.half, w.k)),
+        } => (0, gemm_f16_scratch_len(w.path, w.k)),
         Kernel::QConv {
             w: QConvW::Dense(w),
             ..
@@ -974,14 +974,14 @@ unsafe fn run_step(
                     match &step.kernel {
                         Kernel::Conv {
                             w: ConvW::F16(w), ..
-                        } => conv2d_igemm_f16(half, x, x_v, w, &ep, o, ov, range, &mut ws.vals),
+                        } => conv2d_igemm_f16(w.path, x, x_v, w, &ep, o, ov, range, &mut ws.vals),
                         Kernel::Depthwise { w: DwW::F16(w), .. } => {
                             dwconv_f16(half, x, x_v, w, &ep, o, ov, range)
                         }
                         Kernel::Pointwise {
                             w: GemmW::F16(w), ..
                         } => gemm_f16(
-                            half,
+                            w.path,
                             npix,
                             &x[range.start * x_v.stride..],
                             x_v.stride,

@@ -91,7 +91,7 @@ pub fn dwconv_f16(
     let isa = match path {
         HalfPath::Scalar => crate::Isa::Scalar,
         HalfPath::F16c => crate::Isa::Avx2,
-        HalfPath::Avx512 | HalfPath::Avx512Fp16 => crate::Isa::Avx512,
+        HalfPath::Avx512 | HalfPath::Avx512Fp16 | HalfPath::AmxBf16x3 => crate::Isa::Avx512,
     };
     let ctx = Ctx {
         inp: input.as_ptr(),
