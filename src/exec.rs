@@ -38,7 +38,7 @@ use edgelpr_kernels::qeltwise_u8::{
 };
 use edgelpr_kernels::qgemm_u8s8::qgemm_u8s8;
 use edgelpr_kernels::qpath::{LutPath, QPath};
-use edgelpr_kernels::qpool_u8::{qglobal_avgpool_u8, qmaxpool_u8};
+use edgelpr_kernels::qpool_u8::{qglobal_avgpool_u8, qmaxpool_u8_rows};
 use edgelpr_kernels::{Activation, Epilogue, Isa, Nhwc};
 use half::f16;
 use std::ops::Range;
@@ -774,7 +774,11 @@ unsafe fn run_step(
                 }
             }
         }
-        Kernel::MaxPool(geom) if u8 => qmaxpool_u8(input8(0), iv(0), *geom, whole_out8(), ov),
+        Kernel::MaxPool(geom) if u8 => par_pixels(par, ov.n * ov.h, ov.w * ov.c, |rows| {
+            // SAFETY: tasks own disjoint bands of output rows.
+            let o = unsafe { arena.pixels_mut::<u8>(out, rows.start * ov.w, rows.len() * ov.w) };
+            qmaxpool_u8_rows(qpath, input8(0), iv(0), *geom, o, ov, rows)
+        }),
         Kernel::CopyChannels(ch0) if u8 => par_pixels(par, ov.pixels(), iv(0).c, |r| {
             let (x, xv) = sub(input8(0), iv(0), &r);
             // SAFETY: tasks own disjoint pixel ranges of the output span.

@@ -43,6 +43,7 @@ pub mod qconv_stem_u8s8;
 pub mod qdwconv_u8s8;
 pub mod qeltwise_u8;
 pub mod qgemm_u8s8;
+mod qgemm_u8s8_amx;
 pub mod qpath;
 pub mod qpool_u8;
 pub mod requant;

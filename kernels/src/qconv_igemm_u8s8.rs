@@ -44,6 +44,11 @@ pub struct QConvWeights {
     pad_row: Vec<u8>,
     /// The stem kernel's packing, for AVX-512 VNNI and few input channels.
     stem: Option<Box<QStemWeights>>,
+    /// For the AMX path when `ic` is not a multiple of 4: one K segment per kernel
+    /// row (`seg_k = kw * ic`, the row's pixels being contiguous in a dense input)
+    /// instead of one per tap, so a 7x7 conv over 3 channels packs 7 x 21 values into
+    /// 7 x 24 bytes instead of 49 x 4 (see `AmxRows`).
+    rowpack: Option<QPackedB>,
 }
 
 impl QConvWeights {
@@ -63,11 +68,17 @@ impl QConvWeights {
         let packed = QPackedB::pack_with(taps, ic, oc, bias, a_zp, path, |t, i, o| {
             w_oihw[(o * ic + i) * taps + t]
         });
+        let rowpack = (path == QPath::Amx && !ic.is_multiple_of(4) && geom.dw == 1).then(|| {
+            QPackedB::pack_with(geom.kh, geom.kw * ic, oc, bias, a_zp, path, |ky, kk, o| {
+                w_oihw[(o * ic + kk % ic) * taps + ky * geom.kw + kk / ic]
+            })
+        });
         QConvWeights {
             geom,
             ic,
             oc,
             packed,
+            rowpack,
             pad_row: vec![a_zp; ic.max(1)],
             stem: (path == QPath::Avx512Vnni && QStemWeights::eligible(geom, ic, oc))
                 .then(|| Box::new(QStemWeights::from_oihw(w_oihw, oc, ic, geom, bias, a_zp))),
@@ -117,6 +128,37 @@ pub fn qconv2d_igemm_u8s8(
             return;
         }
     }
+    #[cfg(target_arch = "x86_64")]
+    let rowpack = w.rowpack.as_ref().filter(|_| in_view.stride == w.ic);
+    #[cfg(target_arch = "x86_64")]
+    if path == QPath::Amx && rowpack.unwrap_or(&w.packed).amx_layout() {
+        let rows = AmxRows {
+            input: input.as_ptr(),
+            iv: in_view,
+            g,
+            oh,
+            ow,
+            first: pixels.start,
+            pad: w.pad_row.as_ptr(),
+            a_zp: w.packed.a_zp,
+            kernel_rows: rowpack.is_some(),
+        };
+        // SAFETY: the path is supported (asserted); `AmxRows` reads pixels of the
+        // checked input view or the pad row (`ic` bytes each), whole kernel rows only
+        // from a dense view; out rows `0..npix` hold `oc` bytes at the checked stride.
+        unsafe {
+            crate::qgemm_u8s8_amx::qgemm_amx(
+                rowpack.unwrap_or(&w.packed),
+                rq,
+                npix,
+                &rows,
+                None,
+                out.as_mut_ptr(),
+                out_view.stride,
+            )
+        };
+        return;
+    }
     let taps = g.kh * g.kw;
     let pad = w.pad_row.as_ptr();
     let mut ptrs = vec![pad; taps * QMR];
@@ -163,6 +205,96 @@ pub fn qconv2d_igemm_u8s8(
             )
         };
         i += rows;
+    }
+}
+
+/// The A rows of the AMX path: output pixel `first + row`'s taps, tap-major, each the
+/// input pixel under it or the zero-point pad row. With `kernel_rows` a segment is a
+/// whole kernel row (`kw` pixels of a dense input, taps outside the image filled with
+/// the zero point); otherwise one tap.
+#[cfg(target_arch = "x86_64")]
+struct AmxRows {
+    input: *const u8,
+    iv: Nhwc,
+    g: ConvGeom,
+    oh: usize,
+    ow: usize,
+    first: usize,
+    pad: *const u8,
+    a_zp: u8,
+    kernel_rows: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl crate::qgemm_u8s8_amx::ARows for AmxRows {
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn gather(&self, row: usize, dst: *mut u8, seg_k: usize, seg_b: usize) {
+        use crate::qgemm_u8s8_amx::{copy_bytes, put_seg, zero_bytes};
+        let (g, iv) = (self.g, self.iv);
+        let q = self.first + row;
+        let (b, rem) = (q / (self.oh * self.ow), q % (self.oh * self.ow));
+        let (oy, ox) = (rem / self.ow, rem % self.ow);
+        let y0 = (oy * g.sh) as isize - g.ph as isize;
+        let x0 = (ox * g.sw) as isize - g.pw as isize;
+        let row_in = x0 >= 0 && x0 as usize + g.kw <= iv.w;
+        if self.kernel_rows {
+            let ic = iv.c;
+            for ky in 0..g.kh {
+                let iy = y0 + (ky * g.dh) as isize;
+                // SAFETY: segment `ky` is `seg_b` bytes inside `dst`; sources are whole
+                // dense kernel rows or single pixels inside the checked view.
+                unsafe {
+                    let d = dst.add(ky * seg_b);
+                    if iy < 0 || iy as usize >= iv.h {
+                        std::ptr::write_bytes(d, self.a_zp, seg_k);
+                    } else {
+                        let at = |ix: usize| ((b * iv.h + iy as usize) * iv.w + ix) * ic;
+                        if row_in {
+                            put_seg(self.input.add(at(x0 as usize)), d, seg_k, seg_b);
+                            continue;
+                        } else {
+                            for kx in 0..g.kw {
+                                let ix = x0 + kx as isize;
+                                if ix >= 0 && (ix as usize) < iv.w {
+                                    copy_bytes(self.input.add(at(ix as usize)), d.add(kx * ic), ic);
+                                } else {
+                                    std::ptr::write_bytes(d.add(kx * ic), self.a_zp, ic);
+                                }
+                            }
+                        }
+                    }
+                    zero_bytes(d.add(seg_k), seg_b - seg_k);
+                }
+            }
+            return;
+        }
+        // A kernel row wholly inside the image, over dense pixels and whole k-groups, is
+        // one contiguous run in the input and in `dst`.
+        let runs = g.dw == 1 && iv.stride == seg_k && seg_b == seg_k;
+        for ky in 0..g.kh {
+            let iy = y0 + (ky * g.dh) as isize;
+            let y_in = iy >= 0 && (iy as usize) < iv.h;
+            let at = |ix: usize| ((b * iv.h + iy as usize) * iv.w + ix) * iv.stride;
+            // SAFETY: the taps written are `ky * kw..(ky + 1) * kw`, inside `dst`'s
+            // `taps * seg_b` bytes; every source is a pixel of the checked view (`iy`,
+            // `ix` inside the image) or the pad row, each with `seg_k` bytes.
+            unsafe {
+                let d = dst.add(ky * g.kw * seg_b);
+                if y_in && runs && row_in {
+                    copy_bytes(self.input.add(at(x0 as usize)), d, g.kw * seg_k);
+                    continue;
+                }
+                for kx in 0..g.kw {
+                    let ix = x0 + (kx * g.dw) as isize;
+                    let src = if y_in && ix >= 0 && (ix as usize) < iv.w {
+                        self.input.add(at(ix as usize))
+                    } else {
+                        self.pad
+                    };
+                    put_seg(src, d.add(kx * seg_b), seg_k, seg_b);
+                }
+            }
+        }
     }
 }
 
@@ -248,22 +380,26 @@ mod tests {
             (11, 9, 33, 100, 3, 1, 1, 1),
             (8, 8, 64, 64, 3, 1, 1, 1),
             (6, 7, 1, 31, 3, 2, 0, 1),
+            // A ResNet-like 7x7 stem over 3 channels (kernel-row packing on AMX), more
+            // than one 32-row block; a vertical-only dilation (`dil` 3: dh 2, dw 1).
+            (20, 18, 3, 64, 7, 2, 3, 1),
+            (13, 11, 3, 20, 5, 1, 2, 1),
+            (9, 8, 3, 10, 3, 1, 2, 3),
         ];
         let zps = [0u8, 128, 255, 17];
         let mut case = 0u32;
         for &(h, wd, ic, oc, k, s, p, dil) in &shapes {
-            for &n in &[1usize, 2] {
+            for &(n, dense) in &[(1usize, false), (2, false), (2, true)] {
                 case += 1;
                 let mut geom = ConvGeom::square(k, s, p);
-                geom.dh = dil;
-                geom.dw = dil;
+                (geom.dh, geom.dw) = if dil == 3 { (2, 1) } else { (dil, dil) };
                 let (oh, ow) = geom.output_size(h, wd).unwrap();
                 let iv = Nhwc {
                     n,
                     h,
                     w: wd,
                     c: ic,
-                    stride: ic + (case as usize % 3),
+                    stride: if dense { ic } else { ic + (case as usize % 3) },
                 };
                 let ov = Nhwc {
                     n,
@@ -303,7 +439,7 @@ mod tests {
                         got,
                         want,
                         "case {case} {:?} path {path}",
-                        (h, wd, ic, oc, k, s, p, dil, n)
+                        (h, wd, ic, oc, k, s, p, dil, n, dense)
                     );
                 }
             }

@@ -109,7 +109,7 @@ pub(crate) fn qconv_stem_u8s8(
     out_view: Nhwc,
     pixels: Range<usize>,
 ) -> bool {
-    if path != QPath::Avx512Vnni || in_view.stride != in_view.c || in_view.c != w.ic {
+    if path.vector_path() != QPath::Avx512Vnni || in_view.stride != in_view.c || in_view.c != w.ic {
         return false;
     }
     let (oh, ow) = w

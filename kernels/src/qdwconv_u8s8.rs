@@ -1072,6 +1072,7 @@ pub fn qdwconv_u8s8(
     pixels: Range<usize>,
 ) {
     path.assert_supported();
+    let path = path.vector_path();
     let g = w.geom;
     let (oh, ow) = g
         .output_size(in_view.h, in_view.w)

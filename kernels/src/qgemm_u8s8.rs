@@ -14,13 +14,16 @@
 //! **Packed layout.** K is a sequence of `segs` segments of `seg_k` values (one segment
 //! for a GEMM; one per filter tap for the convolution, so each tap's A row can be a
 //! separate pointer). Each segment is padded with zero weights to a multiple of 4 (a
-//! `vpdpbusd` group). Columns are split into panels of up to [`QNR`] = 64, the last one
-//! narrowed to a multiple of 16 (`wp`). Inside a panel, for each k-group `g` (4 values),
-//! column `j` holds its 4 weights in 4 consecutive bytes:
-//! `panel[(g * wp + j) * 4 + t] = B[4 g + t, j]`. One 64-byte zmm load is thus 16
-//! columns x 4 k (the `vpdpbusd` operand), and a 32-byte ymm load 8 columns x 4 k: the
-//! same layout serves every path, so the `path` given at pack time does not constrain
-//! the path used at run time.
+//! `vpdpbusd` group). Columns are split into panels of up to `nr` columns ([`QNR`] = 64,
+//! or 16 when packed for [`QPath::Amx`]), the last one narrowed to a multiple of 16
+//! (`wp`), and with each panel's k-groups padded to a multiple of 16 for AMX. Inside a panel, for each k-group `g` (4 values), column `j` holds its 4
+//! weights in 4 consecutive bytes: `panel[(g * wp + j) * 4 + t] = B[4 g + t, j]`. One
+//! 64-byte zmm load is thus 16 columns x 4 k (the `vpdpbusd` operand), and a 32-byte
+//! ymm load 8 columns x 4 k. With 16-column panels an AMX B tile (16 k-groups x 16
+//! columns) is 1 KB of consecutive bytes, which streams through the prefetchers where
+//! the 256-byte row stride of 64-column panels did not. Every path runs on either
+//! panel width (the VNNI kernels are slower on 16-column panels), so the `path` given
+//! at pack time does not constrain the path used at run time.
 //!
 //! **Tiling.** A tile is [`QMR`] = 6 rows; a tile with fewer rows repeats its last row
 //! pointer (computed, not stored). For every k-group each row broadcasts 4 A bytes (one
@@ -59,6 +62,21 @@ pub const QNR: usize = 64;
 /// Rows of a register tile (every path).
 pub const QMR: usize = 6;
 
+/// Zero bytes appended to the packed weights: one AMX chunk (16 k-groups) of the
+/// widest panel.
+const AMX_TAIL: usize = 16 * QNR * 4;
+
+/// K bytes (k-groups x 4) below which AMX plans keep the VNNI layout and kernels: with
+/// K = 16 or 24 the tile epilogue (C tiles stored and reloaded for requantisation)
+/// outweighs the products, and `benches/qgemm.rs` measured the VNNI row tiles as fast
+/// or faster (K = 16: 82 against 53 GOP/s); from K = 58 up AMX is 1.8-3x faster.
+const AMX_MIN_K: usize = 32;
+
+/// Whether weights packed for `path` with `kg` k-groups use the AMX layout.
+fn amx_layout_for(path: QPath, kg: usize) -> bool {
+    path == QPath::Amx && kg * 4 >= AMX_MIN_K
+}
+
 /// B (`k x n`, s8) packed for [`qgemm_u8s8`] and the int8 convolutions, with the
 /// zero-point-corrected bias.
 #[derive(Clone, Debug)]
@@ -73,8 +91,14 @@ pub struct QPackedB {
     pub seg_k: usize,
     /// Activation zero point folded into the bias.
     pub a_zp: u8,
-    /// The path this was packed for (informational: the layout is shared).
+    /// The path this was packed for (it sets the panel width; every path runs on
+    /// either layout).
     pub path: QPath,
+    /// Columns per panel (the last may be narrower).
+    nr: usize,
+    /// k-groups each panel holds: all of them, rounded up to whole AMX chunks (16)
+    /// when packed for AMX, with zero weights in the padding.
+    kg_stride: usize,
     seg_kg: usize,
     data: Vec<i8>,
     bias: Vec<i32>,
@@ -95,13 +119,19 @@ impl QPackedB {
         assert_eq!(bias.len(), n, "qpack: bias length");
         let seg_kg = seg_k.div_ceil(4);
         let kg = segs * seg_kg;
-        let panels = n.div_ceil(QNR);
-        let mut data = vec![0i8; panels * QNR * kg * 4];
-        let mut b_eff = vec![0i32; panels.max(1) * QNR];
+        let amx = amx_layout_for(path, kg);
+        let nr = if amx { 16 } else { QNR };
+        let kg_stride = if amx { kg.div_ceil(16) * 16 } else { kg };
+        let panels = n.div_ceil(nr);
+        // Zero bytes past the last panel: the AMX kernel's last K chunk may read up to
+        // 16 k-groups beyond a panel (see `qgemm_u8s8_amx`).
+        let mut data = vec![0i8; panels * nr * kg_stride * 4 + AMX_TAIL];
+        // Padded to whole 64-column blocks whatever `nr` (the kernels load 16 or 64).
+        let mut b_eff = vec![0i32; n.div_ceil(QNR).max(1) * QNR];
         for (col, be) in b_eff.iter_mut().enumerate().take(n) {
-            let (p, j) = (col / QNR, col % QNR);
-            let wp = Self::width_of(n, p);
-            let base = p * QNR * kg * 4;
+            let (p, j) = (col / nr, col % nr);
+            let wp = width_of(n, nr, p);
+            let base = p * nr * kg_stride * 4;
             let mut colsum = 0i32;
             for s in 0..segs {
                 for kk in 0..seg_k {
@@ -120,6 +150,8 @@ impl QPackedB {
             seg_k,
             a_zp,
             path,
+            nr,
+            kg_stride,
             seg_kg,
             data,
             bias: b_eff,
@@ -143,18 +175,56 @@ impl QPackedB {
 
     /// Number of column panels.
     pub fn panels(&self) -> usize {
-        self.n.div_ceil(QNR)
+        self.n.div_ceil(self.nr)
     }
 
-    /// Width of panel `p` (a multiple of 16).
-    fn width_of(n: usize, p: usize) -> usize {
-        (n - p * QNR).min(QNR).div_ceil(16) * 16
+    /// Columns per panel (the last panel may be narrower).
+    pub fn panel_cols(&self) -> usize {
+        self.nr
     }
 
     /// The corrected bias `bias[n] - a_zp * sum_k B[k, n]` (`n` values).
     pub fn bias_eff(&self) -> &[i32] {
         &self.bias[..self.n]
     }
+
+    /// The corrected bias padded with zeros to whole panels.
+    pub(crate) fn bias_padded(&self) -> &[i32] {
+        &self.bias
+    }
+
+    /// K groups (of 4) over all segments.
+    pub(crate) fn kgroups(&self) -> usize {
+        self.segs * self.seg_kg
+    }
+
+    /// K groups per segment.
+    pub(crate) fn seg_kgroups(&self) -> usize {
+        self.seg_kg
+    }
+
+    /// Whether this is the AMX layout (16-column panels, every panel's k-groups padded
+    /// with zero weights to whole AMX chunks, so A bytes past K may hold anything): what
+    /// [`QPath::Amx`] plans pack unless K is below `AMX_MIN_K`; the AMX path runs the
+    /// tile kernel on it and the VNNI row tiles otherwise.
+    pub(crate) fn amx_layout(&self) -> bool {
+        self.nr == 16
+    }
+
+    /// Panel `p`'s first byte and width (a multiple of 16). The panel spans
+    /// `kg_stride * width * 4` bytes, followed by at least [`AMX_TAIL`] readable bytes
+    /// (the next panels, then zeros).
+    pub(crate) fn panel(&self, p: usize) -> (*const i8, usize) {
+        assert!(p < self.panels());
+        // In bounds: the panels before `p` are full width.
+        let start = &self.data[p * self.nr * self.kg_stride * 4..];
+        (start.as_ptr(), width_of(self.n, self.nr, p))
+    }
+}
+
+/// Width of panel `p` of `n` columns in panels of `nr` (a multiple of 16).
+fn width_of(n: usize, nr: usize, p: usize) -> usize {
+    (n - p * nr).min(nr).div_ceil(16) * 16
 }
 
 /// One microkernel call: `rows` (<= QMR) rows x `cols` columns of a panel.
@@ -524,20 +594,19 @@ pub(crate) unsafe fn run_row_tile(
 ) {
     debug_assert!(a.len() >= b.segs * QMR && (1..=QMR).contains(&rows));
     let (lo, hi, zp) = rq.bounds();
-    let kg = b.segs * b.seg_kg;
     for p in 0..b.panels() {
-        let wp = QPackedB::width_of(b.n, p);
-        let col0 = p * QNR;
-        let cols_p = (b.n - col0).min(QNR);
-        // SAFETY: panel `p` starts at `p * QNR * kg * 4` bytes of `data` (the panels
-        // before it are full width); bias and multipliers are padded to `panels * QNR`,
-        // and column `col0` of C's first row is inside C.
+        let wp = width_of(b.n, b.nr, p);
+        let col0 = p * b.nr;
+        let cols_p = (b.n - col0).min(b.nr);
+        // SAFETY: panel `p` starts at `p * nr * kg_stride * 4` bytes of `data` (the
+        // panels before it are full width); bias and multipliers are padded to whole
+        // 64-column blocks, and column `col0` of C's first row is inside C.
         let mut u = unsafe {
             Uk {
                 a: a.as_ptr(),
                 segs: b.segs,
                 seg_k: b.seg_k,
-                b: b.data.as_ptr().add(p * QNR * kg * 4),
+                b: b.data.as_ptr().add(p * b.nr * b.kg_stride * 4),
                 kstride: wp * 4,
                 bias: b.bias.as_ptr().add(col0),
                 mult: rq.mult_padded().as_ptr().add(col0),
@@ -550,13 +619,13 @@ pub(crate) unsafe fn run_row_tile(
                 cols: cols_p,
             }
         };
-        match path {
+        match path.vector_path() {
             QPath::Scalar => {
                 // SAFETY: as documented on `Uk`.
                 unsafe { uk_scalar(&u) }
             }
             #[cfg(target_arch = "x86_64")]
-            QPath::Avx512Vnni => {
+            QPath::Avx512Vnni | QPath::Amx => {
                 // SAFETY: the caller checked the CPU; `kstride == wp * 4 == NB * 64`.
                 unsafe {
                     match wp / 16 {
@@ -618,6 +687,36 @@ pub fn qgemm_u8s8(
     }
     assert!(a.len() >= (m - 1) * lda + k, "qgemm: A too short");
     assert!(c.len() >= (m - 1) * ldc + b.n, "qgemm: C too short");
+    #[cfg(target_arch = "x86_64")]
+    if path == QPath::Amx && b.amx_layout() {
+        /// Row `i` of A.
+        struct Dense(*const u8, usize);
+        impl crate::qgemm_u8s8_amx::ARows for Dense {
+            #[target_feature(enable = "avx512f,avx512bw")]
+            unsafe fn gather(&self, row: usize, dst: *mut u8, seg_k: usize, seg_b: usize) {
+                // SAFETY: `row < m` (trait contract): `k = seg_k` bytes inside the
+                // checked A; `dst` per the trait contract.
+                unsafe {
+                    crate::qgemm_u8s8_amx::put_seg(self.0.add(row * self.1), dst, seg_k, seg_b)
+                }
+            }
+        }
+        // SAFETY: the path is supported (asserted); A rows have `k` readable bytes and
+        // C rows `n` writable ones (checked lengths).
+        unsafe {
+            let dense = Some((a.as_ptr(), lda, a.len()));
+            crate::qgemm_u8s8_amx::qgemm_amx(
+                b,
+                rq,
+                m,
+                &Dense(a.as_ptr(), lda),
+                dense,
+                c.as_mut_ptr(),
+                ldc,
+            )
+        };
+        return;
+    }
     let mut ptrs = [std::ptr::null::<u8>(); QMR];
     let mut i = 0;
     while i < m {

@@ -66,15 +66,20 @@ pub enum QPath {
     AvxVnni,
     /// AVX-512 F/BW/VL + VNNI: zmm `vpdpbusd`.
     Avx512Vnni,
+    /// AVX-512 VNNI plus AMX-INT8: the GEMM and dense-convolution kernels run on the
+    /// tile unit (`tdpbusd`, see `qgemm_u8s8_amx`); every other int8 kernel runs its
+    /// AVX-512 VNNI code.
+    Amx,
 }
 
 impl QPath {
     /// Every path, in increasing order.
-    pub const ALL: [QPath; 4] = [
+    pub const ALL: [QPath; 5] = [
         QPath::Scalar,
         QPath::Avx2,
         QPath::AvxVnni,
         QPath::Avx512Vnni,
+        QPath::Amx,
     ];
 
     /// Whether this CPU can run `self`.
@@ -84,6 +89,7 @@ impl QPath {
             QPath::Avx2 => Isa::Avx2.is_supported(),
             QPath::AvxVnni => Isa::Avx2.is_supported() && has_avx_vnni(),
             QPath::Avx512Vnni => Isa::Avx512.is_supported() && has_avx512_vnni(),
+            QPath::Amx => QPath::Avx512Vnni.is_supported() && crate::amx::amx_int8_usable(),
         }
     }
 
@@ -96,10 +102,14 @@ impl QPath {
     }
 
     /// The best path allowed by the cap `isa` on this CPU: `Scalar` for a scalar cap;
-    /// AVX-VNNI or else AVX2 for an AVX2 cap; AVX-512 VNNI for an AVX-512 cap when the CPU
-    /// has it, else the best AVX2-class path.
+    /// AVX-VNNI or else AVX2 for an AVX2 cap; for an AVX-512 cap, AMX when the CPU and
+    /// OS have it and `EDGELPR_ISA` does not exclude it ([`crate::amx::amx_allowed`]),
+    /// else AVX-512 VNNI when the CPU has it, else the best AVX2-class path.
     pub fn best_for(isa: Isa) -> QPath {
         let isa = isa.min(Isa::detect());
+        if isa >= Isa::Avx512 && crate::amx::amx_allowed() && QPath::Amx.is_supported() {
+            return QPath::Amx;
+        }
         if isa >= Isa::Avx512 && QPath::Avx512Vnni.is_supported() {
             return QPath::Avx512Vnni;
         }
@@ -121,6 +131,7 @@ impl QPath {
             QPath::Avx2 => "avx2",
             QPath::AvxVnni => "avxvnni",
             QPath::Avx512Vnni => "avx512vnni",
+            QPath::Amx => "amx",
         }
     }
 
@@ -131,7 +142,16 @@ impl QPath {
         match self {
             QPath::Scalar => Isa::Scalar,
             QPath::Avx2 | QPath::AvxVnni => Isa::Avx2,
-            QPath::Avx512Vnni => Isa::Avx512,
+            QPath::Avx512Vnni | QPath::Amx => Isa::Avx512,
+        }
+    }
+
+    /// The vector path of the kernels that have no tile code (depthwise, stem,
+    /// elementwise, the GEMM's row tiles): `Amx` runs AVX-512 VNNI, others themselves.
+    pub(crate) fn vector_path(self) -> QPath {
+        match self {
+            QPath::Amx => QPath::Avx512Vnni,
+            p => p,
         }
     }
 
@@ -200,7 +220,8 @@ mod tests {
         let a5 = QPath::best_for(Isa::Avx512);
         assert!(a5 >= a2 && a5.is_supported());
         if Isa::Avx512.is_supported() && has_avx512_vnni() {
-            assert_eq!(a5, QPath::Avx512Vnni);
+            let amx = crate::amx::amx_allowed() && QPath::Amx.is_supported();
+            assert_eq!(a5, if amx { QPath::Amx } else { QPath::Avx512Vnni });
         }
         if Isa::Avx2.is_supported() && has_avx_vnni() {
             assert_eq!(a2, QPath::AvxVnni);

@@ -2,17 +2,152 @@
 //! the quantised max, input and output share scale and zero point) and global average
 //! pooling (i32 sums, requantised to the output's scale).
 //!
-//! Max pool follows PyTorch (`ceil_mode=False`): padded positions never win. Both loops
-//! run over a pixel's contiguous channels, so the compiler vectorises them (`pmaxub`,
-//! widening adds) on the baseline target; no explicit SIMD path is needed.
+//! Max pool follows PyTorch (`ceil_mode=False`): padded positions never win.
+//! [`qmaxpool_u8`] is the plain reference; [`qmaxpool_u8_rows`] computes a band of output
+//! rows (so threads can split a layer) and on AVX-512 paths takes each pixel's channels
+//! 64 at a time in one masked `vpmaxub` per tap (ShuffleNetV2's 24-channel pool was
+//! dominated by the reference's per-tap loop overhead). The global-pool loop runs over a
+//! pixel's contiguous channels, so the compiler vectorises it (widening adds) on the
+//! baseline target.
 
 // Kernel entry points take shapes, strides and parameters explicitly.
 #![allow(clippy::too_many_arguments)]
 
+use crate::qpath::QPath;
 use crate::requant::requantize_ref;
 use crate::{ConvGeom, Nhwc};
+use std::ops::Range;
 
-/// `out = maxpool(input)` on u8; `out` is `[n, oh, ow, c]`.
+/// Output rows `rows` (flattened over `n * oh`) of `maxpool(input)` on u8; `out` starts
+/// at the first pixel of row `rows.start` (pixel stride `out_view.stride`).
+pub fn qmaxpool_u8_rows(
+    path: QPath,
+    input: &[u8],
+    in_view: Nhwc,
+    geom: ConvGeom,
+    out: &mut [u8],
+    out_view: Nhwc,
+    rows: Range<usize>,
+) {
+    path.assert_supported();
+    let (oh, ow) = geom.output_size(in_view.h, in_view.w).expect("window fits");
+    assert_eq!(
+        (out_view.n, out_view.h, out_view.w, out_view.c),
+        (in_view.n, oh, ow, in_view.c)
+    );
+    assert!(
+        rows.end <= in_view.n * oh,
+        "qmaxpool: rows beyond the output"
+    );
+    in_view.check(input.len(), "qmaxpool input");
+    let c = in_view.c;
+    if c == 0 || rows.is_empty() {
+        return;
+    }
+    let px = rows.len() * ow;
+    assert!(
+        out.len() >= (px - 1) * out_view.stride + c,
+        "qmaxpool output too short"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if path.vector_class() == crate::Isa::Avx512 {
+        // SAFETY: the path (so AVX-512 BW) is supported; the input view and the band
+        // of output rows were checked against the slices above.
+        unsafe {
+            rows_avx512(
+                input.as_ptr(),
+                in_view,
+                geom,
+                out.as_mut_ptr(),
+                out_view,
+                rows,
+            )
+        };
+        return;
+    }
+    for row in rows.clone() {
+        let (b, oy) = (row / oh, row % oh);
+        for ox in 0..ow {
+            let o = ((row - rows.start) * ow + ox) * out_view.stride;
+            let dst = &mut out[o..o + c];
+            dst.fill(0);
+            for ky in 0..geom.kh {
+                let iy = (oy * geom.sh + ky * geom.dh) as isize - geom.ph as isize;
+                if iy < 0 || iy as usize >= in_view.h {
+                    continue;
+                }
+                for kx in 0..geom.kw {
+                    let ix = (ox * geom.sw + kx * geom.dw) as isize - geom.pw as isize;
+                    if ix < 0 || ix as usize >= in_view.w {
+                        continue;
+                    }
+                    let at =
+                        ((b * in_view.h + iy as usize) * in_view.w + ix as usize) * in_view.stride;
+                    for (d, &x) in dst.iter_mut().zip(&input[at..at + c]) {
+                        *d = (*d).max(x);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// [`qmaxpool_u8_rows`] on AVX-512 BW: per output pixel, 64 channels per masked vector,
+/// one masked load and `vpmaxub` per tap inside the image.
+///
+/// # Safety
+/// AVX-512 BW; `inp` is valid for the view `iv`, `out` for output rows `rows` of `ov`
+/// (from the first pixel of row `rows.start`), `ov` being `g`'s output shape of `iv`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn rows_avx512(
+    inp: *const u8,
+    iv: Nhwc,
+    g: ConvGeom,
+    out: *mut u8,
+    ov: Nhwc,
+    rows: Range<usize>,
+) {
+    use std::arch::x86_64::*;
+    let (oh, ow, c) = (ov.h, ov.w, iv.c);
+    for row in rows.clone() {
+        let (b, oy) = (row / oh, row % oh);
+        let iy0 = (oy * g.sh) as isize - g.ph as isize;
+        for ox in 0..ow {
+            let ix0 = (ox * g.sw) as isize - g.pw as isize;
+            // SAFETY: pixel `ox` of row `row` is inside the output band.
+            let o = unsafe { out.add(((row - rows.start) * ow + ox) * ov.stride) };
+            let mut c0 = 0;
+            while c0 < c {
+                let n = (c - c0).min(64);
+                let m: __mmask64 = if n == 64 { !0 } else { (1u64 << n) - 1 };
+                let mut acc = _mm512_setzero_si512();
+                for ky in 0..g.kh {
+                    let iy = iy0 + (ky * g.dh) as isize;
+                    if iy < 0 || iy as usize >= iv.h {
+                        continue;
+                    }
+                    let rowp = ((b * iv.h + iy as usize) * iv.w) as isize;
+                    for kx in 0..g.kw {
+                        let ix = ix0 + (kx * g.dw) as isize;
+                        if ix < 0 || ix as usize >= iv.w {
+                            continue;
+                        }
+                        let at = (rowp + ix) as usize * iv.stride + c0;
+                        // SAFETY: channels `c0..c0 + n` of an input pixel in the view.
+                        let x = unsafe { _mm512_maskz_loadu_epi8(m, inp.add(at).cast()) };
+                        acc = _mm512_max_epu8(acc, x);
+                    }
+                }
+                // SAFETY: channels `c0..c0 + n` of the output pixel.
+                unsafe { _mm512_mask_storeu_epi8(o.add(c0).cast(), m, acc) };
+                c0 += 64;
+            }
+        }
+    }
+}
+
+/// Reference: `out = maxpool(input)` on u8; `out` is `[n, oh, ow, c]`.
 pub fn qmaxpool_u8(input: &[u8], in_view: Nhwc, geom: ConvGeom, out: &mut [u8], out_view: Nhwc) {
     let (oh, ow) = geom.output_size(in_view.h, in_view.w).expect("window fits");
     assert_eq!(
@@ -99,6 +234,9 @@ mod tests {
             (8, 8, 64, 3, 2, 1),
             (5, 4, 17, 2, 2, 0),
             (3, 3, 1, 3, 1, 1),
+            (9, 10, 24, 3, 2, 1),
+            (6, 5, 130, 3, 2, 1),
+            (4, 7, 63, 5, 1, 2),
         ] {
             let geom = ConvGeom::square(k, s, p);
             let (oh, ow) = geom.output_size(h, w).unwrap();
@@ -125,6 +263,24 @@ mod tests {
             for px in 0..ov.pixels() {
                 for ch in 0..c {
                     assert_eq!(got[px * ov.stride + ch] as f32, want[px * ov.stride + ch]);
+                }
+            }
+            // The row-band kernel on every path, over uneven bands, equals the reference
+            // (and leaves the stride gaps alone).
+            let rows = 2 * oh;
+            for path in QPath::supported() {
+                let mut band = vec![0xA5u8; ov.min_len()];
+                let cuts = [0, 1.min(rows), rows / 2, rows];
+                for r in cuts.windows(2) {
+                    let at = r[0] * ow * ov.stride;
+                    qmaxpool_u8_rows(path, &x, iv, geom, &mut band[at..], ov, r[0]..r[1]);
+                }
+                for px in 0..ov.pixels() {
+                    let (gb, wb) = (&band[px * ov.stride..], &got[px * ov.stride..]);
+                    assert_eq!(gb[..c], wb[..c], "{path} {h}x{w} c{c} pixel {px}");
+                    if px + 1 < ov.pixels() {
+                        assert!(gb[c..ov.stride].iter().all(|&v| v == 0xA5), "gap written");
+                    }
                 }
             }
         }
