@@ -35,12 +35,14 @@ use edgelpr_kernels::gemm_f32::{gemm_f32_panels, tile_rows};
 use edgelpr_kernels::isa_f16::HalfPath;
 use edgelpr_kernels::pool_f16::{global_avgpool_f16, maxpool_f16};
 use edgelpr_kernels::pool_f32::{global_avgpool_f32, maxpool_f32_rows};
-use edgelpr_kernels::qconv_igemm_u8s8::{qconv2d_igemm_scratch_len, qconv2d_igemm_u8s8};
+use edgelpr_kernels::qconv_igemm_u8s8::{
+    qconv2d_igemm_byte_scratch_len, qconv2d_igemm_scratch_len, qconv2d_igemm_u8s8,
+};
 use edgelpr_kernels::qdwconv_u8s8::qdwconv_u8s8;
 use edgelpr_kernels::qeltwise_u8::{
     channel_shuffle_u8, copy_channels_u8, lut_u8_inplace, qadd_u8, qscale_channels_u8,
 };
-use edgelpr_kernels::qgemm_u8s8::qgemm_u8s8;
+use edgelpr_kernels::qgemm_u8s8::{qgemm_u8s8, qgemm_u8s8_scratch_len};
 use edgelpr_kernels::qpath::{LutPath, QPath};
 use edgelpr_kernels::qpool_u8::{qglobal_avgpool_u8, qmaxpool_u8_rows};
 use edgelpr_kernels::{Activation, Epilogue, Isa, Nhwc};
@@ -524,6 +526,11 @@ fn step_tasks(s: &Step, isa: Isa, threads: usize) -> Vec<Task> {
     }
 }
 
+/// The most pixels (rows) any of `tasks` covers.
+fn max_rows(tasks: &[Task]) -> usize {
+    tasks.iter().map(|(r, _)| r.len()).max().unwrap_or(0)
+}
+
 /// The scratch one thread needs for step `s` run as `tasks`: `(pointer slots, f32
 /// values)`.
 fn scratch_len(s: &Step, tasks: &[Task], plan: &Plan) -> (usize, usize) {
@@ -538,14 +545,22 @@ fn scratch_len(s: &Step, tasks: &[Task], plan: &Plan) -> (usize, usize) {
         Kernel::Pointwise {
             w: GemmW::F16(w), ..
         } => (0, gemm_f16_scratch_len(plan.half, w.k)),
+        // Row pointers, and the AMX path's gathered rows (bytes, in f32 units).
         Kernel::QConv {
             w: QConvW::Dense(w),
             ..
-        } => (qconv2d_igemm_scratch_len(w), 0),
-        Kernel::Winograd { w, .. } => {
-            let rows = tasks.iter().map(|(r, _)| r.len()).max().unwrap_or(0);
-            (0, winograd_scratch_len(w, iv, rows))
-        }
+        } => (
+            qconv2d_igemm_scratch_len(w),
+            qconv2d_igemm_byte_scratch_len(plan.qpath, w, max_rows(tasks)).div_ceil(4),
+        ),
+        Kernel::QConv {
+            w: QConvW::Pointwise(w),
+            ..
+        } => (
+            0,
+            qgemm_u8s8_scratch_len(plan.qpath, w, max_rows(tasks)).div_ceil(4),
+        ),
+        Kernel::Winograd { w, .. } => (0, winograd_scratch_len(w, iv, max_rows(tasks))),
         // The per-channel sums (as i32) of one image.
         Kernel::QGap { .. } => (0, iv.c),
         // The per-image, per-channel multipliers.
@@ -801,9 +816,11 @@ unsafe fn run_step(
                 let (range, npix) = (range.clone(), range.len());
                 // SAFETY: chunks are disjoint pixel ranges of the output span.
                 let o = unsafe { arena.pixels_mut::<u8>(out, range.start, npix) };
+                let (ptrs, vals) = ws.parts();
+                let bytes: &mut [u8] = bytemuck::cast_slice_mut(vals);
                 match w {
                     QConvW::Dense(w) => {
-                        qconv2d_igemm_u8s8(qpath, x, x_v, w, rq, o, ov, range, ws.parts().0)
+                        qconv2d_igemm_u8s8(qpath, x, x_v, w, rq, o, ov, range, ptrs, bytes)
                     }
                     QConvW::Depthwise(w) => qdwconv_u8s8(qpath, x, x_v, w, rq, o, ov, range),
                     QConvW::Pointwise(w) => qgemm_u8s8(
@@ -815,6 +832,7 @@ unsafe fn run_step(
                         rq,
                         o,
                         ov.stride,
+                        bytes,
                     ),
                 }
                 if let Some(t) = table {

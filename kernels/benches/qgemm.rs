@@ -14,9 +14,11 @@ use edgelpr_kernels::conv_igemm_f32::{
 use edgelpr_kernels::conv_ref::test_values;
 use edgelpr_kernels::gemm_f32::{gemm_f32, PackedB};
 use edgelpr_kernels::qconv_igemm_u8s8::{
-    qconv2d_igemm_scratch_len, qconv2d_igemm_u8s8, QConvWeights,
+    qconv2d_igemm_byte_scratch_len, qconv2d_igemm_scratch_len, qconv2d_igemm_u8s8, QConvWeights,
 };
-use edgelpr_kernels::qgemm_u8s8::{qgemm_u8s8, test_bytes, test_weights, QPackedB};
+use edgelpr_kernels::qgemm_u8s8::{
+    qgemm_u8s8, qgemm_u8s8_scratch_len, test_bytes, test_weights, QPackedB,
+};
 use edgelpr_kernels::qpath::QPath;
 use edgelpr_kernels::requant::QRequant;
 use edgelpr_kernels::{ConvGeom, Epilogue, Isa, Nhwc};
@@ -47,9 +49,20 @@ fn bench_gemm(c: &mut Criterion) {
         let mut out = vec![0u8; m * n];
         for path in QPath::supported() {
             let packed = QPackedB::from_out_in(&w, n, k, &bias, 128, path);
+            let mut scratch = vec![0u8; qgemm_u8s8_scratch_len(path, &packed, m)];
             g.bench_with_input(BenchmarkId::new(path.name(), &name), &(), |bch, _| {
                 bch.iter(|| {
-                    qgemm_u8s8(path, m, black_box(&a), k, &packed, &rq, &mut out, n);
+                    qgemm_u8s8(
+                        path,
+                        m,
+                        black_box(&a),
+                        k,
+                        &packed,
+                        &rq,
+                        &mut out,
+                        n,
+                        &mut scratch,
+                    );
                     black_box(&out);
                 })
             });
@@ -93,9 +106,11 @@ fn bench_conv3x3(c: &mut Criterion) {
     for path in QPath::supported() {
         let cw = QConvWeights::from_oihw(&wt, oc, ic, geom, &bias, 128, path);
         let p = &mut vec![std::ptr::null(); qconv2d_igemm_scratch_len(&cw)];
+        let bs = &mut vec![0u8; qconv2d_igemm_byte_scratch_len(path, &cw, h * w)];
         g.bench_with_input(BenchmarkId::new(path.name(), &name), &(), |bch, _| {
             bch.iter(|| {
-                qconv2d_igemm_u8s8(path, black_box(&x), iv, &cw, &rq, &mut out, ov, 0..h * w, p);
+                let px = 0..h * w;
+                qconv2d_igemm_u8s8(path, black_box(&x), iv, &cw, &rq, &mut out, ov, px, p, bs);
                 black_box(&out);
             })
         });

@@ -25,7 +25,7 @@
 #![allow(clippy::incompatible_msrv, clippy::too_many_arguments)]
 
 use crate::qconv_stem_u8s8::{qconv_stem_u8s8, QStemWeights};
-use crate::qgemm_u8s8::{run_row_tile, QPackedB, QMR};
+use crate::qgemm_u8s8::{amx_scratch_len, run_row_tile, QPackedB, QMR};
 use crate::qpath::QPath;
 use crate::requant::QRequant;
 use crate::{ConvGeom, Nhwc};
@@ -49,7 +49,7 @@ pub struct QConvWeights {
     /// row (`seg_k = kw * ic`, the row's pixels being contiguous in a dense input)
     /// instead of one per tap, so a 7x7 conv over 3 channels packs 7 x 21 values into
     /// 7 x 24 bytes instead of 49 x 4 (see `AmxRows`).
-    rowpack: Option<QPackedB>,
+    rowpack: Option<Box<QPackedB>>,
 }
 
 impl QConvWeights {
@@ -70,9 +70,15 @@ impl QConvWeights {
             w_oihw[(o * ic + i) * taps + t]
         });
         let rowpack = (path == QPath::Amx && !ic.is_multiple_of(4) && geom.dw == 1).then(|| {
-            QPackedB::pack_with(geom.kh, geom.kw * ic, oc, bias, a_zp, path, |ky, kk, o| {
-                w_oihw[(o * ic + kk % ic) * taps + ky * geom.kw + kk / ic]
-            })
+            Box::new(QPackedB::pack_with(
+                geom.kh,
+                geom.kw * ic,
+                oc,
+                bias,
+                a_zp,
+                path,
+                |ky, kk, o| w_oihw[(o * ic + kk % ic) * taps + ky * geom.kw + kk / ic],
+            ))
         });
         QConvWeights {
             geom,
@@ -92,11 +98,22 @@ pub fn qconv2d_igemm_scratch_len(w: &QConvWeights) -> usize {
     w.geom.kh * w.geom.kw * QMR
 }
 
+/// Scratch bytes [`qconv2d_igemm_u8s8`] needs on `path` for ranges of up to `pixels`
+/// output pixels (0 but on the AMX path, which gathers its A rows).
+pub fn qconv2d_igemm_byte_scratch_len(path: QPath, w: &QConvWeights, pixels: usize) -> usize {
+    let rows = w
+        .rowpack
+        .as_ref()
+        .map_or(0, |r| amx_scratch_len(path, r, pixels));
+    rows.max(amx_scratch_len(path, &w.packed, pixels))
+}
+
 /// Computes output pixels `pixels` of `out = requant(conv(input - a_zp, w) + bias)`.
 ///
 /// `out` starts at the first pixel of the range (element `pixels.start *
 /// out_view.stride` of the full output). `ptrs` is scratch of at least
-/// [`qconv2d_igemm_scratch_len`] slots (contents ignored and overwritten).
+/// [`qconv2d_igemm_scratch_len`] slots and `bytes` of at least
+/// [`qconv2d_igemm_byte_scratch_len`] bytes (contents ignored and overwritten).
 pub fn qconv2d_igemm_u8s8(
     path: QPath,
     input: &[u8],
@@ -107,6 +124,7 @@ pub fn qconv2d_igemm_u8s8(
     out_view: Nhwc,
     pixels: Range<usize>,
     ptrs: &mut [*const u8],
+    bytes: &mut [u8],
 ) {
     path.assert_supported();
     let g = w.geom;
@@ -137,7 +155,7 @@ pub fn qconv2d_igemm_u8s8(
         }
     }
     #[cfg(target_arch = "x86_64")]
-    let rowpack = w.rowpack.as_ref().filter(|_| in_view.stride == w.ic);
+    let rowpack = w.rowpack.as_deref().filter(|_| in_view.stride == w.ic);
     #[cfg(target_arch = "x86_64")]
     if path == QPath::Amx && rowpack.unwrap_or(&w.packed).amx_layout() {
         let rows = AmxRows {
@@ -163,6 +181,7 @@ pub fn qconv2d_igemm_u8s8(
                 None,
                 out.as_mut_ptr(),
                 out_view.stride,
+                bytes,
             )
         };
         return;
@@ -444,8 +463,9 @@ mod tests {
                     let mid = mid.min(total);
                     let (lo_half, hi_half) = got.split_at_mut((mid * ov.stride).min(ov.min_len()));
                     let p = &mut scratch_for(&cw);
-                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, lo_half, ov, 0..mid, p);
-                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, hi_half, ov, mid..total, p);
+                    let bs = &mut bytes_for(path, &cw, total);
+                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, lo_half, ov, 0..mid, p, bs);
+                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, hi_half, ov, mid..total, p, bs);
                     assert_eq!(
                         got,
                         want,
@@ -478,7 +498,8 @@ mod tests {
                     let cw = QConvWeights::from_oihw(&wt, oc, ic, geom, &bias, a_zp, path);
                     let mut got = vec![0u8; ov.min_len()];
                     let p = &mut scratch_for(&cw);
-                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, &mut got, ov, 0..ov.pixels(), p);
+                    let bs = &mut bytes_for(path, &cw, ov.pixels());
+                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, &mut got, ov, 0..ov.pixels(), p, bs);
                     assert_eq!(got, want, "a_zp {a_zp} x {xv} w {wv} path {path}");
                 }
             }
@@ -488,6 +509,11 @@ mod tests {
     /// Scratch of the size the kernel asks for (null slots: it must not read them).
     pub(crate) fn scratch_for(w: &QConvWeights) -> Vec<*const u8> {
         vec![std::ptr::null(); qconv2d_igemm_scratch_len(w)]
+    }
+
+    /// Byte scratch of the size the kernel asks for, filled with junk it must not rely on.
+    pub(crate) fn bytes_for(path: QPath, w: &QConvWeights, pixels: usize) -> Vec<u8> {
+        vec![0xA5; qconv2d_igemm_byte_scratch_len(path, w, pixels)]
     }
 
     /// Scratch too short for the weights is refused, not overrun.
@@ -502,6 +528,17 @@ mod tests {
         let mut p = scratch_for(&cw);
         p.pop();
         let (x, mut out) = (vec![1u8; iv.min_len()], vec![0u8; ov.min_len()]);
-        qconv2d_igemm_u8s8(QPath::Scalar, &x, iv, &cw, &rq, &mut out, ov, 0..16, &mut p);
+        qconv2d_igemm_u8s8(
+            QPath::Scalar,
+            &x,
+            iv,
+            &cw,
+            &rq,
+            &mut out,
+            ov,
+            0..16,
+            &mut p,
+            &mut [],
+        );
     }
 }

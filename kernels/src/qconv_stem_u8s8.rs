@@ -241,7 +241,8 @@ unsafe fn stem_avx512<const NB: usize>(
 #[cfg(test)]
 mod tests {
     use crate::qconv_igemm_u8s8::{
-        qconv2d_igemm_scratch_len, qconv2d_igemm_u8s8, qconv2d_u8s8_ref, QConvWeights,
+        qconv2d_igemm_byte_scratch_len, qconv2d_igemm_scratch_len, qconv2d_igemm_u8s8,
+        qconv2d_u8s8_ref, QConvWeights,
     };
     use crate::qgemm_u8s8::{test_bytes, test_weights};
     use crate::qpath::QPath;
@@ -312,8 +313,10 @@ mod tests {
                     let mid = (total / 2).max(1).min(total);
                     let (a, b) = got.split_at_mut((mid * ov.stride).min(ov.min_len()));
                     let mut ptrs = vec![std::ptr::null(); qconv2d_igemm_scratch_len(&w)];
-                    qconv2d_igemm_u8s8(path, &x, iv, &w, &rq, a, ov, 0..mid, &mut ptrs);
-                    qconv2d_igemm_u8s8(path, &x, iv, &w, &rq, b, ov, mid..total, &mut ptrs);
+                    let mut bs = vec![0xA5; qconv2d_igemm_byte_scratch_len(path, &w, total)];
+                    let bs = &mut bs;
+                    qconv2d_igemm_u8s8(path, &x, iv, &w, &rq, a, ov, 0..mid, &mut ptrs, bs);
+                    qconv2d_igemm_u8s8(path, &x, iv, &w, &rq, b, ov, mid..total, &mut ptrs, bs);
                     assert_eq!(
                         got,
                         want,

@@ -665,8 +665,25 @@ pub(crate) unsafe fn run_row_tile(
     }
 }
 
+/// Scratch bytes [`qgemm_u8s8`] needs on `path` for up to `m` rows of `b` (0 but on
+/// the AMX path, which gathers A rows it cannot load in place).
+pub fn qgemm_u8s8_scratch_len(path: QPath, b: &QPackedB, m: usize) -> usize {
+    amx_scratch_len(path, b, m)
+}
+
+/// Scratch bytes of the AMX kernel for up to `m` rows of `b` on `path` (0 elsewhere).
+pub(crate) fn amx_scratch_len(path: QPath, b: &QPackedB, m: usize) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if path == QPath::Amx && b.amx_layout() {
+        return crate::qgemm_u8s8_amx::abuf_len(b, m);
+    }
+    let _ = (path, b, m);
+    0
+}
+
 /// `C = requant(A * B + bias)` for `m` rows. A row `i` starts at `a[i * lda]` (`b.k`
-/// bytes), C row `i` at `c[i * ldc]` (`b.n` bytes); `rq` has `b.n` channels.
+/// bytes), C row `i` at `c[i * ldc]` (`b.n` bytes); `rq` has `b.n` channels. `scratch`
+/// holds at least [`qgemm_u8s8_scratch_len`] bytes (contents ignored and overwritten).
 pub fn qgemm_u8s8(
     path: QPath,
     m: usize,
@@ -676,6 +693,7 @@ pub fn qgemm_u8s8(
     rq: &QRequant,
     c: &mut [u8],
     ldc: usize,
+    scratch: &mut [u8],
 ) {
     path.assert_supported();
     let k = b.k;
@@ -713,6 +731,7 @@ pub fn qgemm_u8s8(
                 dense,
                 c.as_mut_ptr(),
                 ldc,
+                scratch,
             )
         };
         return;
@@ -805,7 +824,8 @@ mod tests {
         for path in QPath::supported() {
             let packed = QPackedB::from_out_in(w, n, k, bias, a_zp, path);
             let mut got = vec![fill; want.len()];
-            qgemm_u8s8(path, m, a, lda, &packed, rq, &mut got, ldc);
+            let mut scratch = vec![fill; qgemm_u8s8_scratch_len(path, &packed, m)];
+            qgemm_u8s8(path, m, a, lda, &packed, rq, &mut got, ldc, &mut scratch);
             assert_eq!(got, want, "{what}: m={m} k={k} n={n} path={path}");
         }
     }
@@ -908,7 +928,8 @@ mod tests {
         for path in QPath::supported() {
             let packed = QPackedB::from_out_in(&w, n, k, &bias, a_zp, path);
             let mut c = vec![0u8; m * n];
-            qgemm_u8s8(path, m, &a, k, &packed, &rq, &mut c, n);
+            let mut scratch = vec![0u8; qgemm_u8s8_scratch_len(path, &packed, m)];
+            qgemm_u8s8(path, m, &a, k, &packed, &rq, &mut c, n, &mut scratch);
             for (q, y) in c.iter().zip(&yf) {
                 let deq = out_scale * (*q as f32 - out_zp as f32);
                 assert!((deq - y).abs() <= out_scale * 1.01, "{deq} vs {y} ({path})");

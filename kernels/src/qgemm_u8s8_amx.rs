@@ -9,23 +9,27 @@
 //!
 //! **Tiling.** Blocks of up to 32 output rows (two A tiles of 16 rows, `tmm4`/`tmm5`)
 //! by 32 columns (two B tiles of 16 columns, `tmm6`/`tmm7`) accumulate in four i32 C
-//! tiles (`tmm0..tmm3`) over K in chunks of 64 bytes (16 k-groups of 4). A block
-//! with 16 rows or fewer, or a panel tail of 16 columns, runs the 1-tile variants.
-//! - **A** rows are first gathered into a 64-byte aligned per-thread buffer, `32 x
-//!   kpad` bytes (`kpad`: all K groups, rounded up to whole chunks), from one pointer
-//!   per (row, segment), the conv's taps, each segment's tail group and the K padding
-//!   zero-filled. Padded, strided and multi-tap rows all become one dense tile load;
-//!   the gather is `K` bytes per row against `N` multiply-adds per byte.
-//! - **B** tiles load straight from the packed panel: rows are k-groups, `wp * 4`
-//!   bytes apart, 64 bytes (16 columns x 4 k) each. The last chunk may read k-groups
-//!   past the panel (the next panel's, or the zero bytes the packing appends), which
-//!   meet zero A bytes and add nothing.
+//! tiles (`tmm0..tmm3`) over K in chunks of 64 bytes (16 k-groups of 4); a block of 16
+//! rows or fewer, or a last column block of 16, runs the 1-tile variants. Column blocks
+//! are the outer loop and row blocks the inner one, so one column block's weights
+//! (K x 32 bytes) stay in L1/L2 while the rows stream past.
+//! - **A**: a dense GEMM over [`QPackedB::amx_layout`] weights loads its tiles straight
+//!   from A's rows (bytes past K meet the layout's zero weights), except for a last
+//!   block whose tile rows would run past A. Otherwise rows are gathered, up to
+//!   `CHUNK_BYTES` at a time, into `kpad`-byte rows of the caller's scratch (K rounded
+//!   up to whole chunks, each segment's tail group and the K padding zeroed), from one
+//!   pointer per (row, segment): the conv's taps or kernel rows. Padded, strided and
+//!   multi-tap rows all become one dense tile load.
+//! - **B** tiles load straight from the packed panels: rows are k-groups, `wp * 4`
+//!   bytes apart (64 in the AMX layout, so a tile is 1 KB of consecutive bytes). The
+//!   last chunk may read k-groups past a panel (the next panel's, or the zero bytes the
+//!   packing appends), which meet zero A bytes, or zero weights, and add nothing.
 //! - **Epilogue:** each C tile is stored to a stack buffer, then every row gets the
 //!   packed bias and the AVX-512 requantisation, stored with a byte mask.
 //!
-//! The per-thread A buffer grows on a thread's first call with a given size and is
-//! reused afterwards (no allocation per inference once a plan has run). Tile state is
-//! configured on entry and released on exit.
+//! The A buffer is the caller's scratch (sized by the entry points' `*_scratch_len`):
+//! the kernel allocates nothing. Tile state is configured on entry and released on
+//! exit.
 
 #![allow(clippy::incompatible_msrv)]
 
@@ -35,20 +39,9 @@ use crate::requant::QRequant;
 use crate::requant::Rq512;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
-use std::cell::RefCell;
 
 /// Rows of an A block (two tiles).
 const MB: usize = 32;
-
-/// One 64-byte line of the A buffer (the alignment the tile loads prefer).
-#[derive(Clone, Copy)]
-#[repr(C, align(64))]
-struct Line([u8; 64]);
-
-thread_local! {
-    /// The gathered A block of the running thread.
-    static A_BUF: RefCell<Vec<Line>> = const { RefCell::new(Vec::new()) };
-}
 
 /// Where a GEMM block's A rows come from.
 pub(crate) trait ARows {
@@ -135,6 +128,19 @@ pub(crate) unsafe fn copy_bytes(src: *const u8, dst: *mut u8, n: usize) {
 /// every column block, so it stays in L2 while a block's weights stream through L1.
 const CHUNK_BYTES: usize = 512 * 1024;
 
+/// Rows of one gathered chunk for `m` rows over `kpad`-byte rows: whole blocks, as many
+/// as fit [`CHUNK_BYTES`] (at least one), no more than `m` needs.
+fn chunk_rows(m: usize, kpad: usize) -> usize {
+    ((CHUNK_BYTES / kpad / MB).max(1) * MB).min(m.div_ceil(MB) * MB)
+}
+
+/// Scratch bytes [`qgemm_amx`] needs for up to `m` rows of B `b` (the gathered A chunk,
+/// plus slack to align it to 64 bytes).
+pub(crate) fn abuf_len(b: &QPackedB, m: usize) -> usize {
+    let kpad = b.kgroups().div_ceil(16).max(1) * 64;
+    chunk_rows(m.max(1), kpad) * kpad + 63
+}
+
 /// `C = requant(A * B + bias)` for `m` rows whose segments `rows` gives, C row `i` at
 /// `c + i * ldc` (`b.n` bytes each).
 ///
@@ -145,8 +151,10 @@ const CHUNK_BYTES: usize = 512 * 1024;
 /// # Safety
 /// `QPath::Amx` is supported; `rows` gathers every row below `m` from readable memory
 /// (see [`ARows`]) and `dense` (when given) describes rows `0..m` of that same A; C
-/// rows `0..m` are writable for `b.n` bytes at stride `ldc`.
+/// rows `0..m` are writable for `b.n` bytes at stride `ldc`. `abuf` is scratch of at
+/// least [`abuf_len`]`(b, m)` bytes (panics when shorter).
 #[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn qgemm_amx(
     b: &QPackedB,
     rq: &QRequant,
@@ -155,6 +163,7 @@ pub(crate) unsafe fn qgemm_amx(
     dense: Option<(*const u8, usize, usize)>,
     c: *mut u8,
     ldc: usize,
+    abuf: &mut [u8],
 ) {
     if m == 0 || b.n == 0 {
         return;
@@ -178,29 +187,25 @@ pub(crate) unsafe fn qgemm_amx(
         return;
     }
     let m_rest = m - m_direct;
-    // Rows per chunk: whole blocks, as many as fit CHUNK_BYTES (at least one block),
-    // no more than the call needs.
-    let chunk_rows = (CHUNK_BYTES / kpad / MB).max(1) * MB;
-    let chunk_rows = chunk_rows.min(m_rest.div_ceil(MB) * MB);
-    let lines = chunk_rows * chunks;
-    A_BUF.with(|buf| {
-        let mut buf = buf.borrow_mut();
-        if buf.len() < lines {
-            buf.resize(lines, Line([0; 64]));
+    let rows_per = chunk_rows(m_rest, kpad);
+    let align = abuf.as_ptr().align_offset(64);
+    assert!(
+        align < 64 && abuf.len() >= align + rows_per * kpad,
+        "qgemm (AMX): scratch too short"
+    );
+    // SAFETY: `align + rows_per * kpad` bytes are inside `abuf` (asserted).
+    let a_buf = unsafe { abuf.as_mut_ptr().add(align) };
+    let mut m0 = m_direct;
+    while m0 < m {
+        let rows_n = (m - m0).min(rows_per);
+        // SAFETY: forwarded contract; the buffer holds `rows_per` rows of `kpad` bytes,
+        // C rows `m0..m0 + rows_n` are below `m`.
+        unsafe {
+            gather(b, rows, m0, rows_n, a_buf, kpad);
+            run(b, rq, rows_n, c.add(m0 * ldc), ldc, a_buf, kpad, chunks);
         }
-        let abuf = buf.as_mut_ptr().cast::<u8>();
-        let mut m0 = m_direct;
-        while m0 < m {
-            let rows_n = (m - m0).min(chunk_rows);
-            // SAFETY: forwarded contract; the buffer holds `chunk_rows` rows of `kpad`
-            // bytes, C rows `m0..m0 + rows_n` are below `m`.
-            unsafe {
-                gather(b, rows, m0, rows_n, abuf, kpad);
-                run(b, rq, rows_n, c.add(m0 * ldc), ldc, abuf, kpad, chunks);
-            }
-            m0 += rows_n;
-        }
-    })
+        m0 += rows_n;
+    }
 }
 
 /// Gathers rows `m0..m0 + rows_n` into `abuf` (`kpad` bytes per row).
