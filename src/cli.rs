@@ -145,6 +145,10 @@ struct CalibrateArgs {
     /// (`--bias-correct=false` to skip).
     #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
     bias_correct: bool,
+    /// Keep the convolutions on a one-pixel input (squeeze-excitation layers) in float
+    /// (`--float-1px=false` to quantise them too).
+    #[arg(long = "float-1px", default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    float_1px: bool,
 }
 
 #[derive(Args)]
@@ -403,6 +407,7 @@ fn calibrate(a: CalibrateArgs) -> Result<()> {
         auto_keep: a.auto_keep,
         equalize: a.equalize,
         bias_correct: a.bias_correct,
+        float_1px: a.float_1px,
     };
     let qm = edgelpr::quant::calibrate(
         &model,

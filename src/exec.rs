@@ -38,7 +38,7 @@ use edgelpr_kernels::qeltwise_u8::{
 };
 use edgelpr_kernels::qgemm_u8s8::qgemm_u8s8;
 use edgelpr_kernels::qpath::{LutPath, QPath};
-use edgelpr_kernels::qpool_u8::{qglobal_avgpool_u8, qmaxpool_u8};
+use edgelpr_kernels::qpool_u8::{qglobal_avgpool_u8, qglobal_avgpool_u8_f32, qmaxpool_u8};
 use edgelpr_kernels::{Activation, Epilogue, Isa, Nhwc};
 use half::f16;
 use std::ops::Range;
@@ -727,6 +727,9 @@ unsafe fn run_step(
             whole_out8(),
             ov.stride,
         ),
+        Kernel::QGapF32 { in_zp, scale } => {
+            qglobal_avgpool_u8_f32(input8(0), iv(0), *in_zp, *scale, whole_out(), ov.stride)
+        }
         Kernel::QScale {
             x_zp,
             s_zp,

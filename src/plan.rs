@@ -184,6 +184,13 @@ pub enum Kernel {
         /// Output zero point.
         out_zp: u8,
     },
+    /// Global average pooling of a u8 tensor into f32 (for a float reader).
+    QGapF32 {
+        /// Input zero point.
+        in_zp: u8,
+        /// `in_scale / (h * w)`.
+        scale: f32,
+    },
     /// Quantised squeeze-excitation `x * s`.
     QScale {
         /// `x`'s zero point.
@@ -294,6 +301,7 @@ impl Kernel {
             } => "qdwconv",
             Kernel::QAdd(_) => "qadd",
             Kernel::QGap { .. } => "qgap",
+            Kernel::QGapF32 { .. } => "qgap_f32",
             Kernel::QScale { .. } => "qscale",
             Kernel::Quantize(_) => "quantize",
             Kernel::Dequantize(_) => "dequantize",
@@ -657,6 +665,17 @@ fn build_plan_inner(
                 Op::GlobalAvgPool if out.elem == Elem::U8 => {
                     let (h, w) = sizes[n.inputs[0]];
                     Some((qplan::gap_kernel(p(n.inputs[0]), p(n.output), h * w), 0))
+                }
+                Op::GlobalAvgPool if ins[0].elem == Elem::U8 => {
+                    let (h, w) = sizes[n.inputs[0]];
+                    let a = p(n.inputs[0]);
+                    Some((
+                        Kernel::QGapF32 {
+                            in_zp: a.zero_point,
+                            scale: (a.scale as f64 / (h * w) as f64) as f32,
+                        },
+                        0,
+                    ))
                 }
                 Op::ScaleChannels if out.elem == Elem::U8 => Some((
                     qplan::scale_kernel(p(n.inputs[0]), p(n.inputs[1]), p(n.output)),

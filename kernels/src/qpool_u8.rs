@@ -1,6 +1,7 @@
 //! Int8 pooling over u8 NHWC views: max pooling (exact: the max of quantised values is
 //! the quantised max, input and output share scale and zero point) and global average
-//! pooling (i32 sums, requantised to the output's scale).
+//! pooling (i32 sums, requantised to the output's scale, or scaled to f32 for a float
+//! reader).
 //!
 //! Max pool follows PyTorch (`ceil_mode=False`): padded positions never win. Both loops
 //! run over a pixel's contiguous channels, so the compiler vectorises them (`pmaxub`,
@@ -67,21 +68,52 @@ pub fn qglobal_avgpool_u8(
 ) {
     in_view.check(input.len(), "qglobal_avgpool input");
     let c = in_view.c;
-    let hw = in_view.h * in_view.w;
     assert!(ldo >= c && out.len() >= in_view.n.saturating_sub(1) * ldo + c);
     assert!(mult.is_finite() && qmin <= qmax);
     let mut sum = vec![0i32; c];
-    let corr = (hw as i32).wrapping_mul(in_zp as i32);
     for b in 0..in_view.n {
-        sum.fill(0);
-        for p in 0..hw {
-            let at = (b * hw + p) * in_view.stride;
-            for (s, &x) in sum.iter_mut().zip(&input[at..at + c]) {
-                *s = s.wrapping_add(x as i32);
-            }
-        }
+        channel_sums(input, in_view, in_zp, b, &mut sum);
         for (o, &s) in out[b * ldo..b * ldo + c].iter_mut().zip(&sum) {
-            *o = requantize_ref(s.wrapping_sub(corr), mult, out_zp as i32, qmin, qmax);
+            *o = requantize_ref(s, mult, out_zp as i32, qmin, qmax);
+        }
+    }
+}
+
+/// Per-channel sums of `x - in_zp` over the pixels of image `b` of `input`.
+fn channel_sums(input: &[u8], in_view: Nhwc, in_zp: u8, b: usize, sum: &mut [i32]) {
+    let (c, hw) = (in_view.c, in_view.h * in_view.w);
+    sum.fill(0);
+    for p in 0..hw {
+        let at = (b * hw + p) * in_view.stride;
+        for (s, &x) in sum.iter_mut().zip(&input[at..at + c]) {
+            *s = s.wrapping_add(x as i32);
+        }
+    }
+    let corr = (hw as i32).wrapping_mul(in_zp as i32);
+    sum.iter_mut().for_each(|s| *s = s.wrapping_sub(corr));
+}
+
+/// Global average pooling of a u8 tensor into f32: `out[b][ch] = scale * sum over
+/// pixels (x - in_zp)` with `scale = in_scale / (h * w)`; `out` is `n x c`, row stride
+/// `ldo`. For a pooled vector read by float layers (the squeeze of squeeze-excitation,
+/// the head), which then never rounds to 8 bits.
+pub fn qglobal_avgpool_u8_f32(
+    input: &[u8],
+    in_view: Nhwc,
+    in_zp: u8,
+    scale: f32,
+    out: &mut [f32],
+    ldo: usize,
+) {
+    in_view.check(input.len(), "qglobal_avgpool_f32 input");
+    let c = in_view.c;
+    assert!(ldo >= c && out.len() >= in_view.n.saturating_sub(1) * ldo + c);
+    assert!(scale.is_finite());
+    let mut sum = vec![0i32; c];
+    for b in 0..in_view.n {
+        channel_sums(input, in_view, in_zp, b, &mut sum);
+        for (o, &s) in out[b * ldo..b * ldo + c].iter_mut().zip(&sum) {
+            *o = (scale as f64 * s as f64) as f32;
         }
     }
 }
@@ -159,6 +191,37 @@ mod tests {
                     let deq = out_scale * (out[b * 21 + ch] as f32 - out_zp as f32);
                     let clipped = mean.clamp(-out_scale * 60.0, out_scale * 195.0);
                     assert!((deq - clipped).abs() <= out_scale * 0.5 + 1e-6);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn qglobal_avgpool_f32_is_the_dequantised_mean() {
+        for &(n, h, w, c, stride) in &[(2, 7, 5, 19, 23), (1, 1, 1, 3, 3), (3, 16, 16, 72, 72)] {
+            let iv = Nhwc { n, h, w, c, stride };
+            let x = test_bytes(iv.min_len(), 5);
+            for &zp in &[0u8, 128, 255] {
+                let in_scale = 0.037f32;
+                let ldo = c + 2;
+                let mut out = vec![f32::NAN; (n - 1) * ldo + c];
+                let scale = in_scale / (h * w) as f32;
+                qglobal_avgpool_u8_f32(&x, iv, zp, scale, &mut out, ldo);
+                for b in 0..n {
+                    for ch in 0..c {
+                        let mean = (0..h * w)
+                            .map(|p| {
+                                in_scale as f64
+                                    * (x[(b * h * w + p) * stride + ch] as f64 - zp as f64)
+                            })
+                            .sum::<f64>()
+                            / (h * w) as f64;
+                        let got = out[b * ldo + ch] as f64;
+                        assert!(
+                            (got - mean).abs() <= 1e-6 * mean.abs().max(1.0),
+                            "{got} vs {mean}"
+                        );
+                    }
                 }
             }
         }

@@ -89,8 +89,8 @@ pub struct QuantModel {
     pub bias_corrected: bool,
 }
 
-/// Calibration settings. The default: MSE ranges, MSE weight scales, nothing kept in
-/// float, cross-layer equalisation and bias correction on (measured in BENCHMARKS.md:
+/// Calibration settings. The default: MSE ranges, MSE weight scales, only the
+/// one-pixel convolutions kept in float, cross-layer equalisation and bias correction on (measured in BENCHMARKS.md:
 /// together they bring both trained models' KITTI 05 / 06 Recall@1 within a point of
 /// f32 and raise every model's int8-vs-f32 cosine).
 #[derive(Clone, Debug)]
@@ -112,6 +112,11 @@ pub struct CalibOptions {
     pub equalize: bool,
     /// Empirical bias correction after the ranges are fixed ([`super::bias_correct`]).
     pub bias_correct: bool,
+    /// Keep the convolutions on a one-pixel input in float ([`one_pixel_convs`]: the
+    /// squeeze-excitation layers after the global pool). They cost nothing, and their
+    /// 8-bit pooled vectors carried a third of the fixture MobileNetV3's int8 error:
+    /// a rounding error there scales a whole channel (BENCHMARKS.md).
+    pub float_1px: bool,
 }
 
 impl Default for CalibOptions {
@@ -124,6 +129,7 @@ impl Default for CalibOptions {
             auto_keep: 0,
             equalize: true,
             bias_correct: true,
+            float_1px: true,
         }
     }
 }
@@ -166,6 +172,25 @@ pub fn int8_graph(g: &Graph) -> Graph {
                 });
             }
             _ => out.nodes.push(n.clone()),
+        }
+    }
+    out
+}
+
+/// The convolutions of `g` that run on a one-pixel input whatever the image size:
+/// those reading a global average pool's output, or another such convolution's
+/// (MobileNetV3's squeeze-excitation `fc1` and `fc2`).
+pub fn one_pixel_convs(g: &Graph) -> Vec<String> {
+    let mut pixel = vec![false; g.tensors.len()];
+    let mut out = Vec::new();
+    for n in &g.nodes {
+        match &n.op {
+            Op::GlobalAvgPool => pixel[n.output] = true,
+            Op::Conv(_) if pixel[n.inputs[0]] => {
+                pixel[n.output] = true;
+                out.push(n.name.clone());
+            }
+            _ => {}
         }
     }
     out
@@ -262,8 +287,18 @@ fn calibrate_once(
             )));
         }
     }
+    let mut keep_float = opts.keep_float.clone();
+    if opts.float_1px {
+        for k in one_pixel_convs(&g) {
+            if !keep_float.contains(&k) {
+                keep_float.push(k);
+            }
+        }
+    }
+    // Layers in float keep the file's weights (only int8 layers are stored), so
+    // equalisation leaves them alone.
     if opts.equalize {
-        super::equalize::equalize(&mut g, &opts.keep_float, EQUALIZE_SWEEPS);
+        super::equalize::equalize(&mut g, &keep_float, EQUALIZE_SWEEPS);
     }
     let stats = collect_stats_graph(&g, images, opts.threads.max(1), progress)?;
     let nt = g.tensors.len();
@@ -280,6 +315,19 @@ fn calibrate_once(
         } else {
             QParams::from_range(h.lo, h.hi)
         };
+    }
+    // Hardsigmoid outputs lie in [0, 1]: exact 1/255 steps, never clipped (the MSE
+    // range cut the fixture MobileNetV3's first squeeze-excitation gates at 0.71).
+    for n in &g.nodes {
+        if matches!(
+            n.op,
+            Op::Conv(crate::ir::ConvOp {
+                act: Activation::Hardsigmoid,
+                ..
+            }) | Op::Act(Activation::Hardsigmoid)
+        ) {
+            act[n.output] = QParams::from_range(0.0, 1.0);
+        }
     }
     // One range per group joined by data movement.
     let mut parent: Vec<usize> = (0..nt).collect();
@@ -319,7 +367,7 @@ fn calibrate_once(
     let mut layers = BTreeMap::new();
     for n in &g.nodes {
         if let Op::Conv(c) = &n.op {
-            if opts.keep_float.contains(&n.name) {
+            if keep_float.contains(&n.name) {
                 continue;
             }
             let mut l = quantise_weights(&c.weight, c.oc, opts.weights);
@@ -333,7 +381,7 @@ fn calibrate_once(
         graph: g,
         act,
         layers,
-        keep_float: opts.keep_float.clone(),
+        keep_float,
         method: opts.method.to_string(),
         samples: stats.samples,
         weight_scales: opts.weights,

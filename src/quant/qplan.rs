@@ -6,7 +6,9 @@
 //! conversion node is inserted: a one-input `Concat` (a copy) whose output has the other
 //! element type, which the planner turns into a quantise or dequantise step. Data
 //! movement (slice, concat, interleave, shuffle, max pool) follows its first input's
-//! domain. The planner ([`crate::plan`]) then lays out memory as for f32, with each
+//! domain. A global average pool of a u8 tensor whose readers all run in float (the
+//! squeeze-excitation layers kept in float, the head) writes its f32 means directly,
+//! so the pooled vector never rounds to 8 bits. The planner ([`crate::plan`]) then lays out memory as for f32, with each
 //! tensor's own element size, and builds the int8 kernels with [`conv_kernel`] & co.
 //!
 //! Activation fusion in int8: ReLU is the requantisation clamp (`qmin = zero point`);
@@ -46,10 +48,6 @@ pub struct Lowered {
 /// Whether node `n` runs quantised (`Some(true)`), in float (`Some(false)`), or
 /// follows its first input (data movement).
 fn mode(qm: &QuantModel, n: &Node) -> Option<bool> {
-    let dbg = std::env::var("DBG_FLOAT").unwrap_or_default();
-    if dbg.split(',').any(|k| k == n.op.kind()) {
-        return Some(false);
-    }
     match &n.op {
         Op::Conv(_) => Some(qm.layers.contains_key(&n.name)),
         Op::Add(a) => Some(matches!(a, Activation::None | Activation::Relu)),
@@ -57,6 +55,16 @@ fn mode(qm: &QuantModel, n: &Node) -> Option<bool> {
         Op::Linear { .. } | Op::L2Norm | Op::BatchNorm(_) | Op::Act(_) => Some(false),
         Op::Slice { .. } | Op::Concat | Op::Interleave | Op::Shuffle(_) | Op::MaxPool(_) => None,
     }
+}
+
+/// Whether every reader of tensor `t` runs in float (and `t` has a reader).
+fn float_readers_only(qm: &QuantModel, t: TensorId) -> bool {
+    let mut readers = qm.graph.nodes.iter().filter(|n| n.inputs.contains(&t));
+    let mut any = false;
+    readers.all(|n| {
+        any = true;
+        mode(qm, n) == Some(false)
+    }) && any
 }
 
 /// Decides storage and inserts conversions (see the module docs).
@@ -78,6 +86,16 @@ pub fn lower(qm: &QuantModel) -> Result<Lowered> {
             Some(false) => Elem::F32,
             None => elem[n.inputs[0]],
         };
+        // A pooled vector read only in float is pooled from the codes straight into
+        // f32: it never rounds to 8 bits.
+        if matches!(n.op, Op::GlobalAvgPool)
+            && elem[n.inputs[0]] == Elem::U8
+            && float_readers_only(qm, n.output)
+        {
+            out.nodes.push(n.clone());
+            elem[n.output] = Elem::F32;
+            continue;
+        }
         let mut inputs = Vec::with_capacity(n.inputs.len());
         for &t in &n.inputs {
             if elem[t] == want {
