@@ -146,8 +146,8 @@ struct CalibrateArgs {
     #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
     bias_correct: bool,
     /// Keep the convolutions on a one-pixel input (squeeze-excitation layers) in float
-    /// (`--float-1px=false` to quantise them too).
-    #[arg(long = "float-1px", default_value_t = true, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    /// (`--float-1px` or `--float-1px=true`).
+    #[arg(long = "float-1px", default_value_t = false, num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
     float_1px: bool,
 }
 

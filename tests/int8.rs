@@ -49,7 +49,8 @@ fn calibrated_with(name: &str, float_1px: bool) -> (Model, quant::QuantModel) {
         // tests/int8_trained.rs and BENCHMARKS.md. The squeeze-excitation layers kept
         // in float (the default) move the tiny MobileNetV3's cosines on these grey-noise
         // images both ways (min 0.923 -> 0.878, two of four images up); on real BEV
-        // frames they raise its mean (0.849 -> 0.854) and the fixture's (BENCHMARKS.md).
+        // frames they raise its mean (0.849 -> 0.854) and the fixture's (BENCHMARKS.md);
+        // the bound is for the default (off), both are checked for bit-exactness.
         &CalibOptions {
             threads: 1,
             equalize: false,
@@ -195,12 +196,15 @@ fn equalised_bias_corrected_file_round_trips() {
             h: s,
             w: s,
         },
-        &CalibOptions::default(),
+        &CalibOptions {
+            float_1px: true,
+            ..CalibOptions::default()
+        },
         &mut |_, _| {},
     )
     .unwrap();
     assert!(qm.equalized && qm.bias_corrected);
-    // The default keeps the squeeze-excitation layers (one-pixel convolutions) in
+    // `float_1px` keeps the squeeze-excitation layers (one-pixel convolutions) in
     // float and gives the hardsigmoid gates exact 1/255 steps.
     let mut fc: Vec<String> = qm
         .graph

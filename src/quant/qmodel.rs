@@ -89,8 +89,8 @@ pub struct QuantModel {
     pub bias_corrected: bool,
 }
 
-/// Calibration settings. The default: MSE ranges, MSE weight scales, only the
-/// one-pixel convolutions kept in float, cross-layer equalisation and bias correction on (measured in BENCHMARKS.md:
+/// Calibration settings. The default: MSE ranges, MSE weight scales, nothing kept in
+/// float, cross-layer equalisation and bias correction on (measured in BENCHMARKS.md:
 /// together they bring both trained models' KITTI 05 / 06 Recall@1 within a point of
 /// f32 and raise every model's int8-vs-f32 cosine).
 #[derive(Clone, Debug)]
@@ -113,9 +113,11 @@ pub struct CalibOptions {
     /// Empirical bias correction after the ranges are fixed ([`super::bias_correct`]).
     pub bias_correct: bool,
     /// Keep the convolutions on a one-pixel input in float ([`one_pixel_convs`]: the
-    /// squeeze-excitation layers after the global pool). They cost nothing, and their
-    /// 8-bit pooled vectors carried a third of the fixture MobileNetV3's int8 error:
-    /// a rounding error there scales a whole channel (BENCHMARKS.md).
+    /// squeeze-excitation layers after the global pool, then pooled from u8 straight
+    /// into f32), and give the hardsigmoid gates exact 1/255 steps. They cost nothing
+    /// and raise the fixture MobileNetV3's int8 cosine (0.9890 -> 0.9902), but moved
+    /// the trained MobileNetV3's KITTI 06 Recall@1 from 0.815 to 0.796 (f32 0.822) at
+    /// the same cosine, so they are off by default (BENCHMARKS.md).
     pub float_1px: bool,
 }
 
@@ -129,7 +131,7 @@ impl Default for CalibOptions {
             auto_keep: 0,
             equalize: true,
             bias_correct: true,
-            float_1px: true,
+            float_1px: false,
         }
     }
 }
@@ -316,9 +318,10 @@ fn calibrate_once(
             QParams::from_range(h.lo, h.hi)
         };
     }
-    // Hardsigmoid outputs lie in [0, 1]: exact 1/255 steps, never clipped (the MSE
-    // range cut the fixture MobileNetV3's first squeeze-excitation gates at 0.71).
-    for n in &g.nodes {
+    // With the squeeze path in float, the hardsigmoid gates (in [0, 1]) get exact
+    // 1/255 steps, never clipped (the MSE range cut the fixture MobileNetV3's first
+    // gates at 0.71).
+    for n in g.nodes.iter().filter(|_| opts.float_1px) {
         if matches!(
             n.op,
             Op::Conv(crate::ir::ConvOp {

@@ -6,9 +6,9 @@
 //! conversion node is inserted: a one-input `Concat` (a copy) whose output has the other
 //! element type, which the planner turns into a quantise or dequantise step. Data
 //! movement (slice, concat, interleave, shuffle, max pool) follows its first input's
-//! domain. A global average pool of a u8 tensor whose readers all run in float (the
-//! squeeze-excitation layers kept in float, the head) writes its f32 means directly,
-//! so the pooled vector never rounds to 8 bits. The planner ([`crate::plan`]) then lays out memory as for f32, with each
+//! domain. A global average pool of a u8 tensor read only by convolutions kept in
+//! float (the squeeze-excitation layers, with `float_1px`) writes its f32 means
+//! directly, so the pooled vector never rounds to 8 bits. The planner ([`crate::plan`]) then lays out memory as for f32, with each
 //! tensor's own element size, and builds the int8 kernels with [`conv_kernel`] & co.
 //!
 //! Activation fusion in int8: ReLU is the requantisation clamp (`qmin = zero point`);
@@ -57,13 +57,14 @@ fn mode(qm: &QuantModel, n: &Node) -> Option<bool> {
     }
 }
 
-/// Whether every reader of tensor `t` runs in float (and `t` has a reader).
+/// Whether every reader of tensor `t` is a convolution kept in float (and `t` has a
+/// reader).
 fn float_readers_only(qm: &QuantModel, t: TensorId) -> bool {
     let mut readers = qm.graph.nodes.iter().filter(|n| n.inputs.contains(&t));
     let mut any = false;
     readers.all(|n| {
         any = true;
-        mode(qm, n) == Some(false)
+        matches!(n.op, Op::Conv(_)) && mode(qm, n) == Some(false)
     }) && any
 }
 
@@ -86,8 +87,8 @@ pub fn lower(qm: &QuantModel) -> Result<Lowered> {
             Some(false) => Elem::F32,
             None => elem[n.inputs[0]],
         };
-        // A pooled vector read only in float is pooled from the codes straight into
-        // f32: it never rounds to 8 bits.
+        // A pooled vector read only by float convolutions is pooled from the codes
+        // straight into f32: it never rounds to 8 bits.
         if matches!(n.op, Op::GlobalAvgPool)
             && elem[n.inputs[0]] == Elem::U8
             && float_readers_only(qm, n.output)
