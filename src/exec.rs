@@ -44,7 +44,7 @@ use edgelpr_kernels::qeltwise_u8::{
 };
 use edgelpr_kernels::qgemm_u8s8::{qgemm_u8s8, qgemm_u8s8_scratch_len};
 use edgelpr_kernels::qpath::{LutPath, QPath};
-use edgelpr_kernels::qpool_u8::{qglobal_avgpool_u8, qmaxpool_u8_rows};
+use edgelpr_kernels::qpool_u8::{qglobal_avgpool_u8, qglobal_avgpool_u8_f32, qmaxpool_u8_rows};
 use edgelpr_kernels::{Activation, Epilogue, Isa, Nhwc};
 use half::f16;
 use std::ops::Range;
@@ -562,7 +562,7 @@ fn scratch_len(s: &Step, tasks: &[Task], plan: &Plan) -> (usize, usize) {
         ),
         Kernel::Winograd { w, .. } => (0, winograd_scratch_len(w, iv, max_rows(tasks))),
         // The per-channel sums (as i32) of one image.
-        Kernel::QGap { .. } => (0, iv.c),
+        Kernel::QGap { .. } | Kernel::QGapF32 { .. } => (0, iv.c),
         // The per-image, per-channel multipliers.
         Kernel::QScale { .. } => (0, s.inputs[1].view.n * s.inputs[1].view.c),
         _ => (0, 0),
@@ -863,6 +863,13 @@ unsafe fn run_step(
             let sums = bytemuck::cast_slice_mut(&mut ws.vals[..]);
             let (o, q) = (whole_out8(), (*out_zp, 0, 255));
             qglobal_avgpool_u8(input8(0), iv(0), *in_zp, *mult, q, o, ov.stride, sums)
+        }
+        Kernel::QGapF32 { in_zp, scale } => {
+            // SAFETY: this step runs whole on the caller's thread (0).
+            let ws = unsafe { par.ws.get(0) };
+            let sums = bytemuck::cast_slice_mut(&mut ws.vals[..]);
+            let o = whole_out();
+            qglobal_avgpool_u8_f32(input8(0), iv(0), *in_zp, *scale, o, ov.stride, sums)
         }
         Kernel::QScale {
             x_zp,
