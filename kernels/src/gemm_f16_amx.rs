@@ -574,7 +574,7 @@ mod tests {
     use crate::conv_ref::test_values;
     use crate::epilogue_f16::testing::{rel_err_f16, to_f16};
     use crate::epilogue_f16::EpilogueF16;
-    use crate::gemm_f16::{gemm_f16, PackedBF16};
+    use crate::gemm_f16::{gemm_f16, gemm_f16_scratch_len, PackedBF16};
     use crate::isa_f16::HalfPath;
     use crate::Activation;
 
@@ -733,7 +733,18 @@ mod tests {
                 }
                 let b = PackedBF16::pack_with(k, n, HalfPath::AmxBf16x3, |kk, j| w[kk * n + j]);
                 let mut got = vec![fill; m * ldc];
-                gemm_f16(HalfPath::AmxBf16x3, m, &a, lda, &b, &ep, &mut got, ldc);
+                let mut scratch = vec![f32::NAN; gemm_f16_scratch_len(HalfPath::AmxBf16x3, k)];
+                gemm_f16(
+                    HalfPath::AmxBf16x3,
+                    m,
+                    &a,
+                    lda,
+                    &b,
+                    &ep,
+                    &mut got,
+                    ldc,
+                    &mut scratch,
+                );
                 let e = rel_err_f16(&got, &want);
                 assert!(e <= 1e-3, "m {m} k {k} n {n}: err {e:.2e}");
                 worst = worst.max(e);
