@@ -131,9 +131,29 @@ fn inference_allocates_nothing_after_warm_up() {
     // (precision, kernel) pairs the runs covered: every kernel that needs scratch must
     // be among them, or the zero would prove nothing about it.
     let mut covered = std::collections::BTreeSet::new();
+    // On an AMX machine the default plans put the int8 and f16 GEMMs on the tiles
+    // (and f16 plans skip Winograd); `EDGELPR_ISA=avx512` runs the AVX-512 kernels, so
+    // both sets are checked.
+    let amx = edgelpr_kernels::amx::amx_int8_usable() || edgelpr_kernels::amx::amx_bf16_usable();
+    // A cap the caller set (`EDGELPR_ISA=avx2 cargo test`) is kept as the only pass.
+    let user_cap = std::env::var_os("EDGELPR_ISA").is_some();
+    let caps: &[Option<&str>] = if amx && !user_cap {
+        &[None, Some("avx512")]
+    } else {
+        &[None]
+    };
     for arch in ["shufflenet_v2", "mobilenet_v3_large", "resnet18"] {
         let m = model(arch, size);
-        for precision in [Precision::F32, Precision::F16, Precision::Int8] {
+        for (cap, precision) in caps
+            .iter()
+            .flat_map(|c| [Precision::F32, Precision::F16, Precision::Int8].map(|p| (c, p)))
+        {
+            // This binary's only test: nothing else reads the environment meanwhile.
+            match cap {
+                Some(v) => std::env::set_var("EDGELPR_ISA", v),
+                None if !user_cap => std::env::remove_var("EDGELPR_ISA"),
+                None => {}
+            }
             for threads in [1, 2] {
                 for batch in [1, 5] {
                     let mut e = Engine::new(
@@ -159,8 +179,9 @@ fn inference_allocates_nothing_after_warm_up() {
                         }
                     });
                     let case = format!(
-                        "{arch} {precision} threads {threads} batch {batch} ({} shards)",
-                        e.shards()
+                        "{arch} {precision} threads {threads} batch {batch} ({} shards, ISA cap {})",
+                        e.shards(),
+                        cap.unwrap_or("none")
                     );
                     println!("{case}: {n} allocations in 3 runs");
                     if n != 0 {
@@ -173,6 +194,9 @@ fn inference_allocates_nothing_after_warm_up() {
                 }
             }
         }
+    }
+    if !user_cap {
+        std::env::remove_var("EDGELPR_ISA");
     }
     assert!(failures.is_empty(), "{}", failures.join("\n\n"));
     for need in [
