@@ -21,7 +21,8 @@ use std::path::PathBuf;
 ///
 /// Models are safetensors files as PyTorch writes them (`save_file(model.state_dict())`,
 /// torchvision key names). The kernel path is chosen at start-up from what the CPU
-/// supports; set EDGELPR_ISA=scalar|avx2|avx512 to cap it.
+/// supports; set EDGELPR_ISA=scalar|avx2|avx512|amx to cap it (avx512 keeps the int8 and
+/// f16 matrix products off AMX tiles; unset or amx allows them).
 #[derive(Parser)]
 #[command(name = "edgelpr", version, about, long_about)]
 struct Cli {
@@ -814,8 +815,12 @@ fn run_bench(a: BenchArgs) -> Result<()> {
     // each model's arithmetic rate reads as a fraction of what the machine can do.
     let peak = edgelpr_kernels::peak::measure_fma_peak_gflops(isa, 300);
     if !a.json {
+        let (qpath, half) = (
+            edgelpr_kernels::qpath::QPath::best_for(isa),
+            edgelpr_kernels::isa_f16::HalfPath::best_for(isa),
+        );
         println!(
-            "EdgeLPR bench: {threads} thread(s), ISA {isa}, {}s per measurement; measured FMA peak {peak:.0} GFLOP/s per core",
+            "EdgeLPR bench: {threads} thread(s), ISA {isa} (int8 path {qpath}, f16 path {half}), {}s per measurement; measured FMA peak {peak:.0} GFLOP/s per core",
             a.seconds
         );
     }
