@@ -67,27 +67,39 @@ pub fn qmaxpool_u8_rows(
         return;
     }
     for row in rows.clone() {
-        let (b, oy) = (row / oh, row % oh);
         for ox in 0..ow {
             let o = ((row - rows.start) * ow + ox) * out_view.stride;
-            let dst = &mut out[o..o + c];
-            dst.fill(0);
-            for ky in 0..geom.kh {
-                let iy = (oy * geom.sh + ky * geom.dh) as isize - geom.ph as isize;
-                if iy < 0 || iy as usize >= in_view.h {
-                    continue;
-                }
-                for kx in 0..geom.kw {
-                    let ix = (ox * geom.sw + kx * geom.dw) as isize - geom.pw as isize;
-                    if ix < 0 || ix as usize >= in_view.w {
-                        continue;
-                    }
-                    let at =
-                        ((b * in_view.h + iy as usize) * in_view.w + ix as usize) * in_view.stride;
-                    for (d, &x) in dst.iter_mut().zip(&input[at..at + c]) {
-                        *d = (*d).max(x);
-                    }
-                }
+            pixel_ref(
+                input,
+                in_view,
+                geom,
+                row / oh,
+                row % oh,
+                ox,
+                &mut out[o..o + c],
+            );
+        }
+    }
+}
+
+/// One output pixel `(b, oy, ox)` of the plain max pool into `dst` (`c` values).
+fn pixel_ref(input: &[u8], iv: Nhwc, g: ConvGeom, b: usize, oy: usize, ox: usize, dst: &mut [u8]) {
+    // 0 is the smallest u8, so it never beats a real value (a window that is all
+    // padding, which PyTorch forbids, yields 0).
+    dst.fill(0);
+    for ky in 0..g.kh {
+        let iy = (oy * g.sh + ky * g.dh) as isize - g.ph as isize;
+        if iy < 0 || iy as usize >= iv.h {
+            continue;
+        }
+        for kx in 0..g.kw {
+            let ix = (ox * g.sw + kx * g.dw) as isize - g.pw as isize;
+            if ix < 0 || ix as usize >= iv.w {
+                continue;
+            }
+            let at = ((b * iv.h + iy as usize) * iv.w + ix as usize) * iv.stride;
+            for (d, &x) in dst.iter_mut().zip(&input[at..at + iv.c]) {
+                *d = (*d).max(x);
             }
         }
     }
@@ -162,27 +174,7 @@ pub fn qmaxpool_u8(input: &[u8], in_view: Nhwc, geom: ConvGeom, out: &mut [u8], 
         for oy in 0..oh {
             for ox in 0..ow {
                 let o = ((b * oh + oy) * ow + ox) * out_view.stride;
-                let dst = &mut out[o..o + c];
-                // 0 is the smallest u8, so it never beats a real value (a window that is
-                // all padding, which PyTorch forbids, yields 0).
-                dst.fill(0);
-                for ky in 0..geom.kh {
-                    let iy = (oy * geom.sh + ky * geom.dh) as isize - geom.ph as isize;
-                    if iy < 0 || iy as usize >= in_view.h {
-                        continue;
-                    }
-                    for kx in 0..geom.kw {
-                        let ix = (ox * geom.sw + kx * geom.dw) as isize - geom.pw as isize;
-                        if ix < 0 || ix as usize >= in_view.w {
-                            continue;
-                        }
-                        let at = ((b * in_view.h + iy as usize) * in_view.w + ix as usize)
-                            * in_view.stride;
-                        for (d, &x) in dst.iter_mut().zip(&input[at..at + c]) {
-                            *d = (*d).max(x);
-                        }
-                    }
-                }
+                pixel_ref(input, in_view, geom, b, oy, ox, &mut out[o..o + c]);
             }
         }
     }
