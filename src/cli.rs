@@ -814,11 +814,11 @@ fn run_bench(a: BenchArgs) -> Result<()> {
     // One core's f32 FMA peak on the selected path (best 10 ms window of 300 ms), so
     // each model's arithmetic rate reads as a fraction of what the machine can do.
     let peak = edgelpr_kernels::peak::measure_fma_peak_gflops(isa, 300);
+    let (qpath, half) = (
+        edgelpr_kernels::qpath::QPath::best_for(isa),
+        edgelpr_kernels::isa_f16::HalfPath::best_for(isa),
+    );
     if !a.json {
-        let (qpath, half) = (
-            edgelpr_kernels::qpath::QPath::best_for(isa),
-            edgelpr_kernels::isa_f16::HalfPath::best_for(isa),
-        );
         println!(
             "EdgeLPR bench: {threads} thread(s), ISA {isa} (int8 path {qpath}, f16 path {half}), {}s per measurement; measured FMA peak {peak:.0} GFLOP/s per core",
             a.seconds
@@ -848,7 +848,7 @@ fn run_bench(a: BenchArgs) -> Result<()> {
                 let m = bench::measure(model, &cfg)?;
                 if a.json {
                     println!(
-                        "{{\"model\":\"{}\",\"precision\":\"{precision}\",\"batch\":{batch},\"threads\":{threads},\"latency_ms\":{:.4},\"throughput_img_s\":{:.3},\"size\":{size},\"isa\":\"{isa}\",\"runs\":{},\"gmac_per_s\":{:.3},\"arena_bytes\":{},\"workspace_bytes\":{},\"peak_gflops_per_core\":{peak:.1},\"peak_fraction\":{}}}",
+                        "{{\"model\":\"{}\",\"precision\":\"{precision}\",\"batch\":{batch},\"threads\":{threads},\"latency_ms\":{:.4},\"throughput_img_s\":{:.3},\"size\":{size},\"isa\":\"{isa}\",\"int8_path\":\"{qpath}\",\"f16_path\":\"{half}\",\"runs\":{},\"gmac_per_s\":{:.3},\"arena_bytes\":{},\"workspace_bytes\":{},\"peak_gflops_per_core\":{peak:.1},\"peak_fraction\":{}}}",
                         json_escape(label),
                         m.latency_ms,
                         m.throughput,
