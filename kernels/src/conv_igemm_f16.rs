@@ -136,9 +136,6 @@ pub fn conv2d_igemm_f16(
         scratch.len() >= conv2d_igemm_f16_scratch_len(w),
         "conv_f16 scratch too short"
     );
-    let tile = PackedBF16::mr_for(path) * kk;
-    let (halves, widened) = scratch.split_at_mut(tile.div_ceil(2));
-    let a16 = &mut bytemuck::cast_slice_mut::<f32, f16>(halves)[..tile];
     // Hands output pixel `q`'s A row (`K` values, tap-major) to `put` in runs:
     // `put(offset in the row, Some(input values))`, or `(offset, None)` for one tap in
     // the padding. With a dense input (pixel stride == channels, so one group) and no
@@ -201,11 +198,15 @@ pub fn conv2d_igemm_f16(
                     ep,
                     out_all.c,
                     out_view.stride,
+                    scratch,
                 )
             };
         }
         return;
     }
+    let tile = PackedBF16::mr_for(path) * kk;
+    let (halves, widened) = scratch.split_at_mut(tile.div_ceil(2));
+    let a16 = &mut bytemuck::cast_slice_mut::<f32, f16>(halves)[..tile];
     let Some(family) = family_for(path) else {
         #[cfg(target_arch = "x86_64")]
         {
@@ -290,8 +291,14 @@ pub fn conv2d_igemm_f16(
 }
 
 /// The f32 scratch [`conv2d_igemm_f16`] needs for weights `w`: one `MR x K` tile of
-/// gathered halves, plus its widened f32 copy on the f32-compute paths.
+/// gathered halves, plus its widened f32 copy on the f32-compute paths; on the AMX
+/// path the tile kernel's split-A and accumulator buffers.
 pub fn conv2d_igemm_f16_scratch_len(w: &ConvWeightsF16) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if w.path == HalfPath::AmxBf16x3 {
+        // The AMX kernel's buffers; it gathers rows into them itself.
+        return crate::gemm_f16_amx::AMX_SCRATCH_F32;
+    }
     let tile = PackedBF16::mr_for(w.path) * w.geom.kh * w.geom.kw * w.icg;
     tile.div_ceil(2)
         + if family_for(w.path).is_some() {

@@ -413,8 +413,13 @@ pub fn gemm_f16(
 }
 
 /// The f32 scratch [`gemm_f16`] needs on `path` for a reduction of `k`: one widened
-/// tile of A (none on the native f16 path, which reads A in place).
+/// tile of A (none on the native f16 path, which reads A in place); on the AMX path
+/// the tile kernel's split-A and accumulator buffers.
 pub fn gemm_f16_scratch_len(path: HalfPath, k: usize) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if path == HalfPath::AmxBf16x3 {
+        return crate::gemm_f16_amx::AMX_SCRATCH_F32;
+    }
     family_for(path).map_or(0, |f| f.mr() * k)
 }
 
@@ -452,7 +457,7 @@ pub fn gemm_f16_kc(
         // SAFETY: the path is supported (AMX-BF16 usable, AVX-512 + BF16); rows
         // `q < m` of A hold `k` halves (length checked); C and the epilogue were
         // checked for `m` rows of `n` channels at stride `ldc`.
-        unsafe { crate::gemm_f16_amx::gemm_amx(m, bx, &rows, 0, 0, ep, out.c, ldc) };
+        unsafe { crate::gemm_f16_amx::gemm_amx(m, bx, &rows, 0, 0, ep, out.c, ldc, scratch) };
         return;
     }
     let Some(family) = family_for(path) else {

@@ -20,7 +20,7 @@
 //! a hi block then a lo block, each `kc / 2` rows of 16 columns x 2 consecutive k
 //! (the AMX B-tile layout, 64 bytes a row), zero padded in k and n. A rows (NHWC
 //! pixels with a stride, or a convolution's gathered taps, handed over in runs by a
-//! row source) are split per 32-row M block into a stack buffer of 16-row A tiles,
+//! row source) are split per 32-row M block into a scratch buffer of 16-row A tiles,
 //! hi and lo, 64 bytes a row.
 //!
 //! **Tiling.** `tmm0..3` hold a 2 x 2 block of 16 x 16 f32 C tiles (32 rows x 32
@@ -34,8 +34,8 @@
 //! tile are zero and never stored.
 //!
 //! **Blocking.** The A buffer holds one 32-row M block of up to 32 chunks (K <= 1024,
-//! 128 KB on the stack). N goes in blocks of 256 columns whose C tiles are stored to
-//! an f32 stack buffer, where the epilogue (bias, residual, activation, one rounding
+//! 128 KB). N goes in blocks of 256 columns whose C tiles are stored to
+//! an f32 buffer (both in the caller's scratch, [`AMX_SCRATCH_F32`] values), where the epilogue (bias, residual, activation, one rounding
 //! to f16) runs over whole rows through `epilogue_f16::store_row`. A longer K is swept in K
 //! blocks of 32 chunks, the C tiles parked in that buffer between them; then the N
 //! and K blocks go outside the M blocks of a 128-row super block (the buffer is
@@ -74,6 +74,15 @@ const ROW: usize = 32;
 const A_TILE: usize = T * ROW;
 /// `u16`s per chunk in the A buffer: two row tiles, hi and lo each.
 const A_CHUNK: usize = 4 * A_TILE;
+
+/// Bytes of the split A buffer.
+const ABUF_BYTES: usize = KB_CHUNKS * A_CHUNK * 2;
+
+/// The f32 scratch [`gemm_amx`] takes: the split A buffer, the f32 accumulator buffer
+/// (`MS x PR`), and slack to align them to 64 bytes. About 270 KB: the caller's
+/// scratch (the executor's per-thread workspace), not the stack, so a caller thread
+/// with a small stack is safe.
+pub(crate) const AMX_SCRATCH_F32: usize = (ABUF_BYTES + MS * PR * 4 + 64).div_ceil(4);
 
 /// B (`k x n`) split into bf16 hi and lo parts in the AMX B-tile layout (see the
 /// module header), panel 0 at `data[offset]` on a 64-byte boundary.
@@ -216,11 +225,6 @@ mod x86 {
     use crate::epilogue_f16::{store_row, EpilogueF16};
     use crate::isa_f16::HalfPath;
     use std::arch::x86_64::*;
-    use std::mem::MaybeUninit;
-
-    /// A 64-byte aligned stack buffer.
-    #[repr(C, align(64))]
-    struct Aligned<T>(T);
 
     /// Splits `len <= 32` halves at `src` into bf16 hi parts at `hi` and lo parts at
     /// `lo`. `hi` truncates (the top 8 significant bits, so `x - hi` keeps at most
@@ -441,6 +445,7 @@ mod x86 {
         ep: &EpilogueF16,
         c: *mut f16,
         ldc: usize,
+        scratch: &mut [f32],
     ) {
         let (k, n, kc, chunks) = (b.k, b.n, b.kc, b.chunks);
         if m == 0 || n == 0 {
@@ -458,12 +463,23 @@ mod x86 {
             .tile(5, tr, (2 * kc) as u16)
             .tile(6, (kc / 2) as u8, 64)
             .tile(7, (kc / 2) as u8, 64);
-        // Left uninitialised (zeroing 160 KB per call would cost microseconds): every
-        // A tile row a tile load reads is written by the packing below (tail rows as
-        // zeros), and every accumulator element read was stored by a tile store.
-        let mut abuf = MaybeUninit::<Aligned<[u16; KB_CHUNKS * A_CHUNK]>>::uninit();
-        let mut acc = MaybeUninit::<Aligned<[f32; MS * PR]>>::uninit();
-        let (abuf, acc) = (abuf.as_mut_ptr() as *mut u16, acc.as_mut_ptr() as *mut f32);
+        // Not cleared (zeroing 270 KB per call would cost microseconds): every A tile
+        // row a tile load reads is written by the packing below (tail rows as zeros),
+        // and every accumulator element read was stored by a tile store.
+        assert!(
+            scratch.len() >= AMX_SCRATCH_F32,
+            "gemm_f16 (AMX): scratch too short"
+        );
+        let base = scratch.as_mut_ptr().cast::<u8>();
+        let align = base.align_offset(64);
+        assert!(align < 64, "gemm_f16 (AMX): scratch cannot be aligned");
+        // SAFETY: `align + ABUF_BYTES + MS * PR * 4` bytes lie inside the scratch
+        // (length asserted); the accumulator starts 64-byte aligned (`ABUF_BYTES` is a
+        // multiple of 64).
+        let (abuf, acc) = unsafe {
+            let a = base.add(align);
+            (a.cast::<u16>(), a.add(ABUF_BYTES).cast::<f32>())
+        };
         let kblocks = chunks.div_ceil(KB_CHUNKS);
         // SAFETY: AMX usable (caller); the configuration is a valid palette-1 block.
         unsafe { load_config(&cfg) };
