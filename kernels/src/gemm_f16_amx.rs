@@ -35,7 +35,7 @@
 //!
 //! **Blocking.** The A buffer holds one 32-row M block of up to 32 chunks (K <= 1024,
 //! 128 KB). N goes in blocks of 256 columns whose C tiles are stored to
-//! an f32 buffer (both in the caller's scratch, [`AMX_SCRATCH_F32`] values), where the epilogue (bias, residual, activation, one rounding
+//! an f32 buffer (both in the caller's scratch, `AMX_SCRATCH_F32` values), where the epilogue (bias, residual, activation, one rounding
 //! to f16) runs over whole rows through `epilogue_f16::store_row`. A longer K is swept in K
 //! blocks of 32 chunks, the C tiles parked in that buffer between them; then the N
 //! and K blocks go outside the M blocks of a 128-row super block (the buffer is
