@@ -49,28 +49,18 @@ pub fn maxpool_f16_rows(
     out_view: Nhwc,
     rows: std::ops::Range<usize>,
 ) {
-    let (oh, ow) = geom.output_size(in_view.h, in_view.w).expect("window fits");
-    assert_eq!(
-        (out_view.n, out_view.h, out_view.w, out_view.c),
-        (in_view.n, oh, ow, in_view.c)
-    );
-    assert!(
-        rows.end <= out_view.n * oh,
-        "maxpool_f16: rows beyond the output"
-    );
-    in_view.check(input.len(), "maxpool_f16 input");
     path.assert_supported();
-    if in_view.c == 0 || rows.is_empty() {
+    if !crate::pool_f32::check_rows(
+        in_view,
+        geom,
+        input.len(),
+        out_view,
+        out.len(),
+        &rows,
+        ["maxpool_f16 input", "maxpool_f16 output"],
+    ) {
         return;
     }
-    let band = Nhwc {
-        n: 1,
-        h: 1,
-        w: rows.len() * ow,
-        c: out_view.c,
-        stride: out_view.stride,
-    };
-    band.check(out.len(), "maxpool_f16 output");
     // SAFETY: the input view and the band of output rows were checked against the
     // slices above; the path (and so the ISA it maps to) was asserted supported.
     unsafe {

@@ -51,27 +51,17 @@ pub fn maxpool_f32_rows(
     out_view: Nhwc,
     rows: std::ops::Range<usize>,
 ) {
-    let (oh, ow) = geom.output_size(in_view.h, in_view.w).expect("window fits");
-    assert_eq!(
-        (out_view.n, out_view.h, out_view.w, out_view.c),
-        (in_view.n, oh, ow, in_view.c)
-    );
-    assert!(
-        rows.end <= out_view.n * oh,
-        "maxpool: rows beyond the output"
-    );
-    in_view.check(input.len(), "maxpool input");
-    if in_view.c == 0 || rows.is_empty() {
+    if !check_rows(
+        in_view,
+        geom,
+        input.len(),
+        out_view,
+        out.len(),
+        &rows,
+        ["maxpool input", "maxpool output"],
+    ) {
         return;
     }
-    let band = Nhwc {
-        n: 1,
-        h: 1,
-        w: rows.len() * ow,
-        c: out_view.c,
-        stride: out_view.stride,
-    };
-    band.check(out.len(), "maxpool output");
     // SAFETY: the input view and the band of output rows were checked against the
     // slices above.
     unsafe {
@@ -85,6 +75,46 @@ pub fn maxpool_f32_rows(
             rows,
         )
     }
+}
+
+/// Checks a row-band max pool call (shared by the f32, f16 and u8 entries): the
+/// output view is `geom`'s output shape of the input view, `rows` (flattened over
+/// `n * oh`) lie inside it, the input slice of `in_len` values covers its view and the
+/// output slice of `out_len` values covers the band's pixels. Returns false when there
+/// is nothing to compute (no channels or no rows). Panics otherwise, naming the
+/// slice (`names`: the input's and the output's, static so the check never allocates).
+pub(crate) fn check_rows(
+    in_view: Nhwc,
+    geom: ConvGeom,
+    in_len: usize,
+    out_view: Nhwc,
+    out_len: usize,
+    rows: &std::ops::Range<usize>,
+    names: [&str; 2],
+) -> bool {
+    let (oh, ow) = geom.output_size(in_view.h, in_view.w).expect("window fits");
+    assert_eq!(
+        (out_view.n, out_view.h, out_view.w, out_view.c),
+        (in_view.n, oh, ow, in_view.c)
+    );
+    assert!(
+        rows.end <= out_view.n * oh,
+        "{}: rows beyond the output",
+        names[1]
+    );
+    in_view.check(in_len, names[0]);
+    if in_view.c == 0 || rows.is_empty() {
+        return false;
+    }
+    let band = Nhwc {
+        n: 1,
+        h: 1,
+        w: rows.len() * ow,
+        c: out_view.c,
+        stride: out_view.stride,
+    };
+    band.check(out_len, names[1]);
+    true
 }
 
 /// Max pooling of `E` tensors (f32, or f16 for [`crate::pool_f16`]: the maximum of

@@ -31,25 +31,18 @@ pub fn qmaxpool_u8_rows(
     rows: Range<usize>,
 ) {
     path.assert_supported();
-    let (oh, ow) = geom.output_size(in_view.h, in_view.w).expect("window fits");
-    assert_eq!(
-        (out_view.n, out_view.h, out_view.w, out_view.c),
-        (in_view.n, oh, ow, in_view.c)
-    );
-    assert!(
-        rows.end <= in_view.n * oh,
-        "qmaxpool: rows beyond the output"
-    );
-    in_view.check(input.len(), "qmaxpool input");
-    let c = in_view.c;
-    if c == 0 || rows.is_empty() {
+    if !crate::pool_f32::check_rows(
+        in_view,
+        geom,
+        input.len(),
+        out_view,
+        out.len(),
+        &rows,
+        ["qmaxpool input", "qmaxpool output"],
+    ) {
         return;
     }
-    let px = rows.len() * ow;
-    assert!(
-        out.len() >= (px - 1) * out_view.stride + c,
-        "qmaxpool output too short"
-    );
+    let (oh, ow, c) = (out_view.h, out_view.w, in_view.c);
     #[cfg(target_arch = "x86_64")]
     if path.vector_class() == crate::Isa::Avx512 {
         // SAFETY: the path (so AVX-512 BW) is supported; the input view and the band
