@@ -62,10 +62,6 @@ pub const QNR: usize = 64;
 /// Rows of a register tile (every path).
 pub const QMR: usize = 6;
 
-/// Zero bytes appended to the packed weights: one AMX chunk (16 k-groups) of the
-/// widest panel.
-const AMX_TAIL: usize = 16 * QNR * 4;
-
 /// K bytes (k-groups x 4) below which AMX plans keep the VNNI layout and kernels: with
 /// K = 16 or 24 the tile epilogue (C tiles stored and reloaded for requantisation)
 /// outweighs the products, and `benches/qgemm.rs` measured the VNNI row tiles as fast
@@ -123,9 +119,7 @@ impl QPackedB {
         let nr = if amx { 16 } else { QNR };
         let kg_stride = if amx { kg.div_ceil(16) * 16 } else { kg };
         let panels = n.div_ceil(nr);
-        // Zero bytes past the last panel: the AMX kernel's last K chunk may read up to
-        // 16 k-groups beyond a panel (see `qgemm_u8s8_amx`).
-        let mut data = vec![0i8; panels * nr * kg_stride * 4 + AMX_TAIL];
+        let mut data = vec![0i8; panels * nr * kg_stride * 4];
         // Padded to whole 64-column blocks whatever `nr` (the kernels load 16 or 64).
         let mut b_eff = vec![0i32; n.div_ceil(QNR).max(1) * QNR];
         for (col, be) in b_eff.iter_mut().enumerate().take(n) {
@@ -212,8 +206,7 @@ impl QPackedB {
     }
 
     /// Panel `p`'s first byte and width (a multiple of 16). The panel spans
-    /// `kg_stride * width * 4` bytes, followed by at least [`AMX_TAIL`] readable bytes
-    /// (the next panels, then zeros).
+    /// `kg_stride * width * 4` bytes (in the AMX layout, whole 16-group chunks).
     pub(crate) fn panel(&self, p: usize) -> (*const i8, usize) {
         assert!(p < self.panels());
         // In bounds: the panels before `p` are full width.

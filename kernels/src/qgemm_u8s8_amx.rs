@@ -20,10 +20,10 @@
 //!   up to whole chunks, each segment's tail group and the K padding zeroed), from one
 //!   pointer per (row, segment): the conv's taps or kernel rows. Padded, strided and
 //!   multi-tap rows all become one dense tile load.
-//! - **B** tiles load straight from the packed panels: rows are k-groups, `wp * 4`
-//!   bytes apart (64 in the AMX layout, so a tile is 1 KB of consecutive bytes). The
-//!   last chunk may read k-groups past a panel (the next panel's, or the zero bytes the
-//!   packing appends), which meet zero A bytes, or zero weights, and add nothing.
+//! - **B** tiles load straight from the packed panels ([`QPackedB::amx_layout`]
+//!   only): rows are k-groups, 64 bytes apart, so a tile is 1 KB of consecutive bytes;
+//!   each panel's k-groups are padded with zero weights to whole chunks, so the last
+//!   chunk stays inside its panel.
 //! - **Epilogue:** each C tile is stored to a stack buffer, then every row gets the
 //!   packed bias and the AVX-512 requantisation, stored with a byte mask.
 //!
@@ -144,8 +144,8 @@ pub(crate) fn abuf_len(b: &QPackedB, m: usize) -> usize {
 /// `C = requant(A * B + bias)` for `m` rows whose segments `rows` gives, C row `i` at
 /// `c + i * ldc` (`b.n` bytes each).
 ///
-/// `dense`, for a plain GEMM over B in [`QPackedB::amx_layout`],
-/// is A itself (`ptr`, row stride, readable bytes): blocks whose tile rows stay inside
+/// `b` must be in [`QPackedB::amx_layout`] (panics otherwise). `dense`, for a plain
+/// GEMM, is A itself (`ptr`, row stride, readable bytes): blocks whose tile rows stay inside
 /// it load straight from A, with no gather (A bytes past K meet zero weights).
 ///
 /// # Safety
@@ -165,6 +165,7 @@ pub(crate) unsafe fn qgemm_amx(
     ldc: usize,
     abuf: &mut [u8],
 ) {
+    assert!(b.amx_layout(), "qgemm (AMX): weights not packed for AMX");
     if m == 0 || b.n == 0 {
         return;
     }
@@ -173,7 +174,7 @@ pub(crate) unsafe fn qgemm_amx(
     // Rows read straight from A: whole blocks whose every tile row (up to `kpad`
     // bytes) lies inside A.
     let mut m_direct = 0;
-    if let Some((a, lda, len)) = dense.filter(|_| b.amx_layout()) {
+    if let Some((a, lda, len)) = dense {
         if len >= kpad {
             m_direct = ((len - kpad) / lda + 1).min(m) / MB * MB;
         }
@@ -290,9 +291,9 @@ unsafe fn run(
             // SAFETY: the block's two A tiles are rows `m0..m0 + 32` of A (rows past `m`
             // hold stale bytes: computed, never stored).
             let (a0, a1) = unsafe { (a.add(m0 * lda), a.add((m0 + 16) * lda)) };
-            // SAFETY: every tile row read is inside the A buffer or the packed weights
-            // (with the zero tail `QPackedB` appends for over-reads past the last
-            // panel); tiles are configured by CFG.
+            // SAFETY: every tile row read is inside the A rows (gathered or dense) or
+            // the block's panels (whole chunks in the AMX layout); tiles are configured
+            // by CFG.
             unsafe {
                 tile_zero!(0);
                 tile_zero!(1);
