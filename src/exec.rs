@@ -40,10 +40,10 @@ use edgelpr_kernels::qconv_igemm_u8s8::{
 };
 use edgelpr_kernels::qdwconv_u8s8::qdwconv_u8s8;
 use edgelpr_kernels::qeltwise_u8::{
-    channel_shuffle_u8, copy_channels_u8, lut_u8_inplace, qadd_u8, qscale_channels_u8,
+    channel_shuffle_u8, copy_channels_u8, qadd_u8, qscale_channels_u8,
 };
 use edgelpr_kernels::qgemm_u8s8::{qgemm_u8s8, qgemm_u8s8_scratch_len};
-use edgelpr_kernels::qpath::{LutPath, QPath};
+use edgelpr_kernels::qpath::QPath;
 use edgelpr_kernels::qpool_u8::{qglobal_avgpool_u8, qglobal_avgpool_u8_f32, qmaxpool_u8_rows};
 use edgelpr_kernels::{Activation, Epilogue, Isa, Nhwc};
 use half::f16;
@@ -345,7 +345,7 @@ impl Executor {
             }
         }
         let threads = self.threads;
-        let (isa, half, qpath, lut) = (o.isa, plan.half, plan.qpath, plan.lut);
+        let (isa, half, qpath) = (o.isa, plan.half, plan.qpath);
         let tasks = &self.tasks;
         let par = Par {
             threads,
@@ -360,7 +360,7 @@ impl Executor {
                 // another, so during a step nothing else touches these regions; the
                 // arena outlives this loop (it is `self.arena`, borrowed mutably), and so
                 // do the workspaces (`self.workspaces`, one per thread of `par`).
-                unsafe { run_step(step, &tasks[i], arena, par, isa, half, qpath, lut) };
+                unsafe { run_step(step, &tasks[i], arena, par, isa, half, qpath) };
                 if let (Some(t), Some(t0)) = (times.as_deref_mut(), t0) {
                     t[i] += t0.elapsed().as_secs_f64();
                 }
@@ -783,7 +783,6 @@ unsafe fn run_step(
     isa: Isa,
     half: HalfPath,
     qpath: QPath,
-    lut: LutPath,
 ) {
     let out = step.output;
     let ov = out.view;
@@ -806,9 +805,10 @@ unsafe fn run_step(
     };
     let whole_out8 = || unsafe { arena.slice_mut::<u8>(out.offset, ov.min_len()) };
     match &step.kernel {
-        Kernel::QConv { w, rq, lut: table } => {
+        Kernel::QConv { w, rq } => {
             let x = input8(0);
             let x_v = iv(0);
+            let residual = step.inputs.get(1).copied();
             let run = |(range, _): &Task, ws: &mut Workspace| {
                 if range.is_empty() {
                     return;
@@ -816,11 +816,13 @@ unsafe fn run_step(
                 let (range, npix) = (range.clone(), range.len());
                 // SAFETY: chunks are disjoint pixel ranges of the output span.
                 let o = unsafe { arena.pixels_mut::<u8>(out, range.start, npix) };
+                // SAFETY: the residual is a sub-span of an input span, only read.
+                let res = unsafe { arena.pixels::<u8>(residual, range.start, npix) };
                 let (ptrs, vals) = ws.parts();
                 let bytes: &mut [u8] = bytemuck::cast_slice_mut(vals);
                 match w {
                     QConvW::Dense(w) => {
-                        qconv2d_igemm_u8s8(qpath, x, x_v, w, rq, o, ov, range, ptrs, bytes)
+                        qconv2d_igemm_u8s8(qpath, x, x_v, w, rq, o, ov, range, res, ptrs, bytes)
                     }
                     QConvW::Depthwise(w) => qdwconv_u8s8(qpath, x, x_v, w, rq, o, ov, range),
                     QConvW::Pointwise(w) => qgemm_u8s8(
@@ -832,17 +834,9 @@ unsafe fn run_step(
                         rq,
                         o,
                         ov.stride,
+                        res,
                         bytes,
                     ),
-                }
-                if let Some(t) = table {
-                    if ov.stride == ov.c {
-                        lut_u8_inplace(lut, &mut o[..npix * ov.c], t);
-                    } else {
-                        for p in 0..npix {
-                            lut_u8_inplace(lut, &mut o[p * ov.stride..p * ov.stride + ov.c], t);
-                        }
-                    }
                 }
             };
             run_tasks(par, tasks, run);

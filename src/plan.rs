@@ -35,7 +35,7 @@ use edgelpr_kernels::qconv_igemm_u8s8::QConvWeights;
 use edgelpr_kernels::qdwconv_u8s8::QDwWeights;
 use edgelpr_kernels::qeltwise_u8::QAddParams;
 use edgelpr_kernels::qgemm_u8s8::QPackedB;
-use edgelpr_kernels::qpath::{LutPath, QPath};
+use edgelpr_kernels::qpath::QPath;
 use edgelpr_kernels::requant::QRequant;
 use edgelpr_kernels::{Activation, ConvGeom, Isa, Nhwc};
 
@@ -163,15 +163,13 @@ pub enum QConvW {
 /// The kernel a step runs, with its packed weights.
 #[derive(Clone, Debug)]
 pub enum Kernel {
-    /// int8 convolution: u8 in, requantised u8 out, then an optional lookup table (the
-    /// hardswish / hardsigmoid epilogue).
+    /// int8 convolution: u8 in, requantised u8 out.
     QConv {
         /// Packed weights.
         w: QConvW,
-        /// Requantisation (ReLU fused as the clamp).
+        /// Requantisation (ReLU fused as the clamp, hardswish / hardsigmoid in f32
+        /// before the rounding).
         rq: QRequant,
-        /// Activation table from the pre-activation codes to the output codes.
-        lut: Option<Box<[u8; 256]>>,
     },
     /// Quantised `act(a + b)`.
     QAdd(QAddParams),
@@ -333,8 +331,6 @@ pub struct Plan {
     pub half: HalfPath,
     /// The int8 kernel path (meaningful for int8 plans).
     pub qpath: QPath,
-    /// The lookup-table path (int8 plans).
-    pub lut: LutPath,
     /// The input's quantisation when the input is stored as u8 (int8 plans; a
     /// 1-channel input is then replicated to the model's 3 channels).
     pub input_q: Option<QParams>,
@@ -638,7 +634,6 @@ fn build_plan_inner(
         p => p,
     };
     let qpath = QPath::best_for(opts.isa);
-    let lut = LutPath::best_for(opts.isa);
     let mut steps = Vec::new();
     for n in &g.nodes {
         let out = region(n.output);
@@ -655,7 +650,15 @@ fn build_plan_inner(
                     })?;
                     let macs = pixels * (c.oc * (c.ic / c.groups) * c.geom.kh * c.geom.kw) as u64;
                     Some((
-                        qplan::conv_kernel(&n.name, c, layer, p(n.inputs[0]), p(n.output), qpath)?,
+                        qplan::conv_kernel(
+                            &n.name,
+                            c,
+                            layer,
+                            p(n.inputs[0]),
+                            p(n.output),
+                            n.inputs.get(1).map(|&t| p(t)),
+                            qpath,
+                        )?,
                         macs,
                     ))
                 }
@@ -851,7 +854,6 @@ fn build_plan_inner(
         options: opts,
         half,
         qpath,
-        lut,
         input_q: if input_u8 {
             q.map(|(l, _)| l.qp[g.input])
         } else {

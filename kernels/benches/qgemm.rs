@@ -61,6 +61,7 @@ fn bench_gemm(c: &mut Criterion) {
                         &rq,
                         &mut out,
                         n,
+                        None,
                         &mut scratch,
                     );
                     black_box(&out);
@@ -110,7 +111,19 @@ fn bench_conv3x3(c: &mut Criterion) {
         g.bench_with_input(BenchmarkId::new(path.name(), &name), &(), |bch, _| {
             bch.iter(|| {
                 let px = 0..h * w;
-                qconv2d_igemm_u8s8(path, black_box(&x), iv, &cw, &rq, &mut out, ov, px, p, bs);
+                qconv2d_igemm_u8s8(
+                    path,
+                    black_box(&x),
+                    iv,
+                    &cw,
+                    &rq,
+                    &mut out,
+                    ov,
+                    px,
+                    None,
+                    p,
+                    bs,
+                );
                 black_box(&out);
             })
         });

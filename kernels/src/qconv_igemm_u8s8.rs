@@ -25,7 +25,7 @@
 #![allow(clippy::incompatible_msrv, clippy::too_many_arguments)]
 
 use crate::qconv_stem_u8s8::{qconv_stem_u8s8, QStemWeights};
-use crate::qgemm_u8s8::{amx_scratch_len, run_row_tile, QPackedB, QMR};
+use crate::qgemm_u8s8::{amx_scratch_len, run_row_tile, QPackedB, ResRows, QMR};
 use crate::qpath::QPath;
 use crate::requant::QRequant;
 use crate::{ConvGeom, Nhwc};
@@ -111,7 +111,9 @@ pub fn qconv2d_igemm_byte_scratch_len(path: QPath, w: &QConvWeights, pixels: usi
 /// Computes output pixels `pixels` of `out = requant(conv(input - a_zp, w) + bias)`.
 ///
 /// `out` starts at the first pixel of the range (element `pixels.start *
-/// out_view.stride` of the full output). `ptrs` is scratch of at least
+/// out_view.stride` of the full output). When `rq` fuses a residual, `res = Some((r,
+/// stride))` holds it the same way: the range's first pixel at `r[0]`, pixels `stride`
+/// bytes apart (`None` otherwise; panics on a mismatch). `ptrs` is scratch of at least
 /// [`qconv2d_igemm_scratch_len`] slots and `bytes` of at least
 /// [`qconv2d_igemm_byte_scratch_len`] bytes (contents ignored and overwritten).
 pub fn qconv2d_igemm_u8s8(
@@ -123,6 +125,7 @@ pub fn qconv2d_igemm_u8s8(
     out: &mut [u8],
     out_view: Nhwc,
     pixels: Range<usize>,
+    res: Option<(&[u8], usize)>,
     ptrs: &mut [*const u8],
     bytes: &mut [u8],
 ) {
@@ -149,7 +152,8 @@ pub fn qconv2d_igemm_u8s8(
         out.len() >= (npix - 1) * out_view.stride + out_view.c,
         "qconv output too short"
     );
-    if let Some(st) = &w.stem {
+    let res = ResRows::check(res, rq, npix, w.oc, "qconv");
+    if let Some(st) = w.stem.as_ref().filter(|_| rq.residual().is_none()) {
         if qconv_stem_u8s8(path, input, in_view, st, rq, out, out_view, pixels.clone()) {
             return;
         }
@@ -181,6 +185,7 @@ pub fn qconv2d_igemm_u8s8(
                 None,
                 out.as_mut_ptr(),
                 out_view.stride,
+                res,
                 bytes,
             )
         };
@@ -231,6 +236,7 @@ pub fn qconv2d_igemm_u8s8(
                 rows,
                 out.as_mut_ptr().add(i * out_view.stride),
                 out_view.stride,
+                res.skip_rows(i),
             )
         };
         i += rows;
@@ -330,7 +336,9 @@ impl crate::qgemm_u8s8_amx::ARows for AmxRows {
 /// Scalar reference int8 convolution from the definition (any groups, so it also
 /// defines depthwise): `out[p, o] = requant(bias[o] + sum (x - a_zp) * w)` over the
 /// taps inside the image (padding is the zero point, i.e. contributes nothing), with
-/// s8 OIHW weights `[oc][ic / groups][kh][kw]` and i32 wrapping accumulation.
+/// s8 OIHW weights `[oc][ic / groups][kh][kw]` and i32 wrapping accumulation; a
+/// residual `res` (same pixels as the output, its own view) when `rq` fuses one.
+#[allow(clippy::too_many_arguments)]
 pub fn qconv2d_u8s8_ref(
     input: &[u8],
     in_view: Nhwc,
@@ -343,6 +351,7 @@ pub fn qconv2d_u8s8_ref(
     rq: &QRequant,
     out: &mut [u8],
     out_view: Nhwc,
+    res: Option<(&[u8], Nhwc)>,
 ) {
     let (oh, ow) = geom.output_size(in_view.h, in_view.w).expect("window fits");
     assert_eq!(
@@ -381,7 +390,8 @@ pub fn qconv2d_u8s8_ref(
                             }
                         }
                     }
-                    out[p * out_view.stride + o] = rq.apply(acc, o);
+                    let r = res.map_or(0, |(r, rv)| r[p * rv.stride + o]);
+                    out[p * out_view.stride + o] = rq.apply_res(acc, o, r);
                 }
             }
         }
@@ -450,9 +460,22 @@ mod tests {
                 } else {
                     (0, 255)
                 };
-                let rq = QRequant::new(&mult, ozp, lo, hi);
+                let mut rq = QRequant::new(&mult, ozp, lo, hi)
+                    .with_act(crate::requant::test_act(case as u64), 0.05);
+                // A fused residual on every other case, with its own pixel stride.
+                let rv = Nhwc {
+                    stride: oc + (case as usize % 3),
+                    ..ov
+                };
+                let rdata = test_bytes(rv.min_len(), case + 99);
+                if case.is_multiple_of(2) {
+                    rq = rq.with_residual(100 + (case % 3) as u8 * 20, 0.25);
+                }
+                let res = rq.residual().map(|_| (&rdata[..], rv));
                 let mut want = vec![0x5Au8; ov.min_len()];
-                qconv2d_u8s8_ref(&x, iv, a_zp, &wt, oc, 1, geom, &bias, &rq, &mut want, ov);
+                qconv2d_u8s8_ref(
+                    &x, iv, a_zp, &wt, oc, 1, geom, &bias, &rq, &mut want, ov, res,
+                );
                 // The output must not be constant (the multipliers keep it in range).
                 assert!(want.iter().any(|&v| v != want[0]) || ov.pixels() * oc < 4);
                 for path in QPath::supported() {
@@ -464,8 +487,11 @@ mod tests {
                     let (lo_half, hi_half) = got.split_at_mut((mid * ov.stride).min(ov.min_len()));
                     let p = &mut scratch_for(&cw);
                     let bs = &mut bytes_for(path, &cw, total);
-                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, lo_half, ov, 0..mid, p, bs);
-                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, hi_half, ov, mid..total, p, bs);
+                    let r0 = res.map(|(r, v)| (r, v.stride));
+                    let r1 = res.map(|(r, v)| (&r[(mid * v.stride).min(r.len())..], v.stride));
+                    let (x, cw, rq) = (&x, &cw, &rq);
+                    qconv2d_igemm_u8s8(path, x, iv, cw, rq, lo_half, ov, 0..mid, r0, p, bs);
+                    qconv2d_igemm_u8s8(path, x, iv, cw, rq, hi_half, ov, mid..total, r1, p, bs);
                     assert_eq!(
                         got,
                         want,
@@ -493,13 +519,16 @@ mod tests {
                 let bias = vec![0i32; oc];
                 let rq = QRequant::new(&vec![1.0 / 2000.0; oc], 128, 0, 255);
                 let mut want = vec![0u8; ov.min_len()];
-                qconv2d_u8s8_ref(&x, iv, a_zp, &wt, oc, 1, geom, &bias, &rq, &mut want, ov);
+                qconv2d_u8s8_ref(
+                    &x, iv, a_zp, &wt, oc, 1, geom, &bias, &rq, &mut want, ov, None,
+                );
                 for path in QPath::supported() {
                     let cw = QConvWeights::from_oihw(&wt, oc, ic, geom, &bias, a_zp, path);
                     let mut got = vec![0u8; ov.min_len()];
                     let p = &mut scratch_for(&cw);
                     let bs = &mut bytes_for(path, &cw, ov.pixels());
-                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, &mut got, ov, 0..ov.pixels(), p, bs);
+                    let px = 0..ov.pixels();
+                    qconv2d_igemm_u8s8(path, &x, iv, &cw, &rq, &mut got, ov, px, None, p, bs);
                     assert_eq!(got, want, "a_zp {a_zp} x {xv} w {wv} path {path}");
                 }
             }
@@ -537,6 +566,7 @@ mod tests {
             &mut out,
             ov,
             0..16,
+            None,
             &mut p,
             &mut [],
         );

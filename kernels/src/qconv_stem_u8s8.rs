@@ -164,7 +164,7 @@ unsafe fn stem_avx512<const NB: usize>(
     let (ic, kw, quads) = (w.ic, g.kw, w.quads);
     let row_bytes = kw * ic;
     let (lo, hi, z) = rq.bounds();
-    let rqv = Rq512::new(lo, hi, z);
+    let rqv = Rq512::with_act(lo, hi, z, rq.act());
     let mut bias = [_mm512_setzero_si512(); NB];
     let mut mult = [_mm512_setzero_ps(); NB];
     for j in 0..NB {
@@ -303,9 +303,12 @@ mod tests {
                     ozp,
                     if case.is_multiple_of(2) { ozp } else { 0 },
                     255,
-                );
+                )
+                .with_act(crate::requant::test_act(case as u64), 0.05);
                 let mut want = vec![0x5Au8; ov.min_len()];
-                qconv2d_u8s8_ref(&x, iv, a_zp, &wt, oc, 1, geom, &bias, &rq, &mut want, ov);
+                qconv2d_u8s8_ref(
+                    &x, iv, a_zp, &wt, oc, 1, geom, &bias, &rq, &mut want, ov, None,
+                );
                 for path in QPath::supported() {
                     let w = QConvWeights::from_oihw(&wt, oc, ic, geom, &bias, a_zp, path);
                     let mut got = vec![0x5Au8; ov.min_len()];
@@ -315,8 +318,20 @@ mod tests {
                     let mut ptrs = vec![std::ptr::null(); qconv2d_igemm_scratch_len(&w)];
                     let mut bs = vec![0xA5; qconv2d_igemm_byte_scratch_len(path, &w, total)];
                     let bs = &mut bs;
-                    qconv2d_igemm_u8s8(path, &x, iv, &w, &rq, a, ov, 0..mid, &mut ptrs, bs);
-                    qconv2d_igemm_u8s8(path, &x, iv, &w, &rq, b, ov, mid..total, &mut ptrs, bs);
+                    qconv2d_igemm_u8s8(path, &x, iv, &w, &rq, a, ov, 0..mid, None, &mut ptrs, bs);
+                    qconv2d_igemm_u8s8(
+                        path,
+                        &x,
+                        iv,
+                        &w,
+                        &rq,
+                        b,
+                        ov,
+                        mid..total,
+                        None,
+                        &mut ptrs,
+                        bs,
+                    );
                     assert_eq!(
                         got,
                         want,

@@ -48,7 +48,7 @@
 #![allow(clippy::incompatible_msrv, clippy::too_many_arguments)]
 
 use crate::qpath::QPath;
-use crate::requant::QRequant;
+use crate::requant::{ActK, QRequant};
 use crate::{ConvGeom, Nhwc};
 use std::ops::Range;
 
@@ -182,6 +182,7 @@ struct Ctx {
     lo: f32,
     hi: f32,
     ozp: i32,
+    act: ActK,
 }
 
 /// Kernel rows the SIMD sweeps handle (taller windows run the scalar loop).
@@ -542,6 +543,7 @@ fn lanes64(n: usize) -> u64 {
 #[cfg(target_arch = "x86_64")]
 mod z512 {
     use super::*;
+    use crate::requant::Rq512;
     use std::arch::x86_64::*;
 
     const W: usize = 64;
@@ -691,20 +693,13 @@ mod z512 {
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
     unsafe fn store(a: &[V; 4], s: &Seg, out: *mut u8, n: usize) {
         let cx = s.cx;
-        let (lo, hi, zp) = (
-            _mm512_set1_ps(cx.lo),
-            _mm512_set1_ps(cx.hi),
-            _mm512_set1_epi32(cx.ozp),
-        );
+        let rq = Rq512::with_act(cx.lo, cx.hi, cx.ozp, cx.act);
         let mut y = [zero(); 4];
         for (q, yq) in y.iter_mut().enumerate() {
             // SAFETY: caller (16 values per quarter).
             let mult = unsafe { _mm512_loadu_ps(s.mult.add(16 * q)) };
-            let f = _mm512_mul_ps(_mm512_cvtepi32_ps(a[q]), mult);
-            let f = _mm512_min_ps(_mm512_max_ps(f, lo), hi);
-            let r =
-                _mm512_cvt_roundps_epi32::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(f);
-            *yq = _mm512_add_epi32(r, zp);
+            let f = rq.act(_mm512_mul_ps(_mm512_cvtepi32_ps(a[q]), mult));
+            *yq = rq.quantize_i32(f);
         }
         // Values are in qmin..=qmax, so the saturating packs are exact; they also undo
         // the interleaving permutation.
@@ -811,12 +806,12 @@ macro_rules! ymm_common {
         #[target_feature(enable = $feat)]
         unsafe fn requant(a: &[V; 4], s: &Seg) -> V {
             let cx = s.cx;
-            let rq = Rq256::new(cx.lo, cx.hi, cx.ozp);
+            let rq = Rq256::with_act(cx.lo, cx.hi, cx.ozp, cx.act);
             let mut y = [zero(); 4];
             for (q, yq) in y.iter_mut().enumerate() {
                 // SAFETY: caller (8 values per quarter).
                 let mult = unsafe { _mm256_loadu_ps(s.mult.add(8 * q)) };
-                let f = _mm256_mul_ps(_mm256_cvtepi32_ps(a[q]), mult);
+                let f = rq.act(_mm256_mul_ps(_mm256_cvtepi32_ps(a[q]), mult));
                 *yq = rq.quantize_i32(f);
             }
             // In qmin..=qmax: the saturating packs are exact and undo the permutation.
@@ -1124,6 +1119,7 @@ pub fn qdwconv_u8s8(
             lo,
             hi,
             ozp,
+            act: rq.act(),
         };
         let c = w.c;
         // The flat sweep: small channel counts, dense views, stride 1, no dilation.
@@ -1285,9 +1281,12 @@ mod tests {
                 } else {
                     (3, 250)
                 };
-                let rq = QRequant::new(&mult, ozp.clamp(lo, hi), lo, hi);
+                let rq = QRequant::new(&mult, ozp.clamp(lo, hi), lo, hi)
+                    .with_act(crate::requant::test_act(case as u64), 0.05);
                 let mut want = vec![0xC3u8; ov.min_len()];
-                qconv2d_u8s8_ref(&x, iv, a_zp, &wt, c, c, geom, &bias, &rq, &mut want, ov);
+                qconv2d_u8s8_ref(
+                    &x, iv, a_zp, &wt, c, c, geom, &bias, &rq, &mut want, ov, None,
+                );
                 let dw = QDwWeights::from_oihw(&wt, c, geom, &bias, a_zp);
                 for path in QPath::supported() {
                     let mut got = vec![0xC3u8; ov.min_len()];

@@ -1,7 +1,6 @@
-//! Int8 element-wise kernels over u8 NHWC views: quantised residual add, 256-entry
-//! lookup tables (hardswish, hardsigmoid and any other unary function become a LUT),
-//! squeeze-excitation channel scaling, and the u8 data movement (concat copy, channel
-//! shuffle) that needs no arithmetic.
+//! Int8 element-wise kernels over u8 NHWC views: quantised residual add (where it is
+//! not fused into the convolution before it), squeeze-excitation channel scaling, and
+//! the u8 data movement (concat copy, channel shuffle) that needs no arithmetic.
 //!
 //! Arithmetic follows `requant`: every value is `y` computed in f32 by the exact same
 //! IEEE operations in the same order on every path (integer subtract, `i32 -> f32`,
@@ -18,7 +17,7 @@
 // long argument lists.
 #![allow(clippy::incompatible_msrv, clippy::too_many_arguments)]
 
-use crate::qpath::{LutPath, QPath};
+use crate::qpath::QPath;
 use crate::requant::{clamp_bounds, quantize_scaled_ref};
 #[cfg(target_arch = "x86_64")]
 use crate::requant::{Rq256, Rq512};
@@ -155,23 +154,6 @@ fn qadd_row(path: QPath, a: &[u8], b: &[u8], out: &mut [u8], p: &QAddParams) {
     }
 }
 
-/// Calls `f(src_row, dst_row)` for each pixel's channels, or once for the whole tensor
-/// when both views are dense.
-fn for_rows2(src: &[u8], sv: Nhwc, dst: &mut [u8], dv: Nhwc, mut f: impl FnMut(&[u8], &mut [u8])) {
-    let c = sv.c;
-    if sv.stride == c && dv.stride == c {
-        let len = sv.pixels() * c;
-        f(&src[..len], &mut dst[..len]);
-        return;
-    }
-    for p in 0..sv.pixels() {
-        f(
-            &src[p * sv.stride..p * sv.stride + c],
-            &mut dst[p * dv.stride..p * dv.stride + c],
-        );
-    }
-}
-
 /// `out = qadd(a, b)`: all three views of the same shape, each with its own stride.
 pub fn qadd_u8(
     path: QPath,
@@ -203,103 +185,6 @@ pub fn qadd_u8(
             p,
         );
     }
-}
-
-/// Builds the table of a unary function between two quantised tensors:
-/// `table[q] = quant(f(in_scale * (q - in_zp)) / out_scale)` with `quant` as in
-/// `requant` (clamp to `0..=255`, round half to even). Hardswish, hardsigmoid, sigmoid
-/// and friends run as [`lut_u8`] with such a table.
-pub fn build_lut_u8(
-    (in_scale, in_zp): (f32, u8),
-    (out_scale, out_zp): (f32, u8),
-    f: impl Fn(f32) -> f32,
-) -> [u8; 256] {
-    let (lo, hi, zp) = clamp_bounds(out_zp, 0, 255);
-    let mut t = [0u8; 256];
-    for (q, v) in t.iter_mut().enumerate() {
-        let x = in_scale * (q as i32 - in_zp as i32) as f32;
-        *v = quantize_scaled_ref(f(x) / out_scale, lo, hi, zp);
-    }
-    t
-}
-
-/// # Safety
-/// AVX-512F/BW/VBMI present; `src` readable and `dst` writable for `n` bytes (they may
-/// be the same buffer: each block is loaded before it is stored).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx512vbmi")]
-unsafe fn lut_vbmi(src: *const u8, dst: *mut u8, n: usize, table: &[u8; 256]) {
-    // SAFETY: `table` is 256 bytes: four 64-byte loads.
-    let (t0, t1, t2, t3) = unsafe {
-        let t = table.as_ptr();
-        (
-            _mm512_loadu_si512(t.cast()),
-            _mm512_loadu_si512(t.add(64).cast()),
-            _mm512_loadu_si512(t.add(128).cast()),
-            _mm512_loadu_si512(t.add(192).cast()),
-        )
-    };
-    let mut i = 0;
-    while i < n {
-        let k = (n - i).min(64);
-        let mask: __mmask64 = if k == 64 { !0 } else { (1u64 << k) - 1 };
-        // SAFETY: the masked load and store touch bytes `i..i + k < n` only.
-        unsafe {
-            let idx = _mm512_maskz_loadu_epi8(mask, src.add(i).cast());
-            // Bits 0..=6 of each index select among 128 table bytes; bit 7 picks the half.
-            let lo = _mm512_permutex2var_epi8(t0, idx, t1);
-            let hi = _mm512_permutex2var_epi8(t2, idx, t3);
-            let v = _mm512_mask_blend_epi8(_mm512_movepi8_mask(idx), lo, hi);
-            _mm512_mask_storeu_epi8(dst.add(i).cast(), mask, v);
-        }
-        i += 64;
-    }
-}
-
-/// `dst[i] = table[src[i]]` over `min(src.len(), dst.len())` bytes.
-pub fn lut_u8(path: LutPath, src: &[u8], dst: &mut [u8], table: &[u8; 256]) {
-    assert!(path.is_supported(), "LUT path not supported by this CPU");
-    let n = src.len().min(dst.len());
-    match path {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: VBMI checked above; both slices hold `n` bytes.
-        LutPath::Avx512Vbmi => unsafe { lut_vbmi(src.as_ptr(), dst.as_mut_ptr(), n, table) },
-        _ => {
-            for (d, &s) in dst[..n].iter_mut().zip(&src[..n]) {
-                *d = table[s as usize];
-            }
-        }
-    }
-}
-
-/// `buf[i] = table[buf[i]]` in place.
-pub fn lut_u8_inplace(path: LutPath, buf: &mut [u8], table: &[u8; 256]) {
-    assert!(path.is_supported(), "LUT path not supported by this CPU");
-    match path {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: VBMI checked above; source and destination are the same `len` bytes,
-        // and each 64-byte block is loaded before it is stored.
-        LutPath::Avx512Vbmi => unsafe {
-            let p = buf.as_mut_ptr();
-            lut_vbmi(p, p, buf.len(), table)
-        },
-        _ => buf.iter_mut().for_each(|v| *v = table[*v as usize]),
-    }
-}
-
-/// [`lut_u8`] between two NHWC views of the same shape.
-pub fn lut_u8_view(
-    path: LutPath,
-    src: &[u8],
-    sv: Nhwc,
-    dst: &mut [u8],
-    dv: Nhwc,
-    table: &[u8; 256],
-) {
-    assert!(dv.c == sv.c && sv.pixels() == dv.pixels());
-    sv.check(src.len(), "lut src");
-    dv.check(dst.len(), "lut dst");
-    for_rows2(src, sv, dst, dv, |s, d| lut_u8(path, s, d, table));
 }
 
 /// `out[i] = quant((x[i] - x_zp) * mult[i])` over a row (`mult` per element).
@@ -517,43 +402,6 @@ mod tests {
                 let want = (real.max(0.0) / 0.06 + 70.0).round().clamp(70.0, 255.0);
                 assert!((q as f32 - want).abs() <= 1.0, "{x} {y}: {q} vs {want}");
             }
-        }
-    }
-
-    #[test]
-    fn lut_paths_agree_including_in_place() {
-        let hswish = |x: f32| x * (x + 3.0).clamp(0.0, 6.0) / 6.0;
-        let table = build_lut_u8((0.05, 128), (0.03, 20), hswish);
-        // The table is hardswish quantised (sanity).
-        let q = 200usize;
-        let real = hswish(0.05 * (q as f32 - 128.0));
-        assert!((0.03 * (table[q] as f32 - 20.0) - real).abs() <= 0.016);
-        for &len in &[0usize, 1, 5, 63, 64, 65, 127, 128, 129, 300, 4096 + 7] {
-            let src = test_bytes(len, len as u32 + 1);
-            let want: Vec<u8> = src.iter().map(|&s| table[s as usize]).collect();
-            for path in LutPath::supported() {
-                let mut dst = vec![0u8; len];
-                lut_u8(path, &src, &mut dst, &table);
-                assert_eq!(dst, want, "len {len} {path:?}");
-                let mut buf = src.clone();
-                lut_u8_inplace(path, &mut buf, &table);
-                assert_eq!(buf, want, "in place len {len} {path:?}");
-            }
-        }
-        // Every index hits its own entry.
-        let ident: Vec<u8> = (0..=255).collect();
-        let rev: [u8; 256] = std::array::from_fn(|i| 255 - i as u8);
-        for path in LutPath::supported() {
-            let mut d = vec![0u8; 256];
-            let sv = Nhwc {
-                n: 1,
-                h: 4,
-                w: 4,
-                c: 16,
-                stride: 16,
-            };
-            lut_u8_view(path, &ident, sv, &mut d, sv, &rev);
-            assert!(d.iter().enumerate().all(|(i, &v)| v == 255 - i as u8));
         }
     }
 

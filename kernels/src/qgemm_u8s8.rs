@@ -51,7 +51,7 @@
 #![allow(clippy::incompatible_msrv, clippy::too_many_arguments)]
 
 use crate::qpath::QPath;
-use crate::requant::QRequant;
+use crate::requant::{Epi, QRequant};
 #[cfg(target_arch = "x86_64")]
 use crate::requant::{Rq256, Rq512};
 #[cfg(target_arch = "x86_64")]
@@ -234,9 +234,12 @@ pub(crate) struct Uk {
     /// Bias and multipliers of the block's first column; valid for a whole block.
     bias: *const i32,
     mult: *const f32,
-    lo: f32,
-    hi: f32,
-    zp: i32,
+    /// Clamp, zero point, activation and residual parameters.
+    epi: Epi,
+    /// Residual of the tile's first row and the block's first column (`ldr` bytes
+    /// between rows); read only when `epi` has a residual.
+    res: *const u8,
+    ldr: usize,
     /// Output of the tile's first row and the block's first column.
     c: *mut u8,
     ldc: usize,
@@ -322,12 +325,17 @@ unsafe fn uk_scalar(u: &Uk) {
     }
     for (r, accr) in acc.iter().enumerate().take(u.rows) {
         for (j, &a) in accr.iter().enumerate().take(u.cols) {
-            // SAFETY: bias/mult are valid for the block, C for `rows x cols`.
+            // SAFETY: bias/mult are valid for the block, C (and the residual, when
+            // fused) for `rows x cols`.
             unsafe {
-                let y = (a.wrapping_add(*u.bias.add(j)) as f32 * *u.mult.add(j))
-                    .max(u.lo)
-                    .min(u.hi);
-                *u.c.add(r * u.ldc + j) = (y.round_ties_even() as i32 + u.zp) as u8;
+                let rb = if u.epi.res.is_some() {
+                    *u.res.add(r * u.ldr + j)
+                } else {
+                    0
+                };
+                *u.c.add(r * u.ldc + j) =
+                    u.epi
+                        .apply(a.wrapping_add(*u.bias.add(j)), *u.mult.add(j), rb);
             }
         }
     }
@@ -394,7 +402,7 @@ unsafe fn uk_avx512vnni<const NB: usize>(u: &Uk) {
         }
     }
     let acc = fin;
-    let rq = Rq512::new(u.lo, u.hi, u.zp);
+    let rq = Rq512::from_epi(u.epi);
     for j in 0..NB {
         let col0 = 16 * j;
         if col0 >= u.cols {
@@ -406,10 +414,13 @@ unsafe fn uk_avx512vnni<const NB: usize>(u: &Uk) {
         let mult = unsafe { _mm512_loadu_ps(u.mult.add(col0)) };
         for (r, accr) in acc.iter().enumerate() {
             if r < u.rows {
-                let v = rq.requant(accr[j], mult);
-                // SAFETY: the mask writes only columns `col0..col0 + n` of row `r`,
-                // all inside C.
-                unsafe { _mm_mask_storeu_epi8(u.c.add(r * u.ldc + col0).cast(), mask, v) };
+                // SAFETY: the mask reads (residual) and writes (C) only columns
+                // `col0..col0 + n` of row `r`, all inside both.
+                unsafe {
+                    let res = u.res.wrapping_add(r * u.ldr + col0);
+                    let v = rq.requant_res(accr[j], mult, res, mask);
+                    _mm_mask_storeu_epi8(u.c.add(r * u.ldc + col0).cast(), mask, v)
+                };
             }
         }
     }
@@ -490,7 +501,7 @@ unsafe fn uk_avxvnni(u: &Uk) {
         fin[r] = [acc[r][0], acc[r][1]];
     }
     let acc = fin;
-    let rq = Rq256::new(u.lo, u.hi, u.zp);
+    let rq = Rq256::from_epi(u.epi);
     for h in 0..2 {
         let col0 = 8 * h;
         if col0 >= u.cols {
@@ -501,9 +512,13 @@ unsafe fn uk_avxvnni(u: &Uk) {
         let mult = unsafe { _mm256_loadu_ps(u.mult.add(col0)) };
         for (r, accr) in acc.iter().enumerate() {
             if r < u.rows {
-                let v = rq.requant(accr[h], mult);
-                // SAFETY: writes `n` bytes of row `r` inside C.
-                unsafe { store_low_bytes(u.c.add(r * u.ldc + col0), v, n) };
+                // SAFETY: reads `n` residual bytes and writes `n` bytes of row `r`,
+                // inside the residual and C.
+                unsafe {
+                    let res = u.res.wrapping_add(r * u.ldr + col0);
+                    let v = rq.requant_res(accr[h], mult, res, n);
+                    store_low_bytes(u.c.add(r * u.ldc + col0), v, n)
+                };
             }
         }
     }
@@ -556,7 +571,7 @@ unsafe fn uk_avx2(u: &Uk) {
         fin[r] = [acc[r][0], acc[r][1]];
     }
     let acc = fin;
-    let rq = Rq256::new(u.lo, u.hi, u.zp);
+    let rq = Rq256::from_epi(u.epi);
     // SAFETY: bias and multipliers are padded to whole panels.
     let (bias, mult) = unsafe { (_mm256_loadu_si256(u.bias.cast()), _mm256_loadu_ps(u.mult)) };
     for (r, accr) in acc.iter().enumerate() {
@@ -564,9 +579,64 @@ unsafe fn uk_avx2(u: &Uk) {
             // hadd: [c0 c1 c4 c5 | c2 c3 c6 c7]; the permute restores column order.
             let s = _mm256_hadd_epi32(accr[0], accr[1]);
             let s = _mm256_permute4x64_epi64::<0b11_01_10_00>(s);
-            let v = rq.requant(_mm256_add_epi32(s, bias), mult);
-            // SAFETY: writes `cols` (<= 8) bytes of row `r` inside C.
-            unsafe { store_low_bytes(u.c.add(r * u.ldc), v, u.cols) };
+            // SAFETY: reads `cols` (<= 8) residual bytes and writes `cols` bytes of row
+            // `r`, inside the residual and C.
+            unsafe {
+                let res = u.res.wrapping_add(r * u.ldr);
+                let v = rq.requant_res(_mm256_add_epi32(s, bias), mult, res, u.cols);
+                store_low_bytes(u.c.add(r * u.ldc), v, u.cols)
+            };
+        }
+    }
+}
+
+/// The rows of a fused residual: row `i` at `ptr + i * ld` (`ptr` null without one).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct ResRows {
+    pub ptr: *const u8,
+    pub ld: usize,
+}
+
+impl ResRows {
+    /// No residual.
+    pub const NONE: ResRows = ResRows {
+        ptr: std::ptr::null(),
+        ld: 0,
+    };
+
+    /// From the public argument: `n`-byte rows of `(data, stride)` for `m` rows, length
+    /// checked against `rq` having a residual (panics on a mismatch: engine bugs).
+    pub(crate) fn check(
+        res: Option<(&[u8], usize)>,
+        rq: &QRequant,
+        m: usize,
+        n: usize,
+        what: &str,
+    ) -> ResRows {
+        match (res, rq.residual()) {
+            (None, None) => ResRows::NONE,
+            (Some((data, ld)), Some(_)) => {
+                assert!(ld >= n, "{what}: residual stride");
+                assert!(
+                    m == 0 || data.len() >= (m - 1) * ld + n,
+                    "{what}: residual too short"
+                );
+                ResRows {
+                    ptr: data.as_ptr(),
+                    ld,
+                }
+            }
+            (None, Some(_)) => panic!("{what}: the requantisation adds a residual, none given"),
+            (Some(_), None) => panic!("{what}: a residual given, the requantisation has none"),
+        }
+    }
+
+    /// Rows from `i` on.
+    #[inline]
+    pub(crate) fn skip_rows(self, i: usize) -> ResRows {
+        ResRows {
+            ptr: self.ptr.wrapping_add(i * self.ld),
+            ld: self.ld,
         }
     }
 }
@@ -575,7 +645,9 @@ unsafe fn uk_avx2(u: &Uk) {
 ///
 /// # Safety
 /// `path` is supported by the CPU; `a` holds `b.segs * QMR` pointers, each valid for
-/// `b.seg_k` bytes; `c` is valid for `rows` rows of `b.n` bytes at stride `ldc`.
+/// `b.seg_k` bytes; `c` is valid for `rows` rows of `b.n` bytes at stride `ldc`, and
+/// so is `res` when `rq` fuses a residual.
+#[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn run_row_tile(
     path: QPath,
     b: &QPackedB,
@@ -584,9 +656,10 @@ pub(crate) unsafe fn run_row_tile(
     rows: usize,
     c: *mut u8,
     ldc: usize,
+    res: ResRows,
 ) {
     debug_assert!(a.len() >= b.segs * QMR && (1..=QMR).contains(&rows));
-    let (lo, hi, zp) = rq.bounds();
+    let epi = rq.epi();
     for p in 0..b.panels() {
         let wp = width_of(b.n, b.nr, p);
         let col0 = p * b.nr;
@@ -603,9 +676,9 @@ pub(crate) unsafe fn run_row_tile(
                 kstride: wp * 4,
                 bias: b.bias.as_ptr().add(col0),
                 mult: rq.mult_padded().as_ptr().add(col0),
-                lo,
-                hi,
-                zp,
+                epi,
+                res: res.ptr.wrapping_add(col0),
+                ldr: res.ld,
                 c: c.add(col0),
                 ldc,
                 rows,
@@ -642,6 +715,7 @@ pub(crate) unsafe fn run_row_tile(
                         u.bias = base.bias.add(j);
                         u.mult = base.mult.add(j);
                         u.c = base.c.add(j);
+                        u.res = base.res.wrapping_add(j);
                         u.cols = (cols_p - j).min(bw);
                         if path == QPath::AvxVnni {
                             uk_avxvnni(&u)
@@ -675,8 +749,12 @@ pub(crate) fn amx_scratch_len(path: QPath, b: &QPackedB, m: usize) -> usize {
 }
 
 /// `C = requant(A * B + bias)` for `m` rows. A row `i` starts at `a[i * lda]` (`b.k`
-/// bytes), C row `i` at `c[i * ldc]` (`b.n` bytes); `rq` has `b.n` channels. `scratch`
-/// holds at least [`qgemm_u8s8_scratch_len`] bytes (contents ignored and overwritten).
+/// bytes), C row `i` at `c[i * ldc]` (`b.n` bytes); `rq` has `b.n` channels. When `rq`
+/// fuses a residual ([`QRequant::with_residual`]), `res = Some((r, ldr))` gives its row
+/// `i` at `r[i * ldr]` (`b.n` bytes), and `None` otherwise (panics on a mismatch).
+/// `scratch` holds at least [`qgemm_u8s8_scratch_len`] bytes (contents ignored and
+/// overwritten).
+#[allow(clippy::too_many_arguments)]
 pub fn qgemm_u8s8(
     path: QPath,
     m: usize,
@@ -686,6 +764,7 @@ pub fn qgemm_u8s8(
     rq: &QRequant,
     c: &mut [u8],
     ldc: usize,
+    res: Option<(&[u8], usize)>,
     scratch: &mut [u8],
 ) {
     path.assert_supported();
@@ -698,6 +777,7 @@ pub fn qgemm_u8s8(
     }
     assert!(a.len() >= (m - 1) * lda + k, "qgemm: A too short");
     assert!(c.len() >= (m - 1) * ldc + b.n, "qgemm: C too short");
+    let res = ResRows::check(res, rq, m, b.n, "qgemm");
     #[cfg(target_arch = "x86_64")]
     if path == QPath::Amx && b.amx_layout() {
         /// Row `i` of A.
@@ -724,6 +804,7 @@ pub fn qgemm_u8s8(
                 dense,
                 c.as_mut_ptr(),
                 ldc,
+                res,
                 scratch,
             )
         };
@@ -739,13 +820,25 @@ pub fn qgemm_u8s8(
         }
         // SAFETY: the path is supported (asserted); each pointer has `k` readable bytes
         // (checked length of A); C rows `i..i + rows` hold `n` bytes each.
-        unsafe { run_row_tile(path, b, rq, &ptrs, rows, c.as_mut_ptr().add(i * ldc), ldc) };
+        unsafe {
+            run_row_tile(
+                path,
+                b,
+                rq,
+                &ptrs,
+                rows,
+                c.as_mut_ptr().add(i * ldc),
+                ldc,
+                res.skip_rows(i),
+            )
+        };
         i += rows;
     }
 }
 
 /// Scalar reference from the definition: `C[i, j] = requant(bias[j] + sum_kk
-/// (A[i, kk] - a_zp) * w[j][kk])` with `w` in `[out][in]` order, i32 wrapping.
+/// (A[i, kk] - a_zp) * w[j][kk])` with `w` in `[out][in]` order, i32 wrapping, plus
+/// the residual `res[i][j]` when `rq` fuses one.
 pub fn qgemm_u8s8_ref(
     m: usize,
     k: usize,
@@ -758,6 +851,7 @@ pub fn qgemm_u8s8_ref(
     rq: &QRequant,
     c: &mut [u8],
     ldc: usize,
+    res: Option<(&[u8], usize)>,
 ) {
     for i in 0..m {
         for j in 0..n {
@@ -766,7 +860,8 @@ pub fn qgemm_u8s8_ref(
                 let x = a[i * lda + kk] as i32 - a_zp as i32;
                 acc = acc.wrapping_add(x * w_out_in[j * k + kk] as i32);
             }
-            c[i * ldc + j] = rq.apply(acc, j);
+            let r = res.map_or(0, |(r, ldr)| r[i * ldr + j]);
+            c[i * ldc + j] = rq.apply_res(acc, j, r);
         }
     }
 }
@@ -813,12 +908,27 @@ mod tests {
     ) {
         let fill = 0xA5u8;
         let mut want = vec![fill; (m - 1) * ldc + n + 3];
-        qgemm_u8s8_ref(m, k, n, a, lda, a_zp, w, bias, rq, &mut want, ldc);
+        // A fused residual: its own stride, exactly sized.
+        let ldr = n + 1 + (m + k) % 3;
+        let rdata = test_bytes((m - 1) * ldr + n, (m * 131 + k * 7 + n) as u32);
+        let res = rq.residual().map(|_| (&rdata[..], ldr));
+        qgemm_u8s8_ref(m, k, n, a, lda, a_zp, w, bias, rq, &mut want, ldc, res);
         for path in QPath::supported() {
             let packed = QPackedB::from_out_in(w, n, k, bias, a_zp, path);
             let mut got = vec![fill; want.len()];
             let mut scratch = vec![fill; qgemm_u8s8_scratch_len(path, &packed, m)];
-            qgemm_u8s8(path, m, a, lda, &packed, rq, &mut got, ldc, &mut scratch);
+            qgemm_u8s8(
+                path,
+                m,
+                a,
+                lda,
+                &packed,
+                rq,
+                &mut got,
+                ldc,
+                res,
+                &mut scratch,
+            );
             assert_eq!(got, want, "{what}: m={m} k={k} n={n} path={path}");
         }
     }
@@ -852,7 +962,12 @@ mod tests {
                         .collect();
                     let (lo, hi) = clamps[case as usize % 4];
                     let ozp = zps[(case as usize / 4) % 4].clamp(lo, hi);
-                    let rq = QRequant::new(&mult, ozp, lo, hi);
+                    let mut rq = QRequant::new(&mult, ozp, lo, hi)
+                        .with_act(crate::requant::test_act(case as u64), 0.05);
+                    if case % 4 >= 2 {
+                        rq =
+                            rq.with_residual(zps[(case as usize / 3) % 4], 0.3 + (case % 5) as f32);
+                    }
                     check(m, k, n, &a, lda, a_zp, &w, &bias, &rq, ldc, "shapes");
                 }
             }
@@ -922,7 +1037,7 @@ mod tests {
             let packed = QPackedB::from_out_in(&w, n, k, &bias, a_zp, path);
             let mut c = vec![0u8; m * n];
             let mut scratch = vec![0u8; qgemm_u8s8_scratch_len(path, &packed, m)];
-            qgemm_u8s8(path, m, &a, k, &packed, &rq, &mut c, n, &mut scratch);
+            qgemm_u8s8(path, m, &a, k, &packed, &rq, &mut c, n, None, &mut scratch);
             for (q, y) in c.iter().zip(&yf) {
                 let deq = out_scale * (*q as f32 - out_zp as f32);
                 assert!((deq - y).abs() <= out_scale * 1.01, "{deq} vs {y} ({path})");

@@ -34,6 +34,7 @@
 #![allow(clippy::incompatible_msrv)]
 
 use crate::qgemm_u8s8::QPackedB;
+use crate::qgemm_u8s8::ResRows;
 use crate::requant::QRequant;
 #[cfg(target_arch = "x86_64")]
 use crate::requant::Rq512;
@@ -163,6 +164,7 @@ pub(crate) unsafe fn qgemm_amx(
     dense: Option<(*const u8, usize, usize)>,
     c: *mut u8,
     ldc: usize,
+    res: ResRows,
     abuf: &mut [u8],
 ) {
     assert!(b.amx_layout(), "qgemm (AMX): weights not packed for AMX");
@@ -181,7 +183,7 @@ pub(crate) unsafe fn qgemm_amx(
         if m_direct > 0 {
             // SAFETY: rows `0..m_direct` (whole blocks) read `kpad` bytes each, inside
             // A's `len` bytes; C rows below `m`.
-            unsafe { run(b, rq, m_direct, c, ldc, a, lda, chunks) };
+            unsafe { run(b, rq, m_direct, c, ldc, res, a, lda, chunks) };
         }
     }
     if m_direct == m {
@@ -203,7 +205,17 @@ pub(crate) unsafe fn qgemm_amx(
         // C rows `m0..m0 + rows_n` are below `m`.
         unsafe {
             gather(b, rows, m0, rows_n, a_buf, kpad);
-            run(b, rq, rows_n, c.add(m0 * ldc), ldc, a_buf, kpad, chunks);
+            run(
+                b,
+                rq,
+                rows_n,
+                c.add(m0 * ldc),
+                ldc,
+                res.skip_rows(m0),
+                a_buf,
+                kpad,
+                chunks,
+            );
         }
         m0 += rows_n;
     }
@@ -252,6 +264,7 @@ unsafe fn run(
     m: usize,
     c: *mut u8,
     ldc: usize,
+    res: ResRows,
     a: *const u8,
     lda: usize,
     chunks: usize,
@@ -266,8 +279,7 @@ unsafe fn run(
         .tile(5, 16, 64)
         .tile(6, 16, 64)
         .tile(7, 16, 64);
-    let (lo, hi, zp) = rq.bounds();
-    let q = Rq512::new(lo, hi, zp);
+    let q = Rq512::from_epi(rq.epi());
     let mut cbuf = [[0i32; 256]; 4];
     // SAFETY: AMX is usable (the caller's contract); CFG is a valid palette-1 block.
     unsafe { crate::amx::load_config(&CFG) };
@@ -347,12 +359,14 @@ unsafe fn run(
                 };
                 let r_end = (rows_n - 16 * ti).min(16);
                 for r in 0..r_end {
-                    // SAFETY: row `r` of the C tile is 16 i32; the masked store writes
-                    // columns `col..col + ncol` of output row `m0 + 16 ti + r` (below
-                    // `m`), all inside C.
+                    // SAFETY: row `r` of the C tile is 16 i32; the masked load (a fused
+                    // residual) and store touch columns `col..col + ncol` of output row
+                    // `m0 + 16 ti + r` (below `m`), inside the residual and C.
                     unsafe {
                         let acc = _mm512_loadu_si512(cb.as_ptr().add(16 * r).cast());
-                        let v = q.requant(_mm512_add_epi32(acc, bias), mult);
+                        let row = m0 + 16 * ti + r;
+                        let rp = res.ptr.wrapping_add(row * res.ld + col);
+                        let v = q.requant_res(_mm512_add_epi32(acc, bias), mult, rp, mask);
                         let dst = c.add((m0 + 16 * ti + r) * ldc + col);
                         _mm_mask_storeu_epi8(dst.cast(), mask, v);
                     }

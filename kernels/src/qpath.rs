@@ -6,9 +6,6 @@
 //! [`QPath`] once, at plan time, with [`QPath::best_for`] (capped by its [`Isa`]) and
 //! hands it to every int8 kernel call; kernels never detect features themselves, so
 //! tests can run every supported path in one process.
-//!
-//! The 256-entry table lookup has its own, orthogonal choice ([`LutPath`]): AVX-512 VBMI
-//! (`vpermi2b`) or scalar.
 
 use crate::Isa;
 use std::fmt;
@@ -34,20 +31,6 @@ pub fn has_avx_vnni() -> bool {
     {
         std::arch::is_x86_feature_detected!("avx2")
             && std::arch::is_x86_feature_detected!("avxvnni")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-/// Whether this CPU has AVX-512 F/BW plus VBMI (byte permutes, used by the LUT kernel).
-pub fn has_avx512_vbmi() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512bw")
-            && std::arch::is_x86_feature_detected!("avx512vbmi")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -172,42 +155,6 @@ impl fmt::Display for QPath {
     }
 }
 
-/// How [`crate::qeltwise_u8::lut_u8`] looks bytes up.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub enum LutPath {
-    /// One table load per byte.
-    Scalar,
-    /// 64 bytes per step with two `vpermi2b` and a blend on the index's top bit.
-    Avx512Vbmi,
-}
-
-impl LutPath {
-    /// Whether this CPU can run `self`.
-    pub fn is_supported(self) -> bool {
-        match self {
-            LutPath::Scalar => true,
-            LutPath::Avx512Vbmi => Isa::Avx512.is_supported() && has_avx512_vbmi(),
-        }
-    }
-
-    /// The paths this CPU supports.
-    pub fn supported() -> Vec<LutPath> {
-        [LutPath::Scalar, LutPath::Avx512Vbmi]
-            .into_iter()
-            .filter(|p| p.is_supported())
-            .collect()
-    }
-
-    /// VBMI when the cap is AVX-512 and the CPU has it, else scalar.
-    pub fn best_for(isa: Isa) -> LutPath {
-        if isa.min(Isa::detect()) >= Isa::Avx512 && LutPath::Avx512Vbmi.is_supported() {
-            LutPath::Avx512Vbmi
-        } else {
-            LutPath::Scalar
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -227,6 +174,5 @@ mod tests {
             assert_eq!(a2, QPath::AvxVnni);
         }
         assert_eq!(QPath::supported()[0], QPath::Scalar);
-        assert_eq!(LutPath::best_for(Isa::Avx2), LutPath::Scalar);
     }
 }

@@ -310,20 +310,22 @@ mod tests {
     use crate::model::Model;
     use crate::quant::{calibrate, CalibOptions};
 
-    /// Per quantised convolution without activation (its output is its
-    /// pre-activation, materialised in uint8): the mean over channels of
-    /// `|mean(y_q - y_f)|` over the images, summed over those layers.
+    /// Per quantised convolution without activation whose output is materialised in
+    /// uint8 (its pre-activation; not those whose residual add the int8 plan fuses):
+    /// the mean over channels of `|mean(y_q - y_f)|` over the images, summed over those
+    /// layers.
     fn output_mean_error(qm: &QuantModel, images: &Images) -> f64 {
         let g = &qm.graph;
-        let ks: Vec<usize> = quantised_convs(qm)
-            .into_iter()
-            .filter(|&k| matches!(&g.nodes[k].op, Op::Conv(c) if c.act == edgelpr_kernels::Activation::None))
-            .collect();
-        assert!(!ks.is_empty());
         let fp = Arc::new(build_plan(g, plan_options(images, Precision::F32).unwrap()).unwrap());
         let qp = Arc::new(build_qplan(qm, plan_options(images, Precision::Int8).unwrap()).unwrap());
         let mut fe = Executor::new(fp, 1).unwrap();
         let mut qe = Executor::new(qp, 1).unwrap();
+        let ks: Vec<usize> = quantised_convs(qm)
+            .into_iter()
+            .filter(|&k| matches!(&g.nodes[k].op, Op::Conv(c) if c.act == edgelpr_kernels::Activation::None))
+            .filter(|&k| qe.read_tensor_u8(g.nodes[k].output).is_some())
+            .collect();
+        assert!(ks.len() >= 4, "{} layers measured", ks.len());
         let per = images.c * images.h * images.w;
         let mut sums: Vec<Vec<f64>> = ks
             .iter()

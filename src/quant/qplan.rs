@@ -11,13 +11,15 @@
 //! directly, so the pooled vector never rounds to 8 bits. The planner ([`crate::plan`]) then lays out memory as for f32, with each
 //! tensor's own element size, and builds the int8 kernels with [`conv_kernel`] & co.
 //!
+//! A residual add after an int8 convolution (MobileNetV3's and ResNet's shortcuts) is
+//! fused into it: the convolution requantises `act(conv(x) + r)` straight to the add's
+//! output parameters (see `edgelpr_kernels::requant`), one rounding instead of two and
+//! one pass less over the tensor.
+//!
 //! Activation fusion in int8: ReLU is the requantisation clamp (`qmin = zero point`);
-//! hardswish and hardsigmoid requantise to a pre-activation range, then a 256-entry
-//! table maps codes to the output's codes. That range is `[-3, max(hi, 3)]` for
-//! hardswish (every input below -3 gives 0, above 3 gives itself, `hi` being the
-//! output's largest value) and `[-3, 3]` for hardsigmoid (constant outside), so no
-//! statistics of the never-materialised pre-activation are needed and nothing that
-//! matters is clipped.
+//! hardswish and hardsigmoid are evaluated in f32 inside the requantisation
+//! ([`QAct`]), on the scaled accumulator, so the output rounds once (no intermediate
+//! 8-bit pre-activation, and no statistics of it are needed).
 
 use super::calib::QParams;
 use super::qmodel::{QLayer, QuantModel};
@@ -26,10 +28,10 @@ use crate::ir::{ConvOp, Graph, Node, Op, TensorId, TensorInfo};
 use crate::plan::{Elem, Kernel, QConvW};
 use edgelpr_kernels::qconv_igemm_u8s8::QConvWeights;
 use edgelpr_kernels::qdwconv_u8s8::QDwWeights;
-use edgelpr_kernels::qeltwise_u8::{build_lut_u8, QAddParams};
+use edgelpr_kernels::qeltwise_u8::QAddParams;
 use edgelpr_kernels::qgemm_u8s8::QPackedB;
 use edgelpr_kernels::qpath::QPath;
-use edgelpr_kernels::requant::QRequant;
+use edgelpr_kernels::requant::{QAct, QRequant};
 use edgelpr_kernels::{Activation, ConvGeom};
 use std::collections::HashMap;
 
@@ -68,12 +70,46 @@ fn float_readers_only(qm: &QuantModel, t: TensorId) -> bool {
     }) && any
 }
 
+/// The residual adds an int8 convolution can absorb: `(conv node, add node)` index
+/// pairs where the add runs quantised, one input is the output of an int8, ungrouped
+/// convolution with no activation that nothing else reads, and the other input exists
+/// before that convolution runs.
+fn fusable_adds(qm: &QuantModel) -> HashMap<usize, usize> {
+    let g = &qm.graph;
+    let uses = g.use_counts();
+    let mut pairs = HashMap::new();
+    for (ai, n) in g.nodes.iter().enumerate() {
+        if !matches!(n.op, Op::Add(_)) || mode(qm, n) != Some(true) || n.inputs.len() != 2 {
+            continue;
+        }
+        for (side, &t) in n.inputs.iter().enumerate() {
+            let r = n.inputs[1 - side];
+            let Some(ci) = g.producer(t) else { continue };
+            let conv = &g.nodes[ci];
+            let ok = matches!(&conv.op, Op::Conv(c)
+                if c.act == Activation::None && !c.residual && c.groups == 1)
+                && mode(qm, conv) == Some(true)
+                && uses[t] == 1
+                && !g.is_observed(t)
+                && r != t
+                && g.producer(r).is_none_or(|pi| pi < ci);
+            if ok && !pairs.contains_key(&ci) {
+                pairs.insert(ci, ai);
+                break;
+            }
+        }
+    }
+    pairs
+}
+
 /// Decides storage and inserts conversions (see the module docs).
 pub fn lower(qm: &QuantModel) -> Result<Lowered> {
     let g = &qm.graph;
     let mut out = g.clone();
     out.nodes.clear();
     out.taps.clear();
+    let fused = fusable_adds(qm);
+    let absorbed: Vec<usize> = fused.values().copied().collect();
     let mut elem = vec![Elem::F32; g.tensors.len()];
     let mut qp = qm.act.clone();
     let first = g.nodes.iter().find(|n| n.inputs.contains(&g.input));
@@ -81,7 +117,38 @@ pub fn lower(qm: &QuantModel) -> Result<Lowered> {
         elem[g.input] = Elem::U8;
     }
     let mut converted: HashMap<(TensorId, Elem), TensorId> = HashMap::new();
-    for n in &g.nodes {
+    for (i, n) in g.nodes.iter().enumerate() {
+        if absorbed.contains(&i) {
+            continue;
+        }
+        // A residual add absorbed by its convolution: one node `act(conv(x) + r)`
+        // writing the add's output, so the convolution's own output never rounds to
+        // 8 bits.
+        let fused_node;
+        let n = match (fused.get(&i), &n.op) {
+            (Some(&ai), Op::Conv(c)) => {
+                let add = &g.nodes[ai];
+                let Op::Add(act) = add.op else {
+                    unreachable!("fusable_adds pairs convolutions with adds")
+                };
+                let r = if add.inputs[0] == n.output {
+                    add.inputs[1]
+                } else {
+                    add.inputs[0]
+                };
+                let mut c = c.clone();
+                c.residual = true;
+                c.act = act;
+                fused_node = Node {
+                    name: n.name.clone(),
+                    op: Op::Conv(c),
+                    inputs: vec![n.inputs[0], r],
+                    output: add.output,
+                };
+                &fused_node
+            }
+            _ => n,
+        };
         let want = match mode(qm, n) {
             Some(true) => Elem::U8,
             Some(false) => Elem::F32,
@@ -159,42 +226,43 @@ fn quantise_bias(bias: Option<&[f32]>, a_scale: f32, w_scale: &[f32]) -> Vec<i32
         .collect()
 }
 
-/// The int8 kernel of convolution `name` reading params `a`, writing params `o`.
+/// The int8 kernel of convolution `name` reading params `a`, writing params `o`, with
+/// residual params `r` when [`lower`] fused a residual add into it.
 pub fn conv_kernel(
     name: &str,
     c: &ConvOp,
     layer: &QLayer,
     a: QParams,
     o: QParams,
+    r: Option<QParams>,
     path: QPath,
 ) -> Result<Kernel> {
-    if c.residual {
-        return Err(Error::model(format!(
-            "int8 plan: `{name}` still has a fused residual (use the int8 graph)"
-        )));
-    }
-    let (rq_out, lut) = match c.act {
-        Activation::None | Activation::Relu => (o, None),
-        act => {
-            let hi = o.range().1.max(3.0);
-            let pre = if act == Activation::Hardsigmoid {
-                QParams::from_range(-3.0, 3.0)
-            } else {
-                QParams::from_range(-3.0, hi)
-            };
-            let t = build_lut_u8((pre.scale, pre.zero_point), (o.scale, o.zero_point), |x| {
-                act.apply(x)
-            });
-            (pre, Some(Box::new(t)))
+    let r = match (c.residual, r) {
+        (false, _) => None,
+        (true, Some(r)) if c.groups == 1 => Some(r),
+        (true, _) => {
+            return Err(Error::model(format!(
+                "int8 plan: `{name}` has a fused residual the int8 kernels cannot add (grouped, or no residual parameters)"
+            )))
         }
+    };
+    let act = match c.act {
+        Activation::None | Activation::Relu => QAct::Identity,
+        Activation::Hardswish => QAct::HardSwish,
+        Activation::Hardsigmoid => QAct::HardSigmoid,
     };
     let rq = QRequant::from_scales(
         a.scale,
         &layer.scale,
-        rq_out.scale,
-        rq_out.zero_point,
+        o.scale,
+        o.zero_point,
         c.act == Activation::Relu,
-    );
+    )
+    .with_act(act, o.scale);
+    let rq = match r {
+        Some(r) => rq.with_residual(r.zero_point, (r.scale as f64 / o.scale as f64) as f32),
+        None => rq,
+    };
     let bias = quantise_bias(
         layer.bias.as_deref().or(c.bias.as_deref()),
         a.scale,
@@ -233,7 +301,7 @@ pub fn conv_kernel(
             path,
         ))
     };
-    Ok(Kernel::QConv { w, rq, lut })
+    Ok(Kernel::QConv { w, rq })
 }
 
 /// The quantised add `act(a + b)`.

@@ -10,7 +10,8 @@
 //!
 //! Per layer it measures, over the evaluation images:
 //! - the SQNR of the layer's output tensor, `10 log10(sum x^2 / sum (x - xq)^2)` with
-//!   `x` the f32 run's activation and `xq` the variant's dequantised output;
+//!   `x` the f32 run's activation and `xq` the variant's dequantised output (for a
+//!   convolution whose residual add the int8 plan fuses, the add's output);
 //! - the mean (and smallest) cosine between the variant's descriptor and the f32 one;
 //! - the mean cosine of the whole int8 model with only this layer moved to float.
 //!
@@ -198,6 +199,16 @@ pub fn sensitivity(
     };
     let g = &qm.graph;
     let sizes = crate::plan::infer_sizes(g, eval.h, eval.w)?;
+    // The tensor each convolution writes in the int8 plan: its output, or the output
+    // of the residual add fused into it (whose pre-add value is never materialised).
+    let low = super::qplan::lower(qm)?;
+    let written = |name: &str, t: TensorId| {
+        low.graph
+            .nodes
+            .iter()
+            .find(|m| m.name == name)
+            .map_or(t, |m| m.output)
+    };
     // The quantised convolutions in graph order: (name, output tensor, macs, kind).
     let convs: Vec<(&str, TensorId, u64, String)> = g
         .nodes
@@ -207,7 +218,12 @@ pub fn sensitivity(
             Op::Conv(c) => {
                 let (h, w) = sizes[n.output];
                 let macs = (h * w * c.oc * (c.ic / c.groups) * c.geom.kh * c.geom.kw) as u64;
-                Some((n.name.as_str(), n.output, macs, kind(&n.op)))
+                Some((
+                    n.name.as_str(),
+                    written(&n.name, n.output),
+                    macs,
+                    kind(&n.op),
+                ))
             }
             _ => None,
         })
