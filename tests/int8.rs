@@ -435,3 +435,42 @@ fn diag_tiny_mobilenet() {
         cosines(&f, &embed(&mm, Precision::Int8, 1, 1, None, &x), d)
     );
 }
+
+/// Every residual add of the three networks follows an int8 convolution without
+/// activation, so the int8 plan absorbs each into that convolution's requantisation:
+/// no quantised add step is left, and as many convolution steps read a residual as the
+/// graph has adds.
+#[test]
+fn int8_plans_fuse_every_residual_add() {
+    for name in ARCHS {
+        let (m, qm) = calibrated(name);
+        let adds = qm
+            .graph
+            .nodes
+            .iter()
+            .filter(|n| matches!(n.op, edgelpr::ir::Op::Add(_)))
+            .count();
+        let m = m.with_quant(qm);
+        let e = Engine::new(
+            &m,
+            EngineOptions {
+                precision: Precision::Int8,
+                in_channels: 1,
+                ..EngineOptions::new(m.input_size())
+            },
+        )
+        .unwrap();
+        let steps = &e.plan().steps;
+        let qadds = steps.iter().filter(|s| s.kernel.name() == "qadd").count();
+        let fused = steps
+            .iter()
+            .filter(|s| matches!(s.kernel.name(), "qconv_igemm" | "qgemm") && s.inputs.len() == 2)
+            .count();
+        println!("{name}: {adds} adds in the int8 graph, {fused} fused, {qadds} left");
+        assert_eq!((fused, qadds), (adds, 0), "{name}");
+        assert!(
+            name.contains("shufflenet") || adds >= 8,
+            "{name}: {adds} adds"
+        );
+    }
+}
