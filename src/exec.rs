@@ -30,6 +30,7 @@ use edgelpr_kernels::eltwise_f32::{
     scale_channels_f32,
 };
 use edgelpr_kernels::epilogue_f16::EpilogueF16;
+use edgelpr_kernels::expand_dw_f32::expand_dwconv_f32;
 use edgelpr_kernels::gemm_f16::{gemm_f16, gemm_f16_scratch_len};
 use edgelpr_kernels::gemm_f32::{gemm_f32_panels, tile_rows};
 use edgelpr_kernels::isa_f16::HalfPath;
@@ -522,6 +523,7 @@ fn step_tasks(s: &Step, isa: Isa, threads: usize) -> Vec<Task> {
         | Kernel::Depthwise { .. }
         | Kernel::Stem { .. } => pixels(chunks(ov.pixels(), threads, 8)),
         Kernel::Winograd { .. } => pixels(winograd_parts(ov.n * ov.h, threads)),
+        Kernel::ExpandDw { .. } => pixels(row_parts(ov.n * ov.h, threads)),
         _ => Vec::new(),
     }
 }
@@ -561,6 +563,8 @@ fn scratch_len(s: &Step, tasks: &[Task], plan: &Plan) -> (usize, usize) {
             qgemm_u8s8_scratch_len(plan.qpath, w, max_rows(tasks)).div_ceil(4),
         ),
         Kernel::Winograd { w, .. } => (0, winograd_scratch_len(w, iv, max_rows(tasks))),
+        // One band of expanded rows.
+        Kernel::ExpandDw { w, .. } => (0, w.scratch_len()),
         // The per-channel sums (as i32) of one image.
         Kernel::QGap { .. } | Kernel::QGapF32 { .. } => (0, iv.c),
         // The per-image, per-channel multipliers.
@@ -595,6 +599,16 @@ fn winograd_parts(rows: usize, threads: usize) -> Vec<Range<usize>> {
     let per = rows.div_ceil(threads.max(1)).div_ceil(WINOGRAD_TILE) * WINOGRAD_TILE;
     (0..rows)
         .step_by(per.max(1))
+        .map(|s| s..(s + per).min(rows))
+        .collect()
+}
+
+/// Output-row ranges of a fused expand + depthwise step: one per thread, since each
+/// range recomputes the expanded rows its first band shares with the range before.
+fn row_parts(rows: usize, threads: usize) -> Vec<Range<usize>> {
+    let per = rows.div_ceil(threads.max(1)).max(1);
+    (0..rows)
+        .step_by(per)
         .map(|s| s..(s + per).min(rows))
         .collect()
 }
@@ -971,6 +985,38 @@ unsafe fn run_step(
             };
             // SAFETY: the caller's contract for this step (forwarded).
             unsafe { gemm_like_f32(par, arena, step, tasks, bias, *act, kernel) };
+        }
+        Kernel::ExpandDw {
+            w,
+            pw_bias,
+            pw_act,
+            bias,
+            act,
+        } => {
+            let (x, x_v) = (input(0), iv(0));
+            let residual = step.inputs.get(1).copied();
+            run_tasks(par, tasks, |(rows, _), ws| {
+                if rows.is_empty() {
+                    return;
+                }
+                let (p0, npix) = (rows.start * ov.w, rows.len() * ov.w);
+                // SAFETY: tasks own disjoint bands of output rows, so these are disjoint
+                // sub-spans of the output span; the residual is a sub-span of an input.
+                let (o, res) = unsafe {
+                    (
+                        arena.pixels_mut::<f32>(out, p0, npix),
+                        arena.pixels::<f32>(residual, p0, npix),
+                    )
+                };
+                let pw_ep = Epilogue::new(pw_bias.as_deref(), *pw_act);
+                let ep = Epilogue {
+                    bias: bias.as_deref(),
+                    act: *act,
+                    residual: res,
+                };
+                let (r, scr) = (rows.clone(), &mut ws.vals[..]);
+                expand_dwconv_f32(isa, x, x_v, w, &pw_ep, &ep, o, ov, r, scr);
+            });
         }
         Kernel::Conv { bias, act, .. }
         | Kernel::Pointwise { bias, act, .. }

@@ -28,6 +28,7 @@ use edgelpr_kernels::conv_winograd_f32::{
 };
 use edgelpr_kernels::dwconv_f16::DwWeightsF16;
 use edgelpr_kernels::dwconv_f32::DwWeights;
+use edgelpr_kernels::expand_dw_f32::ExpandDwWeights;
 use edgelpr_kernels::gemm_f16::PackedBF16;
 use edgelpr_kernels::gemm_f32::PackedB;
 use edgelpr_kernels::isa_f16::HalfPath;
@@ -251,6 +252,20 @@ pub enum Kernel {
         /// Fused activation.
         act: Activation,
     },
+    /// A pointwise expansion and the depthwise convolution that alone reads it (f32):
+    /// the expanded tensor exists only as per-thread bands of rows (`expand_dw_f32`).
+    ExpandDw {
+        /// Packed weights of both.
+        w: ExpandDwWeights,
+        /// The expansion's folded bias.
+        pw_bias: Option<Vec<f32>>,
+        /// The expansion's activation.
+        pw_act: Activation,
+        /// The depthwise conv's folded bias.
+        bias: Option<Vec<f32>>,
+        /// The depthwise conv's activation.
+        act: Activation,
+    },
     /// Max pooling.
     MaxPool(ConvGeom),
     /// Global average pooling.
@@ -279,6 +294,7 @@ impl Kernel {
             Kernel::Stem { .. } => "conv_stem",
             Kernel::Pointwise { .. } => "gemm",
             Kernel::Depthwise { .. } => "dwconv",
+            Kernel::ExpandDw { .. } => "expand_dw",
             Kernel::MaxPool(_) => "maxpool",
             Kernel::GlobalAvgPool => "gap",
             Kernel::Add(_) => "add",
@@ -521,6 +537,16 @@ fn build_plan_inner(
         alias[t] = a;
     }
 
+    // Pointwise expansions fused into the depthwise conv after them: their output is
+    // never stored (no buffer, no liveness).
+    let fused = fused_expansions(g, &sizes, &opts, q.is_some(), &uses, &alias);
+    let mut unstored = vec![false; nt];
+    for (i, n) in g.nodes.iter().enumerate() {
+        if fused[i] {
+            unstored[n.output] = true;
+        }
+    }
+
     // Liveness per root, in step numbers (step 0 = input conversion, node i = step i + 1).
     let forever = usize::MAX;
     let mut first = vec![forever; nt];
@@ -532,9 +558,13 @@ fn build_plan_inner(
     };
     touch(g.input, 0, &mut first, &mut last);
     for (i, n) in g.nodes.iter().enumerate() {
-        touch(n.output, i + 1, &mut first, &mut last);
-        for &t in &n.inputs {
-            touch(t, i + 1, &mut first, &mut last);
+        // A fused expansion's input is read by the depthwise conv's step, one later.
+        let step = i + 1 + fused[i] as usize;
+        for &t in n.inputs.iter().filter(|&&t| !unstored[t]) {
+            touch(t, step, &mut first, &mut last);
+        }
+        if !unstored[n.output] {
+            touch(n.output, i + 1, &mut first, &mut last);
         }
     }
     let observed: Vec<TensorId> = g
@@ -640,7 +670,9 @@ fn build_plan_inner(
     let qpath = QPath::best_for(opts.isa);
     let lut = LutPath::best_for(opts.isa);
     let mut steps = Vec::new();
-    for n in &g.nodes {
+    // A fused expansion's step, waiting for its depthwise conv.
+    let mut expansion: Option<Step> = None;
+    for (ni, n) in g.nodes.iter().enumerate() {
         let out = region(n.output);
         let ins: Vec<Region> = n.inputs.iter().map(|&t| region(t)).collect();
         let pixels = out.view.pixels() as u64;
@@ -815,13 +847,20 @@ fn build_plan_inner(
                 )))
             }
         };
-        steps.push(Step {
+        let step = Step {
             name: n.name.clone(),
             kernel,
             inputs: ins,
             output: out,
             macs,
-        });
+        };
+        if fused[ni] {
+            expansion = Some(step);
+        } else if let Some(e) = expansion.take() {
+            steps.push(fuse_expansion(e, step)?);
+        } else {
+            steps.push(step);
+        }
     }
 
     // Every kernel call must write memory disjoint from what it reads: the executor
@@ -879,6 +918,87 @@ fn build_plan_inner(
         steps,
         arena_len,
         unshared_len,
+    })
+}
+
+/// Smallest expanded tensor (bytes per image) worth fusing its expansion into the
+/// depthwise conv that reads it: a core's L2. Past it the unfused pair writes the
+/// tensor to memory and reads it back (MobileNetV3's 128 x 128 x 64, 4 MB: 0.61 ->
+/// 0.47 ms on 1 thread); below it the tensor stays in L2 anyway, and fusing ran
+/// no faster at 1.2 MB (64 x 64 x 72) and up to 20% slower on the 16 x 16 and 8 x 8 blocks,
+/// whose bands are a few pixels of GEMM each (BENCHMARKS.md).
+const FUSE_MIN_BYTES: usize = 2 << 20;
+
+/// Which nodes are pointwise expansions to fuse into the depthwise conv that follows
+/// them (entry `i` for node `i`): f32 plans only, where the expansion's output is read
+/// by that conv alone, observed nowhere (not a tap, nor kept for calibration) and at
+/// least [`FUSE_MIN_BYTES`] large.
+fn fused_expansions(
+    g: &Graph,
+    sizes: &[(usize, usize)],
+    opts: &PlanOptions,
+    quantised: bool,
+    uses: &[usize],
+    alias: &[Alias],
+) -> Vec<bool> {
+    let mut fused = vec![false; g.nodes.len()];
+    if quantised || opts.precision != Precision::F32 || opts.keep_all {
+        return fused;
+    }
+    for (i, pair) in g.nodes.windows(2).enumerate() {
+        let (pw, dw) = (&pair[0], &pair[1]);
+        let (h, w) = sizes[pw.output];
+        let bytes = h
+            .saturating_mul(w)
+            .saturating_mul(g.channels(pw.output))
+            .saturating_mul(4);
+        let t = pw.output;
+        let expansion = matches!(&pw.op, Op::Conv(c)
+            if c.groups == 1 && c.geom == ConvGeom::square(1, 1, 0) && pw.inputs[0] != g.input);
+        let depthwise = matches!(&dw.op, Op::Conv(c)
+            if c.groups == c.ic && c.groups == c.oc && c.ic > 1);
+        let alone = dw.inputs[0] == t && uses[t] == 1 && alias[t].root == t && !g.is_observed(t);
+        fused[i] = alone && bytes >= FUSE_MIN_BYTES && expansion && depthwise;
+    }
+    fused
+}
+
+/// The step of a fused expansion `e` (a [`Kernel::Pointwise`]) and the depthwise step
+/// `d` that reads it: `d`'s output and residual, `e`'s input.
+fn fuse_expansion(e: Step, d: Step) -> Result<Step> {
+    let iw = e.inputs[0].view.w;
+    let (
+        Kernel::Pointwise {
+            w: GemmW::F32(pw),
+            bias: pw_bias,
+            act: pw_act,
+        },
+        Kernel::Depthwise {
+            w: DwW::F32(dw),
+            bias,
+            act,
+        },
+    ) = (e.kernel, d.kernel)
+    else {
+        return Err(Error::model(format!(
+            "internal planning error: `{}` fused into `{}` is not an f32 pointwise + depthwise pair",
+            e.name, d.name
+        )));
+    };
+    let mut inputs = d.inputs;
+    inputs[0] = e.inputs[0];
+    Ok(Step {
+        name: format!("{} + {}", e.name, d.name),
+        kernel: Kernel::ExpandDw {
+            w: ExpandDwWeights::new(pw, dw, iw),
+            pw_bias,
+            pw_act,
+            bias,
+            act,
+        },
+        inputs,
+        output: d.output,
+        macs: e.macs + d.macs,
     })
 }
 

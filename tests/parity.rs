@@ -44,7 +44,13 @@ fn check_fixture(
     let err = rel_max_abs(&got.raw, &want);
     let cos = min_row_cosine(&got.raw, &want, got.d);
     let err_l2 = rel_max_abs(&got.l2, &want_l2);
-    println!("{model_file} [{isa}, {threads} threads]: rel max-abs {err:.2e}, min cosine {cos:.8}, l2 rel {err_l2:.2e}, arena {} KiB", engine.plan().arena_bytes() / 1024);
+    let fused = engine
+        .plan()
+        .steps
+        .iter()
+        .filter(|s| s.kernel.name() == "expand_dw")
+        .count();
+    println!("{model_file} [{isa}, {threads} threads]: rel max-abs {err:.2e}, min cosine {cos:.8}, l2 rel {err_l2:.2e}, arena {} KiB, {fused} fused expansions", engine.plan().arena_bytes() / 1024);
     assert!(
         err <= 1e-4,
         "{model_file} [{isa}]: descriptor rel max-abs error {err:.3e} > 1e-4"
@@ -57,6 +63,11 @@ fn check_fixture(
         err_l2 <= 1e-4,
         "{model_file} [{isa}]: descriptor_l2 rel error {err_l2:.3e}"
     );
+    if model_file.starts_with("mobilenet_v3") && h >= 256 {
+        // Its 128 x 128 x 64 expansion (4 MB) is past the fusion threshold: this parity
+        // check covers the fused step.
+        assert!(fused >= 1, "{model_file} [{isa}]: no fused expansion");
+    }
     if !taps {
         return;
     }
@@ -119,7 +130,16 @@ fn full_size_fixtures_match_pytorch() {
         .into_iter()
         .filter(|(f, _)| !f.starts_with("tiny_"))
     {
-        check_fixture(&dir, &m, &g, best, 2, true);
+        // MobileNetV3's f32 plans fuse its 128 x 128 expansion into the depthwise conv,
+        // which only the full-size input reaches: that fixture on every path.
+        let isas = if m.starts_with("mobilenet") {
+            Isa::supported()
+        } else {
+            vec![best]
+        };
+        for isa in isas {
+            check_fixture(&dir, &m, &g, isa, 2, true);
+        }
     }
 }
 
@@ -145,10 +165,29 @@ fn check_f16(dir: &Path, model_file: &str, golden_file: &str, isa: Isa, golden_b
         };
         let mut e = Engine::new(&model, opts).unwrap_or_else(|e| panic!("{e}"));
         let d = e.embed(&input).unwrap_or_else(|e| panic!("{e}"));
-        (d, e.plan().arena_bytes())
+        // Each step's output bytes and element size, and whether a step is fused.
+        let outs: Vec<(String, usize, usize)> = e
+            .plan()
+            .steps
+            .iter()
+            .map(|s| {
+                let o = s.output;
+                (
+                    s.name.clone(),
+                    o.view.min_len() * o.elem.size(),
+                    o.elem.size(),
+                )
+            })
+            .collect();
+        let fused = e
+            .plan()
+            .steps
+            .iter()
+            .any(|s| s.kernel.name() == "expand_dw");
+        (d, e.plan().arena_bytes(), outs, fused)
     };
-    let (f32d, a32) = run(edgelpr::Precision::F32);
-    let (f16d, a16) = run(edgelpr::Precision::F16);
+    let (f32d, a32, o32, fused32) = run(edgelpr::Precision::F32);
+    let (f16d, a16, o16, _) = run(edgelpr::Precision::F16);
     let (_, want) = golden(&g, "descriptor");
     let cos = min_row_cosine(&f16d.raw, &f32d.raw, f16d.d);
     let err = rel_max_abs(&f16d.raw, &want);
@@ -158,10 +197,25 @@ fn check_f16(dir: &Path, model_file: &str, golden_file: &str, isa: Isa, golden_b
         err <= golden_bound,
         "{model_file} f16 [{isa}]: rel error {err:.3e} > {golden_bound:.0e}"
     );
-    assert!(
-        a16 * 10 <= a32 * 6,
-        "{model_file}: f16 arena {a16} not about half of {a32}"
-    );
+    // Every tensor both plans store takes half the bytes in f16 (the L2-normalised
+    // output stays f32).
+    for (name, b16, e16) in &o16 {
+        if let Some((_, b32, _)) = o32.iter().find(|(n, _, _)| n == name) {
+            if *e16 == 2 {
+                assert_eq!(b16 * 2, *b32, "{model_file}: `{name}` f16 output not half");
+            }
+        }
+    }
+    // f32 plans fuse large expansions into their depthwise conv (no expanded tensor in
+    // the arena), f16 plans do not: then only the per-tensor halving is comparable.
+    if fused32 {
+        assert!(a16 < a32, "{model_file}: f16 arena {a16} >= f32 {a32}");
+    } else {
+        assert!(
+            a16 * 10 <= a32 * 6,
+            "{model_file}: f16 arena {a16} not about half of {a32}"
+        );
+    }
 }
 
 #[test]
