@@ -208,11 +208,39 @@ unsafe fn run<V: Vf, const _U: usize>(ctx: &Ctx, pixels: Range<usize>) {
                 // output (caller); `tile` pixels read only in-image columns, the
                 // single-pixel path checks each column.
                 unsafe {
-                    match (tile, two) {
-                        (true, true) => block::<V, P, true, true>(ctx, b, oy, ox, at, c0),
-                        (true, false) => block::<V, P, true, false>(ctx, b, oy, ox, at, c0),
-                        (false, true) => block::<V, 1, false, true>(ctx, b, oy, ox, at, c0),
-                        (false, false) => block::<V, 1, false, false>(ctx, b, oy, ox, at, c0),
+                    if tile {
+                        // The stems of the target networks with their window and input
+                        // channels as constants: the tap loops unroll fully.
+                        match (g.kh, g.kw, ctx.ic, two) {
+                            (3, 3, 3, true) => {
+                                block::<V, P, true, true, 3, 3>(ctx, b, oy, ox, at, c0)
+                            }
+                            (3, 3, 3, false) => {
+                                block::<V, P, true, false, 3, 3>(ctx, b, oy, ox, at, c0)
+                            }
+                            (3, 3, 1, true) => {
+                                block::<V, P, true, true, 3, 1>(ctx, b, oy, ox, at, c0)
+                            }
+                            (3, 3, 1, false) => {
+                                block::<V, P, true, false, 3, 1>(ctx, b, oy, ox, at, c0)
+                            }
+                            (7, 7, 1, true) => {
+                                block::<V, P, true, true, 7, 1>(ctx, b, oy, ox, at, c0)
+                            }
+                            (7, 7, 1, false) => {
+                                block::<V, P, true, false, 7, 1>(ctx, b, oy, ox, at, c0)
+                            }
+                            (_, _, _, true) => {
+                                block::<V, P, true, true, 0, 0>(ctx, b, oy, ox, at, c0)
+                            }
+                            (_, _, _, false) => {
+                                block::<V, P, true, false, 0, 0>(ctx, b, oy, ox, at, c0)
+                            }
+                        }
+                    } else if two {
+                        block::<V, 1, false, true, 0, 0>(ctx, b, oy, ox, at, c0)
+                    } else {
+                        block::<V, 1, false, false, 0, 0>(ctx, b, oy, ox, at, c0)
                     }
                 }
                 c0 += 2 * V::W;
@@ -224,13 +252,22 @@ unsafe fn run<V: Vf, const _U: usize>(ctx: &Ctx, pixels: Range<usize>) {
 }
 
 /// Output channels `c0 .. c0 + 2W` (clipped to `oc`) of pixels `ox .. ox + N` of row
-/// `oy` of image `b`; `q` is the flattened index of pixel `ox`.
+/// `oy` of image `b`; `q` is the flattened index of pixel `ox`. A non-zero `K` is the
+/// (square) window and `IC` the input channels, as constants; 0 reads both from `ctx`.
 ///
 /// # Safety
 /// As [`run`]: with `INTERIOR`, every tap column of the `N` pixels is inside the image;
-/// without, `N == 1`. `TWO` when channels `c0 + W..` exist in the packing.
+/// without, `N == 1`. `TWO` when channels `c0 + W..` exist in the packing. A non-zero
+/// `K` and `IC` equal `ctx.g.kh == ctx.g.kw` and `ctx.ic`.
 #[inline(always)]
-unsafe fn block<V: Vf, const N: usize, const INTERIOR: bool, const TWO: bool>(
+unsafe fn block<
+    V: Vf,
+    const N: usize,
+    const INTERIOR: bool,
+    const TWO: bool,
+    const K: usize,
+    const IC: usize,
+>(
     ctx: &Ctx,
     b: usize,
     oy: usize,
@@ -238,8 +275,13 @@ unsafe fn block<V: Vf, const N: usize, const INTERIOR: bool, const TWO: bool>(
     q: usize,
     c0: usize,
 ) {
-    let g = ctx.g;
+    let mut g = ctx.g;
     let iv = ctx.iv;
+    let ic = if IC > 0 { IC } else { ctx.ic };
+    if K > 0 {
+        debug_assert!(g.kh == K && g.kw == K && ctx.ic == IC);
+        (g.kh, g.kw) = (K, K);
+    }
     let mut acc0 = [unsafe { V::zero() }; N];
     let mut acc1 = [unsafe { V::zero() }; N];
     // Input step between the tile's consecutive pixels.
@@ -260,8 +302,8 @@ unsafe fn block<V: Vf, const N: usize, const INTERIOR: bool, const TWO: bool>(
             // SAFETY: `(b, iy, ix0)` is inside the image; with INTERIOR so are the
             // columns `ix0 + p * sw` of the other pixels (checked by `run`).
             let xb = unsafe { ctx.x.add((row + ix0 as usize) * iv.stride) };
-            let wk = (ky * g.kw + kx) * ctx.ic;
-            for ci in 0..ctx.ic {
+            let wk = (ky * g.kw + kx) * ic;
+            for ci in 0..ic {
                 let wp = (wk + ci) * ctx.ocp + c0;
                 // SAFETY: `wp + 2W <= ocp` when TWO, else `wp + W <= ocp` (`ocp` is a
                 // multiple of 16 >= W); weights are `kh * kw * ic * ocp` long.
