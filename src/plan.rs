@@ -744,7 +744,7 @@ fn build_plan_inner(
                     let w = if f16 { DwW::F16(DwWeightsF16::from_oihw(&weight, ic, g1)) } else { DwW::F32(DwWeights::from_oihw(&weight, ic, g1)) };
                     Kernel::Depthwise { w, bias, act }
                 } else if g1 == ConvGeom::square(1, 1, 0) && c.groups == 1 {
-                    let w = if f16 { GemmW::F16(PackedBF16::from_out_in(&weight, c.oc, ic, gemm_half(half, ic))) } else { GemmW::F32(PackedB::from_out_in(&weight, c.oc, ic, opts.isa)) };
+                    let w = if f16 { GemmW::F16(PackedBF16::from_out_in(&weight, c.oc, ic, gemm_half(half, ic, c.oc, pixels as usize))) } else { GemmW::F32(PackedB::from_out_in(&weight, c.oc, ic, opts.isa)) };
                     Kernel::Pointwise { w, bias, act }
                 } else if let Some(v) = winograd_variant_for(ic, c.oc, ih, iw).filter(|_| wino) {
                     // f16: the same variant, transformed weights stored in half and
@@ -761,7 +761,7 @@ fn build_plan_inner(
                     Kernel::Stem { w: StemWeights::from_oihw(&weight, c.oc, ic, g1), bias, act }
                 } else {
                     let w = if f16 {
-                        let hp = gemm_half(half, ic / c.groups * g1.kh * g1.kw);
+                        let hp = gemm_half(half, ic / c.groups * g1.kh * g1.kw, c.oc / c.groups, pixels as usize);
                         ConvW::F16(ConvWeightsF16::from_oihw(&weight, c.oc, ic, c.groups, g1, hp))
                     } else {
                         ConvW::F32(ConvWeights::from_oihw(&weight, c.oc, ic, c.groups, g1, opts.isa))
@@ -773,7 +773,7 @@ fn build_plan_inner(
             Op::Linear { weight, bias } => {
                 let k = g.channels(n.inputs[0]);
                 let w = match opts.precision {
-                    Precision::F16 => GemmW::F16(PackedBF16::from_out_in(weight, out.view.c, k, gemm_half(half, k))),
+                    Precision::F16 => GemmW::F16(PackedBF16::from_out_in(weight, out.view.c, k, gemm_half(half, k, out.view.c, pixels as usize))),
                     _ => GemmW::F32(PackedB::from_out_in(weight, out.view.c, k, opts.isa)),
                 };
                 let kernel = Kernel::Pointwise {
@@ -896,17 +896,21 @@ fn sum_over_input_channels(w: &[f32], oc: usize, ic: usize, taps: usize) -> Vec<
     out
 }
 
-/// The f16 path of a GEMM or dense conv with reduction length `k` in a plan on `half`:
-/// on AMX, a K below [`AMX_MIN_K`] stays on the AVX-512 kernels.
-fn gemm_half(half: HalfPath, k: usize) -> HalfPath {
-    if half == HalfPath::AmxBf16x3 && k < AMX_MIN_K {
+/// The f16 path of a GEMM or dense conv with reduction length `k`, `n` output
+/// channels and `m` output rows (pixels) in a plan on `half`: on AMX, a GEMM with
+/// K, N or M below [`AMX_MIN`] stays on the AVX-512 kernels.
+fn gemm_half(half: HalfPath, k: usize, n: usize, m: usize) -> HalfPath {
+    if half == HalfPath::AmxBf16x3 && (k < AMX_MIN || n < AMX_MIN || m < AMX_MIN) {
         HalfPath::Avx512
     } else {
         half
     }
 }
 
-/// Shortest K that f16 plans run on AMX: below it the per-row split and epilogue
-/// outweigh the tile products and the AVX-512 GEMM is faster (the kernel comparison
-/// at K = 16, BENCHMARKS.md).
-const AMX_MIN_K: usize = 32;
+/// Shortest K, N and M that f16 plans run on AMX (`kernels/examples/f16_kernels`,
+/// BENCHMARKS.md). Below it in K the per-row split and epilogue outweigh the tile
+/// products (K = 16: AMX 1.6-1.8x the AVX-512 time); in N the 16-column tiles run
+/// a third empty (N = 24: 1.25-1.45x); in M (the SE layers' and the head's single
+/// row at batch 1) the 32-row tile is mostly padding and AMX's f32-sized hi/lo
+/// weights double the bytes streamed (1 x 960 x 1280: 2.8x).
+const AMX_MIN: usize = 32;

@@ -138,6 +138,16 @@ pub(crate) mod x86 {
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     pub unsafe fn h2f_avx512(src: *const f16, dst: *mut f32, n: usize) {
         let mut i = 0;
+        // Whole registers with plain stores: a masked store does not forward to
+        // the loads that read the buffer right after it (the f16 GEMM's A tile).
+        while i + 16 <= n {
+            // SAFETY: lanes `i..i + 16` are inside both ranges.
+            unsafe {
+                let v = _mm512_cvtph_ps(_mm256_loadu_si256(src.add(i) as *const __m256i));
+                _mm512_storeu_ps(dst.add(i), v);
+            }
+            i += 16;
+        }
         while i < n {
             let l = (n - i).min(16);
             // SAFETY: lanes `i..i + l` are inside both ranges.

@@ -504,9 +504,15 @@ pub fn gemm_f16_kc(
             &mut ptrs,
             0..b.panels(),
             |i0, rows, ptrs| {
-                for r in 0..rows {
-                    let src = &a[(i0 + r) * lda..(i0 + r) * lda + k];
-                    crate::convert_f16::f16_to_f32(path, src, &mut abuf[r * k..(r + 1) * k]);
+                if lda == k {
+                    // Contiguous rows: one conversion for the whole tile.
+                    let src = &a[i0 * k..(i0 + rows) * k];
+                    crate::convert_f16::f16_to_f32(path, src, &mut abuf[..rows * k]);
+                } else {
+                    for r in 0..rows {
+                        let src = &a[(i0 + r) * lda..(i0 + r) * lda + k];
+                        crate::convert_f16::f16_to_f32(path, src, &mut abuf[r * k..(r + 1) * k]);
+                    }
                 }
                 let base = abuf.as_ptr();
                 for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
