@@ -15,6 +15,7 @@ use crate::spin::SpinPool;
 use edgelpr_kernels::channels::interleave2;
 use edgelpr_kernels::conv_igemm_f16::{conv2d_igemm_f16, conv2d_igemm_f16_scratch_len};
 use edgelpr_kernels::conv_igemm_f32::{conv2d_igemm_f32_panels, conv2d_igemm_f32_scratch_len};
+use edgelpr_kernels::conv_stem_f16::{conv_stem_f16, conv_stem_f16_scratch_len};
 use edgelpr_kernels::conv_stem_f32::conv_stem_f32;
 use edgelpr_kernels::conv_winograd_f32::{
     conv2d_winograd_f16, conv2d_winograd_f32, winograd_scratch_len, WINOGRAD_TILE,
@@ -545,6 +546,9 @@ fn scratch_len(s: &Step, tasks: &[Task], plan: &Plan) -> (usize, usize) {
         Kernel::Pointwise {
             w: GemmW::F16(w), ..
         } => (0, gemm_f16_scratch_len(w.path, w.k)),
+        Kernel::Stem { w, .. } if s.output.elem == Elem::F16 => {
+            (0, conv_stem_f16_scratch_len(w, iv))
+        }
         // Row pointers, and the AMX path's gathered rows (bytes, in f32 units).
         Kernel::QConv {
             w: QConvW::Dense(w),
@@ -1006,6 +1010,9 @@ unsafe fn run_step(
                         } => conv2d_igemm_f16(w.path, x, x_v, w, &ep, o, ov, range, &mut ws.vals),
                         Kernel::Depthwise { w: DwW::F16(w), .. } => {
                             dwconv_f16(half, x, x_v, w, &ep, o, ov, range)
+                        }
+                        Kernel::Stem { w, .. } => {
+                            conv_stem_f16(half, x, x_v, w, &ep, o, ov, range, &mut ws.vals)
                         }
                         Kernel::Pointwise {
                             w: GemmW::F16(w), ..

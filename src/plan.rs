@@ -757,7 +757,8 @@ fn build_plan_inner(
                         WinogradWeights::from_oihw_variant(&weight, c.oc, ic, v, opts.isa)
                     };
                     Kernel::Winograd { w, bias, act }
-                } else if !f16 && StemWeights::preferred(&g1, ic, c.groups) {
+                } else if StemWeights::preferred(&g1, ic, c.groups) {
+                    // f16 too: f32-packed weights (a few KB), widened input rows.
                     Kernel::Stem { w: StemWeights::from_oihw(&weight, c.oc, ic, g1), bias, act }
                 } else {
                     let w = if f16 {

@@ -21,7 +21,8 @@
 //! output stores. Per output the order is: taps in (ky, kx, ic) order with FMA from
 //! zero, then bias, residual, activation, on every path.
 
-use crate::simd::{act, ld, simd_entry, st, Vf};
+use crate::simd::{act, lde, ste, Vf};
+use crate::ukernel_f32::TileElem;
 use crate::{ConvGeom, Epilogue, Isa, Nhwc};
 use std::ops::Range;
 
@@ -137,6 +138,7 @@ pub fn conv_stem_f32(
     }
     let ctx = Ctx {
         x: input.as_ptr(),
+        rows: Rows::Image,
         iv: in_view,
         w: w.w.as_ptr(),
         ic: w.ic,
@@ -158,28 +160,69 @@ pub fn conv_stem_f32(
     unsafe { stem_entry(isa, &ctx, pixels) }
 }
 
-/// Everything a kernel body needs, checked by [`conv_stem_f32`].
-struct Ctx {
-    x: *const f32,
-    iv: Nhwc,
-    w: *const f32,
-    ic: usize,
-    oc: usize,
-    ocp: usize,
-    g: ConvGeom,
-    oh: usize,
-    ow: usize,
-    bias: *const f32,
-    res: *const f32,
-    res_stride: usize,
-    act: crate::Activation,
-    out: *mut f32,
-    os: usize,
-    p0: usize,
+/// Where a kernel body reads input row `iy` of image `b` (pixels at `Ctx::iv.stride`).
+#[derive(Clone, Copy)]
+pub(crate) enum Rows {
+    /// In the image itself: row `(b * h + iy) * w` of `Ctx::x`.
+    Image,
+    /// In a buffer holding the `kh` rows from `iy0` of one output row's window:
+    /// `iy` at `Ctx::x + (iy - iy0) * w * stride`, for one image and output row only
+    /// (the f16 kernel's widened rows, [`crate::conv_stem_f16`]).
+    Window { iy0: isize },
 }
 
-simd_entry! {
-    unsafe fn stem_entry(ctx: &Ctx, pixels: Range<usize>) => run
+/// Everything a kernel body needs, checked by [`conv_stem_f32`] (or
+/// [`crate::conv_stem_f16`]): the input is f32 (the f16 kernel widens it into
+/// `x` first, [`Rows::Window`]), residual and output are `E`.
+pub(crate) struct Ctx<E> {
+    pub x: *const f32,
+    pub rows: Rows,
+    pub iv: Nhwc,
+    pub w: *const f32,
+    pub ic: usize,
+    pub oc: usize,
+    pub ocp: usize,
+    pub g: ConvGeom,
+    pub oh: usize,
+    pub ow: usize,
+    pub bias: *const f32,
+    pub res: *const E,
+    pub res_stride: usize,
+    pub act: crate::Activation,
+    pub out: *mut E,
+    pub os: usize,
+    pub p0: usize,
+}
+
+/// Runs the kernel body for `isa` (instantiated inside a `target_feature` function).
+///
+/// # Safety
+/// `isa` is supported by this CPU; every access `ctx` and `pixels` imply is in bounds
+/// (as `conv_stem_f32` / `conv_stem_f16` check); with [`Rows::Window`], `pixels`
+/// lie in the one output row the window holds.
+pub(crate) unsafe fn stem_entry<E: TileElem>(isa: Isa, ctx: &Ctx<E>, pixels: Range<usize>) {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma,f16c")]
+    unsafe fn avx512<E: TileElem>(ctx: &Ctx<E>, pixels: Range<usize>) {
+        // SAFETY: forwarded contract.
+        unsafe { run::<crate::simd::V512, E>(ctx, pixels) }
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn avx2<E: TileElem>(ctx: &Ctx<E>, pixels: Range<usize>) {
+        // SAFETY: forwarded contract.
+        unsafe { run::<crate::simd::V256, E>(ctx, pixels) }
+    }
+    // SAFETY: forwarded contract; `isa` selects the features the callee enables.
+    unsafe {
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => avx512(ctx, pixels),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => avx2(ctx, pixels),
+            _ => run::<crate::simd::Portable, E>(ctx, pixels),
+        }
+    }
 }
 
 /// Output pixels per register tile.
@@ -187,7 +230,7 @@ const P: usize = 8;
 
 /// Walks the range row segment by row segment, in tiles of [`P`] pixels.
 #[inline(always)]
-unsafe fn run<V: Vf, const _U: usize>(ctx: &Ctx, pixels: Range<usize>) {
+unsafe fn run<V: Vf, E: TileElem>(ctx: &Ctx<E>, pixels: Range<usize>) {
     let g = ctx.g;
     let mut q = pixels.start;
     while q < pixels.end {
@@ -209,10 +252,10 @@ unsafe fn run<V: Vf, const _U: usize>(ctx: &Ctx, pixels: Range<usize>) {
                 // single-pixel path checks each column.
                 unsafe {
                     match (tile, two) {
-                        (true, true) => block::<V, P, true, true>(ctx, b, oy, ox, at, c0),
-                        (true, false) => block::<V, P, true, false>(ctx, b, oy, ox, at, c0),
-                        (false, true) => block::<V, 1, false, true>(ctx, b, oy, ox, at, c0),
-                        (false, false) => block::<V, 1, false, false>(ctx, b, oy, ox, at, c0),
+                        (true, true) => block::<V, E, P, true, true>(ctx, b, oy, ox, at, c0),
+                        (true, false) => block::<V, E, P, true, false>(ctx, b, oy, ox, at, c0),
+                        (false, true) => block::<V, E, 1, false, true>(ctx, b, oy, ox, at, c0),
+                        (false, false) => block::<V, E, 1, false, false>(ctx, b, oy, ox, at, c0),
                     }
                 }
                 c0 += 2 * V::W;
@@ -230,8 +273,8 @@ unsafe fn run<V: Vf, const _U: usize>(ctx: &Ctx, pixels: Range<usize>) {
 /// As [`run`]: with `INTERIOR`, every tap column of the `N` pixels is inside the image;
 /// without, `N == 1`. `TWO` when channels `c0 + W..` exist in the packing.
 #[inline(always)]
-unsafe fn block<V: Vf, const N: usize, const INTERIOR: bool, const TWO: bool>(
-    ctx: &Ctx,
+unsafe fn block<V: Vf, E: TileElem, const N: usize, const INTERIOR: bool, const TWO: bool>(
+    ctx: &Ctx<E>,
     b: usize,
     oy: usize,
     ox: usize,
@@ -249,7 +292,10 @@ unsafe fn block<V: Vf, const N: usize, const INTERIOR: bool, const TWO: bool>(
         if iy < 0 || iy >= iv.h as isize {
             continue;
         }
-        let row = (b * iv.h + iy as usize) * iv.w;
+        let row = match ctx.rows {
+            Rows::Image => (b * iv.h + iy as usize) * iv.w,
+            Rows::Window { iy0 } => (iy - iy0) as usize * iv.w,
+        };
         for kx in 0..g.kw {
             // Column of the first pixel's tap (in the image when INTERIOR).
             let ix0 = (ox * g.sw + kx) as isize - g.pw as isize;
@@ -298,9 +344,9 @@ unsafe fn block<V: Vf, const N: usize, const INTERIOR: bool, const TWO: bool>(
         // SAFETY: pixel `at` of the range and channels below `oc` are inside `out`,
         // the residual and the bias (checked by the caller).
         unsafe {
-            store::<V>(ctx, acc0[p], at, c0, n0, m0);
+            store::<V, E>(ctx, acc0[p], at, c0, n0, m0);
             if n1 > 0 {
-                store::<V>(ctx, acc1[p], at, c0 + V::W, n1, m1);
+                store::<V, E>(ctx, acc1[p], at, c0 + V::W, n1, m1);
             }
         }
     }
@@ -311,15 +357,22 @@ unsafe fn block<V: Vf, const N: usize, const INTERIOR: bool, const TWO: bool>(
 /// # Safety
 /// As [`block`].
 #[inline(always)]
-unsafe fn store<V: Vf>(ctx: &Ctx, mut v: V, at: usize, c: usize, n: usize, m: V::M) {
+unsafe fn store<V: Vf, E: TileElem>(
+    ctx: &Ctx<E>,
+    mut v: V,
+    at: usize,
+    c: usize,
+    n: usize,
+    m: V::M,
+) {
     // SAFETY: forwarded: channels `c..c + n` exist in bias, residual and output.
     unsafe {
         if n == V::W {
-            v = epilogue::<V, false>(ctx, v, at, c, m);
-            st::<V, false>(v, ctx.out.add(at * ctx.os + c), m);
+            v = epilogue::<V, E, false>(ctx, v, at, c, m);
+            ste::<V, E, false>(v, ctx.out.add(at * ctx.os + c), m);
         } else {
-            v = epilogue::<V, true>(ctx, v, at, c, m);
-            st::<V, true>(v, ctx.out.add(at * ctx.os + c), m);
+            v = epilogue::<V, E, true>(ctx, v, at, c, m);
+            ste::<V, E, true>(v, ctx.out.add(at * ctx.os + c), m);
         }
     }
 }
@@ -329,14 +382,20 @@ unsafe fn store<V: Vf>(ctx: &Ctx, mut v: V, at: usize, c: usize, n: usize, m: V:
 /// # Safety
 /// As [`store`].
 #[inline(always)]
-unsafe fn epilogue<V: Vf, const T: bool>(ctx: &Ctx, mut v: V, at: usize, c: usize, m: V::M) -> V {
+unsafe fn epilogue<V: Vf, E: TileElem, const T: bool>(
+    ctx: &Ctx<E>,
+    mut v: V,
+    at: usize,
+    c: usize,
+    m: V::M,
+) -> V {
     // SAFETY: forwarded.
     unsafe {
         if !ctx.bias.is_null() {
-            v = v.add(ld::<V, T>(ctx.bias.add(c), m));
+            v = v.add(lde::<V, f32, T>(ctx.bias.add(c), m));
         }
         if !ctx.res.is_null() {
-            v = v.add(ld::<V, T>(ctx.res.add(at * ctx.res_stride + c), m));
+            v = v.add(lde::<V, E, T>(ctx.res.add(at * ctx.res_stride + c), m));
         }
         act(v, ctx.act)
     }

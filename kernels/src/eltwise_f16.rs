@@ -2,9 +2,12 @@
 //! channel copy (concat), channel shuffle and squeeze-excitation scaling.
 //!
 //! Pure data movement (copy, shuffle) moves halves without converting. Arithmetic
-//! kernels widen a block of up to [`BLK`] channels with the path's vector conversion,
-//! compute in f32 on the stack block and narrow once, so each output is rounded
-//! exactly once, bit-identically on every path.
+//! kernels compute in f32 and narrow once, so each output is rounded exactly once,
+//! bit-identically on every path: the residual add widens a block of up to [`BLK`]
+//! channels with the path's vector conversion into a stack block; the SE scale runs
+//! in registers on the SIMD paths (16 channels per zmm, 8 per ymm: widening load,
+//! `vmulps`, narrowing store, masked only in the channel tail), the block code on the
+//! portable one.
 
 // Kernel signatures mirror the f32 kernels: raw slices, views, strides, a range.
 #![allow(clippy::too_many_arguments)]
@@ -82,6 +85,26 @@ pub fn scale_channels_f16(
     ov.check(out.len(), "scale_f16 out");
     assert!(xv.n == 0 || scale.len() >= (xv.n - 1) * lds + c);
     let hw = xv.h * xv.w;
+    path.assert_supported();
+    #[cfg(target_arch = "x86_64")]
+    if path != HalfPath::Scalar {
+        for b in 0..xv.n {
+            for p in b * hw..(b + 1) * hw {
+                let (xp, op) = (&x[p * xv.stride..][..c], &mut out[p * ov.stride..][..c]);
+                let sp = &scale[b * lds..][..c];
+                // SAFETY: the three slices hold `c` halves each (sliced above); the
+                // path's features were asserted supported.
+                unsafe {
+                    if path == HalfPath::F16c {
+                        x86::scale_row_f16c(xp.as_ptr(), sp.as_ptr(), op.as_mut_ptr(), c)
+                    } else {
+                        x86::scale_row_avx512(xp.as_ptr(), sp.as_ptr(), op.as_mut_ptr(), c)
+                    }
+                }
+            }
+        }
+        return;
+    }
     let (mut xs, mut ss) = ([0f32; BLK], [0f32; BLK]);
     for b in 0..xv.n {
         let mut c0 = 0;
@@ -98,6 +121,66 @@ pub fn scale_channels_f16(
                 f32_to_f16(path, xs, &mut out[p * ov.stride + c0..][..l]);
             }
             c0 += l;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use crate::convert_f16::x86::{ld_h16, ld_h8, st_h16, st_h8, ROUND};
+    use half::f16;
+    use std::arch::x86_64::*;
+
+    /// `o[i] = f16(x[i] * s[i])` for `i < c`, 16 lanes per step.
+    ///
+    /// # Safety
+    /// `x`, `s` readable and `o` writable for `c` halves; AVX-512F/BW/VL available.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub unsafe fn scale_row_avx512(x: *const f16, s: *const f16, o: *mut f16, c: usize) {
+        let mut i = 0;
+        // SAFETY: lanes `i..i + 16` (then the `c - i` tail lanes) are inside all three
+        // ranges (caller).
+        unsafe {
+            while i + 16 <= c {
+                let xv = _mm512_cvtph_ps(_mm256_loadu_si256(x.add(i) as *const __m256i));
+                let sv = _mm512_cvtph_ps(_mm256_loadu_si256(s.add(i) as *const __m256i));
+                let h = _mm512_cvtps_ph::<ROUND>(_mm512_mul_ps(xv, sv));
+                _mm256_storeu_si256(o.add(i) as *mut __m256i, h);
+                i += 16;
+            }
+            if i < c {
+                let l = c - i;
+                st_h16(
+                    o.add(i),
+                    _mm512_mul_ps(ld_h16(x.add(i), l), ld_h16(s.add(i), l)),
+                    l,
+                );
+            }
+        }
+    }
+
+    /// `o[i] = f16(x[i] * s[i])` for `i < c`, 8 lanes per step.
+    ///
+    /// # Safety
+    /// `x`, `s` readable and `o` writable for `c` halves; AVX2/FMA/F16C available.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub unsafe fn scale_row_f16c(x: *const f16, s: *const f16, o: *mut f16, c: usize) {
+        let mut i = 0;
+        // SAFETY: as for `scale_row_avx512`.
+        unsafe {
+            while i + 8 <= c {
+                let v = _mm256_mul_ps(ld_h8(x.add(i), 8), ld_h8(s.add(i), 8));
+                st_h8(o.add(i), v, 8);
+                i += 8;
+            }
+            if i < c {
+                let l = c - i;
+                st_h8(
+                    o.add(i),
+                    _mm256_mul_ps(ld_h8(x.add(i), l), ld_h8(s.add(i), l)),
+                    l,
+                );
+            }
         }
     }
 }

@@ -22,6 +22,7 @@ pub mod channels;
 pub mod conv_igemm_f16;
 pub mod conv_igemm_f32;
 pub mod conv_ref;
+pub mod conv_stem_f16;
 pub mod conv_stem_f32;
 pub mod conv_winograd_f32;
 pub mod convert_f16;
