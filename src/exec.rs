@@ -1008,9 +1008,10 @@ unsafe fn run_step(
                         Kernel::Conv {
                             w: ConvW::F16(w), ..
                         } => conv2d_igemm_f16(w.path, x, x_v, w, &ep, o, ov, range, &mut ws.vals),
-                        Kernel::Depthwise { w: DwW::F16(w), .. } => {
-                            dwconv_f16(half, x, x_v, w, &ep, o, ov, range)
-                        }
+                        Kernel::Depthwise {
+                            w: DwW::F16(w, path),
+                            ..
+                        } => dwconv_f16(*path, x, x_v, w, &ep, o, ov, range),
                         Kernel::Stem { w, .. } => {
                             conv_stem_f16(half, x, x_v, w, &ep, o, ov, range, &mut ws.vals)
                         }

@@ -145,8 +145,8 @@ pub enum GemmW {
 pub enum DwW {
     /// f32.
     F32(DwWeights),
-    /// f16.
-    F16(DwWeightsF16),
+    /// f16, with the path the plan runs it on.
+    F16(DwWeightsF16, HalfPath),
 }
 
 /// Packed s8 weights of an int8 convolution (with the folded i32 bias).
@@ -637,6 +637,16 @@ fn build_plan_inner(
         HalfPath::Avx512Fp16 => HalfPath::Avx512,
         p => p,
     };
+    // Depthwise convs of at least 32 channels run natively in half where the CPU has
+    // AVX512-FP16 (32 lanes a zmm, 2-3x the f32-accumulating kernel's speed on
+    // MobileNetV3's layers; fewer channels fill half a register and gain nothing).
+    let dw_half = |c: usize| {
+        if half.isa() == Isa::Avx512 && c >= 32 && HalfPath::Avx512Fp16.is_supported() {
+            HalfPath::Avx512Fp16
+        } else {
+            half
+        }
+    };
     let qpath = QPath::best_for(opts.isa);
     let lut = LutPath::best_for(opts.isa);
     let mut steps = Vec::new();
@@ -741,7 +751,7 @@ fn build_plan_inner(
                     && c.groups == 1
                     && opts.batch * ih * iw >= 1024;
                 let kernel = if c.groups == ic && c.groups == c.oc && ic > 1 {
-                    let w = if f16 { DwW::F16(DwWeightsF16::from_oihw(&weight, ic, g1)) } else { DwW::F32(DwWeights::from_oihw(&weight, ic, g1)) };
+                    let w = if f16 { DwW::F16(DwWeightsF16::from_oihw(&weight, ic, g1), dw_half(ic)) } else { DwW::F32(DwWeights::from_oihw(&weight, ic, g1)) };
                     Kernel::Depthwise { w, bias, act }
                 } else if g1 == ConvGeom::square(1, 1, 0) && c.groups == 1 {
                     let w = if f16 { GemmW::F16(PackedBF16::from_out_in(&weight, c.oc, ic, gemm_half(half, ic, c.oc, pixels as usize))) } else { GemmW::F32(PackedB::from_out_in(&weight, c.oc, ic, opts.isa)) };

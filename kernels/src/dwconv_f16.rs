@@ -9,9 +9,17 @@
 //! sweeping row bands, 4-pixel register tiles over a branch-free interior)
 //! instantiated for half input, weights, residual and output: every load widens
 //! (`vcvtph2ps`), the single store narrows, the math is f32 as in the f32 kernel.
-//! `Avx512Fp16` runs the AVX-512 instantiation: a native-half kernel (`vfmadd231ph`,
-//! 32 channels per zmm, one pixel at a time) measured 2.0-2.5x slower than it on
-//! ShuffleNetV2's depthwise shapes (BENCHMARKS.md), and less accurate.
+//!
+//! `Avx512Fp16` runs the same kernel body on 32 half lanes with native half
+//! arithmetic ([`crate::simd::V512h`]: `vfmadd231ph` per tap, the epilogue in half;
+//! weights packed to a multiple of 32 channels, [`DW_CHANNEL_PAD_F16`]): the same
+//! channel blocks, row bands and 4-pixel tiles, no conversions, twice the lanes. On
+//! MobileNetV3's layers of 64-960 channels it takes 0.34-0.51x the f32 kernel's
+//! time (BENCHMARKS.md; an earlier native kernel that walked one pixel at a time
+//! was 2x slower than the f32-accumulating one). Each tap's FMA rounds to half, so
+//! its error grows with the taps (~10x the f32-accumulating paths' on random data;
+//! on the MobileNetV3 fixture 7.6e-3 against 7.2e-3 of the 1e-2 bound): plans pick
+//! it per layer (channels >= 32).
 
 // Kernel signatures mirror the f32 kernels: raw slices, views, strides, a range.
 #![allow(clippy::too_many_arguments)]
@@ -22,6 +30,10 @@ use crate::isa_f16::HalfPath;
 use crate::{ConvGeom, Nhwc};
 use half::f16;
 use std::ops::Range;
+
+/// Channel padding of the f16 weight packing: the native path's 32 half lanes (a
+/// multiple of the f32 kernel's [`DW_CHANNEL_PAD`]).
+pub const DW_CHANNEL_PAD_F16: usize = 2 * DW_CHANNEL_PAD;
 
 /// Depthwise weights packed as f16 `[tap][cpad]`, `cpad = c` rounded up to
 /// [`DW_CHANNEL_PAD`].
@@ -42,7 +54,7 @@ impl DwWeightsF16 {
     pub fn from_oihw(w: &[f32], c: usize, geom: ConvGeom) -> DwWeightsF16 {
         let taps = geom.kh * geom.kw;
         assert_eq!(w.len(), c * taps);
-        let cpad = c.div_ceil(DW_CHANNEL_PAD) * DW_CHANNEL_PAD;
+        let cpad = c.div_ceil(DW_CHANNEL_PAD_F16) * DW_CHANNEL_PAD_F16;
         let mut data = vec![f16::ZERO; taps * cpad];
         for ch in 0..c {
             for t in 0..taps {
@@ -88,11 +100,7 @@ pub fn dwconv_f16(
     assert!(out.len() >= (pixels.len() - 1) * out_view.stride + c);
     assert!(w.cpad >= c && w.data.len() == g.kh * g.kw * w.cpad);
     ep.check(pixels.len(), c);
-    let isa = match path {
-        HalfPath::Scalar => crate::Isa::Scalar,
-        HalfPath::F16c => crate::Isa::Avx2,
-        HalfPath::Avx512 | HalfPath::Avx512Fp16 | HalfPath::AmxBf16x3 => crate::Isa::Avx512,
-    };
+    assert!(w.cpad.is_multiple_of(DW_CHANNEL_PAD_F16));
     let ctx = Ctx {
         inp: input.as_ptr(),
         ih: in_view.h,
@@ -113,10 +121,28 @@ pub fn dwconv_f16(
         out: out.as_mut_ptr(),
         os: out_view.stride,
     };
+    #[cfg(target_arch = "x86_64")]
+    if path == HalfPath::Avx512Fp16 {
+        // SAFETY: as below; 32-lane weight loads stay inside the packing (`cpad` is a
+        // multiple of 32); AVX512-FP16 was asserted supported.
+        unsafe { native(&ctx, pixels) };
+        return;
+    }
     // SAFETY: the asserts above (input view, output extent, weights, and
     // `ep.check` for bias and residual) bound every access the kernel makes; the
-    // path (so `isa`) was asserted supported.
-    unsafe { dw_entry(isa, &ctx, pixels) };
+    // path (so its ISA) was asserted supported.
+    unsafe { dw_entry(path.isa(), &ctx, pixels) };
+}
+
+/// The depthwise kernel body on 32 half lanes with native half arithmetic.
+///
+/// # Safety
+/// As [`dw_entry`], and the CPU has AVX512-FP16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512dq,avx512vl,avx2,fma,f16c")]
+unsafe fn native(ctx: &Ctx<f16, f16>, pixels: Range<usize>) {
+    // SAFETY: forwarded contract.
+    unsafe { crate::dwconv_f32::run::<crate::simd::V512h, f16, f16, 4>(ctx, pixels) }
 }
 
 #[cfg(test)]
@@ -197,7 +223,15 @@ mod tests {
                         };
                         dwconv_f16(path, &x, iv, &dw, &ep_hi, hi, ov, mid..total);
                         let e = rel_err_f16(&got, &want);
-                        assert!(e <= 2e-3, "h{h} w{w} c{c} k{k} s{s} {path}: {e}");
+                        // The native path rounds every tap's FMA (and the epilogue's
+                        // steps) to half: measured up to 1.8e-3 (3x3) and 2.7e-3 (5x5,
+                        // 7x7) here, against 1.6e-4 for the f32-accumulating paths.
+                        let bound = if path == HalfPath::Avx512Fp16 {
+                            4e-3
+                        } else {
+                            5e-4
+                        };
+                        assert!(e <= bound, "h{h} w{w} c{c} k{k} s{s} {path}: {e}");
                         match worst.iter_mut().find(|w| w.0 == path && w.1 == k) {
                             Some(w) => w.2 = w.2.max(e),
                             None => worst.push((path, k, e)),

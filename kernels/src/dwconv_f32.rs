@@ -205,7 +205,7 @@ const BAND_BYTES: usize = 256 * 1024;
 /// bounds what the block passes re-read to an L2-sized slab of input, so a large
 /// layer (128 x 128 x 64 is 4 MB) is not streamed from memory once per block.
 #[inline(always)]
-unsafe fn run<V: Vf, E: TileElem, W: TileElem, const P: usize>(
+pub(crate) unsafe fn run<V: Vf, E: TileElem, W: TileElem, const P: usize>(
     ctx: &Ctx<E, W>,
     pixels: Range<usize>,
 ) {

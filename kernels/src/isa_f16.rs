@@ -3,7 +3,8 @@
 //! f16 tensors are stored as IEEE half everywhere; what differs is where the math
 //! happens. With AVX512-FP16 the GEMM accumulates natively in half (`vfmadd231ph`,
 //! 32 lanes per zmm) in bounded chunks (too inexact for the MobileNetV3 bound, so
-//! plans do not use it); with AMX-BF16 the GEMMs and implicit-GEMM convolutions split
+//! plans do not use it there) and the depthwise convolution runs natively in half
+//! (plans use it for layers of 32 channels or more); with AMX-BF16 the GEMMs and implicit-GEMM convolutions split
 //! each half exactly into bf16 `hi + lo` and run `hi*hi + hi*lo + lo*hi` on the tile
 //! unit with f32 accumulation (`AmxBf16x3`, what plans use there); everywhere else a
 //! kernel widens to f32 in registers (`vcvtph2ps`), computes in f32 and narrows once

@@ -558,6 +558,160 @@ mod x86 {
     }
 }
 
+/// AVX512-FP16: 32 IEEE-half lanes, for kernels whose arithmetic may be native half
+/// (the f16 depthwise convolution, [`crate::dwconv_f16`]). The `Vf` operations work on
+/// half lanes and round each result to half; f32 loads and stores convert (32 f32 to
+/// or from the 32 lanes), half loads and stores move the lanes as they are. Only for
+/// code compiled with `avx512fp16,avx512f,avx512bw,avx512vl` (on a CPU with them).
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+pub(crate) struct V512h(pub(crate) std::arch::x86_64::__m512h);
+
+#[cfg(target_arch = "x86_64")]
+mod fp16 {
+    use super::{V512h, Vf};
+    use half::f16;
+    use std::arch::x86_64::*;
+
+    /// Narrows 16 f32 lanes to 16 halves (nearest-even).
+    #[inline(always)]
+    unsafe fn narrow(v: __m512) -> __m256i {
+        _mm512_cvtps_ph::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(v)
+    }
+
+    #[inline(always)]
+    unsafe fn join(lo: __m256i, hi: __m256i) -> V512h {
+        V512h(_mm512_castsi512_ph(_mm512_inserti64x4::<1>(
+            _mm512_castsi256_si512(lo),
+            hi,
+        )))
+    }
+
+    /// The 32 lanes widened: `(lanes 0..16, lanes 16..32)`.
+    #[inline(always)]
+    unsafe fn widen(v: V512h) -> (__m512, __m512) {
+        let bits = _mm512_castph_si512(v.0);
+        (
+            _mm512_cvtph_ps(_mm512_castsi512_si256(bits)),
+            _mm512_cvtph_ps(_mm512_extracti64x4_epi64::<1>(bits)),
+        )
+    }
+
+    impl Vf for V512h {
+        const W: usize = 32;
+        type M = __mmask32;
+        #[inline(always)]
+        unsafe fn zero() -> Self {
+            V512h(_mm512_setzero_ph())
+        }
+        #[inline(always)]
+        unsafe fn splat(v: f32) -> Self {
+            V512h(_mm512_castsi512_ph(_mm512_set1_epi16(
+                f16::from_f32(v).to_bits() as i16,
+            )))
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> Self {
+            join(
+                narrow(_mm512_loadu_ps(p)),
+                narrow(_mm512_loadu_ps(p.add(16))),
+            )
+        }
+        #[inline(always)]
+        unsafe fn store(self, p: *mut f32) {
+            let (lo, hi) = widen(self);
+            _mm512_storeu_ps(p, lo);
+            _mm512_storeu_ps(p.add(16), hi);
+        }
+        #[inline(always)]
+        unsafe fn mask(n: usize) -> __mmask32 {
+            ((1u64 << n) - 1) as __mmask32
+        }
+        #[inline(always)]
+        unsafe fn load_m(p: *const f32, m: __mmask32) -> Self {
+            let lo = _mm512_maskz_loadu_ps(m as __mmask16, p);
+            let hi = _mm512_maskz_loadu_ps((m >> 16) as __mmask16, p.add(16));
+            join(narrow(lo), narrow(hi))
+        }
+        #[inline(always)]
+        unsafe fn store_m(self, p: *mut f32, m: __mmask32) {
+            let (lo, hi) = widen(self);
+            _mm512_mask_storeu_ps(p, m as __mmask16, lo);
+            _mm512_mask_storeu_ps(p.add(16), (m >> 16) as __mmask16, hi);
+        }
+        #[inline(always)]
+        unsafe fn load_h(p: *const f16) -> Self {
+            V512h(_mm512_castsi512_ph(_mm512_loadu_si512(p.cast())))
+        }
+        #[inline(always)]
+        unsafe fn load_hm(p: *const f16, m: __mmask32) -> Self {
+            V512h(_mm512_castsi512_ph(_mm512_maskz_loadu_epi16(m, p.cast())))
+        }
+        #[inline(always)]
+        unsafe fn store_h(self, p: *mut f16) {
+            _mm512_storeu_si512(p.cast(), _mm512_castph_si512(self.0))
+        }
+        #[inline(always)]
+        unsafe fn store_hm(self, p: *mut f16, m: __mmask32) {
+            _mm512_mask_storeu_epi16(p.cast(), m, _mm512_castph_si512(self.0))
+        }
+        #[inline(always)]
+        unsafe fn add(self, o: Self) -> Self {
+            V512h(_mm512_add_ph(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn mul(self, o: Self) -> Self {
+            V512h(_mm512_mul_ph(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn div(self, o: Self) -> Self {
+            V512h(_mm512_div_ph(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn max(self, o: Self) -> Self {
+            V512h(_mm512_max_ph(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn min(self, o: Self) -> Self {
+            V512h(_mm512_min_ph(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn fma(self, b: Self, c: Self) -> Self {
+            V512h(_mm512_fmadd_ph(self.0, b.0, c.0))
+        }
+        #[inline(always)]
+        unsafe fn pool_max(self, acc: Self) -> Self {
+            let nan = _mm512_cmp_ph_mask::<_CMP_UNORD_Q>(self.0, self.0);
+            V512h(_mm512_mask_blend_ph(
+                nan,
+                _mm512_max_ph(self.0, acc.0),
+                self.0,
+            ))
+        }
+        #[inline(always)]
+        unsafe fn hsum(self) -> f32 {
+            let (lo, hi) = widen(self);
+            _mm512_reduce_add_ps(_mm512_add_ps(lo, hi))
+        }
+        #[inline(always)]
+        unsafe fn zip(self, b: Self) -> (Self, Self) {
+            let (a, b) = (_mm512_castph_si512(self.0), _mm512_castph_si512(b.0));
+            let lo = _mm512_set_epi16(
+                47, 15, 46, 14, 45, 13, 44, 12, 43, 11, 42, 10, 41, 9, 40, 8, 39, 7, 38, 6, 37, 5,
+                36, 4, 35, 3, 34, 2, 33, 1, 32, 0,
+            );
+            let hi = _mm512_set_epi16(
+                63, 31, 62, 30, 61, 29, 60, 28, 59, 27, 58, 26, 57, 25, 56, 24, 55, 23, 54, 22, 53,
+                21, 52, 20, 51, 19, 50, 18, 49, 17, 48, 16,
+            );
+            (
+                V512h(_mm512_castsi512_ph(_mm512_permutex2var_epi16(a, lo, b))),
+                V512h(_mm512_castsi512_ph(_mm512_permutex2var_epi16(a, hi, b))),
+            )
+        }
+    }
+}
+
 /// Defines `unsafe fn $name(isa: Isa, args...)` that runs `$callee::<V, P>(args...)`
 /// on the path `isa` names: for AVX-512 and AVX2 inside a `#[target_feature]` function,
 /// so that the `#[inline(always)]` generic kernel body and the intrinsics it calls
@@ -618,7 +772,7 @@ mod tests {
                 // SAFETY: `src` holds `W >= n` halves; the mask covers lanes `..n`.
                 unsafe {
                     let m = V::mask(n);
-                    let mut got = [7.0f32; 16];
+                    let mut got = [7.0f32; 32];
                     V::load_hm(src.as_ptr(), m).store(got.as_mut_ptr());
                     for (i, &g) in got[..V::W].iter().enumerate() {
                         let want = if i < n { i as f32 + 0.5 } else { 0.0 };
@@ -648,6 +802,10 @@ mod tests {
             unsafe fn avx512() {
                 check::<V512>()
             }
+            #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512vl")]
+            unsafe fn avx512fp16() {
+                check::<V512h>()
+            }
             // SAFETY: each runs only when the CPU has its features.
             unsafe {
                 if crate::Isa::Avx2.is_supported() {
@@ -656,7 +814,95 @@ mod tests {
                 if crate::Isa::Avx512.is_supported() {
                     avx512();
                 }
+                if crate::isa_f16::has_avx512_fp16() {
+                    avx512fp16();
+                }
             }
         }
+    }
+
+    /// `V512h`'s arithmetic is IEEE half arithmetic lane by lane (each result the
+    /// correctly rounded half of the exact one, which f32 computes exactly for
+    /// add / mul / fma of halves up to one more rounding, checked against f64), and its
+    /// f32 loads, stores and masks convert exactly the lanes they name.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn half_lanes_are_half_arithmetic() {
+        if !crate::isa_f16::has_avx512_fp16() {
+            return;
+        }
+        #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512vl")]
+        unsafe fn run() {
+            let h = |i: usize, s: f32| f16::from_f32(((i * 37 % 23) as f32 - 11.0) * s);
+            let a: Vec<f16> = (0..32).map(|i| h(i, 0.37)).collect();
+            let b: Vec<f16> = (0..32).map(|i| h(i + 5, 1.9)).collect();
+            let c: Vec<f16> = (0..32).map(|i| h(i + 9, 0.011)).collect();
+            let r = |x: f64| f16::from_f64(x);
+            let mut out = [f16::ZERO; 32];
+            // SAFETY: every buffer holds 32 lanes; the CPU has the features (checked).
+            unsafe {
+                let (va, vb, vc) = (
+                    V512h::load_h(a.as_ptr()),
+                    V512h::load_h(b.as_ptr()),
+                    V512h::load_h(c.as_ptr()),
+                );
+                let ops: [(&str, V512h, &dyn Fn(usize) -> f16); 5] = [
+                    ("add", va.add(vb), &|i| r(a[i].to_f64() + b[i].to_f64())),
+                    ("mul", va.mul(vb), &|i| r(a[i].to_f64() * b[i].to_f64())),
+                    ("fma", va.fma(vb, vc), &|i| {
+                        r(a[i].to_f64() * b[i].to_f64() + c[i].to_f64())
+                    }),
+                    ("max", va.max(vb), &|i| a[i].max(b[i])),
+                    ("min", va.min(vb), &|i| a[i].min(b[i])),
+                ];
+                for (name, v, want) in ops {
+                    v.store_h(out.as_mut_ptr());
+                    for (i, o) in out.iter().enumerate() {
+                        assert_eq!(o.to_bits(), want(i).to_bits(), "{name} lane {i}");
+                    }
+                }
+                let sum: f32 = a.iter().map(|x| x.to_f32()).sum();
+                assert!((va.hsum() - sum).abs() <= 1e-4 * sum.abs().max(1.0));
+                let (lo, hi) = va.zip(vb);
+                lo.store_h(out.as_mut_ptr());
+                assert_eq!(
+                    (out[0], out[1], out[30], out[31]),
+                    (a[0], b[0], a[15], b[15])
+                );
+                hi.store_h(out.as_mut_ptr());
+                assert_eq!((out[0], out[1], out[31]), (a[16], b[16], b[31]));
+                // f32 loads and stores convert, masked ones only the first `n` lanes.
+                let f: Vec<f32> = a.iter().map(|x| x.to_f32()).collect();
+                for n in [0usize, 1, 15, 16, 17, 31] {
+                    let m = V512h::mask(n);
+                    let mut got = [9.0f32; 33];
+                    V512h::load_m(f.as_ptr(), m).store(got.as_mut_ptr());
+                    for (i, &g) in got[..32].iter().enumerate() {
+                        assert_eq!(g, if i < n { f[i] } else { 0.0 }, "load_m {n} lane {i}");
+                    }
+                    let mut dst = [9.0f32; 33];
+                    V512h::load(f.as_ptr()).store_m(dst.as_mut_ptr(), m);
+                    for (i, &d) in dst.iter().enumerate() {
+                        assert_eq!(d, if i < n { f[i] } else { 9.0 }, "store_m {n} lane {i}");
+                    }
+                }
+                V512h::splat(0.1).store_h(out.as_mut_ptr());
+                assert!(out.iter().all(|&o| o == f16::from_f32(0.1)));
+                let nan = V512h::splat(f32::NAN);
+                nan.pool_max(va).store_h(out.as_mut_ptr());
+                assert!(out.iter().all(|o| o.is_nan()), "pool_max keeps a new NaN");
+                va.pool_max(nan).store_h(out.as_mut_ptr());
+                assert!(
+                    out.iter().all(|o| o.is_nan()),
+                    "pool_max keeps a NaN maximum"
+                );
+                va.pool_max(vb).store_h(out.as_mut_ptr());
+                for (i, o) in out.iter().enumerate() {
+                    assert_eq!(*o, a[i].max(b[i]), "pool_max lane {i}");
+                }
+            }
+        }
+        // SAFETY: the CPU has AVX512-FP16 (checked above).
+        unsafe { run() }
     }
 }
