@@ -654,6 +654,9 @@ fn build_plan_inner(
         let out = region(n.output);
         let ins: Vec<Region> = n.inputs.iter().map(|&t| region(t)).collect();
         let pixels = out.view.pixels() as u64;
+        // Output rows per image: what an f16 GEMM's path depends on, so that a
+        // batch's plan computes each image exactly as a one-image plan does.
+        let image_pixels = out.view.h * out.view.w;
         if let Some((low, qm)) =
             q.filter(|_| out.elem == Elem::U8 || n.inputs.iter().any(|&t| elem(t) == Elem::U8))
         {
@@ -754,7 +757,7 @@ fn build_plan_inner(
                     let w = if f16 { DwW::F16(DwWeightsF16::from_oihw(&weight, ic, g1), dw_half(ic)) } else { DwW::F32(DwWeights::from_oihw(&weight, ic, g1)) };
                     Kernel::Depthwise { w, bias, act }
                 } else if g1 == ConvGeom::square(1, 1, 0) && c.groups == 1 {
-                    let w = if f16 { GemmW::F16(PackedBF16::from_out_in(&weight, c.oc, ic, gemm_half(half, ic, c.oc, pixels as usize))) } else { GemmW::F32(PackedB::from_out_in(&weight, c.oc, ic, opts.isa)) };
+                    let w = if f16 { GemmW::F16(PackedBF16::from_out_in(&weight, c.oc, ic, gemm_half(half, ic, c.oc, image_pixels))) } else { GemmW::F32(PackedB::from_out_in(&weight, c.oc, ic, opts.isa)) };
                     Kernel::Pointwise { w, bias, act }
                 } else if let Some(v) = winograd_variant_for(ic, c.oc, ih, iw).filter(|_| wino) {
                     // f16: the same variant, transformed weights stored in half and
@@ -772,7 +775,7 @@ fn build_plan_inner(
                     Kernel::Stem { w: StemWeights::from_oihw(&weight, c.oc, ic, g1), bias, act }
                 } else {
                     let w = if f16 {
-                        let hp = gemm_half(half, ic / c.groups * g1.kh * g1.kw, c.oc / c.groups, pixels as usize);
+                        let hp = gemm_half(half, ic / c.groups * g1.kh * g1.kw, c.oc / c.groups, image_pixels);
                         ConvW::F16(ConvWeightsF16::from_oihw(&weight, c.oc, ic, c.groups, g1, hp))
                     } else {
                         ConvW::F32(ConvWeights::from_oihw(&weight, c.oc, ic, c.groups, g1, opts.isa))
@@ -784,7 +787,7 @@ fn build_plan_inner(
             Op::Linear { weight, bias } => {
                 let k = g.channels(n.inputs[0]);
                 let w = match opts.precision {
-                    Precision::F16 => GemmW::F16(PackedBF16::from_out_in(weight, out.view.c, k, gemm_half(half, k, out.view.c, pixels as usize))),
+                    Precision::F16 => GemmW::F16(PackedBF16::from_out_in(weight, out.view.c, k, gemm_half(half, k, out.view.c, image_pixels))),
                     _ => GemmW::F32(PackedB::from_out_in(weight, out.view.c, k, opts.isa)),
                 };
                 let kernel = Kernel::Pointwise {
@@ -908,7 +911,7 @@ fn sum_over_input_channels(w: &[f32], oc: usize, ic: usize, taps: usize) -> Vec<
 }
 
 /// The f16 path of a GEMM or dense conv with reduction length `k`, `n` output
-/// channels and `m` output rows (pixels) in a plan on `half`: on AMX, a GEMM with
+/// channels and `m` output rows (pixels) per image in a plan on `half`: on AMX, a GEMM with
 /// K, N or M below [`AMX_MIN`] stays on the AVX-512 kernels.
 fn gemm_half(half: HalfPath, k: usize, n: usize, m: usize) -> HalfPath {
     if half == HalfPath::AmxBf16x3 && (k < AMX_MIN || n < AMX_MIN || m < AMX_MIN) {

@@ -141,24 +141,28 @@ pub(crate) mod x86 {
     use half::f16;
     use std::arch::x86_64::*;
 
-    /// The activation on 16 f32 lanes, the same operation order as [`Activation::apply`].
+    /// The activation `A` (0 none, 1 ReLU, 2 hardswish, 3 hardsigmoid) on 16 f32
+    /// lanes, in [`Activation::apply`]'s order except that it multiplies by 1/6 where
+    /// `apply` divides by 6 (as the f32 kernels do: at most an ulp apart in f32, before
+    /// the rounding to half; a `vdivps` per vector cost as much as the rest of the
+    /// epilogue).
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     #[inline]
-    pub fn act16(v: __m512, act: Activation) -> __m512 {
+    fn act16<const A: u8>(v: __m512) -> __m512 {
         let zero = _mm512_setzero_ps();
         let three = _mm512_set1_ps(3.0);
         let six = _mm512_set1_ps(6.0);
-        match act {
-            Activation::None => v,
-            Activation::Relu => _mm512_max_ps(v, zero),
-            Activation::Hardswish => {
+        match A {
+            1 => _mm512_max_ps(v, zero),
+            2 => {
                 let t = _mm512_min_ps(_mm512_max_ps(_mm512_add_ps(v, three), zero), six);
                 _mm512_div_ps(_mm512_mul_ps(v, t), six)
             }
-            Activation::Hardsigmoid => {
+            3 => {
                 let t = _mm512_min_ps(_mm512_max_ps(_mm512_add_ps(v, three), zero), six);
                 _mm512_div_ps(t, six)
             }
+            _ => v,
         }
     }
 
@@ -196,11 +200,50 @@ pub(crate) mod x86 {
         act: Activation,
         dst: *mut f16,
     ) {
+        // SAFETY: forwarded caller contract.
+        unsafe {
+            match act {
+                Activation::None => row16::<0>(acc, cols, bias, res, dst),
+                Activation::Relu => row16::<1>(acc, cols, bias, res, dst),
+                Activation::Hardswish => row16::<2>(acc, cols, bias, res, dst),
+                Activation::Hardsigmoid => row16::<3>(acc, cols, bias, res, dst),
+            }
+        }
+    }
+
+    /// [`store_row_avx512`] for activation `A` ([`act16`]): whole vectors with plain
+    /// loads and stores, the tail masked.
+    ///
+    /// # Safety
+    /// As [`store_row_avx512`].
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    #[inline]
+    unsafe fn row16<const A: u8>(
+        acc: *const f32,
+        cols: usize,
+        bias: Option<*const f32>,
+        res: Option<*const f16>,
+        dst: *mut f16,
+    ) {
         let mut j = 0;
-        while j < cols {
-            let l = (cols - j).min(16);
-            // SAFETY: lanes `j..j + l` lie inside every range (caller contract).
-            unsafe {
+        // SAFETY: lanes `j..j + 16` (then the `cols - j` tail lanes) lie inside every
+        // range (caller contract).
+        unsafe {
+            while j + 16 <= cols {
+                let mut v = _mm512_loadu_ps(acc.add(j));
+                if let Some(b) = bias {
+                    v = _mm512_add_ps(v, _mm512_loadu_ps(b.add(j)));
+                }
+                if let Some(r) = res {
+                    let h = _mm256_loadu_si256(r.add(j) as *const __m256i);
+                    v = _mm512_add_ps(v, _mm512_cvtph_ps(h));
+                }
+                let h = _mm512_cvtps_ph::<ROUND>(act16::<A>(v));
+                _mm256_storeu_si256(dst.add(j) as *mut __m256i, h);
+                j += 16;
+            }
+            if j < cols {
+                let l = cols - j;
                 let mut v = ld_f16(acc.add(j), l);
                 if let Some(b) = bias {
                     v = _mm512_add_ps(v, ld_f16(b.add(j), l));
@@ -208,9 +251,8 @@ pub(crate) mod x86 {
                 if let Some(r) = res {
                     v = _mm512_add_ps(v, ld_h16(r.add(j), l));
                 }
-                st_h16(dst.add(j), act16(v, act), l);
+                st_h16(dst.add(j), act16::<A>(v), l);
             }
-            j += l;
         }
     }
 
