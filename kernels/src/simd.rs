@@ -846,7 +846,8 @@ mod tests {
                     V512h::load_h(b.as_ptr()),
                     V512h::load_h(c.as_ptr()),
                 );
-                let ops: [(&str, V512h, &dyn Fn(usize) -> f16); 5] = [
+                type Want<'a> = &'a dyn Fn(usize) -> f16;
+                let ops: [(&str, V512h, Want); 5] = [
                     ("add", va.add(vb), &|i| r(a[i].to_f64() + b[i].to_f64())),
                     ("mul", va.mul(vb), &|i| r(a[i].to_f64() * b[i].to_f64())),
                     ("fma", va.fma(vb, vc), &|i| {
