@@ -11,7 +11,7 @@
 //! (`vcvtph2ps`), the single store narrows, the math is f32 as in the f32 kernel.
 //!
 //! `Avx512Fp16` runs the same kernel body on 32 half lanes with native half
-//! arithmetic ([`crate::simd::V512h`]: `vfmadd231ph` per tap, the epilogue in half;
+//! arithmetic (`simd::V512h`: `vfmadd231ph` per tap, the epilogue in half;
 //! weights packed to a multiple of 32 channels, [`DW_CHANNEL_PAD_F16`]): the same
 //! channel blocks, row bands and 4-pixel tiles, no conversions, twice the lanes. On
 //! MobileNetV3's layers of 64-960 channels it takes 0.34-0.51x the f32 kernel's
