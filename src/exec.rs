@@ -13,7 +13,9 @@ use crate::plan::{ConvW, DwW, Elem, GemmW, Kernel, Plan, QConvW, Region, Step};
 use crate::quant::qplan::{dequantize, quantize};
 use crate::spin::SpinPool;
 use edgelpr_kernels::channels::interleave2;
-use edgelpr_kernels::conv_igemm_f16::{conv2d_igemm_f16, conv2d_igemm_f16_scratch_len};
+use edgelpr_kernels::conv_igemm_f16::{
+    conv2d_igemm_f16_col_align, conv2d_igemm_f16_cols, conv2d_igemm_f16_scratch_len,
+};
 use edgelpr_kernels::conv_igemm_f32::{conv2d_igemm_f32_panels, conv2d_igemm_f32_scratch_len};
 use edgelpr_kernels::conv_stem_f16::{conv_stem_f16, conv_stem_f16_scratch_len};
 use edgelpr_kernels::conv_stem_f32::conv_stem_f32;
@@ -32,7 +34,7 @@ use edgelpr_kernels::eltwise_f32::{
 };
 use edgelpr_kernels::epilogue_f16::EpilogueF16;
 use edgelpr_kernels::expand_dw_f32::expand_dwconv_f32;
-use edgelpr_kernels::gemm_f16::{gemm_f16, gemm_f16_scratch_len};
+use edgelpr_kernels::gemm_f16::{gemm_f16, gemm_f16_scratch_len, PackedBF16};
 use edgelpr_kernels::gemm_f32::{gemm_f32_panels, tile_rows};
 use edgelpr_kernels::isa_f16::HalfPath;
 use edgelpr_kernels::pool_f16::{global_avgpool_f16, maxpool_f16_rows};
@@ -507,6 +509,19 @@ fn step_tasks(s: &Step, isa: Isa, threads: usize) -> Vec<Task> {
                 p.map_or(1, |p| p.nr),
             );
             gemm_tasks(ov.pixels(), k, panels, nr, tile_rows(isa, nr), threads)
+        }
+        Kernel::Conv {
+            w: ConvW::F16(w), ..
+        } if w.groups == 1 => {
+            let align = conv2d_igemm_f16_col_align(w);
+            let k = w.packed.first().map_or(0, |p| p.k);
+            // Pixel ranges in whole 32-row AMX blocks, or the f32 tiles' row count.
+            let mr = if w.path == HalfPath::AmxBf16x3 {
+                32
+            } else {
+                PackedBF16::mr_for(w.path)
+            };
+            gemm_tasks(ov.pixels(), k, w.ocg.div_ceil(align), align, mr, threads)
         }
         Kernel::Pointwise {
             w: GemmW::F32(w), ..
@@ -1016,8 +1031,56 @@ unsafe fn run_step(
                 expand_dwconv_f32(isa, x, x_v, w, &pw_ep, &ep, o, ov, r, scr);
             });
         }
-        Kernel::Conv { bias, act, .. }
-        | Kernel::Pointwise { bias, act, .. }
+        Kernel::Conv {
+            w: ConvW::F16(w),
+            bias,
+            act,
+        } => {
+            // Tasks may split the output channels of the same pixels (see step_tasks),
+            // so each writes through a raw pointer to its own channels.
+            let (x, x_v) = (input16(0), iv(0));
+            let residual = step.inputs.get(1).copied();
+            let align = conv2d_igemm_f16_col_align(w);
+            run_tasks(par, tasks, |(px, pn), ws| {
+                if px.is_empty() {
+                    return;
+                }
+                let npix = px.len();
+                let (o, o_len) = arena.pixels_raw::<f16>(out, px.start, npix);
+                // SAFETY: the residual is a sub-span of an input span, only read.
+                let res = unsafe { arena.pixels::<f16>(residual, px.start, npix) };
+                let ep = EpilogueF16 {
+                    bias: bias.as_deref(),
+                    act: *act,
+                    residual: res,
+                };
+                // Pixel-only tasks (no channel split) carry an empty panel range.
+                let cols = if pn.is_empty() {
+                    0..w.ocg
+                } else {
+                    pn.start * align..pn.end * align
+                };
+                // SAFETY: tasks cover disjoint (pixel range, channel block) pairs, so
+                // this task alone touches channels `cols` of its pixels in `o`, which
+                // holds `o_len` halves of the output span.
+                unsafe {
+                    conv2d_igemm_f16_cols(
+                        w.path,
+                        x,
+                        x_v,
+                        w,
+                        &ep,
+                        o,
+                        o_len,
+                        ov,
+                        px.clone(),
+                        cols,
+                        &mut ws.vals,
+                    )
+                };
+            });
+        }
+        Kernel::Pointwise { bias, act, .. }
         | Kernel::Depthwise { bias, act, .. }
         | Kernel::Stem { bias, act, .. } => {
             let residual = step.inputs.get(1).copied();
@@ -1045,9 +1108,6 @@ unsafe fn run_step(
                     };
                     let x = input16(0);
                     match &step.kernel {
-                        Kernel::Conv {
-                            w: ConvW::F16(w), ..
-                        } => conv2d_igemm_f16(w.path, x, x_v, w, &ep, o, ov, range, &mut ws.vals),
                         Kernel::Depthwise {
                             w: DwW::F16(w, path),
                             ..

@@ -810,7 +810,12 @@ fn build_plan_inner(
                     Kernel::Stem { w: StemWeights::from_oihw(&weight, c.oc, ic, g1), bias, act }
                 } else {
                     let w = if f16 {
-                        let hp = gemm_half(half, ic / c.groups * g1.kh * g1.kw, c.oc / c.groups, image_pixels);
+                        let icg = ic / c.groups;
+                        let hp = if icg < AMX_MIN_IC {
+                            gemm_half(half, 0, 0, 0)
+                        } else {
+                            gemm_half(half, icg * g1.kh * g1.kw, c.oc / c.groups, image_pixels)
+                        };
                         ConvW::F16(ConvWeightsF16::from_oihw(&weight, c.oc, ic, c.groups, g1, hp))
                     } else {
                         ConvW::F32(ConvWeights::from_oihw(&weight, c.oc, ic, c.groups, g1, opts.isa))
@@ -1050,3 +1055,9 @@ fn gemm_half(half: HalfPath, k: usize, n: usize, m: usize) -> HalfPath {
 /// row at batch 1) the 32-row tile is mostly padding and AMX's f32-sized hi/lo
 /// weights double the bytes streamed (1 x 960 x 1280: 2.8x).
 const AMX_MIN: usize = 32;
+
+/// Fewest input channels (per group) of a dense convolution that f16 plans run on AMX:
+/// with fewer, each A row is gathered in runs of a handful of halves and split into
+/// bf16 hi/lo run by run, which costs more than the tile products save (ResNet18's
+/// 7x7 stem over 3 channels, 2 threads: AMX 2.32 ms, the AVX-512 f16 kernel ~1.2 ms).
+const AMX_MIN_IC: usize = 16;

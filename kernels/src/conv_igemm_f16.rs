@@ -106,7 +106,71 @@ pub fn conv2d_igemm_f16(
     pixels: Range<usize>,
     scratch: &mut [f32],
 ) {
+    // SAFETY: `out` is a unique borrow of `out.len()` halves; all its columns are
+    // computed.
+    unsafe {
+        conv2d_igemm_f16_cols(
+            path,
+            input,
+            in_view,
+            w,
+            ep,
+            out.as_mut_ptr(),
+            out.len(),
+            out_view,
+            pixels,
+            0..w.ocg,
+            scratch,
+        )
+    }
+}
+
+/// The column blocks [`conv2d_igemm_f16_cols`] can split a layer's output channels
+/// into: its channel ranges start at multiples of this (per group). 16 on the AMX
+/// path, the panel width on the f32-compute paths; the whole group on the native-FP16
+/// GEMM path, which computes every column of a row block at once.
+pub fn conv2d_igemm_f16_col_align(w: &ConvWeightsF16) -> usize {
+    match w.path {
+        HalfPath::AmxBf16x3 => 16,
+        p if family_for(p).is_some() => w.packed.first().map_or(w.ocg, |b| b.nr),
+        _ => w.ocg.max(1),
+    }
+}
+
+/// [`conv2d_igemm_f16`] for output channels `cols` of every group only (start a
+/// multiple of [`conv2d_igemm_f16_col_align`]; clipped to the group's channels),
+/// through a raw output pointer, so that threads can compute disjoint channel blocks
+/// of the same pixels, each with its own scratch.
+///
+/// # Safety
+/// `out` is valid for reads and writes of `out_len` halves; while this runs, no other
+/// code accesses channels `cols` (of each group) of the range's pixels in it.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn conv2d_igemm_f16_cols(
+    path: HalfPath,
+    input: &[f16],
+    in_view: Nhwc,
+    w: &ConvWeightsF16,
+    ep: &EpilogueF16,
+    out: *mut f16,
+    out_len: usize,
+    out_view: Nhwc,
+    pixels: Range<usize>,
+    cols: Range<usize>,
+    scratch: &mut [f32],
+) {
     let g = w.geom;
+    let align = conv2d_igemm_f16_col_align(w);
+    let cols = cols.start..cols.end.min(w.ocg);
+    assert!(
+        cols.start.is_multiple_of(align),
+        "conv_f16: column block start {} not a multiple of {align}",
+        cols.start
+    );
+    if cols.is_empty() {
+        return;
+    }
+    let whole = cols == (0..w.ocg);
     let (oh, ow) = g
         .output_size(in_view.h, in_view.w)
         .expect("conv window fits");
@@ -125,10 +189,10 @@ pub fn conv2d_igemm_f16(
         return;
     }
     assert!(
-        out.len() >= (npix - 1) * out_view.stride + out_view.c,
+        out_len >= (npix - 1) * out_view.stride + out_view.c,
         "conv_f16 output too short"
     );
-    let out_all = tile_out_f16(ep, npix, w.oc(), out.as_mut_ptr(), out_view.stride);
+    let out_all = tile_out_f16(ep, npix, w.oc(), out, out_view.stride);
     let icg = w.icg;
     let taps = g.kh * g.kw;
     let kk = taps * icg;
@@ -187,7 +251,8 @@ pub fn conv2d_igemm_f16(
             // SAFETY: the path is supported; `gather` hands each row's `K` values
             // once, in runs of input values or `icg` zeros; output and epilogue were
             // checked for `npix` pixels of `oc` channels and this group's channels end
-            // at `(gi + 1) * ocg <= oc`.
+            // at `(gi + 1) * ocg <= oc`; only its `cols` channels are written, which
+            // nothing else touches (caller).
             unsafe {
                 crate::gemm_f16_amx::gemm_amx(
                     npix,
@@ -195,6 +260,7 @@ pub fn conv2d_igemm_f16(
                     &rows,
                     icg,
                     gi * w.ocg,
+                    cols.clone(),
                     ep,
                     out_all.c,
                     out_view.stride,
@@ -208,6 +274,7 @@ pub fn conv2d_igemm_f16(
     let (halves, widened) = scratch.split_at_mut(tile.div_ceil(2));
     let a16 = &mut bytemuck::cast_slice_mut::<f32, f16>(halves)[..tile];
     let Some(family) = family_for(path) else {
+        assert!(whole, "conv_f16: the native path computes whole rows");
         #[cfg(target_arch = "x86_64")]
         {
             let mr = PackedBF16::mr_for(path);
@@ -273,7 +340,8 @@ pub fn conv2d_igemm_f16(
         // the next `fill`, after the tiles that read them; `tile_out_f16` checked bias
         // and residual for `npix` rows of `oc` channels, and group `gi` shifts them
         // (and `out`) by `gi * ocg` channels, so its `ocg` columns stay inside; `out`
-        // is a unique borrow of `npix` rows at stride `out_view.stride`.
+        // holds `npix` rows at stride `out_view.stride` whose `cols` channels nothing
+        // else touches (caller).
         unsafe {
             run_tiles(
                 family,
@@ -283,7 +351,7 @@ pub fn conv2d_igemm_f16(
                 kk,
                 &og,
                 &mut ptrs,
-                0..packed.panels(),
+                cols.start / packed.nr..cols.end.div_ceil(packed.nr),
                 fill,
             )
         };
@@ -356,6 +424,90 @@ mod tests {
         Activation::Hardswish,
         Activation::Hardsigmoid,
     ];
+
+    /// Channel blocks computed separately (as threads splitting a layer's output
+    /// channels do) give the whole call's result bit for bit, on every path.
+    #[test]
+    fn f16_igemm_column_blocks_match_the_whole() {
+        // (h, w, ic, oc, k, stride)
+        for (case, &(h, wd, ic, oc, k, s)) in [
+            (4, 4, 512, 72, 3, 1),
+            (6, 5, 40, 100, 3, 2),
+            (5, 5, 16, 33, 1, 1),
+            (3, 3, 64, 512, 3, 1),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let case = case as u32;
+            let geom = ConvGeom::square(k, s, k / 2);
+            let (oh, ow) = geom.output_size(h, wd).unwrap();
+            let iv = Nhwc::dense(2, h, wd, ic);
+            let ov = Nhwc {
+                stride: oc + 3,
+                ..Nhwc::dense(2, oh, ow, oc)
+            };
+            let x = to_f16(&test_values(iv.min_len(), case, 1.0));
+            let wt = test_values(
+                oc * ic * k * k,
+                case + 3,
+                (6.0 / (ic * k * k) as f32).sqrt(),
+            );
+            let bias = test_values(oc, case + 5, 0.5);
+            let res = to_f16(&test_values(ov.min_len(), case + 7, 1.0));
+            let ep = EpilogueF16 {
+                bias: Some(&bias),
+                act: ACTS[case as usize % 4],
+                residual: Some((&res, ov.stride)),
+            };
+            for path in HalfPath::supported() {
+                let cw = ConvWeightsF16::from_oihw(&wt, oc, ic, 1, geom, path);
+                let mut scratch = vec![f32::NAN; conv2d_igemm_f16_scratch_len(&cw)];
+                let px = 0..ov.pixels();
+                let mut want = vec![f16::from_f32(-3.0); ov.min_len()];
+                conv2d_igemm_f16(
+                    path,
+                    &x,
+                    iv,
+                    &cw,
+                    &ep,
+                    &mut want,
+                    ov,
+                    px.clone(),
+                    &mut scratch,
+                );
+                let align = conv2d_igemm_f16_col_align(&cw);
+                for step in [align, 2 * align] {
+                    let mut got = vec![f16::from_f32(-3.0); ov.min_len()];
+                    let (o, len) = (got.as_mut_ptr(), got.len());
+                    for c0 in (0..oc).step_by(step) {
+                        let scr = &mut scratch;
+                        // SAFETY: `got` holds `len` halves; one block at a time.
+                        unsafe {
+                            conv2d_igemm_f16_cols(
+                                path,
+                                &x,
+                                iv,
+                                &cw,
+                                &ep,
+                                o,
+                                len,
+                                ov,
+                                px.clone(),
+                                c0..c0 + step,
+                                scr,
+                            )
+                        };
+                    }
+                    assert_eq!(
+                        got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                        want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                        "case {case} path {path} blocks of {step}"
+                    );
+                }
+            }
+        }
+    }
 
     #[test]
     fn f16_igemm_matches_reference() {

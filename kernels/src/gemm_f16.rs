@@ -457,7 +457,9 @@ pub fn gemm_f16_kc(
         // SAFETY: the path is supported (AMX-BF16 usable, AVX-512 + BF16); rows
         // `q < m` of A hold `k` halves (length checked); C and the epilogue were
         // checked for `m` rows of `n` channels at stride `ldc`.
-        unsafe { crate::gemm_f16_amx::gemm_amx(m, bx, &rows, 0, 0, ep, out.c, ldc, scratch) };
+        unsafe {
+            crate::gemm_f16_amx::gemm_amx(m, bx, &rows, 0, 0, 0..bx.n, ep, out.c, ldc, scratch)
+        };
         return;
     }
     let Some(family) = family_for(path) else {

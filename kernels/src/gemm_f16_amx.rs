@@ -225,6 +225,7 @@ mod x86 {
     use crate::epilogue_f16::{store_row, EpilogueF16};
     use crate::isa_f16::HalfPath;
     use std::arch::x86_64::*;
+    use std::ops::Range;
 
     /// Splits `len <= 32` halves at `src` into bf16 hi parts at `hi` and lo parts at
     /// `lo`. `hi` truncates (the top 8 significant bits, so `x - hi` keeps at most
@@ -428,27 +429,36 @@ mod x86 {
         }
     }
 
-    /// `C[q][ch_base + j] = f16(epilogue(sum_k A[q][k] B[k][j]))` for rows `q < m`,
+    /// `C[q][ch_base + j] = f16(epilogue(sum_k A[q][k] B[k][j]))` for rows `q < m`
+    /// and columns `j` in `col_range` (its start a multiple of 16; clipped to `b.n`),
     /// A rows from `rows` (runs of `zero_len` zeros where it says so).
     ///
     /// # Safety
     /// AMX-BF16 usable and AVX-512F/BW/VL/DQ + AVX512-BF16 available; `rows` hands
     /// each row `q < m` as runs covering `b.k` halves exactly once; `c` writable at
-    /// `q * ldc + ch_base .. + b.n` for `q < m`; `ep` checked to cover those rows and
+    /// `q * ldc + ch_base + col_range` for `q < m`; `ep` checked to cover those rows and
     /// channels `ch_base + b.n`.
+    #[allow(clippy::too_many_arguments)]
     pub(crate) unsafe fn gemm_amx(
         m: usize,
         b: &AmxB,
         rows: RowSource<'_>,
         zero_len: usize,
         ch_base: usize,
+        col_range: Range<usize>,
         ep: &EpilogueF16,
         c: *mut f16,
         ldc: usize,
         scratch: &mut [f32],
     ) {
-        let (k, n, kc, chunks) = (b.k, b.n, b.kc, b.chunks);
-        if m == 0 || n == 0 {
+        let (k, kc, chunks) = (b.k, b.kc, b.chunks);
+        let n = col_range.end.min(b.n);
+        let n_start = col_range.start;
+        assert!(
+            n_start.is_multiple_of(T),
+            "gemm_f16 (AMX): column block start"
+        );
+        if m == 0 || n <= n_start {
             return;
         }
         let packed = b.packed().as_ptr();
@@ -490,7 +500,7 @@ mod x86 {
         let ms = if kblocks > 1 { MS } else { 2 * T };
         for s0 in (0..m).step_by(ms) {
             let s1 = (s0 + ms).min(m);
-            for n0 in (0..n).step_by(NB) {
+            for n0 in (n_start..n).step_by(NB) {
                 let (p0, p1) = (n0 / T, (n0 + NB).min(n).div_ceil(T));
                 for kb in 0..kblocks {
                     let c0 = kb * KB_CHUNKS;
@@ -501,7 +511,7 @@ mod x86 {
                         let rt = if mrows > T { 2 } else { 1 };
                         // With one K block and one M block per super block, the A
                         // buffer still holds this block for every N block.
-                        if kblocks > 1 || n0 == 0 {
+                        if kblocks > 1 || n0 == n_start {
                             for r in 0..mrows {
                                 let (t, rr) = (r / T, r % T);
                                 let mut put = |off: usize, run: Option<&[f16]>| {
