@@ -810,12 +810,7 @@ fn build_plan_inner(
                     Kernel::Stem { w: StemWeights::from_oihw(&weight, c.oc, ic, g1), bias, act }
                 } else {
                     let w = if f16 {
-                        let icg = ic / c.groups;
-                        let hp = if icg < AMX_MIN_IC {
-                            gemm_half(half, 0, 0, 0)
-                        } else {
-                            gemm_half(half, icg * g1.kh * g1.kw, c.oc / c.groups, image_pixels)
-                        };
+                        let hp = conv_half(half, ic / c.groups, g1, c.oc / c.groups, image_pixels);
                         ConvW::F16(ConvWeightsF16::from_oihw(&weight, c.oc, ic, c.groups, g1, hp))
                     } else {
                         ConvW::F32(ConvWeights::from_oihw(&weight, c.oc, ic, c.groups, g1, opts.isa))
@@ -1048,6 +1043,16 @@ fn gemm_half(half: HalfPath, k: usize, n: usize, m: usize) -> HalfPath {
     }
 }
 
+/// [`gemm_half`] for a dense convolution of `icg` input and `n` output channels per
+/// group: also off AMX with fewer than [`AMX_MIN_IC`] input channels.
+fn conv_half(half: HalfPath, icg: usize, g: ConvGeom, n: usize, m: usize) -> HalfPath {
+    if half == HalfPath::AmxBf16x3 && icg < AMX_MIN_IC {
+        HalfPath::Avx512
+    } else {
+        gemm_half(half, icg * g.kh * g.kw, n, m)
+    }
+}
+
 /// Shortest K, N and M that f16 plans run on AMX (`kernels/examples/f16_kernels`,
 /// BENCHMARKS.md). Below it in K the per-row split and epilogue outweigh the tile
 /// products (K = 16: AMX 1.6-1.8x the AVX-512 time); in N the 16-column tiles run
@@ -1059,5 +1064,5 @@ const AMX_MIN: usize = 32;
 /// Fewest input channels (per group) of a dense convolution that f16 plans run on AMX:
 /// with fewer, each A row is gathered in runs of a handful of halves and split into
 /// bf16 hi/lo run by run, which costs more than the tile products save (ResNet18's
-/// 7x7 stem over 3 channels, 2 threads: AMX 2.32 ms, the AVX-512 f16 kernel ~1.2 ms).
+/// 7x7 stem over 3 channels, 2 threads: AMX 2.32 ms, the AVX-512 f16 kernel 1.43 ms).
 const AMX_MIN_IC: usize = 16;

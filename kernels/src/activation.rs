@@ -15,6 +15,14 @@ pub enum Activation {
 }
 
 impl Activation {
+    /// Every activation, in declaration order (tests and benchmarks sweep them).
+    pub const ALL: [Activation; 4] = [
+        Activation::None,
+        Activation::Relu,
+        Activation::Hardswish,
+        Activation::Hardsigmoid,
+    ];
+
     /// Applies the activation to one value.
     #[inline(always)]
     pub fn apply(self, x: f32) -> f32 {

@@ -418,12 +418,7 @@ mod tests {
     use crate::epilogue_f16::testing::{rel_err_f16, to_f16};
     use crate::Activation;
 
-    const ACTS: [Activation; 4] = [
-        Activation::None,
-        Activation::Relu,
-        Activation::Hardswish,
-        Activation::Hardsigmoid,
-    ];
+    const ACTS: [Activation; 4] = Activation::ALL;
 
     /// Channel blocks computed separately (as threads splitting a layer's output
     /// channels do) give the whole call's result bit for bit, on every path.

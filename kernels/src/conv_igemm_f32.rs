@@ -325,12 +325,7 @@ mod tests {
     use crate::conv_ref::{conv2d_ref, max_rel_err, test_values};
     use crate::Activation;
 
-    const ACTS: [Activation; 4] = [
-        Activation::None,
-        Activation::Relu,
-        Activation::Hardswish,
-        Activation::Hardsigmoid,
-    ];
+    const ACTS: [Activation; 4] = Activation::ALL;
 
     /// As the GEMM tests: 1e-5 of `max(1, |ref|)`, widened for long reductions.
     fn tol(k: usize) -> f32 {

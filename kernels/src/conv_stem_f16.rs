@@ -177,12 +177,7 @@ mod tests {
             (3, 3, 1, 1, 3, 1, 1),
             (20, 14, 3, 48, 3, 3, 2),
         ];
-        let acts = [
-            Activation::None,
-            Activation::Relu,
-            Activation::Hardswish,
-            Activation::Hardsigmoid,
-        ];
+        let acts = Activation::ALL;
         let mut case = 0u32;
         for (h, w, ic, oc, k, s, p) in shapes {
             for (i, act) in acts.into_iter().enumerate() {

@@ -534,12 +534,7 @@ mod tests {
             (16, 16, 3, 40, 1, 2, 0),
             (20, 14, 3, 48, 3, 3, 2),
         ];
-        let acts = [
-            Activation::None,
-            Activation::Relu,
-            Activation::Hardswish,
-            Activation::Hardsigmoid,
-        ];
+        let acts = Activation::ALL;
         let mut case = 0u32;
         for shape in shapes {
             for (i, act) in acts.into_iter().enumerate() {

@@ -1518,12 +1518,7 @@ mod tests {
     fn conv_winograd_matches_reference_over_shapes() {
         let sizes = [1usize, 2, 3, 4, 5, 7, 8, 13, 16, 33];
         let chans = [1usize, 3, 8, 13, 16, 17, 64, 70];
-        let acts = [
-            Activation::None,
-            Activation::Relu,
-            Activation::Hardswish,
-            Activation::Hardsigmoid,
-        ];
+        let acts = Activation::ALL;
         let mut seed = 1u32;
         let mut worst = 0.0f32;
         let mut worst16 = [0.0f32; 4];

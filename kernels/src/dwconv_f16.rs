@@ -153,12 +153,7 @@ mod tests {
     use crate::epilogue_f16::testing::{rel_err_f16, to_f16};
     use crate::Activation;
 
-    const ACTS: [Activation; 4] = [
-        Activation::None,
-        Activation::Relu,
-        Activation::Hardswish,
-        Activation::Hardsigmoid,
-    ];
+    const ACTS: [Activation; 4] = Activation::ALL;
 
     #[test]
     fn f16_dwconv_matches_reference() {

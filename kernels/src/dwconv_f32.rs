@@ -505,12 +505,7 @@ mod tests {
     use super::*;
     use crate::conv_ref::{conv2d_ref, max_rel_err, test_values};
 
-    const ACTS: [Activation; 4] = [
-        Activation::None,
-        Activation::Relu,
-        Activation::Hardswish,
-        Activation::Hardsigmoid,
-    ];
+    const ACTS: [Activation; 4] = Activation::ALL;
     /// Sentinel in the gaps of strided outputs and past their end: must survive.
     const GUARD: f32 = 7.5;
     const TAIL: usize = 40;

@@ -563,12 +563,7 @@ mod tests {
     use crate::conv_ref::{max_rel_err, test_values};
 
     const CHANS: [usize; 13] = [1, 2, 3, 7, 8, 15, 16, 17, 24, 58, 72, 120, 130];
-    const ACTS: [Activation; 4] = [
-        Activation::None,
-        Activation::Relu,
-        Activation::Hardswish,
-        Activation::Hardsigmoid,
-    ];
+    const ACTS: [Activation; 4] = Activation::ALL;
     const GUARD: f32 = -3.25;
 
     fn bits_eq(a: &[f32], b: &[f32]) -> bool {

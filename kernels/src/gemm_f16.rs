@@ -588,12 +588,7 @@ mod tests {
         }
     }
 
-    const ACTS: [Activation; 4] = [
-        Activation::None,
-        Activation::Relu,
-        Activation::Hardswish,
-        Activation::Hardsigmoid,
-    ];
+    const ACTS: [Activation; 4] = Activation::ALL;
 
     /// He-uniform weights for fan-in `k` (std sqrt(2 / k)).
     fn he(len: usize, k: usize, seed: u32) -> Vec<f32> {

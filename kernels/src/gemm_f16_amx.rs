@@ -717,12 +717,7 @@ mod tests {
             eprintln!("AMX-BF16 not usable here: skipped");
             return;
         }
-        let acts = [
-            Activation::None,
-            Activation::Relu,
-            Activation::Hardswish,
-            Activation::Hardsigmoid,
-        ];
+        let acts = Activation::ALL;
         let mut case = 0u32;
         let mut worst = 0f32;
         for &m in &[1usize, 5, 16, 17, 32, 47, 64, 150] {

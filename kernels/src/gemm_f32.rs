@@ -411,12 +411,7 @@ mod tests {
     use super::*;
     use crate::conv_ref::{max_rel_err, test_values};
 
-    const ACTS: [Activation; 4] = [
-        Activation::None,
-        Activation::Relu,
-        Activation::Hardswish,
-        Activation::Hardsigmoid,
-    ];
+    const ACTS: [Activation; 4] = Activation::ALL;
 
     /// Tolerance of the `max(1, |ref|)`-relative error: 1e-5, widened for long K by
     /// the growth of f32 dot-product rounding (the kernels use FMA and a different

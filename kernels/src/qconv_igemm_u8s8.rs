@@ -153,7 +153,7 @@ pub fn qconv2d_igemm_u8s8(
         "qconv output too short"
     );
     let res = ResRows::check(res, rq, npix, w.oc, "qconv");
-    if let Some(st) = w.stem.as_ref().filter(|_| rq.residual().is_none()) {
+    if let Some(st) = &w.stem {
         if qconv_stem_u8s8(path, input, in_view, st, rq, out, out_view, pixels.clone()) {
             return;
         }

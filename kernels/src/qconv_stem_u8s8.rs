@@ -97,8 +97,8 @@ impl QStemWeights {
 
 /// Computes output pixels `pixels` (as [`qconv2d_igemm_u8s8`](crate::qconv_igemm_u8s8))
 /// and returns true, or returns false without touching `out` when the kernel does not
-/// apply (path other than AVX-512 VNNI, or an input view that is not dense). The views
-/// and slices must have been checked by the caller.
+/// apply (path other than AVX-512 VNNI, an input view that is not dense, or a fused
+/// residual). The views and slices must have been checked by the caller.
 pub(crate) fn qconv_stem_u8s8(
     path: QPath,
     input: &[u8],
@@ -109,7 +109,11 @@ pub(crate) fn qconv_stem_u8s8(
     out_view: Nhwc,
     pixels: Range<usize>,
 ) -> bool {
-    if path.vector_path() != QPath::Avx512Vnni || in_view.stride != in_view.c || in_view.c != w.ic {
+    if path.vector_path() != QPath::Avx512Vnni
+        || in_view.stride != in_view.c
+        || in_view.c != w.ic
+        || rq.residual().is_some()
+    {
         return false;
     }
     let (oh, ow) = w

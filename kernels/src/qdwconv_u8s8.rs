@@ -1079,6 +1079,10 @@ pub fn qdwconv_u8s8(
     );
     assert_eq!(in_view.c, w.c, "qdw channels");
     assert_eq!(rq.channels(), w.c, "qdw requant channels");
+    assert!(
+        rq.residual().is_none(),
+        "qdw: the depthwise kernels add no fused residual"
+    );
     assert!(pixels.end <= out_view.pixels() && out_view.stride >= out_view.c);
     in_view.check(input.len(), "qdw input");
     let npix = pixels.len();
