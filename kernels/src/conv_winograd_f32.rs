@@ -40,6 +40,9 @@
 
 use crate::epilogue_f16::EpilogueF16;
 use crate::isa_f16::HalfPath;
+use crate::simd::{act, ld, lde, st, ste, Portable, Vf};
+#[cfg(target_arch = "x86_64")]
+use crate::simd::{V256, V512};
 use crate::ukernel_f32::TileElem;
 use crate::{Activation, ConvGeom, Epilogue, Isa, Nhwc};
 use half::f16;
@@ -339,7 +342,7 @@ fn mr_for(isa: Isa) -> usize {
     match isa {
         Isa::Scalar => 4,
         Isa::Avx2 => 6,
-        Isa::Avx512 => 8,
+        Isa::Avx512 => 14,
     }
 }
 
@@ -607,7 +610,8 @@ fn run_block<E: TileElem>(
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above, for AVX2 + FMA + F16C (which `Isa::Avx2` includes).
         Isa::Avx2 => unsafe { block_avx2(ctx, tiles, out, scratch) },
-        _ => block_generic::<8, CVT_SOFT, E>(
+        // SAFETY: the portable vector has no feature requirement.
+        _ => unsafe { block_generic::<Portable, E>(
             ctx,
             tiles,
             out,
@@ -616,7 +620,7 @@ fn run_block<E: TileElem>(
                 UPanel::F32(b) => gemm_scalar(rows, k, a, lda, b, c, ldc, accum),
                 UPanel::F16(b) => gemm_scalar(rows, k, a, lda, b, c, ldc, accum),
             },
-        ),
+        ) },
     }
 }
 
@@ -632,7 +636,7 @@ unsafe fn block_avx512<E: TileElem>(
     out: &mut [E],
     scratch: &mut [f32],
 ) {
-    block_generic::<16, CVT_512, E>(
+    block_generic::<V512, E>(
         ctx,
         tiles,
         out,
@@ -655,7 +659,7 @@ unsafe fn block_avx2<E: TileElem>(
     out: &mut [E],
     scratch: &mut [f32],
 ) {
-    block_generic::<8, CVT_F16C, E>(
+    block_generic::<V256, E>(
         ctx,
         tiles,
         out,
@@ -669,12 +673,13 @@ unsafe fn block_avx2<E: TileElem>(
     )
 }
 
-/// One block of tiles, all three stages; `L` is the SIMD width of the transforms
-/// (inlined into the callers' `target_feature` functions, so it vectorises for them),
-/// `X` how half lanes are converted ([`CVT_SOFT`], [`CVT_F16C`], [`CVT_512`]; only
-/// `f16` tensors use it, and only from a caller with those features).
+/// One block of tiles, all three stages, the transforms on `V` registers (inlined
+/// into the callers' `target_feature` functions, so they compile for those features).
+///
+/// # Safety
+/// The CPU has `V`'s features; `conv_winograd` checked the views and sizes.
 #[inline(always)]
-fn block_generic<const L: usize, const X: u8, E: TileElem>(
+unsafe fn block_generic<V: Vf, E: TileElem>(
     ctx: &Ctx<E>,
     tiles: &[Tile],
     out: &mut [E],
@@ -689,13 +694,13 @@ fn block_generic<const L: usize, const X: u8, E: TileElem>(
     let (v, rest) = scratch.split_at_mut(pts * vs);
     let mbuf = &mut rest[..pts * ms];
     match w.variant {
-        Variant::F4x4 => input_transform::<F43, 6, 4, L, X, E>(ctx, tiles, v, vs),
-        Variant::F2x2 => input_transform::<F23, 4, 2, L, X, E>(ctx, tiles, v, vs),
+        Variant::F4x4 => input_transform::<F43, 6, 4, V, E>(ctx, tiles, v, vs),
+        Variant::F2x2 => input_transform::<F23, 4, 2, V, E>(ctx, tiles, v, vs),
     }
     gemm_points(w, t, v, vs, mbuf, ms, gemm);
     match w.variant {
-        Variant::F4x4 => output_transform::<F43, 6, 4, L, X, E>(ctx, tiles, mbuf, ms, out),
-        Variant::F2x2 => output_transform::<F23, 4, 2, L, X, E>(ctx, tiles, mbuf, ms, out),
+        Variant::F4x4 => output_transform::<F43, 6, 4, V, E>(ctx, tiles, mbuf, ms, out),
+        Variant::F2x2 => output_transform::<F23, 4, 2, V, E>(ctx, tiles, mbuf, ms, out),
     }
 }
 
@@ -743,28 +748,24 @@ fn gemm_points(
     }
 }
 
-/// The 1-D transforms of one variant, on vectors of `L` channels.
+/// The 1-D transforms of one variant, on registers of `V::W` channels.
 trait Transform<const A: usize, const M: usize> {
     /// `Bt d` on one column of `A` values.
-    fn bt<const L: usize>(d: [[f32; L]; A]) -> [[f32; L]; A];
+    unsafe fn bt<V: Vf>(d: [V; A]) -> [V; A];
     /// `At m` on one column of `A` values.
-    fn at<const L: usize>(m: [[f32; L]; A]) -> [[f32; L]; M];
+    unsafe fn at<V: Vf>(m: [V; A]) -> [V; M];
 }
 
+/// `a - b`, exactly rounded (one FMA: `b * -1 + a`).
 #[inline(always)]
-fn add<const L: usize>(a: [f32; L], b: [f32; L]) -> [f32; L] {
-    std::array::from_fn(|l| a[l] + b[l])
+unsafe fn sub<V: Vf>(a: V, b: V) -> V {
+    b.fma(V::splat(-1.0), a)
 }
 
+/// `a + k * b`, fused.
 #[inline(always)]
-fn sub<const L: usize>(a: [f32; L], b: [f32; L]) -> [f32; L] {
-    std::array::from_fn(|l| a[l] - b[l])
-}
-
-/// `a + k * b`.
-#[inline(always)]
-fn madd<const L: usize>(a: [f32; L], k: f32, b: [f32; L]) -> [f32; L] {
-    std::array::from_fn(|l| k.mul_add(b[l], a[l]))
+unsafe fn madd<V: Vf>(a: V, k: f32, b: V) -> V {
+    b.fma(V::splat(k), a)
 }
 
 struct F43;
@@ -772,13 +773,13 @@ struct F23;
 
 impl Transform<6, 4> for F43 {
     #[inline(always)]
-    fn bt<const L: usize>(d: [[f32; L]; 6]) -> [[f32; L]; 6] {
+    unsafe fn bt<V: Vf>(d: [V; 6]) -> [V; 6] {
         let [d0, d1, d2, d3, d4, d5] = d;
         let s42 = sub(d4, d2); // d4 - d2
         let d13 = sub(d1, d3); // d1 - d3
         [
             madd(madd(d4, 4.0, d0), -5.0, d2),
-            madd(add(d3, d4), -4.0, add(d1, d2)),
+            madd(d3.add(d4), -4.0, d1.add(d2)),
             madd(sub(d4, d3), 4.0, sub(d1, d2)),
             madd(s42, -2.0, d13),
             madd(s42, 2.0, d13),
@@ -787,192 +788,129 @@ impl Transform<6, 4> for F43 {
     }
 
     #[inline(always)]
-    fn at<const L: usize>(m: [[f32; L]; 6]) -> [[f32; L]; 4] {
+    unsafe fn at<V: Vf>(m: [V; 6]) -> [V; 4] {
         let [m0, m1, m2, m3, m4, m5] = m;
-        let (a, b) = (add(m1, m2), sub(m1, m2));
-        let (c, d) = (add(m3, m4), sub(m3, m4));
+        let (a, b) = (m1.add(m2), sub(m1, m2));
+        let (c, d) = (m3.add(m4), sub(m3, m4));
         [
-            add(add(m0, a), c),
+            m0.add(a).add(c),
             madd(b, 2.0, d),
             madd(a, 4.0, c),
-            madd(add(b, m5), 8.0, d),
+            madd(b.add(m5), 8.0, d),
         ]
     }
 }
 
 impl Transform<4, 2> for F23 {
     #[inline(always)]
-    fn bt<const L: usize>(d: [[f32; L]; 4]) -> [[f32; L]; 4] {
+    unsafe fn bt<V: Vf>(d: [V; 4]) -> [V; 4] {
         let [d0, d1, d2, d3] = d;
-        [sub(d0, d2), add(d1, d2), sub(d2, d1), sub(d1, d3)]
+        [sub(d0, d2), d1.add(d2), sub(d2, d1), sub(d1, d3)]
     }
 
     #[inline(always)]
-    fn at<const L: usize>(m: [[f32; L]; 4]) -> [[f32; L]; 2] {
+    unsafe fn at<V: Vf>(m: [V; 4]) -> [V; 2] {
         let [m0, m1, m2, m3] = m;
-        [add(add(m0, m1), m2), sub(sub(m1, m2), m3)]
-    }
-}
-
-/// Loads `n <= L` f32 values (zero-filling the rest).
-#[inline(always)]
-fn load<const L: usize>(src: &[f32], n: usize) -> [f32; L] {
-    let mut v = [0.0f32; L];
-    if n == L {
-        v.copy_from_slice(&src[..L]);
-    } else {
-        v[..n].copy_from_slice(&src[..n]);
-    }
-    v
-}
-
-/// Half lanes converted by the `half` crate (portable path).
-const CVT_SOFT: u8 = 0;
-/// Half lanes converted by F16C, 8 at a time (`L == 8`, AVX2 + F16C callers only).
-const CVT_F16C: u8 = 1;
-/// Half lanes converted by AVX-512F, 16 at a time (`L == 16`, AVX-512 callers only).
-const CVT_512: u8 = 2;
-
-/// Loads `n <= L` tensor values as f32 (zero-filling the rest).
-#[inline(always)]
-fn load_e<E: TileElem, const L: usize, const X: u8>(src: &[E], n: usize) -> [f32; L] {
-    let src = &src[..n];
-    let mut v = [0.0f32; L];
-    if !E::HALF || X == CVT_SOFT {
-        for (d, s) in v.iter_mut().zip(src) {
-            *d = s.to_f32();
-        }
-        return v;
-    }
-    #[cfg(target_arch = "x86_64")]
-    {
-        use crate::convert_f16::x86::{ld_h16, ld_h8};
-        let p = src.as_ptr() as *const f16;
-        // SAFETY: `E` is `f16` (`E::HALF`), `src` holds the `n` lanes read; `X` says
-        // which features the caller (a `block_*` `target_feature` function) enabled,
-        // and `L` is that path's width, so the 16- or 8-lane store fills `v` exactly.
-        unsafe {
-            if X == CVT_512 {
-                assert!(L == 16);
-                _mm512_storeu_ps(v.as_mut_ptr(), ld_h16(p, n));
-            } else {
-                assert!(L == 8);
-                _mm256_storeu_ps(v.as_mut_ptr(), ld_h8(p, n));
-            }
-        }
-    }
-    v
-}
-
-/// Stores the first `n <= L` lanes of `v` into `dst` (narrowed for half).
-#[inline(always)]
-fn store_e<E: TileElem, const L: usize, const X: u8>(dst: &mut [E], v: &[f32; L], n: usize) {
-    let dst = &mut dst[..n];
-    if !E::HALF || X == CVT_SOFT {
-        for (d, &s) in dst.iter_mut().zip(v) {
-            *d = E::from_f32(s);
-        }
-        return;
-    }
-    #[cfg(target_arch = "x86_64")]
-    {
-        use crate::convert_f16::x86::{st_h16, st_h8};
-        let p = dst.as_mut_ptr() as *mut f16;
-        // SAFETY: as in `load_e`: `dst` holds the `n` lanes written, `v` the `L` read,
-        // and the caller enabled the features `X` names.
-        unsafe {
-            if X == CVT_512 {
-                assert!(L == 16);
-                st_h16(p, _mm512_loadu_ps(v.as_ptr()), n);
-            } else {
-                assert!(L == 8);
-                st_h8(p, _mm256_loadu_ps(v.as_ptr()), n);
-            }
-        }
+        [m0.add(m1).add(m2), sub(sub(m1, m2), m3)]
     }
 }
 
 /// Gathers and transforms every tile of the block into `v[point][tile][ic]`.
+///
+/// # Safety
+/// The CPU has `V`'s features; `ctx.input` holds `ctx.iv` (checked by
+/// `conv_winograd`), every tile lies in its images, and `v` holds `A * A` planes of
+/// `tiles.len() * ic` values `vs` apart.
 #[inline(always)]
-fn input_transform<
-    T: Transform<A, M>,
-    const A: usize,
-    const M: usize,
-    const L: usize,
-    const X: u8,
-    E: TileElem,
->(
+unsafe fn input_transform<T: Transform<A, M>, const A: usize, const M: usize, V: Vf, E: TileElem>(
     ctx: &Ctx<E>,
     tiles: &[Tile],
     v: &mut [f32],
     vs: usize,
 ) {
-    let iv = ctx.iv;
-    let (h, wd, ic) = (iv.h as isize, iv.w as isize, iv.c);
+    let ic = ctx.iv.c;
+    assert!(v.len() >= (A * A - 1) * vs + tiles.len() * ic);
     for (ti, tile) in tiles.iter().enumerate() {
         let mut c0 = 0;
-        while c0 < ic {
-            let n = (ic - c0).min(L);
-            let mut d = [[[0.0f32; L]; A]; A];
-            for (i, drow) in d.iter_mut().enumerate() {
-                let iy = tile.y0 as isize - 1 + i as isize;
-                if iy < 0 || iy >= h {
-                    continue;
-                }
-                let rowpix = (tile.b * iv.h + iy as usize) * iv.w;
-                for (j, dv) in drow.iter_mut().enumerate() {
-                    let ix = tile.x0 as isize - 1 + j as isize;
-                    if ix < 0 || ix >= wd {
-                        continue;
-                    }
-                    let at = (rowpix + ix as usize) * iv.stride + c0;
-                    *dv = load_e::<E, L, X>(&ctx.input[at..], n);
-                }
-            }
-            // Columns, then rows: V = Bt d B.
-            let mut tmp = [[[0.0f32; L]; A]; A];
-            for j in 0..A {
-                let col = T::bt(std::array::from_fn(|i| d[i][j]));
-                for i in 0..A {
-                    tmp[i][j] = col[i];
-                }
-            }
-            for (i, trow) in tmp.iter().enumerate() {
-                let r = T::bt(*trow);
-                for (j, rv) in r.iter().enumerate() {
-                    let at = (i * A + j) * vs + ti * ic + c0;
-                    v[at..at + n].copy_from_slice(&rv[..n]);
-                }
-            }
-            c0 += L;
+        while c0 + V::W <= ic {
+            input_tile::<T, A, M, V, E, false>(ctx, tile, c0, V::mask(0), v, ti * ic + c0, vs);
+            c0 += V::W;
+        }
+        if c0 < ic {
+            let m = V::mask(ic - c0);
+            input_tile::<T, A, M, V, E, true>(ctx, tile, c0, m, v, ti * ic + c0, vs);
         }
     }
 }
 
-/// Applies an activation to a vector.
+/// One tile's channels `c0..` (`V::W` of them, or the masked `m` when `TAIL`):
+/// columns, then rows, `V = Bt d B`, stored at `off` of every point's plane of `v`.
+///
+/// # Safety
+/// As [`input_transform`]; `off + W` (masked: the lanes of `m`) stays inside a plane.
 #[inline(always)]
-fn activate<const L: usize>(act: Activation, x: &mut [f32; L]) {
-    match act {
-        Activation::None => {}
-        Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(0.0)),
-        Activation::Hardswish => x
-            .iter_mut()
-            .for_each(|v| *v = *v * (*v + 3.0).clamp(0.0, 6.0) / 6.0),
-        Activation::Hardsigmoid => x
-            .iter_mut()
-            .for_each(|v| *v = (*v + 3.0).clamp(0.0, 6.0) / 6.0),
+unsafe fn input_tile<
+    T: Transform<A, M>,
+    const A: usize,
+    const M: usize,
+    V: Vf,
+    E: TileElem,
+    const TAIL: bool,
+>(
+    ctx: &Ctx<E>,
+    tile: &Tile,
+    c0: usize,
+    m: V::M,
+    v: &mut [f32],
+    off: usize,
+    vs: usize,
+) {
+    let iv = ctx.iv;
+    let (h, wd) = (iv.h as isize, iv.w as isize);
+    let inp = ctx.input.as_ptr();
+    let mut tmp = [[V::zero(); A]; A];
+    for j in 0..A {
+        let ix = tile.x0 as isize - 1 + j as isize;
+        let mut d = [V::zero(); A];
+        if ix >= 0 && ix < wd {
+            for (i, dv) in d.iter_mut().enumerate() {
+                let iy = tile.y0 as isize - 1 + i as isize;
+                if iy >= 0 && iy < h {
+                    let at = ((tile.b * iv.h + iy as usize) * iv.w + ix as usize) * iv.stride;
+                    // SAFETY: pixel (b, iy, ix) is inside the checked view, and its
+                    // channels c0.. (masked on the tail) are below `iv.c`.
+                    *dv = unsafe { lde::<V, E, TAIL>(inp.add(at + c0), m) };
+                }
+            }
+        }
+        let col = T::bt(d);
+        for (row, cv) in tmp.iter_mut().zip(col) {
+            row[j] = cv;
+        }
+    }
+    let vp = v.as_mut_ptr();
+    for (i, row) in tmp.iter().enumerate() {
+        let r = T::bt(*row);
+        for (j, rv) in r.into_iter().enumerate() {
+            // SAFETY: plane `i * A + j` holds `off + W` values (caller; asserted size).
+            unsafe { st::<V, TAIL>(rv, vp.add((i * A + j) * vs + off), m) };
+        }
     }
 }
 
 /// Transforms `M[point][tile][ocp]` back to output tiles, applies the epilogue and
 /// stores the in-range pixels.
+///
+/// # Safety
+/// The CPU has `V`'s features; `mbuf` holds `A * A` planes of `tiles.len() * ocp`
+/// values `ms` apart; `out` (and the residual) hold every pixel of the tiles, counted
+/// from row `ctx.row0` (checked by `conv_winograd`).
 #[inline(always)]
-fn output_transform<
+unsafe fn output_transform<
     T: Transform<A, M>,
     const A: usize,
     const M: usize,
-    const L: usize,
-    const X: u8,
+    V: Vf,
     E: TileElem,
 >(
     ctx: &Ctx<E>,
@@ -981,43 +919,77 @@ fn output_transform<
     ms: usize,
     out: &mut [E],
 ) {
-    let w = ctx.w;
-    let (oc, ocp) = (w.oc, w.ocp());
-    let ep = ctx.ep;
+    let (oc, ocp) = (ctx.w.oc, ctx.w.ocp());
+    assert!(mbuf.len() >= (A * A - 1) * ms + tiles.len() * ocp);
     for (ti, tile) in tiles.iter().enumerate() {
         let mut c0 = 0;
-        while c0 < oc {
-            let n = (oc - c0).min(L);
-            // ocp is a multiple of L, so full vectors can always be read from M.
-            let mut tmp = [[[0.0f32; L]; A]; M];
-            for j in 0..A {
-                let col = T::at(std::array::from_fn(|i| {
-                    let at = (i * A + j) * ms + ti * ocp + c0;
-                    load::<L>(&mbuf[at..], L)
-                }));
-                for (trow, cv) in tmp.iter_mut().zip(col) {
-                    trow[j] = cv;
-                }
+        while c0 + V::W <= oc {
+            output_tile::<T, A, M, V, E, false>(ctx, tile, c0, V::mask(0), mbuf, ti * ocp, ms, out);
+            c0 += V::W;
+        }
+        if c0 < oc {
+            let m = V::mask(oc - c0);
+            output_tile::<T, A, M, V, E, true>(ctx, tile, c0, m, mbuf, ti * ocp, ms, out);
+        }
+    }
+}
+
+/// One tile's output channels `c0..` (masked by `m` when `TAIL`): `Y = At M A`, bias,
+/// residual, activation, one store per in-range pixel.
+///
+/// # Safety
+/// As [`output_transform`]; `off + c0 + W` stays inside a plane of `mbuf` (`ocp` is a
+/// multiple of `W`, so full registers can always be read).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+unsafe fn output_tile<
+    T: Transform<A, M>,
+    const A: usize,
+    const M: usize,
+    V: Vf,
+    E: TileElem,
+    const TAIL: bool,
+>(
+    ctx: &Ctx<E>,
+    tile: &Tile,
+    c0: usize,
+    m: V::M,
+    mbuf: &[f32],
+    off: usize,
+    ms: usize,
+    out: &mut [E],
+) {
+    let ep = ctx.ep;
+    let mp = mbuf.as_ptr().add(off + c0);
+    let mut tmp = [[V::zero(); A]; M];
+    for j in 0..A {
+        // SAFETY: plane `i * A + j` holds `off + c0 + W` values (caller).
+        let col = T::at(std::array::from_fn(|i| unsafe {
+            V::load(mp.add((i * A + j) * ms))
+        }));
+        for (row, cv) in tmp.iter_mut().zip(col) {
+            row[j] = cv;
+        }
+    }
+    let bias = match ep.bias {
+        // SAFETY: the bias holds `oc` values (asserted), `c0 + W` (masked) <= oc.
+        Some(b) => unsafe { ld::<V, TAIL>(b.as_ptr().add(c0), m) },
+        None => V::zero(),
+    };
+    let op = out.as_mut_ptr();
+    for (i, row) in tmp.iter().enumerate().take(tile.rows) {
+        let y = T::at(*row);
+        let pix0 = (tile.b * ctx.oh + tile.y0 + i - ctx.row0) * ctx.ow + tile.x0;
+        for (j, yv) in y.into_iter().enumerate().take(tile.cols) {
+            let p = pix0 + j;
+            let mut acc = yv.add(bias);
+            if let Some((r, rs)) = ep.residual {
+                // SAFETY: the residual holds every pixel of the call's rows (asserted).
+                acc = acc.add(unsafe { lde::<V, E, TAIL>(r.as_ptr().add(p * rs + c0), m) });
             }
-            let bias = match ep.bias {
-                Some(b) => load::<L>(&b[c0..], n),
-                None => [0.0; L],
-            };
-            for (i, trow) in tmp.iter().enumerate().take(tile.rows) {
-                let y = T::at(*trow);
-                let pix0 = (tile.b * ctx.oh + tile.y0 + i - ctx.row0) * ctx.ow + tile.x0;
-                for (j, yv) in y.iter().enumerate().take(tile.cols) {
-                    let p = pix0 + j;
-                    let mut acc = add(*yv, bias);
-                    if let Some((r, rs)) = ep.residual {
-                        acc = add(acc, load_e::<E, L, X>(&r[p * rs + c0..], n));
-                    }
-                    activate(ep.act, &mut acc);
-                    let at = p * ctx.os + c0;
-                    store_e::<E, L, X>(&mut out[at..], &acc, n);
-                }
-            }
-            c0 += L;
+            acc = act(acc, ep.act);
+            // SAFETY: `out` holds every pixel of the call's rows (asserted).
+            unsafe { ste::<V, E, TAIL>(acc, op.add(p * ctx.os + c0), m) };
         }
     }
 }
@@ -1077,7 +1049,7 @@ fn gemm_scalar_rows<const R: usize, E: TileElem>(
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
-/// AVX-512 tile GEMM, 32-wide panels, up to 8 rows.
+/// AVX-512 tile GEMM, 32-wide panels, up to 14 rows.
 ///
 /// # Safety
 /// The CPU supports AVX-512F; the slices hold what `gemm_points` promises (`rows` rows
@@ -1096,13 +1068,19 @@ unsafe fn gemm_avx512<E: TileElem>(
     ldc: usize,
     accum: bool,
 ) {
-    assert!((1..=8).contains(&rows));
+    assert!((1..=14).contains(&rows));
     assert!(a.len() >= (rows - 1) * lda + k && b.len() >= k * 32);
     assert!(c.len() >= (rows - 1) * ldc + 32);
     let (a, b, c) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
     // SAFETY: bounds asserted above; features guaranteed by the caller.
     unsafe {
         match rows {
+            14 => gemm_avx512_rows::<14, E>(k, a, lda, b, c, ldc, accum),
+            13 => gemm_avx512_rows::<13, E>(k, a, lda, b, c, ldc, accum),
+            12 => gemm_avx512_rows::<12, E>(k, a, lda, b, c, ldc, accum),
+            11 => gemm_avx512_rows::<11, E>(k, a, lda, b, c, ldc, accum),
+            10 => gemm_avx512_rows::<10, E>(k, a, lda, b, c, ldc, accum),
+            9 => gemm_avx512_rows::<9, E>(k, a, lda, b, c, ldc, accum),
             8 => gemm_avx512_rows::<8, E>(k, a, lda, b, c, ldc, accum),
             7 => gemm_avx512_rows::<7, E>(k, a, lda, b, c, ldc, accum),
             6 => gemm_avx512_rows::<6, E>(k, a, lda, b, c, ldc, accum),
