@@ -780,11 +780,11 @@ fn build_plan_inner(
                 // Winograd streams its transformed weights (36 x ic x oc values for
                 // F(4x4)) once per call; below ~1024 output pixels per call that
                 // traffic outweighs the saved multiplies (measured on ResNet18: 15-30%
-                // faster at 64x64..16x16, slower at 8x8 for batch 1). f16 plans on
-                // AMX run 3x3 convs as AMX implicit GEMMs instead (ResNet18 batch 1 and
-                // 32 measured at least as fast, and f32-split weights, no transform).
+                // faster at 64x64..16x16, slower at 8x8 for batch 1). f16 plans take
+                // it on every path, AMX included: ResNet18's 64x64 and 32x32 layers
+                // run 0.78-0.88 ms on it against 1.0-1.9 ms as AMX implicit GEMMs
+                // (1 thread, batch 1); at 16x16 the AMX GEMM stays ahead.
                 let wino = opts.winograd
-                    && !(f16 && half == HalfPath::AmxBf16x3)
                     && winograd_applicable(&g1, c.groups)
                     && c.groups == 1
                     && opts.batch * ih * iw >= 1024;

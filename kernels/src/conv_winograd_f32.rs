@@ -1118,12 +1118,19 @@ unsafe fn gemm_avx512_rows<const R: usize, E: TileElem>(
         unsafe {
             let (b0, b1) = if E::HALF {
                 let bp = b.add(kk * 32) as *const __m256i;
+                // As below: the panel, 8 rows (512 bytes) ahead.
+                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(16) as *const i8);
                 (
                     _mm512_cvtph_ps(_mm256_loadu_si256(bp)),
                     _mm512_cvtph_ps(_mm256_loadu_si256(bp.add(1))),
                 )
             } else {
                 let bp = b.add(kk * 32) as *const f32;
+                // The panel streams from L2 (or L3, for wide layers) on the first
+                // row block: ask for it 8 rows (1 KB) ahead. A prefetch past the
+                // panel's end reads nothing it may not.
+                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(8 * 32) as *const i8);
+                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(8 * 32 + 16) as *const i8);
                 (_mm512_loadu_ps(bp), _mm512_loadu_ps(bp.add(16)))
             };
             for r in 0..R {
