@@ -376,6 +376,17 @@ mod x86 {
             unsafe {
                 let ah = a.add(c * A_CHUNK);
                 let bh = b.add(c * 2 * blk);
+                // B streams from memory on the deep layers (4608 x 512: 9 MB) and the
+                // tile loads stalled on it (a third of ResNet18's f16 run at 1 thread):
+                // fetch the hi and lo blocks of both panels two chunks ahead. A
+                // prefetch never faults, so running past the panels is harmless.
+                let ahead = bh.wrapping_add(4 * blk);
+                for l in (0..2 * blk).step_by(32) {
+                    _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(l) as *const i8);
+                    if C == 2 {
+                        _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(pstride + l) as *const i8);
+                    }
+                }
                 tile_load!(4, ah, S);
                 if R == 2 {
                     tile_load!(5, ah.add(2 * A_TILE), S);
