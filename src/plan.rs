@@ -1044,12 +1044,22 @@ fn gemm_half(half: HalfPath, k: usize, n: usize, m: usize) -> HalfPath {
 }
 
 /// [`gemm_half`] for a dense convolution of `icg` input and `n` output channels per
-/// group: also off AMX with fewer than [`AMX_MIN_IC`] input channels.
+/// group: off AMX with fewer than [`AMX_MIN_IC`] input channels, and then native
+/// AVX512-FP16 where the CPU has it and the reduction is at least 64 long: ResNet18's
+/// 7x7 stem over 3 channels (K = 147), 1.14-1.24 ms at 2 threads against 1.43 ms on
+/// the f32-accumulating kernel, golden error 1.66e-3 against 1.64e-3 (the
+/// accumulation is chunked in f32 as in GEMM; the K <= 24 pointwise layers that make
+/// native GEMMs too coarse for MobileNetV3 stay f32-accumulating).
 fn conv_half(half: HalfPath, icg: usize, g: ConvGeom, n: usize, m: usize) -> HalfPath {
-    if half == HalfPath::AmxBf16x3 && icg < AMX_MIN_IC {
-        HalfPath::Avx512
+    let k = icg * g.kh * g.kw;
+    if half.isa() == Isa::Avx512 && icg < AMX_MIN_IC {
+        if k >= 64 && HalfPath::Avx512Fp16.is_supported() {
+            HalfPath::Avx512Fp16
+        } else {
+            HalfPath::Avx512
+        }
     } else {
-        gemm_half(half, icg * g.kh * g.kw, n, m)
+        gemm_half(half, k, n, m)
     }
 }
 
