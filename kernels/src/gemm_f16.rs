@@ -238,6 +238,8 @@ pub(crate) fn tile_out_f16(
         act: ep.act,
         c,
         ldc,
+        ilv: std::ptr::null(),
+        ilv_stride: 0,
     }
 }
 

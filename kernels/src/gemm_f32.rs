@@ -144,7 +144,8 @@ impl<E> Panels<'_, E> {
 }
 
 /// The output side of a tiled product: where C, bias and residual start for column 0
-/// of `b` (a group's first channel in a grouped convolution).
+/// of `b` (a group's first channel in a grouped convolution), and the tensor C's columns
+/// are interleaved with (null for none; see [`TileArgs::ilv`]).
 pub(crate) struct TileOut<E = f32> {
     pub bias: *const f32,
     pub res: *const E,
@@ -152,10 +153,13 @@ pub(crate) struct TileOut<E = f32> {
     pub act: Activation,
     pub c: *mut E,
     pub ldc: usize,
+    pub ilv: *const E,
+    pub ilv_stride: usize,
 }
 
 impl<E> TileOut<E> {
-    /// The same output `ch` columns further right (a group's first channel).
+    /// The same output `ch` columns further right (a group's first channel); C moves
+    /// `2 * ch` when interleaved.
     pub fn shifted(&self, ch: usize) -> TileOut<E> {
         let bias = if self.bias.is_null() {
             self.bias
@@ -167,13 +171,20 @@ impl<E> TileOut<E> {
         } else {
             self.res.wrapping_add(ch)
         };
+        let (c, ilv) = if self.ilv.is_null() {
+            (self.c.wrapping_add(ch), self.ilv)
+        } else {
+            (self.c.wrapping_add(2 * ch), self.ilv.wrapping_add(ch))
+        };
         TileOut {
             bias,
             res,
             res_stride: self.res_stride,
             act: self.act,
-            c: self.c.wrapping_add(ch),
+            c,
             ldc: self.ldc,
+            ilv,
+            ilv_stride: self.ilv_stride,
         }
     }
 }
@@ -189,7 +200,8 @@ impl<E> TileOut<E> {
 /// `family` must run on this CPU and match `b.nr`; `b.data` must hold every panel; the
 /// pointers `fill` writes must be valid as stated; `out.c` (and `out.res`, `out.bias`
 /// when non-null) must be valid for rows `0..rows` (stride `ldc` / `res_stride`) of
-/// `b.n` values, C not aliasing inputs.
+/// `b.n` values (C: `2 * b.n` when `out.ilv` is set, which is valid like the residual
+/// with stride `ilv_stride`; f32 only), C not aliasing inputs.
 pub(crate) unsafe fn run_tiles<E: TileElem>(
     family: Family,
     rows: usize,
@@ -224,6 +236,11 @@ pub(crate) unsafe fn run_tiles<E: TileElem>(
                 } else {
                     o.res.wrapping_add(i0 * out.res_stride)
                 };
+                let ilv = if o.ilv.is_null() {
+                    o.ilv
+                } else {
+                    o.ilv.wrapping_add(i0 * out.ilv_stride)
+                };
                 let t = TileArgs {
                     taps,
                     kc,
@@ -233,9 +250,11 @@ pub(crate) unsafe fn run_tiles<E: TileElem>(
                     res,
                     res_stride: out.res_stride,
                     act: out.act,
-                    c: out.c.wrapping_add(i0 * out.ldc + ch0),
+                    c: o.c.wrapping_add(i0 * out.ldc),
                     ldc: out.ldc,
                     cols: (b.n - ch0).min(nr),
+                    ilv,
+                    ilv_stride: out.ilv_stride,
                 };
                 // SAFETY: rows `i0..i0 + tr` and columns `ch0..ch0 + cols` lie inside
                 // the extents the caller guarantees; `fill` set `tr` row pointers per
@@ -309,10 +328,58 @@ pub unsafe fn gemm_f32_panels(
     ldc: usize,
     panels: Range<usize>,
 ) {
+    // SAFETY: forwarded contract.
+    unsafe { gemm_panels(isa, m, a, lda, b, ep, None, c, c_len, ldc, panels) }
+}
+
+/// [`gemm_f32_panels`] with the result interleaved with `x` (`m` rows of `b.n` values
+/// at row stride `x_stride`): C row `i` gets `2 * b.n` values, `x[i][j]` at column
+/// `2j` and the product's column `j` (after the epilogue) at `2j + 1`, which is
+/// `channel_shuffle(cat(x, C), 2)` without the unshuffled C ever being stored. A panel
+/// block covers C columns `2 * panels.start * b.nr ..`.
+///
+/// # Safety
+/// As [`gemm_f32_panels`], for the C columns of the panels' pairs.
+pub unsafe fn gemm_f32_interleave_panels(
+    isa: Isa,
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    ep: &Epilogue,
+    x: &[f32],
+    x_stride: usize,
+    c: *mut f32,
+    c_len: usize,
+    ldc: usize,
+    panels: Range<usize>,
+) {
+    // SAFETY: forwarded contract.
+    unsafe { gemm_panels(isa, m, a, lda, b, ep, Some((x, x_stride)), c, c_len, ldc, panels) }
+}
+
+/// The f32 GEMM driver behind [`gemm_f32_panels`] and [`gemm_f32_interleave_panels`].
+///
+/// # Safety
+/// As [`gemm_f32_panels`] (C rows of `2 * b.n` values with `ilv`).
+unsafe fn gemm_panels(
+    isa: Isa,
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    ep: &Epilogue,
+    ilv: Option<(&[f32], usize)>,
+    c: *mut f32,
+    c_len: usize,
+    ldc: usize,
+    panels: Range<usize>,
+) {
     let (k, n) = (b.k, b.n);
+    let cn = if ilv.is_some() { 2 * n } else { n };
     assert!(
-        lda >= k && ldc >= n,
-        "gemm: lda {lda} < k {k} or ldc {ldc} < n {n}"
+        lda >= k && ldc >= cn,
+        "gemm: lda {lda} < k {k} or ldc {ldc} < {cn} output columns"
     );
     assert_eq!(
         b.data.len(),
@@ -323,15 +390,24 @@ pub unsafe fn gemm_f32_panels(
         return;
     }
     assert!(a.len() >= (m - 1) * lda + k, "gemm: A too short");
-    assert!(c_len >= (m - 1) * ldc + n, "gemm: C too short");
-    let out = tile_out(ep, m, n, c, ldc);
+    assert!(c_len >= (m - 1) * ldc + cn, "gemm: C too short");
+    let mut out = tile_out(ep, m, n, c, ldc);
+    if let Some((x, xs)) = ilv {
+        assert!(
+            xs >= n && x.len() >= (m - 1) * xs + n,
+            "gemm: interleaved input too short"
+        );
+        out.ilv = x.as_ptr();
+        out.ilv_stride = xs;
+    }
     let family = Family::for_panels(isa, b.nr);
     let mut ptrs = [std::ptr::null::<f32>(); MAX_MR];
     let a = a.as_ptr();
     // SAFETY: `family` was checked against the CPU and `b.nr`; `fill` points row `i`
     // at `a[i * lda..i * lda + k]`, in bounds by the asserts above; `tile_out` checked
-    // bias and residual; `c` holds `m` rows of `n` at stride `ldc` (asserted) and the
-    // columns of `panels` are ours alone (caller).
+    // bias and residual, and the interleaved input was checked above; `c` holds `m`
+    // rows of `cn` at stride `ldc` (asserted) and the columns of `panels` are ours
+    // alone (caller).
     unsafe {
         run_tiles(
             family,
@@ -377,6 +453,8 @@ pub(crate) fn tile_out(ep: &Epilogue, rows: usize, n: usize, c: *mut f32, ldc: u
         act: ep.act,
         c,
         ldc,
+        ilv: std::ptr::null(),
+        ilv_stride: 0,
     }
 }
 
@@ -406,10 +484,39 @@ pub fn gemm_f32_ref(
     }
 }
 
+/// Scalar reference of [`gemm_f32_interleave_panels`]: [`gemm_f32_ref`]'s row `i`
+/// interleaved with `x`'s (`x[i * x_stride + j]` to `c[i * ldc + 2j]`, the product's
+/// column `j` to `c[i * ldc + 2j + 1]`).
+pub fn gemm_f32_interleave_ref(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ep: &Epilogue,
+    x: &[f32],
+    x_stride: usize,
+    c: &mut [f32],
+    ldc: usize,
+) {
+    let mut row = vec![0.0f32; n];
+    for i in 0..m {
+        gemm_f32_ref(1, k, n, &a[i * lda..], lda, b, &Epilogue::none(), &mut row, n);
+        ep.apply_row(&mut row, i, 0);
+        for j in 0..n {
+            c[i * ldc + 2 * j] = x[i * x_stride + j];
+            c[i * ldc + 2 * j + 1] = row[j];
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::channels::interleave2;
     use crate::conv_ref::{max_rel_err, test_values};
+    use crate::Nhwc;
 
     const ACTS: [Activation; 4] = Activation::ALL;
 
@@ -477,6 +584,121 @@ mod tests {
                     };
                 }
                 assert_eq!(split, got, "m={m} k={k} n={n} isa={isa}: panel split");
+            }
+        }
+    }
+
+    /// One interleaved GEMM case on every supported path (and packing): against
+    /// [`gemm_f32_interleave_ref`]; `x`'s columns copied exactly and C's gap columns
+    /// untouched; equal bit for bit to the plain GEMM followed by `interleave2`, to
+    /// uneven column-block splits, and to row splits (threads' pixel ranges).
+    fn check_interleave(m: usize, k: usize, n: usize, case: u32, act: Activation, res: bool) {
+        let lda = k + (case as usize % 3);
+        let ldc = 2 * n + (case as usize % 2) * 3;
+        // `x` as a channel slice of a wider tensor (ShuffleNet's split) or dense.
+        let xs = if case.is_multiple_of(2) { 2 * n } else { n + 1 };
+        let rs = n + (case as usize % 4);
+        let a = test_values(m * lda, case, 1.0);
+        let b = test_values(k * n, case + 1000, 1.0);
+        let bias_v = test_values(n, case + 2000, 1.0);
+        let res_v = test_values(m * rs, case + 3000, 2.0);
+        let x = test_values(m * xs, case + 4000, 3.0);
+        let ep = Epilogue {
+            bias: (!case.is_multiple_of(3)).then_some(&bias_v[..]),
+            act,
+            residual: res.then_some((&res_v[..], rs)),
+        };
+        let mut want = vec![0.5f32; m * ldc];
+        gemm_f32_interleave_ref(m, k, n, &a, lda, &b, &ep, &x, xs, &mut want, ldc);
+        let what = format!("m={m} k={k} n={n} lda={lda} ldc={ldc} xs={xs} {act:?} res={res}");
+        for isa in Isa::supported() {
+            for pack_isa in Isa::supported().into_iter().filter(|&p| p <= isa) {
+                let packed =
+                    PackedB::pack_with(k, n, PackedB::nr_for(pack_isa), |kk, j| b[kk * n + j]);
+                let run = |rows: Range<usize>, panels: Range<usize>, c: &mut [f32]| {
+                    let (r0, mr) = (rows.start, rows.len());
+                    let cl = c.len() - r0 * ldc;
+                    // The residual sliced to the rows, as the executor does.
+                    let ep = Epilogue {
+                        residual: ep.residual.map(|(r, rs)| (&r[r0 * rs..], rs)),
+                        ..ep
+                    };
+                    // SAFETY: `c` is a unique borrow holding rows `r0..` at stride
+                    // `ldc`; one call at a time.
+                    unsafe {
+                        gemm_f32_interleave_panels(
+                            isa,
+                            mr,
+                            &a[r0 * lda..],
+                            lda,
+                            &packed,
+                            &ep,
+                            &x[r0 * xs..],
+                            xs,
+                            c.as_mut_ptr().add(r0 * ldc),
+                            cl,
+                            ldc,
+                            panels,
+                        )
+                    }
+                };
+                let all = 0..packed.panels();
+                let mut got = vec![0.5f32; m * ldc];
+                run(0..m, all.clone(), &mut got);
+                let e = max_rel_err(&got, &want);
+                assert!(e <= tol(k), "{what} isa={isa} packed for {pack_isa}: err {e}");
+                for i in 0..m {
+                    for j in 0..n {
+                        assert_eq!(got[i * ldc + 2 * j], x[i * xs + j], "{what} x copy");
+                    }
+                    assert!(got[i * ldc + 2 * n..(i + 1) * ldc].iter().all(|&g| g == 0.5));
+                }
+                // The unfused pair: the plain GEMM into a dense tensor, then the
+                // interleave kernel.
+                let mut plain = vec![0.0f32; m * n];
+                gemm_f32(isa, m, &a, lda, &packed, &ep, &mut plain, n);
+                let mut two = vec![0.5f32; m * ldc];
+                for i in 0..m {
+                    let (xv, pv) = (Nhwc::dense(1, 1, 1, n), Nhwc::dense(1, 1, 1, n));
+                    let ov = Nhwc::dense(1, 1, 1, 2 * n);
+                    let o = &mut two[i * ldc..i * ldc + 2 * n];
+                    interleave2(&x[i * xs..i * xs + n], xv, &plain[i * n..][..n], pv, o, ov);
+                }
+                assert_eq!(got, two, "{what} isa={isa}: fused != gemm + interleave2");
+                // Column blocks of uneven panel counts, then row splits at a tile edge
+                // and at odd places.
+                let p = packed.panels();
+                let mut split = vec![0.5f32; m * ldc];
+                for w in [0, 1.min(p), p.div_ceil(2), p].windows(2) {
+                    run(0..m, w[0]..w[1], &mut split);
+                }
+                assert_eq!(split, got, "{what} isa={isa}: panel split");
+                let mut rows = vec![0.5f32; m * ldc];
+                let cuts = [0, (m / 3).min(m), (m / 3 + 7).min(m), m];
+                for w in cuts.windows(2).filter(|w| w[0] < w[1]) {
+                    run(w[0]..w[1], all.clone(), &mut rows);
+                }
+                assert_eq!(rows, got, "{what} isa={isa}: row split");
+            }
+        }
+    }
+
+    /// The interleaving epilogue at every tile edge: rows around MR, columns around NR
+    /// and half of it (one-vector kernels) and ShuffleNetV2's branch widths (24, 58,
+    /// 116, 232: not multiples of 16 or 32), with and without a residual.
+    #[test]
+    fn gemm_interleave_matches_reference() {
+        let ms = [1usize, 2, 3, 5, 6, 7, 13, 14, 15, 29, 100];
+        let ns = [1usize, 2, 3, 7, 8, 9, 12, 15, 16, 17, 24, 31, 32, 33, 58, 65, 116, 232];
+        let ks = [0usize, 1, 3, 17, 58];
+        let mut case = 9000u32;
+        for &m in &ms {
+            for &n in &ns {
+                for &k in &ks {
+                    case += 1;
+                    let act = ACTS[case as usize % 4];
+                    check_interleave(m, k, n, case, act, case.is_multiple_of(5));
+                }
             }
         }
     }

@@ -8,6 +8,13 @@
 //! one B panel of `taps * kc` rows of `NR` packed columns. Bias, residual and activation
 //! are applied to the accumulators before the tile's single store.
 //!
+//! An f32 tile may also store its result interleaved with a second tensor `x`
+//! ([`TileArgs::ilv`]): computed column `j` goes to C column `2j + 1` and `x`'s column
+//! `j` to `2j`, so ShuffleNetV2's `channel_shuffle(cat(x, conv(y)), 2)` is written by
+//! the conv's epilogue in one pass (a vector of results and the matching vector of `x`
+//! become two vectors of pairs: `vpermt2ps` on AVX-512, `vunpck{l,h}ps` + `vperm2f128`
+//! on AVX2, plain code on the portable path; stores are masked at the right edge).
+//!
 //! | family  | ISA        | MR | NR | accumulators                  |
 //! |---------|------------|----|----|-------------------------------|
 //! | Avx512  | AVX-512F   | 14 | 32 | 14 x 2 zmm (28 of 32)         |
@@ -175,6 +182,13 @@ pub struct TileArgs<E: TileElem = f32> {
     pub ldc: usize,
     /// Valid columns, `1..=NR`.
     pub cols: usize,
+    /// The other half of an interleaved output, or null (the plain store): row `r` at
+    /// `ilv + r * ilv_stride`, `cols` values each. When set, C row `r` receives `2 *
+    /// cols` values: `ilv`'s column `j` at C column `2j`, the tile's column `j` at `2j +
+    /// 1`. f32 tiles only (the f16 drivers pass null).
+    pub ilv: *const E,
+    /// Row stride of `ilv`.
+    pub ilv_stride: usize,
 }
 
 macro_rules! dispatch_rows {
@@ -191,10 +205,12 @@ macro_rules! dispatch_rows {
 /// # Safety
 /// `family.isa()` must be supported by the CPU; `1 <= rows <= family.mr()`,
 /// `1 <= t.cols <= family.nr()`, and every pointer in `t` must be valid for the
-/// extents documented on [`TileArgs`] (reads for `a`, `b`, `bias`, `res`; writes of
-/// `cols` values on each of `rows` rows for `c`).
+/// extents documented on [`TileArgs`] (reads for `a`, `b`, `bias`, `res`, `ilv`; writes
+/// of `cols` values, or `2 * cols` with `ilv`, on each of `rows` rows for `c`); `ilv`
+/// is null for f16 tiles.
 #[inline]
 pub unsafe fn run_tile<E: TileElem>(family: Family, rows: usize, t: &TileArgs<E>) {
+    debug_assert!(!E::HALF || t.ilv.is_null(), "interleaved f16 tile");
     match family {
         Family::Scalar => {
             // SAFETY: forwarded contract; the portable kernel needs no CPU feature.
@@ -276,10 +292,26 @@ unsafe fn scalar_tile<const R: usize, const V: usize, E: TileElem>(t: &TileArgs<
             }
         }
         t.act.apply_slice(v);
-        // SAFETY: C row `r < R` is valid for `cols` writes and aliases no input (contract).
-        let out = unsafe { std::slice::from_raw_parts_mut(t.c.add(r * t.ldc), cols) };
-        for (o, &x) in out.iter_mut().zip(v.iter()) {
-            *o = E::from_f32(x);
+        if t.ilv.is_null() {
+            // SAFETY: C row `r < R` is valid for `cols` writes and aliases no input
+            // (contract).
+            let out = unsafe { std::slice::from_raw_parts_mut(t.c.add(r * t.ldc), cols) };
+            for (o, &x) in out.iter_mut().zip(v.iter()) {
+                *o = E::from_f32(x);
+            }
+        } else {
+            // SAFETY: `ilv` row `r` holds `cols` values, and C row `r` is valid for
+            // `2 * cols` writes aliasing no input (contract).
+            let (x, out) = unsafe {
+                (
+                    std::slice::from_raw_parts(t.ilv.add(r * t.ilv_stride), cols),
+                    std::slice::from_raw_parts_mut(t.c.add(r * t.ldc), 2 * cols),
+                )
+            };
+            for ((pair, &u), &y) in out.chunks_exact_mut(2).zip(x).zip(v.iter()) {
+                pair[0] = u;
+                pair[1] = E::from_f32(y);
+            }
         }
     }
 }
@@ -378,10 +410,21 @@ mod x86 {
         t: &TileArgs<E>,
     ) {
         let mut mask = [0 as __mmask16; V];
+        // Interleaved stores: vector `v`'s `n` columns become `2n` values, the low 16
+        // (pairs 0..8) and the high 16 (pairs 8..16) of them stored under these masks.
+        let (mut ilo, mut ihi) = ([0 as __mmask16; V], [0 as __mmask16; V]);
         for v in 0..V {
             let n = t.cols.saturating_sub(16 * v).min(16);
             mask[v] = ((1u32 << n) - 1) as __mmask16;
+            ilo[v] = ((1u32 << (2 * n).min(16)) - 1) as __mmask16;
+            ihi[v] = ((1u32 << (2 * n).saturating_sub(16)) - 1) as __mmask16;
         }
+        let ilv = !E::HALF && !t.ilv.is_null();
+        // `vpermt2ps` indices: lane `2i` takes `x[i]` (first operand), `2i + 1` takes
+        // `y[i]` (second operand, indices 16..32).
+        let idx_lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+        let idx_hi =
+            _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
         if !t.bias.is_null() {
             for v in 0..V {
                 // SAFETY: bias holds `cols` values; masked-off lanes are not accessed, and
@@ -431,6 +474,23 @@ mod x86 {
                     }
                     _ => x,
                 };
+                if ilv {
+                    // SAFETY: `ilv` row `r` holds `cols` f32 values (`E` is f32 here) and
+                    // C row `r` is valid for `2 * cols` writes; masked-off lanes are not
+                    // accessed.
+                    unsafe {
+                        let x = _mm512_maskz_loadu_ps(
+                            mask[v],
+                            t.ilv.add(r * t.ilv_stride + 16 * v) as *const f32,
+                        );
+                        let p = t.c.add(r * t.ldc + 32 * v) as *mut f32;
+                        let lo = _mm512_permutex2var_ps(x, idx_lo, y);
+                        let hi = _mm512_permutex2var_ps(x, idx_hi, y);
+                        _mm512_mask_storeu_ps(p, ilo[v], lo);
+                        _mm512_mask_storeu_ps(p.add(16), ihi[v], hi);
+                    }
+                    continue;
+                }
                 // SAFETY: C row `r` is valid for `cols` writes; lanes past `cols` masked.
                 unsafe {
                     let p = t.c.add(r * t.ldc + 16 * v);
@@ -546,10 +606,17 @@ mod x86 {
         let mut mask = [_mm256_setzero_si256(); V];
         let mut lanes = [0usize; V];
         let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        // Interleaved stores: vector `v`'s `n` columns become `2n` values, the low 8
+        // (pairs 0..4) and the high 8 (pairs 4..8) stored under these masks.
+        let (mut ilo, mut ihi) = ([_mm256_setzero_si256(); V], [_mm256_setzero_si256(); V]);
         for v in 0..V {
             lanes[v] = t.cols.saturating_sub(8 * v).min(8);
             mask[v] = _mm256_cmpgt_epi32(_mm256_set1_epi32(lanes[v] as i32), lane);
+            let pairs = 2 * lanes[v];
+            ilo[v] = _mm256_cmpgt_epi32(_mm256_set1_epi32(pairs.min(8) as i32), lane);
+            ihi[v] = _mm256_cmpgt_epi32(_mm256_set1_epi32(pairs.saturating_sub(8) as i32), lane);
         }
+        let ilv = !E::HALF && !t.ilv.is_null();
         if !t.bias.is_null() {
             for v in 0..V {
                 // SAFETY: bias holds `cols` values and `8 * v < cols` for `v < V`.
@@ -589,6 +656,31 @@ mod x86 {
                     }
                     _ => x,
                 };
+                if ilv {
+                    // SAFETY: `ilv` row `r` holds `cols` f32 values (`E` is f32 here),
+                    // `8 * v < cols`, and C row `r` is valid for `2 * cols` writes; edge
+                    // loads and stores are masked.
+                    unsafe {
+                        let x = load256(
+                            t.ilv.add(r * t.ilv_stride + 8 * v) as *const f32,
+                            full,
+                            mask[v],
+                        );
+                        // (x0 y0 x1 y1 | x4 y4 x5 y5) and (x2 y2 x3 y3 | x6 y6 x7 y7).
+                        let (l, h) = (_mm256_unpacklo_ps(x, y), _mm256_unpackhi_ps(x, y));
+                        let lo = _mm256_permute2f128_ps::<0x20>(l, h);
+                        let hi = _mm256_permute2f128_ps::<0x31>(l, h);
+                        let p = t.c.add(r * t.ldc + 16 * v) as *mut f32;
+                        if full {
+                            _mm256_storeu_ps(p, lo);
+                            _mm256_storeu_ps(p.add(8), hi);
+                        } else {
+                            _mm256_maskstore_ps(p, ilo[v], lo);
+                            _mm256_maskstore_ps(p.add(8), ihi[v], hi);
+                        }
+                    }
+                    continue;
+                }
                 // SAFETY: C row `r` is valid for `cols` writes, `8 * v < cols`; the edge
                 // store is masked.
                 unsafe {
