@@ -35,7 +35,7 @@ use edgelpr_kernels::eltwise_f32::{
 use edgelpr_kernels::epilogue_f16::EpilogueF16;
 use edgelpr_kernels::expand_dw_f32::expand_dwconv_f32;
 use edgelpr_kernels::gemm_f16::{gemm_f16, gemm_f16_scratch_len, PackedBF16};
-use edgelpr_kernels::gemm_f32::{gemm_f32_panels, tile_rows};
+use edgelpr_kernels::gemm_f32::{gemm_f32_interleave_panels, gemm_f32_panels, tile_rows};
 use edgelpr_kernels::isa_f16::HalfPath;
 use edgelpr_kernels::pool_f16::{global_avgpool_f16, maxpool_f16_rows};
 use edgelpr_kernels::pool_f32::{global_avgpool_f32, maxpool_f32_rows};
@@ -525,7 +525,8 @@ fn step_tasks(s: &Step, isa: Isa, threads: usize) -> Vec<Task> {
         }
         Kernel::Pointwise {
             w: GemmW::F32(w), ..
-        } => gemm_tasks(
+        }
+        | Kernel::PointwiseInterleave { w, .. } => gemm_tasks(
             ov.pixels(),
             w.k,
             w.panels(),
@@ -998,6 +999,40 @@ unsafe fn run_step(
             };
             // SAFETY: the caller's contract for this step (forwarded).
             unsafe { gemm_like_f32(par, arena, step, tasks, bias, *act, kernel) };
+        }
+        Kernel::PointwiseInterleave { w, bias, act } => {
+            let (x, x_v, a) = (input(0), iv(0), step.inputs[1]);
+            run_tasks(par, tasks, |(px, pn), _| {
+                if px.is_empty() {
+                    return;
+                }
+                let npix = px.len();
+                let (o, o_len) = arena.pixels_raw::<f32>(out, px.start, npix);
+                let a_len = (npix - 1) * a.view.stride + a.view.c;
+                // SAFETY: a sub-span of the second input's span, only read.
+                let xa = unsafe { arena.slice::<f32>(a.skip_pixels(px.start), a_len) };
+                let ep = Epilogue::new(bias.as_deref(), *act);
+                let xp = &x[px.start * x_v.stride..];
+                // SAFETY: tasks cover disjoint (pixel range, panel range) pairs, so this
+                // task alone writes the channel pairs of its panels in its pixels of `o`
+                // (`o_len` values of the output span).
+                unsafe {
+                    gemm_f32_interleave_panels(
+                        isa,
+                        npix,
+                        xp,
+                        x_v.stride,
+                        w,
+                        &ep,
+                        xa,
+                        a.view.stride,
+                        o,
+                        o_len,
+                        ov.stride,
+                        pn.clone(),
+                    )
+                };
+            });
         }
         Kernel::ExpandDw {
             w,

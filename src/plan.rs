@@ -11,6 +11,9 @@
 //! * **Views instead of copies.** A channel slice (ShuffleNet's split) is a view of its
 //!   input; a concat's inputs are written by their producers straight into their place
 //!   in the concat buffer whenever the producer is a kernel with a strided output.
+//!   ShuffleNetV2's `channel_shuffle(cat(a, b), 2)` (one interleave after the passes)
+//!   is written by the epilogue of the 1x1 convolution that produces `b` (f32), so
+//!   neither `b` nor the interleave pass exists.
 //! * **Memory reuse by liveness.** Each buffer lives from the step that first writes it
 //!   to the step that last reads it; buffers are placed greedily (largest first, lowest
 //!   offset that does not collide with a buffer alive at the same time), so the arena
@@ -232,6 +235,17 @@ pub enum Kernel {
         /// Fused activation.
         act: Activation,
     },
+    /// A 1x1 stride-1 convolution (f32) whose output `b` only the two-way interleave
+    /// after it reads: its GEMM epilogue writes `channel_shuffle(cat(a, b), 2)` with
+    /// `a = inputs[1]`, so `b` is never stored and no interleave pass runs.
+    PointwiseInterleave {
+        /// Packed `[in][out]` weights.
+        w: PackedB,
+        /// Folded bias.
+        bias: Option<Vec<f32>>,
+        /// Fused activation (applied to `b`).
+        act: Activation,
+    },
     /// 1x1 stride-1 convolution: a GEMM over pixels.
     Pointwise {
         /// Packed `[in][out]` weights.
@@ -291,6 +305,7 @@ impl Kernel {
             Kernel::Winograd { .. } => "winograd",
             Kernel::Stem { .. } => "conv_stem",
             Kernel::Pointwise { .. } => "gemm",
+            Kernel::PointwiseInterleave { .. } => "gemm_interleave",
             Kernel::Depthwise { .. } => "dwconv",
             Kernel::ExpandDw { .. } => "expand_dw",
             Kernel::MaxPool(_) => "maxpool",
@@ -533,9 +548,12 @@ fn build_plan_inner(
         alias[t] = a;
     }
 
-    // Pointwise expansions fused into the depthwise conv after them: their output is
-    // never stored (no buffer, no liveness).
-    let fused = fused_expansions(g, &sizes, &opts, q.is_some(), &uses, &alias);
+    // Pointwise expansions fused into the depthwise conv after them, and pointwise
+    // convs fused into the interleave after them: their output is never stored (no
+    // buffer, no liveness).
+    let mut fused = fused_expansions(g, &sizes, &opts, q.is_some(), &uses, &alias);
+    let interleaved = fused_interleaves(g, &opts, q.is_some(), &uses, &alias);
+    fused.iter_mut().zip(interleaved).for_each(|(f, i)| *f |= i);
     let mut unstored = vec![false; nt];
     for (i, n) in g.nodes.iter().enumerate() {
         if fused[i] {
@@ -554,7 +572,7 @@ fn build_plan_inner(
     };
     touch(g.input, 0, &mut first, &mut last);
     for (i, n) in g.nodes.iter().enumerate() {
-        // A fused expansion's input is read by the depthwise conv's step, one later.
+        // A fused node's input is read by the step of the node after it.
         let step = i + 1 + fused[i] as usize;
         for &t in n.inputs.iter().filter(|&&t| !unstored[t]) {
             touch(t, step, &mut first, &mut last);
@@ -675,7 +693,7 @@ fn build_plan_inner(
     };
     let qpath = QPath::best_for(opts.isa);
     let mut steps = Vec::new();
-    // A fused expansion's step, waiting for its depthwise conv.
+    // A fused expansion's or interleaved conv's step, waiting for the node after it.
     let mut expansion: Option<Step> = None;
     for (ni, n) in g.nodes.iter().enumerate() {
         let out = region(n.output);
@@ -874,7 +892,10 @@ fn build_plan_inner(
         if fused[ni] {
             expansion = Some(step);
         } else if let Some(e) = expansion.take() {
-            steps.push(fuse_expansion(e, step)?);
+            steps.push(match step.kernel {
+                Kernel::Interleave => fuse_interleave(e, step)?,
+                _ => fuse_expansion(e, step)?,
+            });
         } else {
             steps.push(step);
         }
@@ -1015,6 +1036,60 @@ fn fuse_expansion(e: Step, d: Step) -> Result<Step> {
         inputs,
         output: d.output,
         macs: e.macs + d.macs,
+    })
+}
+
+/// Which nodes are 1x1 convolutions to fuse into the two-way interleave right after
+/// them (entry `i` for node `i`): f32 plans only, where the conv has no residual and its
+/// output is that interleave's second input, read nowhere else, observed nowhere, and
+/// stored in its own buffer. In every ShuffleNetV2 unit this is branch2's last conv
+/// (the downsampling units' branch1 output, `a`, is computed before it); fusing `b`'s
+/// producer rather than `a`'s works for both unit kinds, as `a` of a stride-1 unit is a
+/// slice of the unit's input.
+fn fused_interleaves(
+    g: &Graph,
+    opts: &PlanOptions,
+    quantised: bool,
+    uses: &[usize],
+    alias: &[Alias],
+) -> Vec<bool> {
+    let mut fused = vec![false; g.nodes.len()];
+    if quantised || opts.precision != Precision::F32 || opts.keep_all {
+        return fused;
+    }
+    for (i, pair) in g.nodes.windows(2).enumerate() {
+        let (pw, il) = (&pair[0], &pair[1]);
+        let t = pw.output;
+        let pointwise = matches!(&pw.op, Op::Conv(c)
+            if c.groups == 1 && c.geom == ConvGeom::square(1, 1, 0) && pw.inputs.len() == 1);
+        let second = matches!(il.op, Op::Interleave) && il.inputs[1] == t && il.inputs[0] != t;
+        let alone = uses[t] == 1 && alias[t].root == t && !g.is_observed(t);
+        fused[i] = pointwise && second && alone;
+    }
+    fused
+}
+
+/// The step of a 1x1 conv `e` (an f32 [`Kernel::Pointwise`]) and the interleave step
+/// `d` that reads its output as its second input: `d`'s output, `e`'s input and `d`'s
+/// first input.
+fn fuse_interleave(e: Step, d: Step) -> Result<Step> {
+    let Kernel::Pointwise {
+        w: GemmW::F32(w),
+        bias,
+        act,
+    } = e.kernel
+    else {
+        return Err(Error::model(format!(
+            "internal planning error: `{}` fused into `{}` is not an f32 pointwise conv",
+            e.name, d.name
+        )));
+    };
+    Ok(Step {
+        name: format!("{} + {}", e.name, d.name),
+        kernel: Kernel::PointwiseInterleave { w, bias, act },
+        inputs: vec![e.inputs[0], d.inputs[0]],
+        output: d.output,
+        macs: e.macs,
     })
 }
 

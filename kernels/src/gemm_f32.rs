@@ -355,7 +355,21 @@ pub unsafe fn gemm_f32_interleave_panels(
     panels: Range<usize>,
 ) {
     // SAFETY: forwarded contract.
-    unsafe { gemm_panels(isa, m, a, lda, b, ep, Some((x, x_stride)), c, c_len, ldc, panels) }
+    unsafe {
+        gemm_panels(
+            isa,
+            m,
+            a,
+            lda,
+            b,
+            ep,
+            Some((x, x_stride)),
+            c,
+            c_len,
+            ldc,
+            panels,
+        )
+    }
 }
 
 /// The f32 GEMM driver behind [`gemm_f32_panels`] and [`gemm_f32_interleave_panels`].
@@ -502,7 +516,17 @@ pub fn gemm_f32_interleave_ref(
 ) {
     let mut row = vec![0.0f32; n];
     for i in 0..m {
-        gemm_f32_ref(1, k, n, &a[i * lda..], lda, b, &Epilogue::none(), &mut row, n);
+        gemm_f32_ref(
+            1,
+            k,
+            n,
+            &a[i * lda..],
+            lda,
+            b,
+            &Epilogue::none(),
+            &mut row,
+            n,
+        );
         ep.apply_row(&mut row, i, 0);
         for j in 0..n {
             c[i * ldc + 2 * j] = x[i * x_stride + j];
@@ -646,12 +670,17 @@ mod tests {
                 let mut got = vec![0.5f32; m * ldc];
                 run(0..m, all.clone(), &mut got);
                 let e = max_rel_err(&got, &want);
-                assert!(e <= tol(k), "{what} isa={isa} packed for {pack_isa}: err {e}");
+                assert!(
+                    e <= tol(k),
+                    "{what} isa={isa} packed for {pack_isa}: err {e}"
+                );
                 for i in 0..m {
                     for j in 0..n {
                         assert_eq!(got[i * ldc + 2 * j], x[i * xs + j], "{what} x copy");
                     }
-                    assert!(got[i * ldc + 2 * n..(i + 1) * ldc].iter().all(|&g| g == 0.5));
+                    assert!(got[i * ldc + 2 * n..(i + 1) * ldc]
+                        .iter()
+                        .all(|&g| g == 0.5));
                 }
                 // The unfused pair: the plain GEMM into a dense tensor, then the
                 // interleave kernel.
@@ -689,7 +718,9 @@ mod tests {
     #[test]
     fn gemm_interleave_matches_reference() {
         let ms = [1usize, 2, 3, 5, 6, 7, 13, 14, 15, 29, 100];
-        let ns = [1usize, 2, 3, 7, 8, 9, 12, 15, 16, 17, 24, 31, 32, 33, 58, 65, 116, 232];
+        let ns = [
+            1usize, 2, 3, 7, 8, 9, 12, 15, 16, 17, 24, 31, 32, 33, 58, 65, 116, 232,
+        ];
         let ks = [0usize, 1, 3, 17, 58];
         let mut case = 9000u32;
         for &m in &ms {
