@@ -192,10 +192,25 @@ pub struct TileArgs<E: TileElem = f32> {
 }
 
 macro_rules! dispatch_rows {
-    ($rows:expr, $v:literal, $kern:ident, $t:expr, [$($r:literal)*]) => {
+    ($rows:expr, $v:literal, $il:literal, $kern:ident, $t:expr, [$($r:literal)*]) => {
         match $rows {
-            $($r => $kern::<$r, $v, E>($t),)*
+            $($r => $kern::<$r, $v, $il, E>($t),)*
             _ => unreachable!("tile rows out of range"),
+        }
+    };
+}
+
+/// [`dispatch_rows`] for the interleaving (`true`) or plain (`false`) store: a const of
+/// the whole tile kernel, so that each kernel's epilogue stays small enough to be inlined
+/// with its accumulators in registers (with both stores in one kernel, LLVM passed the
+/// accumulator array to an outlined epilogue and stored it to memory on every K step:
+/// 2x slower ShuffleNetV2 GEMMs).
+macro_rules! dispatch_il {
+    ($il:expr, $rows:expr, $v:literal, $kern:ident, $t:expr, $rs:tt) => {
+        if $il {
+            dispatch_rows!($rows, $v, true, $kern, $t, $rs)
+        } else {
+            dispatch_rows!($rows, $v, false, $kern, $t, $rs)
         }
     };
 }
@@ -211,10 +226,11 @@ macro_rules! dispatch_rows {
 #[inline]
 pub unsafe fn run_tile<E: TileElem>(family: Family, rows: usize, t: &TileArgs<E>) {
     debug_assert!(!E::HALF || t.ilv.is_null(), "interleaved f16 tile");
+    let il = !E::HALF && !t.ilv.is_null();
     match family {
         Family::Scalar => {
             // SAFETY: forwarded contract; the portable kernel needs no CPU feature.
-            unsafe { dispatch_rows!(rows, 1, scalar_tile, t, [1 2 3 4]) }
+            unsafe { dispatch_il!(il, rows, 1, scalar_tile, t, [1 2 3 4]) }
         }
         #[cfg(target_arch = "x86_64")]
         Family::Avx2 => {
@@ -222,9 +238,9 @@ pub unsafe fn run_tile<E: TileElem>(family: Family, rows: usize, t: &TileArgs<E>
             // `Isa::Avx2` requires) support.
             unsafe {
                 if t.cols > 8 {
-                    dispatch_rows!(rows, 2, avx2_tile, t, [1 2 3 4 5 6])
+                    dispatch_il!(il, rows, 2, avx2_tile, t, [1 2 3 4 5 6])
                 } else {
-                    dispatch_rows!(rows, 1, avx2_tile, t, [1 2 3 4 5 6])
+                    dispatch_il!(il, rows, 1, avx2_tile, t, [1 2 3 4 5 6])
                 }
             }
         }
@@ -233,9 +249,9 @@ pub unsafe fn run_tile<E: TileElem>(family: Family, rows: usize, t: &TileArgs<E>
             // SAFETY: forwarded contract, which includes AVX-512F/BW/VL support.
             unsafe {
                 if t.cols > 16 {
-                    dispatch_rows!(rows, 2, avx512_tile, t, [1 2 3 4 5 6 7 8 9 10 11 12 13 14])
+                    dispatch_il!(il, rows, 2, avx512_tile, t, [1 2 3 4 5 6 7 8 9 10 11 12 13 14])
                 } else {
-                    dispatch_rows!(rows, 1, avx512_tile, t, [1 2 3 4 5 6 7 8 9 10 11 12 13 14])
+                    dispatch_il!(il, rows, 1, avx512_tile, t, [1 2 3 4 5 6 7 8 9 10 11 12 13 14])
                 }
             }
         }
@@ -248,9 +264,11 @@ pub unsafe fn run_tile<E: TileElem>(family: Family, rows: usize, t: &TileArgs<E>
 /// NEON pairs on aarch64).
 ///
 /// # Safety
-/// As [`run_tile`] with `R <= 4`, `t.cols <= 8`.
+/// As [`run_tile`] with `R <= 4`, `t.cols <= 8`; `IL` iff `t.ilv` is set.
 #[inline(always)]
-unsafe fn scalar_tile<const R: usize, const V: usize, E: TileElem>(t: &TileArgs<E>) {
+unsafe fn scalar_tile<const R: usize, const V: usize, const IL: bool, E: TileElem>(
+    t: &TileArgs<E>,
+) {
     use wide::f32x8;
     const MR: usize = Family::Scalar.mr();
     const NR: usize = Family::Scalar.nr();
@@ -292,7 +310,7 @@ unsafe fn scalar_tile<const R: usize, const V: usize, E: TileElem>(t: &TileArgs<
             }
         }
         t.act.apply_slice(v);
-        if t.ilv.is_null() {
+        if !IL {
             // SAFETY: C row `r < R` is valid for `cols` writes and aliases no input
             // (contract).
             let out = unsafe { std::slice::from_raw_parts_mut(t.c.add(r * t.ldc), cols) };
@@ -330,6 +348,19 @@ mod x86 {
     use crate::Activation;
     use std::arch::x86_64::*;
 
+    /// `$body` once for each listed index below `$n` (a const), bound as `$i`: a loop
+    /// unrolled at expansion time, whatever LLVM's unroll threshold.
+    macro_rules! unroll {
+        ($i:ident < $n:expr, [$($k:literal)*], $body:block) => {
+            $(
+                if $k < $n {
+                    let $i: usize = $k;
+                    $body
+                }
+            )*
+        };
+    }
+
     const ACT_NONE: u8 = 0;
     const ACT_RELU: u8 = 1;
     const ACT_HSWISH: u8 = 2;
@@ -338,9 +369,12 @@ mod x86 {
     /// AVX-512 kernel: `R x 32` (`V = 2`) or `R x 16` (`V = 1`) accumulators.
     ///
     /// # Safety
-    /// As `run_tile` with `R <= 14`, `t.cols <= 16 * V`, and `t.cols > 16` when `V == 2`.
+    /// As `run_tile` with `R <= 14`, `t.cols <= 16 * V`, and `t.cols > 16` when `V == 2`;
+    /// `IL` iff `t.ilv` is set (f32 only).
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,fma")]
-    pub unsafe fn avx512_tile<const R: usize, const V: usize, E: TileElem>(t: &TileArgs<E>) {
+    pub unsafe fn avx512_tile<const R: usize, const V: usize, const IL: bool, E: TileElem>(
+        t: &TileArgs<E>,
+    ) {
         const MR: usize = Family::Avx512.mr();
         const NR: usize = Family::Avx512.nr();
         let mut acc = [[_mm512_setzero_ps(); V]; R];
@@ -388,16 +422,17 @@ mod x86 {
         // SAFETY: forwarded contract (C, bias and residual extents).
         unsafe {
             match t.act {
-                Activation::None => epilogue512::<R, V, ACT_NONE, E>(acc, t),
-                Activation::Relu => epilogue512::<R, V, ACT_RELU, E>(acc, t),
-                Activation::Hardswish => epilogue512::<R, V, ACT_HSWISH, E>(acc, t),
-                Activation::Hardsigmoid => epilogue512::<R, V, ACT_HSIGMOID, E>(acc, t),
+                Activation::None => epilogue512::<R, V, ACT_NONE, IL, E>(acc, t),
+                Activation::Relu => epilogue512::<R, V, ACT_RELU, IL, E>(acc, t),
+                Activation::Hardswish => epilogue512::<R, V, ACT_HSWISH, IL, E>(acc, t),
+                Activation::Hardsigmoid => epilogue512::<R, V, ACT_HSIGMOID, IL, E>(acc, t),
             }
         }
     }
 
-    /// Bias, residual, activation `ACT` and the masked store of an `R x 16V` tile. The
-    /// activation is a const so the loops have no branch and unroll fully, keeping every
+    /// Bias, residual, activation `ACT` and the masked store of an `R x 16V` tile
+    /// (interleaved with `t.ilv` when `IL`, for f32 only). The activation and the
+    /// interleave are consts so the loops have no branch and unroll fully, keeping every
     /// accumulator in its register (a dynamically indexed tile would live in memory,
     /// and so would the K loop's accumulators).
     ///
@@ -405,7 +440,13 @@ mod x86 {
     /// As [`avx512_tile`].
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,fma")]
     #[inline]
-    unsafe fn epilogue512<const R: usize, const V: usize, const ACT: u8, E: TileElem>(
+    unsafe fn epilogue512<
+        const R: usize,
+        const V: usize,
+        const ACT: u8,
+        const IL: bool,
+        E: TileElem,
+    >(
         mut acc: [[__m512; V]; R],
         t: &TileArgs<E>,
     ) {
@@ -419,7 +460,6 @@ mod x86 {
             ilo[v] = ((1u32 << (2 * n).min(16)) - 1) as __mmask16;
             ihi[v] = ((1u32 << (2 * n).saturating_sub(16)) - 1) as __mmask16;
         }
-        let ilv = !E::HALF && !t.ilv.is_null();
         // `vpermt2ps` indices: lane `2i` takes `x[i]` (first operand), `2i + 1` takes
         // `y[i]` (second operand, indices 16..32).
         let idx_lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
@@ -474,21 +514,8 @@ mod x86 {
                     }
                     _ => x,
                 };
-                if ilv {
-                    // SAFETY: `ilv` row `r` holds `cols` f32 values (`E` is f32 here) and
-                    // C row `r` is valid for `2 * cols` writes; masked-off lanes are not
-                    // accessed.
-                    unsafe {
-                        let x = _mm512_maskz_loadu_ps(
-                            mask[v],
-                            t.ilv.add(r * t.ilv_stride + 16 * v) as *const f32,
-                        );
-                        let p = t.c.add(r * t.ldc + 32 * v) as *mut f32;
-                        let lo = _mm512_permutex2var_ps(x, idx_lo, y);
-                        let hi = _mm512_permutex2var_ps(x, idx_hi, y);
-                        _mm512_mask_storeu_ps(p, ilo[v], lo);
-                        _mm512_mask_storeu_ps(p.add(16), ihi[v], hi);
-                    }
+                if IL {
+                    acc[r][v] = y;
                     continue;
                 }
                 // SAFETY: C row `r` is valid for `cols` writes; lanes past `cols` masked.
@@ -502,6 +529,29 @@ mod x86 {
                     }
                 };
             }
+        }
+        if IL {
+            // Unrolled by the macro, not left to LLVM: a rolled loop would index the
+            // tile dynamically and so keep it (and the K loop's accumulators) in memory.
+            unroll!(r < R, [0 1 2 3 4 5 6 7 8 9 10 11 12 13], {
+                unroll!(v < V, [0 1], {
+                    let y = acc[r][v];
+                    // SAFETY: `ilv` row `r` holds `cols` f32 values (`E` is f32 here)
+                    // and C row `r` is valid for `2 * cols` writes; masked-off lanes are
+                    // not accessed.
+                    unsafe {
+                        let x = _mm512_maskz_loadu_ps(
+                            mask[v],
+                            t.ilv.add(r * t.ilv_stride + 16 * v) as *const f32,
+                        );
+                        let p = t.c.add(r * t.ldc + 32 * v) as *mut f32;
+                        let lo = _mm512_permutex2var_ps(x, idx_lo, y);
+                        let hi = _mm512_permutex2var_ps(x, idx_hi, y);
+                        _mm512_mask_storeu_ps(p, ilo[v], lo);
+                        _mm512_mask_storeu_ps(p.add(16), ihi[v], hi);
+                    }
+                });
+            });
         }
     }
 
@@ -544,9 +594,12 @@ mod x86 {
     /// AVX2 kernel: `R x 16` (`V = 2`) or `R x 8` (`V = 1`) accumulators.
     ///
     /// # Safety
-    /// As `run_tile` with `R <= 6`, `t.cols <= 8 * V`, and `t.cols > 8` when `V == 2`.
+    /// As `run_tile` with `R <= 6`, `t.cols <= 8 * V`, and `t.cols > 8` when `V == 2`;
+    /// `IL` iff `t.ilv` is set (f32 only).
     #[target_feature(enable = "avx2,fma,f16c")]
-    pub unsafe fn avx2_tile<const R: usize, const V: usize, E: TileElem>(t: &TileArgs<E>) {
+    pub unsafe fn avx2_tile<const R: usize, const V: usize, const IL: bool, E: TileElem>(
+        t: &TileArgs<E>,
+    ) {
         const MR: usize = Family::Avx2.mr();
         const NR: usize = Family::Avx2.nr();
         let mut acc = [[_mm256_setzero_ps(); V]; R];
@@ -583,10 +636,10 @@ mod x86 {
         // SAFETY: forwarded contract (C, bias and residual extents).
         unsafe {
             match t.act {
-                Activation::None => epilogue256::<R, V, ACT_NONE, E>(acc, t),
-                Activation::Relu => epilogue256::<R, V, ACT_RELU, E>(acc, t),
-                Activation::Hardswish => epilogue256::<R, V, ACT_HSWISH, E>(acc, t),
-                Activation::Hardsigmoid => epilogue256::<R, V, ACT_HSIGMOID, E>(acc, t),
+                Activation::None => epilogue256::<R, V, ACT_NONE, IL, E>(acc, t),
+                Activation::Relu => epilogue256::<R, V, ACT_RELU, IL, E>(acc, t),
+                Activation::Hardswish => epilogue256::<R, V, ACT_HSWISH, IL, E>(acc, t),
+                Activation::Hardsigmoid => epilogue256::<R, V, ACT_HSIGMOID, IL, E>(acc, t),
             }
         }
     }
@@ -598,7 +651,13 @@ mod x86 {
     /// As [`avx2_tile`].
     #[target_feature(enable = "avx2,fma,f16c")]
     #[inline]
-    unsafe fn epilogue256<const R: usize, const V: usize, const ACT: u8, E: TileElem>(
+    unsafe fn epilogue256<
+        const R: usize,
+        const V: usize,
+        const ACT: u8,
+        const IL: bool,
+        E: TileElem,
+    >(
         mut acc: [[__m256; V]; R],
         t: &TileArgs<E>,
     ) {
@@ -616,7 +675,6 @@ mod x86 {
             ilo[v] = _mm256_cmpgt_epi32(_mm256_set1_epi32(pairs.min(8) as i32), lane);
             ihi[v] = _mm256_cmpgt_epi32(_mm256_set1_epi32(pairs.saturating_sub(8) as i32), lane);
         }
-        let ilv = !E::HALF && !t.ilv.is_null();
         if !t.bias.is_null() {
             for v in 0..V {
                 // SAFETY: bias holds `cols` values and `8 * v < cols` for `v < V`.
@@ -656,7 +714,29 @@ mod x86 {
                     }
                     _ => x,
                 };
-                if ilv {
+                if IL {
+                    acc[r][v] = y;
+                    continue;
+                }
+                // SAFETY: C row `r` is valid for `cols` writes, `8 * v < cols`; the edge
+                // store is masked.
+                unsafe {
+                    let p = t.c.add(r * t.ldc + 8 * v);
+                    if E::HALF {
+                        crate::convert_f16::x86::st_h8(p as *mut half::f16, y, lanes[v])
+                    } else if full {
+                        _mm256_storeu_ps(p as *mut f32, y)
+                    } else {
+                        _mm256_maskstore_ps(p as *mut f32, mask[v], y)
+                    }
+                }
+            }
+        }
+        if IL {
+            // Unrolled by the macro (see `epilogue512`).
+            unroll!(r < R, [0 1 2 3 4 5], {
+                unroll!(v < V, [0 1], {
+                    let y = acc[r][v];
                     // SAFETY: `ilv` row `r` holds `cols` f32 values (`E` is f32 here),
                     // `8 * v < cols`, and C row `r` is valid for `2 * cols` writes; edge
                     // loads and stores are masked.
@@ -679,21 +759,8 @@ mod x86 {
                             _mm256_maskstore_ps(p.add(8), ihi[v], hi);
                         }
                     }
-                    continue;
-                }
-                // SAFETY: C row `r` is valid for `cols` writes, `8 * v < cols`; the edge
-                // store is masked.
-                unsafe {
-                    let p = t.c.add(r * t.ldc + 8 * v);
-                    if E::HALF {
-                        crate::convert_f16::x86::st_h8(p as *mut half::f16, y, lanes[v])
-                    } else if full {
-                        _mm256_storeu_ps(p as *mut f32, y)
-                    } else {
-                        _mm256_maskstore_ps(p as *mut f32, mask[v], y)
-                    }
-                }
-            }
+                });
+            });
         }
     }
 }
