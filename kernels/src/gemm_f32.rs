@@ -10,6 +10,8 @@
 //! (bias, residual, activation) is applied to the tile in registers before its only
 //! store. The same microkernels serve the implicit-GEMM convolution
 //! (`conv_igemm_f32`), which feeds them one A row pointer per output pixel and tap.
+//! [`gemm_f32_interleave_panels`] stores each C row interleaved with a row of a second
+//! tensor (ShuffleNetV2's concat + 2-group channel shuffle) from the same epilogue.
 //!
 //! Cache blocking: panels are taken in blocks whose packed B fits a share of L2
 //! ([`L2_B_BYTES`]); within a block each MR-row tile of A (which stays in L1) is

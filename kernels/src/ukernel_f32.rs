@@ -201,10 +201,10 @@ macro_rules! dispatch_rows {
 }
 
 /// [`dispatch_rows`] for the interleaving (`true`) or plain (`false`) store: a const of
-/// the whole tile kernel, so that each kernel's epilogue stays small enough to be inlined
-/// with its accumulators in registers (with both stores in one kernel, LLVM passed the
-/// accumulator array to an outlined epilogue and stored it to memory on every K step:
-/// 2x slower ShuffleNetV2 GEMMs).
+/// the whole tile kernel, so each kernel has one store loop and keeps its accumulators
+/// in registers (with the choice a runtime branch inside one kernel, LLVM kept the
+/// accumulator array in memory and stored it on every K step: every f32 GEMM ran 2x
+/// slower).
 macro_rules! dispatch_il {
     ($il:expr, $rows:expr, $v:literal, $kern:ident, $t:expr, $rs:tt) => {
         if $il {
