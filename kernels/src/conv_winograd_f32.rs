@@ -611,16 +611,18 @@ fn run_block<E: TileElem>(
         // SAFETY: as above, for AVX2 + FMA + F16C (which `Isa::Avx2` includes).
         Isa::Avx2 => unsafe { block_avx2(ctx, tiles, out, scratch) },
         // SAFETY: the portable vector has no feature requirement.
-        _ => unsafe { block_generic::<Portable, E>(
-            ctx,
-            tiles,
-            out,
-            scratch,
-            &mut |rows, k, a, lda, b, c, ldc, accum| match b {
-                UPanel::F32(b) => gemm_scalar(rows, k, a, lda, b, c, ldc, accum),
-                UPanel::F16(b) => gemm_scalar(rows, k, a, lda, b, c, ldc, accum),
-            },
-        ) },
+        _ => unsafe {
+            block_generic::<Portable, E>(
+                ctx,
+                tiles,
+                out,
+                scratch,
+                &mut |rows, k, a, lda, b, c, ldc, accum| match b {
+                    UPanel::F32(b) => gemm_scalar(rows, k, a, lda, b, c, ldc, accum),
+                    UPanel::F16(b) => gemm_scalar(rows, k, a, lda, b, c, ldc, accum),
+                },
+            )
+        },
     }
 }
 
@@ -822,7 +824,13 @@ impl Transform<4, 2> for F23 {
 /// `conv_winograd`), every tile lies in its images, and `v` holds `A * A` planes of
 /// `tiles.len() * ic` values `vs` apart.
 #[inline(always)]
-unsafe fn input_transform<T: Transform<A, M>, const A: usize, const M: usize, V: Vf, E: TileElem>(
+unsafe fn input_transform<
+    T: Transform<A, M>,
+    const A: usize,
+    const M: usize,
+    V: Vf,
+    E: TileElem,
+>(
     ctx: &Ctx<E>,
     tiles: &[Tile],
     v: &mut [f32],

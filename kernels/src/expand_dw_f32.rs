@@ -16,6 +16,9 @@
 //! bands share (`kh - sh` for dilation 1) are moved to the band's top instead of being
 //! recomputed. Both inner kernels are the unfused ones, so results are theirs: the
 //! same accumulation order per output, bit for bit (up to the sign of a zero).
+//!
+//! The band driver ([`run_bands`]) is generic over the element type and the two inner
+//! calls; [`crate::expand_dw_f16`] runs it with the f16 GEMM and depthwise kernels.
 
 use crate::dwconv_f32::{dwconv_f32, DwWeights};
 use crate::gemm_f32::{gemm_f32, PackedB};
@@ -25,6 +28,56 @@ use std::ops::Range;
 /// Bytes of expanded rows one band may take: the band is written by the GEMM and read
 /// by the depthwise kernel, so it should stay in L2 next to the weights.
 pub const BAND_BYTES: usize = 192 * 1024;
+
+/// How a fused pair's output rows are cut into bands: the depthwise geometry (with its
+/// vertical padding), the input width, the expanded channels and the output rows per
+/// band. Shared by the f32 and f16 kernels.
+#[derive(Clone, Copy, Debug)]
+pub struct Bands {
+    /// The depthwise conv's geometry.
+    geom: ConvGeom,
+    /// Input width the bands are sized for.
+    iw: usize,
+    /// Expanded channels.
+    c: usize,
+    /// Output rows per band.
+    band: usize,
+}
+
+impl Bands {
+    /// Bands for a depthwise conv `geom` over `c` channels of an input `iw` pixels wide
+    /// with `elem_bytes`-byte values: as many output rows as keep a band's expanded
+    /// rows within [`BAND_BYTES`], at least one.
+    pub fn new(geom: ConvGeom, c: usize, iw: usize, elem_bytes: usize) -> Bands {
+        let row_bytes = (iw * c * elem_bytes).max(1);
+        let fit = BAND_BYTES / row_bytes;
+        let span = (geom.kh - 1) * geom.dh + 1;
+        let band = (fit.saturating_sub(span) / geom.sh + 1).max(1);
+        Bands { geom, iw, c, band }
+    }
+
+    /// Input rows a band of `rows` output rows reads.
+    pub fn input_rows(&self, rows: usize) -> usize {
+        let g = self.geom;
+        (rows.max(1) - 1) * g.sh + (g.kh - 1) * g.dh + 1
+    }
+
+    /// Output rows per band.
+    pub fn rows(&self) -> usize {
+        self.band
+    }
+
+    /// Input width the bands are sized for.
+    pub fn width(&self) -> usize {
+        self.iw
+    }
+
+    /// Values (of the band's element type) one band of at most `band` output rows
+    /// takes.
+    pub fn band_len(&self, band: usize) -> usize {
+        self.input_rows(band) * self.iw * self.c
+    }
+}
 
 /// Packed weights of a fused expand + depthwise pair.
 #[derive(Clone, Debug)]
@@ -36,10 +89,8 @@ pub struct ExpandDwWeights {
     /// The same depthwise weights with no vertical padding: what runs on a band, whose
     /// zero rows are the padding.
     band_dw: DwWeights,
-    /// Input width the bands are sized for.
-    iw: usize,
-    /// Output rows per band.
-    band: usize,
+    /// The band cut (f32 rows).
+    bands: Bands,
 }
 
 impl ExpandDwWeights {
@@ -54,41 +105,30 @@ impl ExpandDwWeights {
             geom: ConvGeom { ph: 0, ..dw.geom },
             ..dw.clone()
         };
-        let band = band_rows(&dw, iw);
+        let bands = Bands::new(dw.geom, dw.c, iw, 4);
         ExpandDwWeights {
             pw,
             dw,
             band_dw,
-            iw,
-            band,
+            bands,
         }
     }
 
     /// Input rows a band of `rows` output rows reads.
+    #[cfg(test)]
     fn band_input_rows(&self, rows: usize) -> usize {
-        let g = self.dw.geom;
-        (rows.max(1) - 1) * g.sh + (g.kh - 1) * g.dh + 1
+        self.bands.input_rows(rows)
     }
 
     /// Output rows per band.
     pub fn band_rows(&self) -> usize {
-        self.band
+        self.bands.rows()
     }
 
     /// Scratch values [`expand_dwconv_f32`] needs.
     pub fn scratch_len(&self) -> usize {
-        self.band_input_rows(self.band) * self.iw * self.dw.c
+        self.bands.band_len(self.bands.rows())
     }
-}
-
-/// Output rows per band for an input `iw` pixels wide: as many as keep the band's
-/// expanded rows within [`BAND_BYTES`], at least one.
-fn band_rows(dw: &DwWeights, iw: usize) -> usize {
-    let g = dw.geom;
-    let row_bytes = (iw * dw.c * 4).max(1);
-    let fit = BAND_BYTES / row_bytes;
-    let span = (g.kh - 1) * g.dh + 1;
-    (fit.saturating_sub(span) / g.sh + 1).max(1)
 }
 
 /// Output rows `rows` (counted over the batch, `n * oh`) of the fused pair: `out` (and
@@ -107,9 +147,18 @@ pub fn expand_dwconv_f32(
     rows: Range<usize>,
     scratch: &mut [f32],
 ) {
-    assert_eq!(x_view.w, w.iw, "expand_dw: input width != planned width");
     run(
-        isa, x, x_view, w, pw_ep, dw_ep, out, out_view, rows, scratch, w.band,
+        isa,
+        x,
+        x_view,
+        w,
+        pw_ep,
+        dw_ep,
+        out,
+        out_view,
+        rows,
+        scratch,
+        w.bands.rows(),
     );
 }
 
@@ -128,20 +177,85 @@ fn run(
     scratch: &mut [f32],
     band: usize,
 ) {
-    let g = w.dw.geom;
-    let (ih, iw, ce) = (x_view.h, x_view.w, w.dw.c);
-    let (oh, ow) = g.output_size(ih, iw).expect("window fits");
     assert_eq!(x_view.c, w.pw.k, "expand_dw: input channels");
-    assert_eq!(
-        (out_view.n, out_view.h, out_view.w, out_view.c),
-        (x_view.n, oh, ow, ce),
-        "expand_dw: output view"
-    );
     assert!(
         pw_ep.residual.is_none(),
         "expand_dw: residual on the expansion"
     );
     x_view.check(x.len(), "expand_dw input");
+    let (iw, ce, ow, os) = (x_view.w, w.dw.c, out_view.w, out_view.stride);
+    let expand = |p0: usize, m: usize, dst: &mut [f32]| {
+        gemm_f32(
+            isa,
+            m,
+            &x[p0 * x_view.stride..],
+            x_view.stride,
+            &w.pw,
+            pw_ep,
+            dst,
+            ce,
+        )
+    };
+    let depthwise = |src: &[f32], nin: usize, o0: usize, b: usize| {
+        let ep = Epilogue {
+            residual: dw_ep.residual.map(|(res, rs)| (&res[o0 * rs..], rs)),
+            ..*dw_ep
+        };
+        let bv = Nhwc {
+            n: 1,
+            h: b,
+            w: ow,
+            c: ce,
+            stride: os,
+        };
+        let sv = Nhwc::dense(1, nin, iw, ce);
+        dwconv_f32(
+            isa,
+            src,
+            sv,
+            &w.band_dw,
+            &ep,
+            &mut out[o0 * os..],
+            bv,
+            0..b * ow,
+        );
+    };
+    run_bands(
+        &w.bands, x_view, out_view, rows, scratch, band, 0.0, expand, depthwise,
+    );
+}
+
+/// The band driver of both precisions: output rows `rows` (over the batch) of a fused
+/// pair cut as `bands` describes, in bands of at most `band` rows held in `scratch`
+/// (at least [`Bands::band_len`]`(band)` values).
+///
+/// For each band, `expand(p, m, dst)` must write the expanded values of the `m` input
+/// pixels from pixel `p` (counted over the batch, row-major) into `dst` (`m` dense
+/// rows of the expanded channels); rows outside the image are filled with `zero`; then
+/// `depthwise(src, nin, o0, b)` must compute the band's `b` output rows, whose first
+/// pixel is `o0` pixels past the first of `rows`, from `src`: `nin` dense input rows
+/// with no vertical padding (the zero rows are it).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn run_bands<T: Copy>(
+    bands: &Bands,
+    x_view: Nhwc,
+    out_view: Nhwc,
+    rows: Range<usize>,
+    scratch: &mut [T],
+    band: usize,
+    zero: T,
+    mut expand: impl FnMut(usize, usize, &mut [T]),
+    mut depthwise: impl FnMut(&[T], usize, usize, usize),
+) {
+    let g = bands.geom;
+    let (ih, iw, ce) = (x_view.h, x_view.w, bands.c);
+    assert_eq!(iw, bands.iw, "expand_dw: input width != planned width");
+    let (oh, ow) = g.output_size(ih, iw).expect("window fits");
+    assert_eq!(
+        (out_view.n, out_view.h, out_view.w, out_view.c),
+        (x_view.n, oh, ow, ce),
+        "expand_dw: output view"
+    );
     assert!(
         rows.end <= out_view.n * oh,
         "expand_dw: rows past the output"
@@ -151,11 +265,11 @@ fn run(
     }
     let band = band.max(1);
     assert!(
-        scratch.len() >= w.band_input_rows(band) * iw * ce,
+        scratch.len() >= bands.band_len(band),
         "expand_dw: scratch too short"
     );
     let row_len = iw * ce;
-    let (os, ph) = (out_view.stride, g.ph as isize);
+    let ph = g.ph as isize;
     // The band in scratch: image and first input row (may be negative: padding) and
     // rows held, for reuse by the next band.
     let mut held: Option<(usize, isize, usize)> = None;
@@ -164,7 +278,7 @@ fn run(
         let (img, oy0) = (r / oh, r % oh);
         let b = band.min(oh - oy0).min(rows.end - r);
         let lo = (oy0 * g.sh) as isize - ph;
-        let nin = w.band_input_rows(b);
+        let nin = bands.input_rows(b);
         // Rows of the previous band this one shares: move them to the top.
         let mut done = 0;
         if let Some((pimg, plo, pn)) = held {
@@ -180,51 +294,19 @@ fn run(
         let (in0, in1) = (first.clamp(0, ih as isize), last.clamp(0, ih as isize));
         for iy in (first..in0).chain(in1.max(first)..last) {
             let at = (iy - lo) as usize * row_len;
-            scratch[at..at + row_len].fill(0.0);
+            scratch[at..at + row_len].fill(zero);
         }
         if in1 > in0 {
             let (in0, in1) = (in0 as usize, in1 as usize);
-            let a0 = (img * ih + in0) * iw * x_view.stride;
             let at = (in0 as isize - lo) as usize * row_len;
             let m = (in1 - in0) * iw;
-            gemm_f32(
-                isa,
-                m,
-                &x[a0..],
-                x_view.stride,
-                &w.pw,
-                pw_ep,
-                &mut scratch[at..at + m * ce],
-                ce,
-            );
+            expand((img * ih + in0) * iw, m, &mut scratch[at..at + m * ce]);
         }
         held = Some((img, lo, nin));
-        let o0 = (r - rows.start) * ow;
-        let ep = Epilogue {
-            residual: dw_ep.residual.map(|(res, rs)| (&res[o0 * rs..], rs)),
-            ..*dw_ep
-        };
-        let bv = Nhwc {
-            n: 1,
-            h: b,
-            w: ow,
-            c: ce,
-            stride: os,
-        };
-        dwconv_f32(
-            isa,
-            &scratch[..nin * row_len],
-            Nhwc::dense(1, nin, iw, ce),
-            &w.band_dw,
-            &ep,
-            &mut out[o0 * os..],
-            bv,
-            0..b * ow,
-        );
+        depthwise(&scratch[..nin * row_len], nin, (r - rows.start) * ow, b);
         r += b;
     }
 }
-
 /// Scalar reference: the whole expanded tensor by [`gemm_f32_ref`](crate::gemm_f32::gemm_f32_ref)
 /// (B row-major `cin x ce`), then [`conv2d_ref`](crate::conv_ref::conv2d_ref) over it
 /// (`dw_oihw` in PyTorch's `[ce][1][kh][kw]`).

@@ -31,6 +31,7 @@ pub mod dwconv_f32;
 pub mod eltwise_f16;
 pub mod eltwise_f32;
 pub mod epilogue_f16;
+pub mod expand_dw_f16;
 pub mod expand_dw_f32;
 pub mod gemm_f16;
 pub mod gemm_f16_amx;
