@@ -9,7 +9,7 @@
 //! (`tests/no_alloc.rs` counts).
 
 use crate::error::{Error, Result};
-use crate::plan::{ConvW, DwW, Elem, GemmW, Kernel, Plan, QConvW, Region, Step};
+use crate::plan::{ConvW, DwW, Elem, ExpandDwW, GemmW, Kernel, Plan, QConvW, Region, Step};
 use crate::quant::qplan::{dequantize, quantize};
 use crate::spin::SpinPool;
 use edgelpr_kernels::channels::interleave2;
@@ -33,6 +33,7 @@ use edgelpr_kernels::eltwise_f32::{
     scale_channels_f32,
 };
 use edgelpr_kernels::epilogue_f16::EpilogueF16;
+use edgelpr_kernels::expand_dw_f16::expand_dwconv_f16;
 use edgelpr_kernels::expand_dw_f32::expand_dwconv_f32;
 use edgelpr_kernels::gemm_f16::{gemm_f16, gemm_f16_scratch_len, PackedBF16};
 use edgelpr_kernels::gemm_f32::{gemm_f32_interleave_panels, gemm_f32_panels, tile_rows};
@@ -583,8 +584,15 @@ fn scratch_len(s: &Step, tasks: &[Task], plan: &Plan) -> (usize, usize) {
             qgemm_u8s8_scratch_len(plan.qpath, w, max_rows(tasks)).div_ceil(4),
         ),
         Kernel::Winograd { w, .. } => (0, winograd_scratch_len(w, iv, max_rows(tasks))),
-        // One band of expanded rows.
-        Kernel::ExpandDw { w, .. } => (0, w.scratch_len()),
+        // One band of expanded rows (f16: and the GEMM's scratch).
+        Kernel::ExpandDw {
+            w: ExpandDwW::F32(w),
+            ..
+        } => (0, w.scratch_len()),
+        Kernel::ExpandDw {
+            w: ExpandDwW::F16(w),
+            ..
+        } => (0, w.scratch_len()),
         // The per-channel sums (as i32) of one image.
         Kernel::QGap { .. } | Kernel::QGapF32 { .. } => (0, iv.c),
         // The per-image, per-channel multipliers.
@@ -1041,29 +1049,50 @@ unsafe fn run_step(
             bias,
             act,
         } => {
-            let (x, x_v) = (input(0), iv(0));
+            let x_v = iv(0);
             let residual = step.inputs.get(1).copied();
             run_tasks(par, tasks, |(rows, _), ws| {
                 if rows.is_empty() {
                     return;
                 }
                 let (p0, npix) = (rows.start * ov.w, rows.len() * ov.w);
-                // SAFETY: tasks own disjoint bands of output rows, so these are disjoint
-                // sub-spans of the output span; the residual is a sub-span of an input.
-                let (o, res) = unsafe {
-                    (
-                        arena.pixels_mut::<f32>(out, p0, npix),
-                        arena.pixels::<f32>(residual, p0, npix),
-                    )
-                };
-                let pw_ep = Epilogue::new(pw_bias.as_deref(), *pw_act);
-                let ep = Epilogue {
-                    bias: bias.as_deref(),
-                    act: *act,
-                    residual: res,
-                };
                 let (r, scr) = (rows.clone(), &mut ws.vals[..]);
-                expand_dwconv_f32(isa, x, x_v, w, &pw_ep, &ep, o, ov, r, scr);
+                match w {
+                    ExpandDwW::F32(w) => {
+                        // SAFETY: tasks own disjoint bands of output rows, so these are
+                        // disjoint sub-spans of the output span; the residual is a
+                        // sub-span of an input.
+                        let (o, res) = unsafe {
+                            (
+                                arena.pixels_mut::<f32>(out, p0, npix),
+                                arena.pixels::<f32>(residual, p0, npix),
+                            )
+                        };
+                        let pw_ep = Epilogue::new(pw_bias.as_deref(), *pw_act);
+                        let ep = Epilogue {
+                            bias: bias.as_deref(),
+                            act: *act,
+                            residual: res,
+                        };
+                        expand_dwconv_f32(isa, input(0), x_v, w, &pw_ep, &ep, o, ov, r, scr);
+                    }
+                    ExpandDwW::F16(w) => {
+                        // SAFETY: as above, f16-aligned spans of f16 tensors.
+                        let (o, res) = unsafe {
+                            (
+                                arena.pixels_mut::<f16>(out, p0, npix),
+                                arena.pixels::<f16>(residual, p0, npix),
+                            )
+                        };
+                        let pw_ep = EpilogueF16::new(pw_bias.as_deref(), *pw_act);
+                        let ep = EpilogueF16 {
+                            bias: bias.as_deref(),
+                            act: *act,
+                            residual: res,
+                        };
+                        expand_dwconv_f16(input16(0), x_v, w, &pw_ep, &ep, o, ov, r, scr);
+                    }
+                }
             });
         }
         Kernel::Conv {

@@ -31,6 +31,7 @@ use edgelpr_kernels::conv_winograd_f32::{
 };
 use edgelpr_kernels::dwconv_f16::DwWeightsF16;
 use edgelpr_kernels::dwconv_f32::DwWeights;
+use edgelpr_kernels::expand_dw_f16::ExpandDwWeightsF16;
 use edgelpr_kernels::expand_dw_f32::ExpandDwWeights;
 use edgelpr_kernels::gemm_f16::PackedBF16;
 use edgelpr_kernels::gemm_f32::PackedB;
@@ -153,6 +154,15 @@ pub enum DwW {
     F16(DwWeightsF16, HalfPath),
 }
 
+/// Packed weights of a fused expansion + depthwise pair, per precision.
+#[derive(Clone, Debug)]
+pub enum ExpandDwW {
+    /// f32.
+    F32(ExpandDwWeights),
+    /// f16 (the GEMM and the depthwise conv each on the path its unfused step takes).
+    F16(ExpandDwWeightsF16),
+}
+
 /// Packed s8 weights of an int8 convolution (with the folded i32 bias).
 #[derive(Clone, Debug)]
 pub enum QConvW {
@@ -264,11 +274,12 @@ pub enum Kernel {
         /// Fused activation.
         act: Activation,
     },
-    /// A pointwise expansion and the depthwise convolution that alone reads it (f32):
-    /// the expanded tensor exists only as per-thread bands of rows (`expand_dw_f32`).
+    /// A pointwise expansion and the depthwise convolution that alone reads it: the
+    /// expanded tensor exists only as per-thread bands of rows (`expand_dw_f32`,
+    /// `expand_dw_f16`).
     ExpandDw {
         /// Packed weights of both.
-        w: ExpandDwWeights,
+        w: ExpandDwW,
         /// The expansion's folded bias.
         pw_bias: Option<Vec<f32>>,
         /// The expansion's activation.
@@ -967,9 +978,10 @@ fn build_plan_inner(
 const FUSE_MIN_BYTES: usize = 2 << 20;
 
 /// Which nodes are pointwise expansions to fuse into the depthwise conv that follows
-/// them (entry `i` for node `i`): f32 plans only, where the expansion's output is read
-/// by that conv alone, observed nowhere (not a tap, nor kept for calibration) and at
-/// least [`FUSE_MIN_BYTES`] large.
+/// them (entry `i` for node `i`): float plans only, where the expansion's output is
+/// read by that conv alone, observed nowhere (not a tap, nor kept for calibration) and
+/// at least [`FUSE_MIN_BYTES`] large in the plan's precision (MobileNetV3's 128 x 128 x
+/// 64 is 4 MiB in f32, 2 MiB in f16).
 fn fused_expansions(
     g: &Graph,
     sizes: &[(usize, usize)],
@@ -979,7 +991,12 @@ fn fused_expansions(
     alias: &[Alias],
 ) -> Vec<bool> {
     let mut fused = vec![false; g.nodes.len()];
-    if quantised || opts.precision != Precision::F32 || opts.keep_all {
+    let elem_bytes = match opts.precision {
+        Precision::F32 => 4,
+        Precision::F16 => 2,
+        Precision::Int8 => return fused,
+    };
+    if quantised || opts.keep_all {
         return fused;
     }
     for (i, pair) in g.nodes.windows(2).enumerate() {
@@ -988,7 +1005,7 @@ fn fused_expansions(
         let bytes = h
             .saturating_mul(w)
             .saturating_mul(g.channels(pw.output))
-            .saturating_mul(4);
+            .saturating_mul(elem_bytes);
         let t = pw.output;
         let expansion = matches!(&pw.op, Op::Conv(c)
             if c.groups == 1 && c.geom == ConvGeom::square(1, 1, 0) && pw.inputs[0] != g.input);
@@ -1001,33 +1018,42 @@ fn fused_expansions(
 }
 
 /// The step of a fused expansion `e` (a [`Kernel::Pointwise`]) and the depthwise step
-/// `d` that reads it: `d`'s output and residual, `e`'s input.
+/// `d` that reads it (both f32 or both f16, each keeping its packing and path): `d`'s
+/// output and residual, `e`'s input.
 fn fuse_expansion(e: Step, d: Step) -> Result<Step> {
     let iw = e.inputs[0].view.w;
     let (
         Kernel::Pointwise {
-            w: GemmW::F32(pw),
+            w: pw,
             bias: pw_bias,
             act: pw_act,
         },
-        Kernel::Depthwise {
-            w: DwW::F32(dw),
-            bias,
-            act,
-        },
+        Kernel::Depthwise { w: dw, bias, act },
     ) = (e.kernel, d.kernel)
     else {
         return Err(Error::model(format!(
-            "internal planning error: `{}` fused into `{}` is not an f32 pointwise + depthwise pair",
+            "internal planning error: `{}` fused into `{}` is not a pointwise + depthwise pair",
             e.name, d.name
         )));
+    };
+    let w = match (pw, dw) {
+        (GemmW::F32(pw), DwW::F32(dw)) => ExpandDwW::F32(ExpandDwWeights::new(pw, dw, iw)),
+        (GemmW::F16(pw), DwW::F16(dw, path)) => {
+            ExpandDwW::F16(ExpandDwWeightsF16::new(pw, dw, path, iw))
+        }
+        _ => {
+            return Err(Error::model(format!(
+                "internal planning error: `{}` fused into `{}` mixes precisions",
+                e.name, d.name
+            )))
+        }
     };
     let mut inputs = d.inputs;
     inputs[0] = e.inputs[0];
     Ok(Step {
         name: format!("{} + {}", e.name, d.name),
         kernel: Kernel::ExpandDw {
-            w: ExpandDwWeights::new(pw, dw, iw),
+            w,
             pw_bias,
             pw_act,
             bias,

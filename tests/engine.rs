@@ -372,3 +372,85 @@ fn depthwise_networks_are_micro_batched_and_resnet_is_not() {
         assert!(e.embed_into(&x, &mut short, &mut l2).is_err());
     }
 }
+
+/// f16 MobileNetV3 plans at 256 x 256 fuse block 2's expansion into its depthwise conv
+/// (the 2 MiB f16 expanded tensor), each half on the path the unfused step takes, and
+/// compute what the unfused plan computes bit for bit; at 128 x 128 the tensor fits in
+/// L2 and nothing is fused.
+#[test]
+fn f16_mobilenet_v3_plan_fuses_block2_expansion() {
+    use edgelpr::exec::Executor;
+    use edgelpr::plan::{build_plan, DwW, ExpandDwW, GemmW, Kernel, PlanOptions};
+    use std::sync::Arc;
+    let m = Model::synthetic("mobilenet_v3_large", 32, 5).unwrap_or_else(|e| panic!("{e}"));
+    let best = Isa::selected().unwrap_or_else(|e| panic!("{e}"));
+    let (pw_name, dw_name) = ("features.2.block.0.0", "features.2.block.1.0");
+    for isa in Isa::supported().into_iter().filter(|&i| i <= best) {
+        let opts = |size: usize, keep_all: bool| PlanOptions {
+            batch: 1,
+            in_channels: 3,
+            height: size,
+            width: size,
+            isa,
+            keep_taps: false,
+            keep_all,
+            precision: edgelpr::Precision::F16,
+            winograd: true,
+        };
+        let fused = build_plan(m.graph(), opts(256, false)).unwrap_or_else(|e| panic!("{e}"));
+        let unfused = build_plan(m.graph(), opts(256, true)).unwrap_or_else(|e| panic!("{e}"));
+        let pairs: Vec<_> = fused
+            .steps
+            .iter()
+            .filter(|s| s.kernel.name() == "expand_dw")
+            .collect();
+        assert_eq!(pairs.len(), 1, "{isa}: fused steps");
+        assert_eq!(pairs[0].name, format!("{pw_name} + {dw_name}"), "{isa}");
+        let Kernel::ExpandDw {
+            w: ExpandDwW::F16(w),
+            ..
+        } = &pairs[0].kernel
+        else {
+            panic!("{isa}: not an f16 fused pair");
+        };
+        let step = |name: &str| {
+            unfused
+                .steps
+                .iter()
+                .find(|s| s.name == name)
+                .unwrap_or_else(|| panic!("{isa}: no step `{name}` in the unfused plan"))
+        };
+        let Kernel::Pointwise {
+            w: GemmW::F16(pw), ..
+        } = &step(pw_name).kernel
+        else {
+            panic!("{isa}: `{pw_name}` is not an f16 GEMM");
+        };
+        let Kernel::Depthwise {
+            w: DwW::F16(_, dw_path),
+            ..
+        } = &step(dw_name).kernel
+        else {
+            panic!("{isa}: `{dw_name}` is not an f16 depthwise conv");
+        };
+        assert_eq!(w.pw.path, pw.path, "{isa}: GEMM path");
+        assert_eq!(w.dw_path, *dw_path, "{isa}: depthwise path");
+        assert!(fused.arena_len < unfused.arena_len);
+        let x = edgelpr::bench::bev_like_input(1, 256, 3);
+        let run = |plan, threads| {
+            let mut e = Executor::new(Arc::new(plan), threads).unwrap_or_else(|e| panic!("{e}"));
+            e.run(&x).unwrap_or_else(|e| panic!("{e}"));
+            e.read("descriptor").expect("descriptor").1
+        };
+        let want = run(unfused, 1);
+        for threads in [1, 2] {
+            let got = run(fused.clone(), threads);
+            assert_eq!(got, want, "{isa}, {threads} threads: fused plan differs");
+        }
+        let small = build_plan(m.graph(), opts(128, false)).unwrap_or_else(|e| panic!("{e}"));
+        assert!(
+            small.steps.iter().all(|s| s.kernel.name() != "expand_dw"),
+            "{isa}: fused at 128 x 128"
+        );
+    }
+}

@@ -195,12 +195,17 @@ fn inference_allocates_nothing_after_warm_up() {
             }
         }
     }
-    // MobileNetV3's f32 plans fuse the 128 x 128 expansion into its depthwise conv (a
-    // row band of scratch per thread) only at full size: one f32 pass at 256 x 256.
+    // MobileNetV3's float plans fuse the 128 x 128 expansion into its depthwise conv (a
+    // row band of scratch per thread) only at full size: one pass per float precision
+    // at 256 x 256.
     let m = Model::synthetic("mobilenet_v3_large", 32, 5).unwrap();
-    for threads in [1, 2] {
+    for (precision, threads) in [Precision::F32, Precision::F16]
+        .into_iter()
+        .flat_map(|p| [(p, 1), (p, 2)])
+    {
         let opts = EngineOptions {
             threads,
+            precision,
             ..EngineOptions::new(256)
         };
         let mut e = Engine::new(&m, opts).unwrap();
@@ -209,17 +214,21 @@ fn inference_allocates_nothing_after_warm_up() {
         let (mut raw, mut l2) = (vec![0.0; d], vec![0.0; d]);
         e.embed_into(&x, &mut raw, &mut l2).unwrap();
         for s in &e.plan().steps {
-            covered.insert(("f32", s.kernel.name()));
+            covered.insert((precision.name(), s.kernel.name()));
         }
         let (n, sites) = allocations(|| {
             for _ in 0..3 {
                 e.embed_into(&x, &mut raw, &mut l2).unwrap();
             }
         });
-        println!("mobilenet_v3_large f32 256x256 threads {threads}: {n} allocations in 3 runs");
+        let case = format!(
+            "mobilenet_v3_large {} 256x256 threads {threads}",
+            precision.name()
+        );
+        println!("{case}: {n} allocations in 3 runs");
         if n != 0 {
             failures.push(format!(
-                "mobilenet_v3_large f32 256x256 threads {threads}: {n} allocations, from\n{}",
+                "{case}: {n} allocations, from\n{}",
                 sites.join("\n")
             ));
         }
@@ -232,6 +241,7 @@ fn inference_allocates_nothing_after_warm_up() {
         ("f32", "conv_igemm"),
         ("f32", "winograd"),
         ("f32", "expand_dw"),
+        ("f16", "expand_dw"),
         ("f16", "conv_igemm"),
         ("f16", "gemm"),
         ("f16", "winograd"),

@@ -179,15 +179,17 @@ fn check_f16(dir: &Path, model_file: &str, golden_file: &str, isa: Isa, golden_b
                 )
             })
             .collect();
-        let fused = e
+        let fused: Vec<String> = e
             .plan()
             .steps
             .iter()
-            .any(|s| s.kernel.name() == "expand_dw");
+            .filter(|s| s.kernel.name() == "expand_dw")
+            .map(|s| s.name.clone())
+            .collect();
         (d, e.plan().arena_bytes(), outs, fused)
     };
     let (f32d, a32, o32, fused32) = run(edgelpr::Precision::F32);
-    let (f16d, a16, o16, _) = run(edgelpr::Precision::F16);
+    let (f16d, a16, o16, fused16) = run(edgelpr::Precision::F16);
     let (_, want) = golden(&g, "descriptor");
     let cos = min_row_cosine(&f16d.raw, &f32d.raw, f16d.d);
     let err = rel_max_abs(&f16d.raw, &want);
@@ -206,9 +208,16 @@ fn check_f16(dir: &Path, model_file: &str, golden_file: &str, isa: Isa, golden_b
             }
         }
     }
-    // f32 plans fuse large expansions into their depthwise conv (no expanded tensor in
-    // the arena), f16 plans do not: then only the per-tensor halving is comparable.
-    if fused32 {
+    // Both precisions fuse expansions past 2 MiB into their depthwise conv (no
+    // expanded tensor in the arena); f16 tensors take half the bytes, so an f32 plan may
+    // fuse a pair the f16 plan keeps (2-4 MiB in f32): then only the per-tensor halving
+    // is comparable. With the same pairs fused, the whole arena halves.
+    println!("{model_file} fused pairs: f32 {fused32:?}, f16 {fused16:?}");
+    assert!(
+        fused16.iter().all(|p| fused32.contains(p)),
+        "{model_file}: f16 fuses a pair f32 does not"
+    );
+    if fused16 != fused32 {
         assert!(a16 < a32, "{model_file}: f16 arena {a16} >= f32 {a32}");
     } else {
         assert!(
