@@ -27,7 +27,7 @@ use edgelpr_kernels::conv_igemm_f16::ConvWeightsF16;
 use edgelpr_kernels::conv_igemm_f32::ConvWeights;
 use edgelpr_kernels::conv_stem_f32::StemWeights;
 use edgelpr_kernels::conv_winograd_f32::{
-    winograd_applicable, winograd_variant_for, WinogradWeights,
+    winograd_applicable, winograd_variant_for, Variant, WinogradWeights,
 };
 use edgelpr_kernels::dwconv_f16::DwWeightsF16;
 use edgelpr_kernels::dwconv_f32::DwWeights;
@@ -812,18 +812,25 @@ fn build_plan_inner(
                 // faster at 64x64..16x16, slower at 8x8 for batch 1). f16 plans take
                 // it on every path, AMX included: ResNet18's 64x64 and 32x32 layers
                 // run 0.78-0.88 ms on it against 1.0-1.9 ms as AMX implicit GEMMs
-                // (1 thread, batch 1); at 16x16 the AMX GEMM stays ahead.
+                // (1 thread, batch 1; layer3's 16x16 has too few pixels at batch 1).
                 let wino = opts.winograd
                     && winograd_applicable(&g1, c.groups)
                     && c.groups == 1
                     && opts.batch * ih * iw >= 1024;
+                // On AMX, f16 plans leave the F(2x2) layers (8x8 images) to the tile
+                // unit: ResNet18's layer4 at batch 32, 2 threads, 12.6 ms a conv as an
+                // AMX GEMM against 17 ms by Winograd (layer3's F(4x4): 10.8 against
+                // 12.7 ms, so it stays).
+                let amx_f16 = f16 && half == HalfPath::AmxBf16x3;
+                let variant = winograd_variant_for(ic, c.oc, ih, iw)
+                    .filter(|&v| wino && !(amx_f16 && v == Variant::F2x2));
                 let kernel = if c.groups == ic && c.groups == c.oc && ic > 1 {
                     let w = if f16 { DwW::F16(DwWeightsF16::from_oihw(&weight, ic, g1), dw_half(ic)) } else { DwW::F32(DwWeights::from_oihw(&weight, ic, g1)) };
                     Kernel::Depthwise { w, bias, act }
                 } else if g1 == ConvGeom::square(1, 1, 0) && c.groups == 1 {
                     let w = if f16 { GemmW::F16(PackedBF16::from_out_in(&weight, c.oc, ic, gemm_half(half, ic, c.oc, image_pixels))) } else { GemmW::F32(PackedB::from_out_in(&weight, c.oc, ic, opts.isa)) };
                     Kernel::Pointwise { w, bias, act }
-                } else if let Some(v) = winograd_variant_for(ic, c.oc, ih, iw).filter(|_| wino) {
+                } else if let Some(v) = variant {
                     // f16: the same variant, transformed weights stored in half and
                     // widened in the tile GEMMs (half the memory of f32 ones; on the
                     // ResNet18 fixture 1.5e-3 relative to the golden vs 5.4e-4 with
