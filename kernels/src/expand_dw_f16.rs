@@ -5,7 +5,7 @@
 //! views (any pixel stride), B packed for an f16 GEMM path ([`PackedBF16`]), the
 //! depthwise weights packed as for [`dwconv_f16`] and run on their own path.
 //!
-//! The output rows are taken in bands ([`run_bands`]); each band's expanded input rows
+//! The output rows are taken in bands (`run_bands` in `expand_dw_f32`); each band's expanded input rows
 //! are computed by [`gemm_f16`] on B's path into a per-thread f16 band (half the bytes
 //! of an f32 one, so twice the rows within [`BAND_BYTES`](crate::expand_dw_f32::BAND_BYTES)),
 //! rows above and below the image are zero rows, and [`dwconv_f16`] reads the band with

@@ -17,7 +17,7 @@
 //! recomputed. Both inner kernels are the unfused ones, so results are theirs: the
 //! same accumulation order per output, bit for bit (up to the sign of a zero).
 //!
-//! The band driver ([`run_bands`]) is generic over the element type and the two inner
+//! The band driver (`run_bands`) is generic over the element type and the two inner
 //! calls; [`crate::expand_dw_f16`] runs it with the f16 GEMM and depthwise kernels.
 
 use crate::dwconv_f32::{dwconv_f32, DwWeights};
