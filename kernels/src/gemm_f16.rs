@@ -415,15 +415,22 @@ pub fn gemm_f16(
 }
 
 /// The f32 scratch [`gemm_f16`] needs on `path` for a reduction of `k`: one widened
-/// tile of A (none on the native f16 path, which reads A in place); on the AMX path
-/// the tile kernel's split-A and accumulator buffers.
+/// tile of A and [`WIDE_B_F32`] values of widened B panels (none on the native f16
+/// path, which reads A in place); on the AMX path the tile kernel's split-A and
+/// accumulator buffers.
 pub fn gemm_f16_scratch_len(path: HalfPath, k: usize) -> usize {
     #[cfg(target_arch = "x86_64")]
     if path == HalfPath::AmxBf16x3 {
         return crate::gemm_f16_amx::AMX_SCRATCH_F32;
     }
-    family_for(path).map_or(0, |f| f.mr() * k)
+    family_for(path).map_or(0, |f| f.mr() * k + WIDE_B_F32)
 }
+
+/// f32 values of widened B panels the f32-compute paths of [`gemm_f16`] keep (256
+/// KB): a GEMM with more than one row tile widens its half panels once, in blocks of
+/// this size, instead of two `vcvtph2ps` per K step in every tile (against 12 ymm FMAs
+/// in the 6x16 AVX2 tile, that is what held the F16C path at 1.1-1.3x the f32 GEMM).
+pub const WIDE_B_F32: usize = 64 * 1024;
 
 /// [`gemm_f16`] with an explicit half-accumulation chunk for the native path (the
 /// accuracy experiment that picked [`KC_F16`]; other paths ignore `kc`).
@@ -490,41 +497,80 @@ pub fn gemm_f16_kc(
     };
     let mr = family.mr();
     assert!(scratch.len() >= mr * k, "gemm_f16 scratch too short");
-    let abuf = &mut scratch[..mr * k];
+    let (abuf, wbuf) = scratch.split_at_mut(mr * k);
     let mut ptrs = [std::ptr::null::<f32>(); MAX_MR];
-    // SAFETY: `family` runs on this CPU (the path was asserted supported) and matches
-    // the packing's panel width; `fill` points row `r` at `k` widened values of
-    // `abuf`, rewritten only by the next `fill`, after the tiles that read them;
-    // `tile_out_f16` checked bias and residual; `c` is a unique borrow of `m` rows of
-    // `n` at stride `ldc`.
-    unsafe {
-        run_tiles(
-            family,
-            m,
-            &b.view(),
-            1,
-            k,
-            &out,
-            &mut ptrs,
-            0..b.panels(),
-            |i0, rows, ptrs| {
-                if lda == k {
-                    // Contiguous rows: one conversion for the whole tile.
-                    let src = &a[i0 * k..(i0 + rows) * k];
-                    crate::convert_f16::f16_to_f32(path, src, &mut abuf[..rows * k]);
-                } else {
-                    for r in 0..rows {
-                        let src = &a[(i0 + r) * lda..(i0 + r) * lda + k];
-                        crate::convert_f16::f16_to_f32(path, src, &mut abuf[r * k..(r + 1) * k]);
-                    }
-                }
-                let base = abuf.as_ptr();
-                for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
-                    *p = base.wrapping_add(r * k);
-                }
-            },
-        )
+    let mut fill = |i0: usize, rows: usize, ptrs: &mut [*const f32]| {
+        if lda == k {
+            // Contiguous rows: one conversion for the whole tile.
+            let src = &a[i0 * k..(i0 + rows) * k];
+            crate::convert_f16::f16_to_f32(path, src, &mut abuf[..rows * k]);
+        } else {
+            for r in 0..rows {
+                let src = &a[(i0 + r) * lda..(i0 + r) * lda + k];
+                crate::convert_f16::f16_to_f32(path, src, &mut abuf[r * k..(r + 1) * k]);
+            }
+        }
+        let base = abuf.as_ptr();
+        for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
+            *p = base.wrapping_add(r * k);
+        }
     };
+    let view = b.view();
+    let (nr, panels) = (b.nr, b.panels());
+    let per_block = wbuf.len().min(WIDE_B_F32) / (k * nr).max(1);
+    if m <= mr || per_block == 0 {
+        // One row tile (or no room): each B row is read once, widened as it is loaded.
+        // SAFETY: `family` runs on this CPU (the path was asserted supported) and
+        // matches the packing's panel width; `fill` points row `r` at `k` widened
+        // values of `abuf`, rewritten only by the next `fill`, after the tiles that
+        // read them; `tile_out_f16` checked bias and residual; `c` is a unique borrow
+        // of `m` rows of `n` at stride `ldc`.
+        unsafe {
+            run_tiles(
+                family,
+                m,
+                &view,
+                1,
+                k,
+                &out,
+                &mut ptrs,
+                0..panels,
+                &mut fill,
+            )
+        };
+        return;
+    }
+    // Blocks of panels widened once into `wbuf` (exact: every half is an f32), then
+    // the same tiles over them: the same products in the same order, bit for bit.
+    let mut p0 = 0;
+    while p0 < panels {
+        let p1 = (p0 + per_block).min(panels);
+        let src = &view.data[p0 * k * nr..p1 * k * nr];
+        let wide = &mut wbuf[..src.len()];
+        crate::convert_f16::f16_to_f32(path, src, wide);
+        let block = Panels {
+            k,
+            n: n - p0 * nr,
+            nr,
+            data: &*wide,
+        };
+        // SAFETY: as above, with the block's panels `0..p1 - p0` (f32, `k * nr` each)
+        // writing C columns `p0 * nr..` through the shifted output.
+        unsafe {
+            run_tiles(
+                family,
+                m,
+                &block,
+                1,
+                k,
+                &out.shifted(p0 * nr),
+                &mut ptrs,
+                0..p1 - p0,
+                &mut fill,
+            )
+        };
+        p0 = p1;
+    }
 }
 
 /// Scalar reference: `C = f16(epilogue(A * B))` with B row-major `k x n` f32
@@ -571,11 +617,17 @@ mod tests {
         vec![f32::NAN; gemm_f16_scratch_len(path, k)]
     }
 
-    /// Scratch too short for the reduction is refused, not overrun.
+    /// Scratch too short for the reduction is refused, not overrun (the widened-B
+    /// part of [`gemm_f16_scratch_len`] is optional: without it B is widened per tile).
     #[test]
     fn short_scratch_is_refused() {
         for path in HalfPath::supported() {
-            let need = gemm_f16_scratch_len(path, 9);
+            let optional = if family_for(path).is_some() {
+                WIDE_B_F32
+            } else {
+                0
+            };
+            let need = gemm_f16_scratch_len(path, 9) - optional;
             if need == 0 {
                 continue;
             }
@@ -587,6 +639,57 @@ mod tests {
                 gemm_f16(path, 4, &a, 9, &packed, &ep, &mut c, 5, short)
             });
             assert!(r.is_err(), "{path}");
+        }
+    }
+
+    /// B widened once per block of panels (full scratch, several blocks) gives the
+    /// results of B widened per tile (scratch without the widening buffer) bit for bit,
+    /// on every f32-compute path: row tails, column tails, residual and activations.
+    #[test]
+    fn widened_b_blocks_match_per_tile_widening() {
+        for path in HalfPath::supported() {
+            let Some(family) = family_for(path) else {
+                continue;
+            };
+            for (case, &(m, k, n)) in [
+                (2 * family.mr() + 1, 300usize, 250usize),
+                (9, 17, 70),
+                (40, 64, 33),
+            ]
+            .iter()
+            .enumerate()
+            {
+                let seed = 40 + case as u32;
+                let w = he(n * k, k, seed);
+                let packed = PackedBF16::from_out_in(&w, n, k, path);
+                let a: Vec<f16> = test_values(m * k, seed + 1, 1.0)
+                    .iter()
+                    .map(|&v| f16::from_f32(v))
+                    .collect();
+                let bias = test_values(n, seed + 2, 0.5);
+                let res: Vec<f16> = test_values(m * n, seed + 3, 1.0)
+                    .iter()
+                    .map(|&v| f16::from_f32(v))
+                    .collect();
+                let ep = EpilogueF16 {
+                    bias: Some(&bias),
+                    act: ACTS[case % 4],
+                    residual: Some((&res, n)),
+                };
+                let mut per_tile = vec![f16::ZERO; m * n];
+                let mut small = vec![0.0; family.mr() * k];
+                gemm_f16(path, m, &a, k, &packed, &ep, &mut per_tile, n, &mut small);
+                let mut blocked = vec![f16::ZERO; m * n];
+                let mut full = scratch(path, k);
+                gemm_f16(path, m, &a, k, &packed, &ep, &mut blocked, n, &mut full);
+                assert!(
+                    blocked
+                        .iter()
+                        .zip(&per_tile)
+                        .all(|(x, y)| x.to_bits() == y.to_bits()),
+                    "{path} m{m} k{k} n{n}"
+                );
+            }
         }
     }
 

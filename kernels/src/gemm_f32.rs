@@ -204,10 +204,10 @@ impl<E> TileOut<E> {
 /// when non-null) must be valid for rows `0..rows` (stride `ldc` / `res_stride`) of
 /// `b.n` values (C: `2 * b.n` when `out.ilv` is set, which is valid like the residual
 /// with stride `ilv_stride`; f32 only), C not aliasing inputs.
-pub(crate) unsafe fn run_tiles<E: TileElem>(
+pub(crate) unsafe fn run_tiles<E: TileElem, B: TileElem>(
     family: Family,
     rows: usize,
-    b: &Panels<'_, E>,
+    b: &Panels<'_, B>,
     taps: usize,
     kc: usize,
     out: &TileOut<E>,
@@ -221,7 +221,7 @@ pub(crate) unsafe fn run_tiles<E: TileElem>(
     debug_assert!(ptrs.len() >= taps * mr);
     let panels = panel_range.end.min(b.count());
     debug_assert!(b.data.len() >= b.count() * b.k * nr);
-    let panel_bytes = (b.k * nr * std::mem::size_of::<E>()).max(1);
+    let panel_bytes = (b.k * nr * std::mem::size_of::<B>()).max(1);
     let block = (L2_B_BYTES / panel_bytes).clamp(1, b.count().max(1));
     let mut p0 = panel_range.start;
     while p0 < panels {

@@ -154,10 +154,11 @@ impl Family {
     }
 }
 
-/// One tile's operands, as raw pointers (the safe drivers check every extent); B, the
-/// residual and C hold `E` values.
+/// One tile's operands, as raw pointers (the safe drivers check every extent); the
+/// residual and C hold `E` values, the B panel `B` values (`E` unless a driver widened
+/// an f16 panel to f32 once for many tiles).
 #[derive(Clone, Copy, Debug)]
-pub struct TileArgs<E: TileElem = f32> {
+pub struct TileArgs<E: TileElem = f32, B: TileElem = E> {
     /// Taps (groups of `kc` reduction steps with their own A rows).
     pub taps: usize,
     /// Reduction steps per tap.
@@ -166,7 +167,7 @@ pub struct TileArgs<E: TileElem = f32> {
     /// only rows `r < R` are read.
     pub a: *const *const f32,
     /// Start of the B panel: `taps * kc * NR` values.
-    pub b: *const E,
+    pub b: *const B,
     /// Bias for this tile's columns (`cols` values), or null.
     pub bias: *const f32,
     /// Residual row 0 of this tile at its first column, or null; row `r` at
@@ -194,7 +195,7 @@ pub struct TileArgs<E: TileElem = f32> {
 macro_rules! dispatch_rows {
     ($rows:expr, $v:literal, $il:literal, $kern:ident, $t:expr, [$($r:literal)*]) => {
         match $rows {
-            $($r => $kern::<$r, $v, $il, E>($t),)*
+            $($r => $kern::<$r, $v, $il, E, B>($t),)*
             _ => unreachable!("tile rows out of range"),
         }
     };
@@ -224,7 +225,7 @@ macro_rules! dispatch_il {
 /// of `cols` values, or `2 * cols` with `ilv`, on each of `rows` rows for `c`); `ilv`
 /// is null for f16 tiles.
 #[inline]
-pub unsafe fn run_tile<E: TileElem>(family: Family, rows: usize, t: &TileArgs<E>) {
+pub unsafe fn run_tile<E: TileElem, B: TileElem>(family: Family, rows: usize, t: &TileArgs<E, B>) {
     debug_assert!(!E::HALF || t.ilv.is_null(), "interleaved f16 tile");
     let il = !E::HALF && !t.ilv.is_null();
     match family {
@@ -266,8 +267,8 @@ pub unsafe fn run_tile<E: TileElem>(family: Family, rows: usize, t: &TileArgs<E>
 /// # Safety
 /// As [`run_tile`] with `R <= 4`, `t.cols <= 8`; `IL` iff `t.ilv` is set.
 #[inline(always)]
-unsafe fn scalar_tile<const R: usize, const V: usize, const IL: bool, E: TileElem>(
-    t: &TileArgs<E>,
+unsafe fn scalar_tile<const R: usize, const V: usize, const IL: bool, E: TileElem, B: TileElem>(
+    t: &TileArgs<E, B>,
 ) {
     use wide::f32x8;
     const MR: usize = Family::Scalar.mr();
@@ -372,8 +373,14 @@ mod x86 {
     /// As `run_tile` with `R <= 14`, `t.cols <= 16 * V`, and `t.cols > 16` when `V == 2`;
     /// `IL` iff `t.ilv` is set (f32 only).
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,fma")]
-    pub unsafe fn avx512_tile<const R: usize, const V: usize, const IL: bool, E: TileElem>(
-        t: &TileArgs<E>,
+    pub unsafe fn avx512_tile<
+        const R: usize,
+        const V: usize,
+        const IL: bool,
+        E: TileElem,
+        B: TileElem,
+    >(
+        t: &TileArgs<E, B>,
     ) {
         const MR: usize = Family::Avx512.mr();
         const NR: usize = Family::Avx512.nr();
@@ -391,7 +398,7 @@ mod x86 {
                     // SAFETY: the panel has `taps * kc` rows of NR values; `b` is at row
                     // `tap * kc + kk`, and `16 * v + 16 <= NR`.
                     bv[v] = unsafe {
-                        if E::HALF {
+                        if B::HALF {
                             _mm512_cvtph_ps(_mm256_loadu_si256(b.add(16 * v) as *const __m256i))
                         } else {
                             _mm512_loadu_ps(b.add(16 * v) as *const f32)
@@ -405,7 +412,7 @@ mod x86 {
                 // A half row is one line.
                 let ahead = b.wrapping_add(8 * NR);
                 _mm_prefetch::<_MM_HINT_T0>(ahead as *const i8);
-                if !E::HALF {
+                if !B::HALF {
                     _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(16) as *const i8);
                 }
                 for r in 0..R {
@@ -422,10 +429,10 @@ mod x86 {
         // SAFETY: forwarded contract (C, bias and residual extents).
         unsafe {
             match t.act {
-                Activation::None => epilogue512::<R, V, ACT_NONE, IL, E>(acc, t),
-                Activation::Relu => epilogue512::<R, V, ACT_RELU, IL, E>(acc, t),
-                Activation::Hardswish => epilogue512::<R, V, ACT_HSWISH, IL, E>(acc, t),
-                Activation::Hardsigmoid => epilogue512::<R, V, ACT_HSIGMOID, IL, E>(acc, t),
+                Activation::None => epilogue512::<R, V, ACT_NONE, IL, E, B>(acc, t),
+                Activation::Relu => epilogue512::<R, V, ACT_RELU, IL, E, B>(acc, t),
+                Activation::Hardswish => epilogue512::<R, V, ACT_HSWISH, IL, E, B>(acc, t),
+                Activation::Hardsigmoid => epilogue512::<R, V, ACT_HSIGMOID, IL, E, B>(acc, t),
             }
         }
     }
@@ -446,9 +453,10 @@ mod x86 {
         const ACT: u8,
         const IL: bool,
         E: TileElem,
+        B: TileElem,
     >(
         mut acc: [[__m512; V]; R],
-        t: &TileArgs<E>,
+        t: &TileArgs<E, B>,
     ) {
         let mut mask = [0 as __mmask16; V];
         // Interleaved stores: vector `v`'s `n` columns become `2n` values, the low 16
@@ -597,8 +605,14 @@ mod x86 {
     /// As `run_tile` with `R <= 6`, `t.cols <= 8 * V`, and `t.cols > 8` when `V == 2`;
     /// `IL` iff `t.ilv` is set (f32 only).
     #[target_feature(enable = "avx2,fma,f16c")]
-    pub unsafe fn avx2_tile<const R: usize, const V: usize, const IL: bool, E: TileElem>(
-        t: &TileArgs<E>,
+    pub unsafe fn avx2_tile<
+        const R: usize,
+        const V: usize,
+        const IL: bool,
+        E: TileElem,
+        B: TileElem,
+    >(
+        t: &TileArgs<E, B>,
     ) {
         const MR: usize = Family::Avx2.mr();
         const NR: usize = Family::Avx2.nr();
@@ -615,7 +629,7 @@ mod x86 {
                 for v in 0..V {
                     // SAFETY: `b` is at panel row `tap * kc + kk`; `8 * v + 8 <= NR`.
                     bv[v] = unsafe {
-                        if E::HALF {
+                        if B::HALF {
                             _mm256_cvtph_ps(_mm_loadu_si128(b.add(8 * v) as *const __m128i))
                         } else {
                             _mm256_loadu_ps(b.add(8 * v) as *const f32)
@@ -636,10 +650,10 @@ mod x86 {
         // SAFETY: forwarded contract (C, bias and residual extents).
         unsafe {
             match t.act {
-                Activation::None => epilogue256::<R, V, ACT_NONE, IL, E>(acc, t),
-                Activation::Relu => epilogue256::<R, V, ACT_RELU, IL, E>(acc, t),
-                Activation::Hardswish => epilogue256::<R, V, ACT_HSWISH, IL, E>(acc, t),
-                Activation::Hardsigmoid => epilogue256::<R, V, ACT_HSIGMOID, IL, E>(acc, t),
+                Activation::None => epilogue256::<R, V, ACT_NONE, IL, E, B>(acc, t),
+                Activation::Relu => epilogue256::<R, V, ACT_RELU, IL, E, B>(acc, t),
+                Activation::Hardswish => epilogue256::<R, V, ACT_HSWISH, IL, E, B>(acc, t),
+                Activation::Hardsigmoid => epilogue256::<R, V, ACT_HSIGMOID, IL, E, B>(acc, t),
             }
         }
     }
@@ -657,9 +671,10 @@ mod x86 {
         const ACT: u8,
         const IL: bool,
         E: TileElem,
+        B: TileElem,
     >(
         mut acc: [[__m256; V]; R],
-        t: &TileArgs<E>,
+        t: &TileArgs<E, B>,
     ) {
         let full = t.cols == 8 * V;
         let mut mask = [_mm256_setzero_si256(); V];
