@@ -121,6 +121,39 @@ fn model(arch: &str, size: usize) -> Model {
     m.with_quant(q)
 }
 
+/// Warms `e` up on `x`, records its (`precision`, kernel) steps in `covered`, then counts
+/// the allocations of three more runs; a nonzero count goes into `failures` under
+/// `case`. Returns the last run's L2-normalised descriptors.
+fn count_runs(
+    e: &mut Engine,
+    m: &Model,
+    x: &[f32],
+    precision: &'static str,
+    case: &str,
+    covered: &mut std::collections::BTreeSet<(&'static str, &'static str)>,
+    failures: &mut Vec<String>,
+) -> Vec<f32> {
+    let len = e.batch() * m.descriptor_dim();
+    let (mut raw, mut l2) = (vec![0.0; len], vec![0.0; len]);
+    e.embed_into(x, &mut raw, &mut l2).unwrap();
+    for s in &e.plan().steps {
+        covered.insert((precision, s.kernel.name()));
+    }
+    let (n, sites) = allocations(|| {
+        for _ in 0..3 {
+            e.embed_into(x, &mut raw, &mut l2).unwrap();
+        }
+    });
+    println!("{case}: {n} allocations in 3 runs");
+    if n != 0 {
+        failures.push(format!(
+            "{case}: {n} allocations, from\n{}",
+            sites.join("\n")
+        ));
+    }
+    l2
+}
+
 #[test]
 fn inference_allocates_nothing_after_warm_up() {
     // The counter must see allocations at all (a test that cannot fail proves nothing).
@@ -131,9 +164,8 @@ fn inference_allocates_nothing_after_warm_up() {
     // (precision, kernel) pairs the runs covered: every kernel that needs scratch must
     // be among them, or the zero would prove nothing about it.
     let mut covered = std::collections::BTreeSet::new();
-    // On an AMX machine the default plans put the int8 and f16 GEMMs on the tiles
-    // (and f16 plans skip Winograd); `EDGELPR_ISA=avx512` runs the AVX-512 kernels, so
-    // both sets are checked.
+    // On an AMX machine the default plans put the int8 and f16 GEMMs on the tiles;
+    // `EDGELPR_ISA=avx512` runs the AVX-512 kernels, so both sets are checked.
     let amx = edgelpr_kernels::amx::amx_int8_usable() || edgelpr_kernels::amx::amx_bf16_usable();
     // A cap the caller set (`EDGELPR_ISA=avx2 cargo test`) is kept as the only pass.
     let user_cap = std::env::var_os("EDGELPR_ISA").is_some();
@@ -166,30 +198,21 @@ fn inference_allocates_nothing_after_warm_up() {
                         },
                     )
                     .unwrap();
-                    let x = bev_like_input(batch, size, 11);
-                    let d = m.descriptor_dim();
-                    let (mut raw, mut l2) = (vec![0.0; batch * d], vec![0.0; batch * d]);
-                    e.embed_into(&x, &mut raw, &mut l2).unwrap();
-                    for s in &e.plan().steps {
-                        covered.insert((precision.name(), s.kernel.name()));
-                    }
-                    let (n, sites) = allocations(|| {
-                        for _ in 0..3 {
-                            e.embed_into(&x, &mut raw, &mut l2).unwrap();
-                        }
-                    });
                     let case = format!(
                         "{arch} {precision} threads {threads} batch {batch} ({} shards, ISA cap {})",
                         e.shards(),
                         cap.unwrap_or("none")
                     );
-                    println!("{case}: {n} allocations in 3 runs");
-                    if n != 0 {
-                        failures.push(format!(
-                            "{case}: {n} allocations, from\n{}",
-                            sites.join("\n")
-                        ));
-                    }
+                    let x = bev_like_input(batch, size, 11);
+                    let l2 = count_runs(
+                        &mut e,
+                        &m,
+                        &x,
+                        precision.name(),
+                        &case,
+                        &mut covered,
+                        &mut failures,
+                    );
                     assert!(l2.iter().all(|v| v.is_finite()), "{case}: output");
                 }
             }
@@ -210,28 +233,19 @@ fn inference_allocates_nothing_after_warm_up() {
         };
         let mut e = Engine::new(&m, opts).unwrap();
         let x = bev_like_input(1, 256, 11);
-        let d = m.descriptor_dim();
-        let (mut raw, mut l2) = (vec![0.0; d], vec![0.0; d]);
-        e.embed_into(&x, &mut raw, &mut l2).unwrap();
-        for s in &e.plan().steps {
-            covered.insert((precision.name(), s.kernel.name()));
-        }
-        let (n, sites) = allocations(|| {
-            for _ in 0..3 {
-                e.embed_into(&x, &mut raw, &mut l2).unwrap();
-            }
-        });
         let case = format!(
             "mobilenet_v3_large {} 256x256 threads {threads}",
             precision.name()
         );
-        println!("{case}: {n} allocations in 3 runs");
-        if n != 0 {
-            failures.push(format!(
-                "{case}: {n} allocations, from\n{}",
-                sites.join("\n")
-            ));
-        }
+        count_runs(
+            &mut e,
+            &m,
+            &x,
+            precision.name(),
+            &case,
+            &mut covered,
+            &mut failures,
+        );
     }
     if !user_cap {
         std::env::remove_var("EDGELPR_ISA");
