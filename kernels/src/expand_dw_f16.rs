@@ -214,31 +214,12 @@ mod tests {
     use super::*;
     use crate::conv_ref::test_values;
     use crate::epilogue_f16::testing::{rel_err_f16, to_f16};
+    use crate::expand_dw_f32::tests::{generic_geometry_cases, shape_cases, Case};
     use crate::Activation;
-
-    const ACTS: [Activation; 4] = Activation::ALL;
 
     /// Sentinel in the gaps of strided outputs and past their end: must survive.
     fn guard() -> f16 {
         f16::from_f32(7.5)
-    }
-
-    struct Case {
-        n: usize,
-        h: usize,
-        w: usize,
-        cin: usize,
-        ce: usize,
-        geom: ConvGeom,
-        in_extra: usize,
-        out_extra: usize,
-        acts: (Activation, Activation),
-        bias: bool,
-        residual: bool,
-        /// Row ranges the output is computed in (uneven, across image boundaries).
-        splits: usize,
-        /// Output rows per band (0: the kernel's own choice).
-        band: usize,
     }
 
     /// One case on every pair of supported paths (GEMM path, depthwise path): equal bit
@@ -358,94 +339,13 @@ mod tests {
 
     #[test]
     fn matches_unfused_and_reference_over_shapes_and_bands() {
-        let geoms = [
-            ConvGeom::square(3, 1, 1),
-            ConvGeom::square(3, 2, 1),
-            ConvGeom::square(5, 1, 2),
-            ConvGeom::square(5, 2, 2),
-        ];
-        let mut seed = 1u32;
-        for g in geoms {
-            for &(h, w) in &[(1usize, 1usize), (2, 3), (5, 7), (9, 4), (16, 16), (17, 13)] {
-                for &(cin, ce) in &[(1usize, 3usize), (16, 64), (7, 17), (24, 72), (40, 33)] {
-                    for band in [0usize, 1, 2, 3] {
-                        seed += 1;
-                        let i = seed as usize;
-                        check(
-                            &Case {
-                                n: 1 + i % 2,
-                                h,
-                                w,
-                                cin,
-                                ce,
-                                geom: g,
-                                in_extra: i % 3 * 3,
-                                out_extra: i % 2 * 5,
-                                acts: (ACTS[i % 4], ACTS[(i / 4) % 4]),
-                                bias: !i.is_multiple_of(5),
-                                residual: i % 3 == 1,
-                                splits: 1 + i % 4,
-                                band,
-                            },
-                            seed,
-                        );
-                    }
-                }
-            }
-        }
+        shape_cases((40, 33), check);
     }
 
-    /// Geometries the specialised depthwise paths do not take (dilation, even and
-    /// non-square kernels, padding larger than the kernel's half, none).
+    /// Geometries the specialised depthwise paths do not take.
     #[test]
     fn generic_geometries_match_unfused() {
-        let geoms = [
-            ConvGeom {
-                dh: 2,
-                dw: 2,
-                ..ConvGeom::square(3, 1, 2)
-            },
-            ConvGeom::square(3, 1, 0),
-            ConvGeom::square(2, 2, 0),
-            ConvGeom::square(3, 2, 2),
-            ConvGeom {
-                kh: 5,
-                kw: 3,
-                sh: 2,
-                sw: 1,
-                ph: 2,
-                pw: 1,
-                dh: 1,
-                dw: 1,
-            },
-        ];
-        let mut seed = 9000u32;
-        for g in geoms {
-            for &(h, w) in &[(4usize, 4usize), (11, 6), (3, 9)] {
-                for band in [0usize, 1, 4] {
-                    seed += 1;
-                    let i = seed as usize;
-                    check(
-                        &Case {
-                            n: 2,
-                            h,
-                            w,
-                            cin: 9,
-                            ce: 40,
-                            geom: g,
-                            in_extra: i % 2 * 2,
-                            out_extra: i % 3,
-                            acts: (ACTS[i % 4], ACTS[(i + 1) % 4]),
-                            bias: true,
-                            residual: i.is_multiple_of(2),
-                            splits: 1 + i % 3,
-                            band,
-                        },
-                        seed,
-                    );
-                }
-            }
-        }
+        generic_geometry_cases(40, check);
     }
 
     /// MobileNetV3's largest pair at its real size (128 x 128, 16 -> 64, 3x3 s2), in

@@ -340,7 +340,7 @@ pub fn expand_dwconv_f32_ref(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::conv_ref::{max_rel_err, test_values};
     use crate::Activation;
@@ -349,22 +349,23 @@ mod tests {
     /// Sentinel in the gaps of strided outputs and past their end: must survive.
     const GUARD: f32 = 7.5;
 
-    struct Case {
-        n: usize,
-        h: usize,
-        w: usize,
-        cin: usize,
-        ce: usize,
-        geom: ConvGeom,
-        in_extra: usize,
-        out_extra: usize,
-        acts: (Activation, Activation),
-        bias: bool,
-        residual: bool,
+    /// One fused-pair test case (both precisions' tests).
+    pub(crate) struct Case {
+        pub(crate) n: usize,
+        pub(crate) h: usize,
+        pub(crate) w: usize,
+        pub(crate) cin: usize,
+        pub(crate) ce: usize,
+        pub(crate) geom: ConvGeom,
+        pub(crate) in_extra: usize,
+        pub(crate) out_extra: usize,
+        pub(crate) acts: (Activation, Activation),
+        pub(crate) bias: bool,
+        pub(crate) residual: bool,
         /// Row ranges the output is computed in (uneven, across image boundaries).
-        splits: usize,
+        pub(crate) splits: usize,
         /// Output rows per band (0: the kernel's own choice).
-        band: usize,
+        pub(crate) band: usize,
     }
 
     /// One case against the reference on every supported path, also against the
@@ -458,8 +459,10 @@ mod tests {
         }
     }
 
-    #[test]
-    fn matches_reference_over_shapes_and_bands() {
+    /// The shape sweep both precisions' kernel tests run (`check(case, seed)`): 3x3 and
+    /// 5x5 at strides 1 and 2, images from 1x1 to 17x13, channel pairs with
+    /// `last_pair` as the last, bands of the kernel's choice and of 1-3 rows.
+    pub(crate) fn shape_cases(last_pair: (usize, usize), mut check: impl FnMut(&Case, u32)) {
         let geoms = [
             ConvGeom::square(3, 1, 1),
             ConvGeom::square(3, 2, 1),
@@ -469,7 +472,7 @@ mod tests {
         let mut seed = 1u32;
         for g in geoms {
             for &(h, w) in &[(1usize, 1usize), (2, 3), (5, 7), (9, 4), (16, 16), (17, 13)] {
-                for &(cin, ce) in &[(1usize, 3usize), (16, 64), (7, 17), (24, 72), (5, 40)] {
+                for &(cin, ce) in &[(1usize, 3usize), (16, 64), (7, 17), (24, 72), last_pair] {
                     for band in [0usize, 1, 2, 3] {
                         seed += 1;
                         let i = seed as usize;
@@ -498,9 +501,9 @@ mod tests {
     }
 
     /// Geometries the specialised depthwise paths do not take (dilation, even and
-    /// non-square kernels, padding larger than the kernel's half, none).
-    #[test]
-    fn generic_geometries_match_reference() {
+    /// non-square kernels, padding larger than the kernel's half, none), over `ce`
+    /// expanded channels: the sweep both precisions' kernel tests run.
+    pub(crate) fn generic_geometry_cases(ce: usize, mut check: impl FnMut(&Case, u32)) {
         let geoms = [
             ConvGeom {
                 dh: 2,
@@ -533,7 +536,7 @@ mod tests {
                             h,
                             w,
                             cin: 9,
-                            ce: 20,
+                            ce,
                             geom: g,
                             in_extra: i % 2 * 2,
                             out_extra: i % 3,
@@ -548,6 +551,17 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn matches_reference_over_shapes_and_bands() {
+        shape_cases((5, 40), check);
+    }
+
+    /// Geometries the specialised depthwise paths do not take.
+    #[test]
+    fn generic_geometries_match_reference() {
+        generic_geometry_cases(20, check);
     }
 
     /// MobileNetV3's largest pair at its real size (128 x 128, 16 -> 64, 3x3 s2), in
