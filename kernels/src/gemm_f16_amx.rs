@@ -377,7 +377,7 @@ mod x86 {
                 let ah = a.add(c * A_CHUNK);
                 let bh = b.add(c * 2 * blk);
                 // B streams from memory on the deep layers (4608 x 512: 9 MB) and the
-                // tile loads stalled on it (a third of ResNet18's f16 run at 1 thread):
+                // tile loads stalled on it (36% of this kernel's samples on one B load):
                 // fetch the hi and lo blocks of both panels two chunks ahead. A
                 // prefetch never faults, so running past the panels is harmless.
                 let ahead = bh.wrapping_add(4 * blk);
