@@ -20,7 +20,8 @@ use half::f16;
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod x86 {
     //! Register-level helpers. AVX-512 ones handle `n <= 16` lanes with masks; AVX2
-    //! ones `n <= 8` lanes, the tail through an 8-lane stack buffer.
+    //! ones `n <= 8` lanes: halves by masked dword moves plus one 16-bit move for an
+    //! odd tail, f32 through an 8-lane stack buffer.
     use half::f16;
     use std::arch::x86_64::*;
 
@@ -69,6 +70,73 @@ pub(crate) mod x86 {
         unsafe { _mm256_mask_storeu_epi16(p as *mut i16, mask16(n), _mm512_cvtps_ph::<ROUND>(v)) }
     }
 
+    /// Mask of the low `n / 2` dword lanes of an xmm register (`n <= 8` halves).
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    fn dword_mask(n: usize) -> __m128i {
+        _mm_cmpgt_epi32(_mm_set1_epi32((n / 2) as i32), _mm_setr_epi32(0, 1, 2, 3))
+    }
+
+    /// Loads `n <= 8` raw halves into an xmm register (lanes `>= n` are 0): a plain
+    /// load for 8, else a masked dword load of the pairs and one 16-bit load for an odd
+    /// last half (no stack round trip, no `memcpy` call).
+    ///
+    /// # Safety
+    /// `p..p + n` readable; AVX2 available.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    pub unsafe fn ld_h8i(p: *const f16, n: usize) -> __m128i {
+        // SAFETY: a full load of 8 readable halves, or a masked load of the `n / 2`
+        // readable dwords (masked-off lanes are not accessed) and a read of half
+        // `n - 1` when `n` is odd.
+        unsafe {
+            if n == 8 {
+                return _mm_loadu_si128(p as *const __m128i);
+            }
+            let v = _mm_maskload_epi32(p as *const i32, dword_mask(n));
+            if n % 2 == 1 {
+                let last = (p as *const u16).add(n - 1).read_unaligned();
+                match n {
+                    1 => _mm_insert_epi16::<0>(v, last as i32),
+                    3 => _mm_insert_epi16::<2>(v, last as i32),
+                    5 => _mm_insert_epi16::<4>(v, last as i32),
+                    _ => _mm_insert_epi16::<6>(v, last as i32),
+                }
+            } else {
+                v
+            }
+        }
+    }
+
+    /// Stores the low `n <= 8` halves of `h` at `p` (as [`ld_h8i`]: plain, or masked
+    /// dwords and one 16-bit store for an odd last half).
+    ///
+    /// # Safety
+    /// `p..p + n` writable; AVX2 available.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    pub unsafe fn st_h8i(p: *mut f16, h: __m128i, n: usize) {
+        // SAFETY: a full store to 8 writable halves, or a masked store of the `n / 2`
+        // writable dwords (masked-off lanes are not written) and a write of half
+        // `n - 1` when `n` is odd.
+        unsafe {
+            if n == 8 {
+                _mm_storeu_si128(p as *mut __m128i, h);
+                return;
+            }
+            _mm_maskstore_epi32(p as *mut i32, dword_mask(n), h);
+            if n % 2 == 1 {
+                let last = match n {
+                    1 => _mm_extract_epi16::<0>(h),
+                    3 => _mm_extract_epi16::<2>(h),
+                    5 => _mm_extract_epi16::<4>(h),
+                    _ => _mm_extract_epi16::<6>(h),
+                };
+                (p as *mut u16).add(n - 1).write_unaligned(last as u16);
+            }
+        }
+    }
+
     /// Loads `n <= 8` halves widened to f32 (lanes `>= n` are 0).
     ///
     /// # Safety
@@ -76,17 +144,8 @@ pub(crate) mod x86 {
     #[target_feature(enable = "avx2,fma,f16c")]
     #[inline]
     pub unsafe fn ld_h8(p: *const f16, n: usize) -> __m256 {
-        if n == 8 {
-            // SAFETY: 8 readable halves.
-            unsafe { _mm256_cvtph_ps(_mm_loadu_si128(p as *const __m128i)) }
-        } else {
-            let mut t = [0u16; 8];
-            // SAFETY: `n < 8` readable halves copied into an 8-lane buffer.
-            unsafe {
-                std::ptr::copy_nonoverlapping(p as *const u16, t.as_mut_ptr(), n);
-                _mm256_cvtph_ps(_mm_loadu_si128(t.as_ptr() as *const __m128i))
-            }
-        }
+        // SAFETY: forwarded contract.
+        unsafe { _mm256_cvtph_ps(ld_h8i(p, n)) }
     }
 
     /// Loads `n <= 8` f32 (lanes `>= n` are 0).
@@ -116,19 +175,8 @@ pub(crate) mod x86 {
     #[target_feature(enable = "avx2,fma,f16c")]
     #[inline]
     pub unsafe fn st_h8(p: *mut f16, v: __m256, n: usize) {
-        let h = _mm256_cvtps_ph::<ROUND_F16C>(v);
-        if n == 8 {
-            // SAFETY: 8 writable halves.
-            unsafe { _mm_storeu_si128(p as *mut __m128i, h) }
-        } else {
-            let mut t = [0u16; 8];
-            // SAFETY: the full register goes to the stack buffer, then only `n < 8`
-            // halves are copied to the caller's writable range.
-            unsafe {
-                _mm_storeu_si128(t.as_mut_ptr() as *mut __m128i, h);
-                std::ptr::copy_nonoverlapping(t.as_ptr(), p as *mut u16, n);
-            }
-        }
+        // SAFETY: forwarded contract.
+        unsafe { st_h8i(p, _mm256_cvtps_ph::<ROUND_F16C>(v), n) }
     }
 
     /// `dst[i] = src[i] as f32` for `n` values.
@@ -315,6 +363,47 @@ pub fn nhwc_f16_to_nchw_f32(path: HalfPath, src: &[f16], v: Nhwc, out: &mut [f32
 mod tests {
     use super::*;
     use crate::conv_ref::test_values;
+
+    /// The partial 8-half loads and stores at every length (and offset, so the
+    /// masked dwords are unaligned): exactly the `n` halves read or written, the
+    /// other lanes zero on load, the neighbours untouched on store.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn partial_half_moves_touch_exactly_n() {
+        use std::arch::x86_64::*;
+        if !crate::Isa::Avx2.is_supported() {
+            return;
+        }
+        let src: Vec<f16> = (0..24).map(|i| f16::from_f32(i as f32 + 1.0)).collect();
+        for off in 0..3 {
+            for n in 0..=8 {
+                let mut lanes = [0u16; 8];
+                // SAFETY: AVX2 is supported (checked); `src[off..off + n]` readable.
+                unsafe {
+                    let v = x86::ld_h8i(src.as_ptr().add(off), n);
+                    _mm_storeu_si128(lanes.as_mut_ptr() as *mut __m128i, v);
+                }
+                for (i, &l) in lanes.iter().enumerate() {
+                    let want = if i < n { src[off + i].to_bits() } else { 0 };
+                    assert_eq!(l, want, "load off {off} n {n} lane {i}");
+                }
+                let mut dst = vec![f16::from_f32(-7.0); 16];
+                // SAFETY: as above; `dst[off..off + n]` writable.
+                unsafe {
+                    let h = _mm_loadu_si128(src.as_ptr() as *const __m128i);
+                    x86::st_h8i(dst.as_mut_ptr().add(off), h, n);
+                }
+                for (i, d) in dst.iter().enumerate() {
+                    let want = if (off..off + n).contains(&i) {
+                        src[i - off]
+                    } else {
+                        f16::from_f32(-7.0)
+                    };
+                    assert_eq!(d.to_bits(), want.to_bits(), "store off {off} n {n} at {i}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn f16_conversions_bit_identical_across_paths() {
