@@ -35,7 +35,7 @@ use edgelpr_kernels::eltwise_f32::{
 use edgelpr_kernels::epilogue_f16::EpilogueF16;
 use edgelpr_kernels::expand_dw_f16::expand_dwconv_f16;
 use edgelpr_kernels::expand_dw_f32::expand_dwconv_f32;
-use edgelpr_kernels::gemm_f16::{gemm_f16, gemm_f16_scratch_len, PackedBF16};
+use edgelpr_kernels::gemm_f16::{gemm_f16, gemm_f16_interleave, gemm_f16_scratch_len, PackedBF16};
 use edgelpr_kernels::gemm_f32::{gemm_f32_interleave_panels, gemm_f32_panels, tile_rows};
 use edgelpr_kernels::isa_f16::HalfPath;
 use edgelpr_kernels::pool_f16::{global_avgpool_f16, maxpool_f16_rows};
@@ -527,7 +527,9 @@ fn step_tasks(s: &Step, isa: Isa, threads: usize) -> Vec<Task> {
         Kernel::Pointwise {
             w: GemmW::F32(w), ..
         }
-        | Kernel::PointwiseInterleave { w, .. } => gemm_tasks(
+        | Kernel::PointwiseInterleave {
+            w: GemmW::F32(w), ..
+        } => gemm_tasks(
             ov.pixels(),
             w.k,
             w.panels(),
@@ -538,6 +540,7 @@ fn step_tasks(s: &Step, isa: Isa, threads: usize) -> Vec<Task> {
         Kernel::QConv { .. }
         | Kernel::Conv { .. }
         | Kernel::Pointwise { .. }
+        | Kernel::PointwiseInterleave { .. }
         | Kernel::Depthwise { .. }
         | Kernel::Stem { .. } => pixels(chunks(ov.pixels(), threads, 8)),
         Kernel::Winograd { .. } => pixels(winograd_parts(ov.n * ov.h, threads)),
@@ -563,6 +566,9 @@ fn scratch_len(s: &Step, tasks: &[Task], plan: &Plan) -> (usize, usize) {
             w: ConvW::F16(w), ..
         } => (0, conv2d_igemm_f16_scratch_len(w)),
         Kernel::Pointwise {
+            w: GemmW::F16(w), ..
+        }
+        | Kernel::PointwiseInterleave {
             w: GemmW::F16(w), ..
         } => (0, gemm_f16_scratch_len(w.path, w.k)),
         Kernel::Stem { w, .. } if s.output.elem == Elem::F16 => {
@@ -1008,7 +1014,48 @@ unsafe fn run_step(
             // SAFETY: the caller's contract for this step (forwarded).
             unsafe { gemm_like_f32(par, arena, step, tasks, bias, *act, kernel) };
         }
-        Kernel::PointwiseInterleave { w, bias, act } => {
+        Kernel::PointwiseInterleave {
+            w: GemmW::F16(w),
+            bias,
+            act,
+        } => {
+            let (x, x_v, a) = (input16(0), iv(0), step.inputs[1]);
+            run_tasks(par, tasks, |(px, _), ws| {
+                if px.is_empty() {
+                    return;
+                }
+                let npix = px.len();
+                // SAFETY: tasks own disjoint pixel ranges, so these are disjoint
+                // sub-spans of the output span; `a` is a sub-span of the second input's
+                // span, only read.
+                let a_len = (npix - 1) * a.view.stride + a.view.c;
+                let (o, xa) = unsafe {
+                    (
+                        arena.pixels_mut::<f16>(out, px.start, npix),
+                        arena.slice::<f16>(a.skip_pixels(px.start), a_len),
+                    )
+                };
+                let ep = EpilogueF16::new(bias.as_deref(), *act);
+                gemm_f16_interleave(
+                    w.path,
+                    npix,
+                    &x[px.start * x_v.stride..],
+                    x_v.stride,
+                    w,
+                    &ep,
+                    xa,
+                    a.view.stride,
+                    o,
+                    ov.stride,
+                    &mut ws.vals,
+                )
+            });
+        }
+        Kernel::PointwiseInterleave {
+            w: GemmW::F32(w),
+            bias,
+            act,
+        } => {
             let (x, x_v, a) = (input(0), iv(0), step.inputs[1]);
             run_tasks(par, tasks, |(px, pn), _| {
                 if px.is_empty() {

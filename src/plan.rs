@@ -33,7 +33,7 @@ use edgelpr_kernels::dwconv_f16::DwWeightsF16;
 use edgelpr_kernels::dwconv_f32::DwWeights;
 use edgelpr_kernels::expand_dw_f16::ExpandDwWeightsF16;
 use edgelpr_kernels::expand_dw_f32::ExpandDwWeights;
-use edgelpr_kernels::gemm_f16::PackedBF16;
+use edgelpr_kernels::gemm_f16::{gemm_f16_interleaves, PackedBF16};
 use edgelpr_kernels::gemm_f32::PackedB;
 use edgelpr_kernels::isa_f16::HalfPath;
 use edgelpr_kernels::qconv_igemm_u8s8::QConvWeights;
@@ -245,12 +245,13 @@ pub enum Kernel {
         /// Fused activation.
         act: Activation,
     },
-    /// A 1x1 stride-1 convolution (f32) whose output `b` only the two-way interleave
-    /// after it reads: its GEMM epilogue writes `channel_shuffle(cat(a, b), 2)` with
-    /// `a = inputs[1]`, so `b` is never stored and no interleave pass runs.
+    /// A 1x1 stride-1 convolution whose output `b` only the two-way interleave after
+    /// it reads: its GEMM epilogue writes `channel_shuffle(cat(a, b), 2)` with `a =
+    /// inputs[1]`, so `b` is never stored and no interleave pass runs (f16: only on
+    /// the f32-compute GEMM paths).
     PointwiseInterleave {
         /// Packed `[in][out]` weights.
-        w: PackedB,
+        w: GemmW,
         /// Folded bias.
         bias: Option<Vec<f32>>,
         /// Fused activation (applied to `b`).
@@ -559,11 +560,21 @@ fn build_plan_inner(
         alias[t] = a;
     }
 
+    // Native AVX512-FP16 GEMMs sum 16-product chunks in half precision; on the
+    // MobileNetV3 fixture that takes the descriptor to 1.6e-2 relative error, past
+    // the 1e-2 bound, and even on only its K <= 24 pointwise layers to 1.1e-2
+    // (BENCHMARKS.md). The f32-accumulating AVX-512 path stays at 7.9e-3, near the
+    // f16-storage floor, so f16 plans use it on such CPUs too; with AMX-BF16 they use
+    // the exact bf16 hi/lo split path (6.4e-3).
+    let half = match HalfPath::best_for(opts.isa) {
+        HalfPath::Avx512Fp16 => HalfPath::Avx512,
+        p => p,
+    };
     // Pointwise expansions fused into the depthwise conv after them, and pointwise
     // convs fused into the interleave after them: their output is never stored (no
     // buffer, no liveness).
     let mut fused = fused_expansions(g, &sizes, &opts, q.is_some(), &uses, &alias);
-    let interleaved = fused_interleaves(g, &opts, q.is_some(), &uses, &alias);
+    let interleaved = fused_interleaves(g, &sizes, &opts, half, q.is_some(), &uses, &alias);
     fused.iter_mut().zip(interleaved).for_each(|(f, i)| *f |= i);
     let mut unstored = vec![false; nt];
     for (i, n) in g.nodes.iter().enumerate() {
@@ -682,16 +693,6 @@ fn build_plan_inner(
     };
 
     // Kernels.
-    // Native AVX512-FP16 GEMMs sum 16-product chunks in half precision; on the
-    // MobileNetV3 fixture that takes the descriptor to 1.6e-2 relative error, past
-    // the 1e-2 bound, and even on only its K <= 24 pointwise layers to 1.1e-2
-    // (BENCHMARKS.md). The f32-accumulating AVX-512 path stays at 7.9e-3, near the
-    // f16-storage floor, so f16 plans use it on such CPUs too; with AMX-BF16 they use
-    // the exact bf16 hi/lo split path (6.4e-3).
-    let half = match HalfPath::best_for(opts.isa) {
-        HalfPath::Avx512Fp16 => HalfPath::Avx512,
-        p => p,
-    };
     // Depthwise convs of at least 32 channels run natively in half where the CPU has
     // AVX512-FP16 (32 lanes a zmm, 2-3x the f32-accumulating kernel's speed on
     // MobileNetV3's layers; fewer channels fill half a register and gain nothing).
@@ -1073,28 +1074,39 @@ fn fuse_expansion(e: Step, d: Step) -> Result<Step> {
 }
 
 /// Which nodes are 1x1 convolutions to fuse into the two-way interleave right after
-/// them (entry `i` for node `i`): f32 plans only, where the conv has no residual and its
+/// them (entry `i` for node `i`): float plans only, where the conv has no residual and its
 /// output is that interleave's second input, read nowhere else, observed nowhere, and
-/// stored in its own buffer. In every ShuffleNetV2 unit this is branch2's last conv
-/// (the downsampling units' branch1 output, `a`, is computed before it); fusing `b`'s
-/// producer rather than `a`'s works for both unit kinds, as `a` of a stride-1 unit is a
-/// slice of the unit's input.
+/// stored in its own buffer; in f16 plans only where the conv's GEMM path (by
+/// [`gemm_half`] from `half`) has the interleaving epilogue, not on AMX or native half
+/// tiles. In every ShuffleNetV2 unit this is branch2's last conv (the downsampling
+/// units' branch1 output, `a`, is computed before it); fusing `b`'s producer rather
+/// than `a`'s works for both unit kinds, as `a` of a stride-1 unit is a slice of the
+/// unit's input.
 fn fused_interleaves(
     g: &Graph,
+    sizes: &[(usize, usize)],
     opts: &PlanOptions,
+    half: HalfPath,
     quantised: bool,
     uses: &[usize],
     alias: &[Alias],
 ) -> Vec<bool> {
     let mut fused = vec![false; g.nodes.len()];
-    if quantised || opts.precision != Precision::F32 || opts.keep_all {
+    if quantised || opts.precision == Precision::Int8 || opts.keep_all {
         return fused;
     }
     for (i, pair) in g.nodes.windows(2).enumerate() {
         let (pw, il) = (&pair[0], &pair[1]);
         let t = pw.output;
-        let pointwise = matches!(&pw.op, Op::Conv(c)
-            if c.groups == 1 && c.geom == ConvGeom::square(1, 1, 0) && pw.inputs.len() == 1);
+        let pointwise = match &pw.op {
+            Op::Conv(c) if c.groups == 1 && c.geom == ConvGeom::square(1, 1, 0) => {
+                let (h, w) = sizes[t];
+                let path = gemm_half(half, c.ic, c.oc, h * w);
+                pw.inputs.len() == 1
+                    && (opts.precision == Precision::F32 || gemm_f16_interleaves(path))
+            }
+            _ => false,
+        };
         let second = matches!(il.op, Op::Interleave) && il.inputs[1] == t && il.inputs[0] != t;
         let alone = uses[t] == 1 && alias[t].root == t && !g.is_observed(t);
         fused[i] = pointwise && second && alone;
@@ -1102,21 +1114,24 @@ fn fused_interleaves(
     fused
 }
 
-/// The step of a 1x1 conv `e` (an f32 [`Kernel::Pointwise`]) and the interleave step
-/// `d` that reads its output as its second input: `d`'s output, `e`'s input and `d`'s
-/// first input.
+/// The step of a 1x1 conv `e` (a [`Kernel::Pointwise`], f32 or f16 on a path that
+/// interleaves) and the interleave step `d` that reads its output as its second
+/// input: `d`'s output, `e`'s input and `d`'s first input.
 fn fuse_interleave(e: Step, d: Step) -> Result<Step> {
-    let Kernel::Pointwise {
-        w: GemmW::F32(w),
-        bias,
-        act,
-    } = e.kernel
-    else {
+    let Kernel::Pointwise { w, bias, act } = e.kernel else {
         return Err(Error::model(format!(
-            "internal planning error: `{}` fused into `{}` is not an f32 pointwise conv",
+            "internal planning error: `{}` fused into `{}` is not a pointwise conv",
             e.name, d.name
         )));
     };
+    if let GemmW::F16(p) = &w {
+        if !gemm_f16_interleaves(p.path) {
+            return Err(Error::model(format!(
+                "internal planning error: `{}` fused into `{}` runs on {}, which does not interleave",
+                e.name, d.name, p.path
+            )));
+        }
+    }
     Ok(Step {
         name: format!("{} + {}", e.name, d.name),
         kernel: Kernel::PointwiseInterleave { w, bias, act },

@@ -1,7 +1,9 @@
-//! ShuffleNetV2's `channel_shuffle(cat(a, b), 2)` in f32 plans: written by the epilogue
-//! of the 1x1 conv producing `b` (`Kernel::PointwiseInterleave`), with no interleave
-//! step left, and the same descriptors, bit for bit, as the unfused plan (a plan built
-//! with `keep_all`, which keeps every tensor and so fuses nothing).
+//! ShuffleNetV2's `channel_shuffle(cat(a, b), 2)` in f32 and f16 plans: written by the
+//! epilogue of the 1x1 conv producing `b` (`Kernel::PointwiseInterleave`), with no
+//! interleave step left (f16: none where the conv's GEMM runs on an f32-compute path;
+//! AMX GEMMs keep the separate pass), and the same descriptors, bit for bit, as the
+//! unfused plan (a plan built with `keep_all`, which keeps every tensor and so fuses
+//! nothing).
 
 mod common;
 
@@ -37,9 +39,10 @@ fn descriptor(plan: Plan, threads: usize, x: &[f32]) -> Vec<f32> {
 }
 
 /// Every unit's interleave is fused in the f32 plan, on every ISA path, batch and
-/// thread count; the descriptors equal the unfused plan's exactly (the fused epilogue
-/// computes the same GEMM tiles and only moves where they are stored).
-fn check(model: &Model, what: &str, sizes: &[usize]) {
+/// thread count, and in the f16 plan wherever its GEMM does not run on AMX (so on
+/// every path below AVX-512); the descriptors equal the unfused plan's exactly (the
+/// fused epilogue computes the same GEMM tiles and only moves where they are stored).
+fn check(model: &Model, what: &str, sizes: &[usize], precision: Precision) {
     let g = model.graph();
     let units = g
         .nodes
@@ -50,19 +53,20 @@ fn check(model: &Model, what: &str, sizes: &[usize]) {
     for isa in Isa::supported() {
         for &size in sizes {
             for (batch, threads) in [(1, 1), (1, 2), (2, 2)] {
-                let opts = options(batch, size, isa, Precision::F32);
+                let opts = options(batch, size, isa, precision);
                 let fused = build_plan(g, opts).unwrap_or_else(|e| panic!("{e}"));
-                let tag = format!("{what} {isa} {size}x{size} batch {batch}, {threads} threads");
-                assert_eq!(
-                    count(&fused, |k| matches!(k, Kernel::Interleave)),
-                    0,
-                    "{tag}: interleave steps left"
+                let tag = format!(
+                    "{what} {precision:?} {isa} {size}x{size} batch {batch}, {threads} threads"
                 );
-                assert_eq!(
-                    count(&fused, |k| matches!(k, Kernel::PointwiseInterleave { .. })),
-                    units,
-                    "{tag}: not every unit fused"
-                );
+                let left = count(&fused, |k| matches!(k, Kernel::Interleave));
+                let interleaving =
+                    count(&fused, |k| matches!(k, Kernel::PointwiseInterleave { .. }));
+                assert_eq!(left + interleaving, units, "{tag}: units lost");
+                if precision == Precision::F32 || isa < Isa::Avx512 {
+                    assert_eq!(left, 0, "{tag}: interleave steps left");
+                } else {
+                    println!("{tag}: {interleaving} of {units} interleaves fused");
+                }
                 let unfused = build_plan(
                     g,
                     PlanOptions {
@@ -90,9 +94,28 @@ fn check(model: &Model, what: &str, sizes: &[usize]) {
 fn shufflenet_f32_plans_fuse_every_interleave_and_match_unfused() {
     let tiny = Model::load(tiny_dir().join("tiny_shufflenet_v2.safetensors"))
         .unwrap_or_else(|e| panic!("{e}"));
-    check(&tiny, "tiny_shufflenet_v2", &[32, 45, 64]);
+    check(&tiny, "tiny_shufflenet_v2", &[32, 45, 64], Precision::F32);
     let x1 = Model::synthetic("shufflenet_v2", 64, 3).unwrap_or_else(|e| panic!("{e}"));
-    check(&x1, "synthetic shufflenet_v2 x1.0", &[64, 97]);
+    check(
+        &x1,
+        "synthetic shufflenet_v2 x1.0",
+        &[64, 97],
+        Precision::F32,
+    );
+}
+
+#[test]
+fn shufflenet_f16_plans_fuse_interleaves_off_amx_and_match_unfused() {
+    let tiny = Model::load(tiny_dir().join("tiny_shufflenet_v2.safetensors"))
+        .unwrap_or_else(|e| panic!("{e}"));
+    check(&tiny, "tiny_shufflenet_v2", &[32, 45, 64], Precision::F16);
+    let x1 = Model::synthetic("shufflenet_v2", 64, 3).unwrap_or_else(|e| panic!("{e}"));
+    check(
+        &x1,
+        "synthetic shufflenet_v2 x1.0",
+        &[64, 97],
+        Precision::F16,
+    );
 }
 
 #[test]
@@ -102,20 +125,6 @@ fn shufflenet_fixture_plan_has_no_interleave_step() {
     };
     let m =
         Model::load(dir.join("shufflenet_v2_x1_0.safetensors")).unwrap_or_else(|e| panic!("{e}"));
-    check(&m, "shufflenet_v2_x1_0 fixture", &[256]);
-}
-
-/// f16 plans keep the separate interleave pass (their GEMMs run on the AMX or f16
-/// kernels, whose epilogues do not interleave); int8 plans are built elsewhere.
-#[test]
-fn f16_plans_keep_the_interleave_step() {
-    let m = Model::synthetic("shufflenet_v2", 64, 3).unwrap_or_else(|e| panic!("{e}"));
-    let best = Isa::selected().unwrap_or_else(|e| panic!("{e}"));
-    let plan = build_plan(m.graph(), options(1, 64, best, Precision::F16))
-        .unwrap_or_else(|e| panic!("{e}"));
-    assert!(count(&plan, |k| matches!(k, Kernel::Interleave)) > 0);
-    assert_eq!(
-        count(&plan, |k| matches!(k, Kernel::PointwiseInterleave { .. })),
-        0
-    );
+    check(&m, "shufflenet_v2_x1_0 fixture", &[256], Precision::F32);
+    check(&m, "shufflenet_v2_x1_0 fixture", &[256], Precision::F16);
 }

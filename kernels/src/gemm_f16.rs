@@ -447,16 +447,90 @@ pub fn gemm_f16_kc(
     kc: usize,
     scratch: &mut [f32],
 ) {
+    gemm_f16_driver(path, m, a, lda, b, ep, None, c, ldc, kc, scratch)
+}
+
+/// Whether [`gemm_f16_interleave`] runs on `path`: the f32-compute paths, whose
+/// microkernels have the interleaving epilogue (not the native half or AMX tiles).
+pub fn gemm_f16_interleaves(path: HalfPath) -> bool {
+    family_for(path).is_some()
+}
+
+/// [`gemm_f16`] with the result interleaved with `x` (`m` rows of `b.n` halves at row
+/// stride `x_stride`): C row `i` gets `2 * b.n` halves, `x[i][j]` at column `2j` and
+/// the product's column `j` (after the epilogue) at `2j + 1`, which is
+/// `channel_shuffle(cat(x, C), 2)` without the unshuffled C ever being stored;
+/// `x`'s values are copied exactly. Only on paths where [`gemm_f16_interleaves`].
+pub fn gemm_f16_interleave(
+    path: HalfPath,
+    m: usize,
+    a: &[f16],
+    lda: usize,
+    b: &PackedBF16,
+    ep: &EpilogueF16,
+    x: &[f16],
+    x_stride: usize,
+    c: &mut [f16],
+    ldc: usize,
+    scratch: &mut [f32],
+) {
+    assert!(
+        gemm_f16_interleaves(path),
+        "gemm_f16_interleave: path {path} has no interleaving epilogue"
+    );
+    gemm_f16_driver(
+        path,
+        m,
+        a,
+        lda,
+        b,
+        ep,
+        Some((x, x_stride)),
+        c,
+        ldc,
+        KC_F16,
+        scratch,
+    )
+}
+
+/// The driver behind [`gemm_f16_kc`] and [`gemm_f16_interleave`] (C rows of `2 *
+/// b.n` halves with `ilv`, which only the f32-compute paths take).
+fn gemm_f16_driver(
+    path: HalfPath,
+    m: usize,
+    a: &[f16],
+    lda: usize,
+    b: &PackedBF16,
+    ep: &EpilogueF16,
+    ilv: Option<(&[f16], usize)>,
+    c: &mut [f16],
+    ldc: usize,
+    kc: usize,
+    scratch: &mut [f32],
+) {
     let (k, n) = (b.k, b.n);
-    assert!(lda >= k && ldc >= n, "gemm_f16: stride too small");
+    let cn = if ilv.is_some() { 2 * n } else { n };
+    assert!(lda >= k && ldc >= cn, "gemm_f16: stride too small");
     assert_eq!(b.path, path, "gemm_f16: B packed for another path");
     path.assert_supported();
     if m == 0 || n == 0 {
         return;
     }
     assert!(a.len() >= (m - 1) * lda + k, "gemm_f16: A too short");
-    assert!(c.len() >= (m - 1) * ldc + n, "gemm_f16: C too short");
-    let out = tile_out_f16(ep, m, n, c.as_mut_ptr(), ldc);
+    assert!(c.len() >= (m - 1) * ldc + cn, "gemm_f16: C too short");
+    let mut out = tile_out_f16(ep, m, n, c.as_mut_ptr(), ldc);
+    if let Some((x, xs)) = ilv {
+        assert!(
+            family_for(path).is_some(),
+            "gemm_f16: path {path} has no interleaving epilogue"
+        );
+        assert!(
+            xs >= n && x.len() >= (m - 1) * xs + n,
+            "gemm_f16: interleaved input too short"
+        );
+        out.ilv = x.as_ptr();
+        out.ilv_stride = xs;
+    }
     #[cfg(target_arch = "x86_64")]
     if path == HalfPath::AmxBf16x3 {
         let bx = b.amx.as_ref().expect("AmxBf16x3 packing");
@@ -523,8 +597,9 @@ pub fn gemm_f16_kc(
         // SAFETY: `family` runs on this CPU (the path was asserted supported) and
         // matches the packing's panel width; `fill` points row `r` at `k` widened
         // values of `abuf`, rewritten only by the next `fill`, after the tiles that
-        // read them; `tile_out_f16` checked bias and residual; `c` is a unique borrow
-        // of `m` rows of `n` at stride `ldc`.
+        // read them; `tile_out_f16` checked bias and residual, and the interleaved
+        // input was checked above; `c` is a unique borrow of `m` rows of `n` (`2n`
+        // interleaved) at stride `ldc`.
         unsafe {
             run_tiles(
                 family,
@@ -573,6 +648,36 @@ pub fn gemm_f16_kc(
     }
 }
 
+/// Scalar reference of [`gemm_f16_interleave`]: [`gemm_f16_ref`]'s row `i`
+/// interleaved with `x`'s (`x[i * x_stride + j]` to `c[i * ldc + 2j]`, the product's
+/// column `j` to `c[i * ldc + 2j + 1]`).
+pub fn gemm_f16_interleave_ref(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f16],
+    lda: usize,
+    b: &[f32],
+    ep: &EpilogueF16,
+    x: &[f16],
+    x_stride: usize,
+    c: &mut [f16],
+    ldc: usize,
+) {
+    let mut row = vec![f16::ZERO; n];
+    for i in 0..m {
+        let ep_i = EpilogueF16 {
+            residual: ep.residual.map(|(r, rs)| (&r[i * rs..], rs)),
+            ..*ep
+        };
+        gemm_f16_ref(1, k, n, &a[i * lda..], lda, b, &ep_i, &mut row, n);
+        for j in 0..n {
+            c[i * ldc + 2 * j] = x[i * x_stride + j];
+            c[i * ldc + 2 * j + 1] = row[j];
+        }
+    }
+}
+
 /// Scalar reference: `C = f16(epilogue(A * B))` with B row-major `k x n` f32
 /// (`b[kk * n + j]`). Like [`PackedBF16`] it rounds B to half first (so it measures
 /// the kernels' arithmetic, not the storage format), then widens everything, sums in
@@ -611,6 +716,7 @@ mod tests {
     use crate::conv_ref::test_values;
     use crate::epilogue_f16::testing::{rel_err_f16, to_f16};
     use crate::Activation;
+    use std::ops::Range;
 
     /// Scratch of the size the kernel asks for, filled with junk it must overwrite.
     fn scratch(path: HalfPath, k: usize) -> Vec<f32> {
@@ -690,6 +796,150 @@ mod tests {
                     "{path} m{m} k{k} n{n}"
                 );
             }
+        }
+    }
+
+    /// One interleaved f16 GEMM case on every path that interleaves, with B widened
+    /// per block (full scratch) and per tile (A's tile only): against
+    /// [`gemm_f16_interleave_ref`]; `x` copied bit for bit and C's gap columns
+    /// untouched; equal bit for bit to [`gemm_f16`] followed by `interleave2`, and to
+    /// row splits (threads' pixel ranges).
+    fn check_interleave(m: usize, k: usize, n: usize, case: u32) {
+        use crate::channels::interleave2;
+        use crate::Nhwc;
+        let lda = k + (case as usize % 3);
+        let ldc = 2 * n + (case as usize % 2) * 3;
+        // `x` as a channel slice of a wider tensor (ShuffleNet's split) or dense.
+        let xs = if case.is_multiple_of(2) { 2 * n } else { n + 1 };
+        let rs = n + (case as usize % 4);
+        let a = to_f16(&test_values(m * lda, case, 1.0));
+        let b = he(k * n, k, case + 1000);
+        let bias = test_values(n, case + 2000, 0.5);
+        let res = to_f16(&test_values(m * rs, case + 3000, 1.0));
+        let x = to_f16(&test_values(m * xs, case + 4000, 3.0));
+        let ep = EpilogueF16 {
+            bias: (!case.is_multiple_of(3)).then_some(&bias[..]),
+            act: ACTS[case as usize % 4],
+            residual: case.is_multiple_of(5).then_some((&res[..], rs)),
+        };
+        let fill = f16::from_f32(0.5);
+        let mut want = vec![fill; m * ldc];
+        gemm_f16_interleave_ref(m, k, n, &a, lda, &b, &ep, &x, xs, &mut want, ldc);
+        let what = format!("m={m} k={k} n={n} lda={lda} ldc={ldc} xs={xs} case {case}");
+        let bits = |v: &[f16]| v.iter().map(|h| h.to_bits()).collect::<Vec<_>>();
+        for path in HalfPath::supported() {
+            let Some(family) = family_for(path) else {
+                continue;
+            };
+            let packed = PackedBF16::pack_with(k, n, path, |kk, j| b[kk * n + j]);
+            let run = |rows: Range<usize>, c: &mut [f16], scr: &mut [f32]| {
+                let r0 = rows.start;
+                let ep = EpilogueF16 {
+                    residual: ep.residual.map(|(r, rs)| (&r[r0 * rs..], rs)),
+                    ..ep
+                };
+                gemm_f16_interleave(
+                    path,
+                    rows.len(),
+                    &a[r0 * lda..],
+                    lda,
+                    &packed,
+                    &ep,
+                    &x[r0 * xs..],
+                    xs,
+                    &mut c[r0 * ldc..],
+                    ldc,
+                    scr,
+                )
+            };
+            let mut got = vec![fill; m * ldc];
+            run(0..m, &mut got, &mut scratch(path, k));
+            let e = rel_err_f16(&got, &want);
+            assert!(e <= bound(path, k), "{what} {path}: err {e}");
+            for i in 0..m {
+                for j in 0..n {
+                    let (g, w) = (got[i * ldc + 2 * j], x[i * xs + j]);
+                    assert_eq!(g.to_bits(), w.to_bits(), "{what} {path}: x copy");
+                }
+                let gap = &got[i * ldc + 2 * n..(i + 1) * ldc];
+                assert!(gap.iter().all(|&g| g == fill), "{what} {path}: gap");
+            }
+            // Per-tile widening (no room for widened B) gives the same bits.
+            let mut per_tile = vec![fill; m * ldc];
+            run(0..m, &mut per_tile, &mut vec![0.0; family.mr() * k]);
+            assert_eq!(bits(&per_tile), bits(&got), "{what} {path}: per-tile B");
+            // The unfused pair: the plain GEMM into a dense tensor, then interleave2.
+            let mut plain = vec![f16::ZERO; m * n];
+            gemm_f16(
+                path,
+                m,
+                &a,
+                lda,
+                &packed,
+                &ep,
+                &mut plain,
+                n,
+                &mut scratch(path, k),
+            );
+            let mut two = vec![fill; m * ldc];
+            let (v, ov) = (Nhwc::dense(1, 1, 1, n), Nhwc::dense(1, 1, 1, 2 * n));
+            for i in 0..m {
+                let o = &mut two[i * ldc..i * ldc + 2 * n];
+                interleave2(&x[i * xs..i * xs + n], v, &plain[i * n..][..n], v, o, ov);
+            }
+            assert_eq!(
+                bits(&got),
+                bits(&two),
+                "{what} {path}: fused != gemm + interleave2"
+            );
+            // Row splits at a tile edge and at odd places.
+            let mut split = vec![fill; m * ldc];
+            let cuts = [0, m / 3, (m / 3 + 7).min(m), m];
+            for w in cuts.windows(2).filter(|w| w[0] < w[1]) {
+                run(w[0]..w[1], &mut split, &mut scratch(path, k));
+            }
+            assert_eq!(bits(&split), bits(&got), "{what} {path}: row split");
+        }
+    }
+
+    /// The interleaving f16 epilogue at every tile edge: rows around MR (4, 6, 14),
+    /// columns around NR and half of it (8, 16, 32) and ShuffleNetV2's branch widths
+    /// (24, 58, 116, 232), odd widths (odd half tails), short and odd K.
+    #[test]
+    fn f16_gemm_interleave_matches_reference() {
+        let ms = [1usize, 2, 3, 5, 6, 7, 13, 14, 15, 29, 100];
+        let ns = [
+            1usize, 2, 3, 7, 8, 9, 12, 15, 16, 17, 24, 31, 32, 33, 58, 65, 116, 232,
+        ];
+        let ks = [0usize, 1, 3, 17, 58];
+        let mut case = 9000u32;
+        for &m in &ms {
+            for &n in &ns {
+                for &k in &ks {
+                    case += 1;
+                    check_interleave(m, k, n, case);
+                }
+            }
+        }
+    }
+
+    /// A path without the interleaving epilogue refuses the call instead of writing
+    /// an unshuffled result.
+    #[test]
+    fn f16_interleave_refused_where_unsupported() {
+        for path in HalfPath::supported()
+            .into_iter()
+            .filter(|&p| !gemm_f16_interleaves(p))
+        {
+            let packed = PackedBF16::pack_with(4, 3, path, |kk, j| (kk + j) as f32);
+            let r = std::panic::catch_unwind(move || {
+                let (a, x) = (vec![f16::ONE; 2 * 4], vec![f16::ONE; 2 * 3]);
+                let mut c = vec![f16::ZERO; 2 * 6];
+                let ep = EpilogueF16::none();
+                let mut scr = scratch(path, 4);
+                gemm_f16_interleave(path, 2, &a, 4, &packed, &ep, &x, 3, &mut c, 6, &mut scr)
+            });
+            assert!(r.is_err(), "{path}");
         }
     }
 

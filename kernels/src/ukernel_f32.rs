@@ -222,12 +222,10 @@ macro_rules! dispatch_il {
 /// `family.isa()` must be supported by the CPU; `1 <= rows <= family.mr()`,
 /// `1 <= t.cols <= family.nr()`, and every pointer in `t` must be valid for the
 /// extents documented on [`TileArgs`] (reads for `a`, `b`, `bias`, `res`, `ilv`; writes
-/// of `cols` values, or `2 * cols` with `ilv`, on each of `rows` rows for `c`); `ilv`
-/// is null for f16 tiles.
+/// of `cols` values, or `2 * cols` with `ilv`, on each of `rows` rows for `c`).
 #[inline]
 pub unsafe fn run_tile<E: TileElem, B: TileElem>(family: Family, rows: usize, t: &TileArgs<E, B>) {
-    debug_assert!(!E::HALF || t.ilv.is_null(), "interleaved f16 tile");
-    let il = !E::HALF && !t.ilv.is_null();
+    let il = !t.ilv.is_null();
     match family {
         Family::Scalar => {
             // SAFETY: forwarded contract; the portable kernel needs no CPU feature.
@@ -345,7 +343,7 @@ mod x86 {
     #![allow(clippy::needless_range_loop)]
 
     use super::{Family, TileArgs, TileElem};
-    use crate::convert_f16::x86::ROUND;
+    use crate::convert_f16::x86::{ld_h8i, st_h8i, ROUND, ROUND_F16C};
     use crate::Activation;
     use std::arch::x86_64::*;
 
@@ -371,7 +369,7 @@ mod x86 {
     ///
     /// # Safety
     /// As `run_tile` with `R <= 14`, `t.cols <= 16 * V`, and `t.cols > 16` when `V == 2`;
-    /// `IL` iff `t.ilv` is set (f32 only).
+    /// `IL` iff `t.ilv` is set.
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,fma")]
     pub unsafe fn avx512_tile<
         const R: usize,
@@ -438,7 +436,7 @@ mod x86 {
     }
 
     /// Bias, residual, activation `ACT` and the masked store of an `R x 16V` tile
-    /// (interleaved with `t.ilv` when `IL`, for f32 only). The activation and the
+    /// (interleaved with `t.ilv` when `IL`). The activation and the
     /// interleave are consts so the loops have no branch and unroll fully, keeping every
     /// accumulator in its register (a dynamically indexed tile would live in memory,
     /// and so would the K loop's accumulators).
@@ -461,18 +459,27 @@ mod x86 {
         let mut mask = [0 as __mmask16; V];
         // Interleaved stores: vector `v`'s `n` columns become `2n` values, the low 16
         // (pairs 0..8) and the high 16 (pairs 8..16) of them stored under these masks.
+        // Halves: all `2n` of them under one 32-lane mask.
         let (mut ilo, mut ihi) = ([0 as __mmask16; V], [0 as __mmask16; V]);
+        let mut imask = [0 as __mmask32; V];
         for v in 0..V {
             let n = t.cols.saturating_sub(16 * v).min(16);
             mask[v] = ((1u32 << n) - 1) as __mmask16;
             ilo[v] = ((1u32 << (2 * n).min(16)) - 1) as __mmask16;
             ihi[v] = ((1u32 << (2 * n).saturating_sub(16)) - 1) as __mmask16;
+            imask[v] = ((1u64 << (2 * n)) - 1) as __mmask32;
         }
         // `vpermt2ps` indices: lane `2i` takes `x[i]` (first operand), `2i + 1` takes
         // `y[i]` (second operand, indices 16..32).
         let idx_lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
         let idx_hi =
             _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+        // The 16-bit form for halves: lane `2i` takes `x[i]`, `2i + 1` takes `y[i]`
+        // (the second operand's lanes are 32..64).
+        let idx_h = _mm512_set_epi16(
+            47, 15, 46, 14, 45, 13, 44, 12, 43, 11, 42, 10, 41, 9, 40, 8, 39, 7, 38, 6, 37, 5, 36,
+            4, 35, 3, 34, 2, 33, 1, 32, 0,
+        );
         if !t.bias.is_null() {
             for v in 0..V {
                 // SAFETY: bias holds `cols` values; masked-off lanes are not accessed, and
@@ -544,19 +551,30 @@ mod x86 {
             unroll!(r < R, [0 1 2 3 4 5 6 7 8 9 10 11 12 13], {
                 unroll!(v < V, [0 1], {
                     let y = acc[r][v];
-                    // SAFETY: `ilv` row `r` holds `cols` f32 values (`E` is f32 here)
-                    // and C row `r` is valid for `2 * cols` writes; masked-off lanes are
-                    // not accessed.
+                    // SAFETY: `ilv` row `r` holds `cols` values and C row `r` is valid
+                    // for `2 * cols` writes; masked-off lanes are not accessed.
                     unsafe {
-                        let x = _mm512_maskz_loadu_ps(
-                            mask[v],
-                            t.ilv.add(r * t.ilv_stride + 16 * v) as *const f32,
-                        );
-                        let p = t.c.add(r * t.ldc + 32 * v) as *mut f32;
-                        let lo = _mm512_permutex2var_ps(x, idx_lo, y);
-                        let hi = _mm512_permutex2var_ps(x, idx_hi, y);
-                        _mm512_mask_storeu_ps(p, ilo[v], lo);
-                        _mm512_mask_storeu_ps(p.add(16), ihi[v], hi);
+                        let x = t.ilv.add(r * t.ilv_stride + 16 * v);
+                        if E::HALF {
+                            // Pairs of halves in one `vpermt2w`: `x` exact, no round
+                            // trip through f32; 32 lanes under one mask.
+                            let x = _mm256_maskz_loadu_epi16(mask[v], x as *const i16);
+                            let y = _mm512_castsi256_si512(_mm512_cvtps_ph::<ROUND>(y));
+                            let pairs = _mm512_permutex2var_epi16(
+                                _mm512_castsi256_si512(x),
+                                idx_h,
+                                y,
+                            );
+                            let p = t.c.add(r * t.ldc + 32 * v) as *mut i16;
+                            _mm512_mask_storeu_epi16(p, imask[v], pairs);
+                        } else {
+                            let x = _mm512_maskz_loadu_ps(mask[v], x as *const f32);
+                            let p = t.c.add(r * t.ldc + 32 * v) as *mut f32;
+                            let lo = _mm512_permutex2var_ps(x, idx_lo, y);
+                            let hi = _mm512_permutex2var_ps(x, idx_hi, y);
+                            _mm512_mask_storeu_ps(p, ilo[v], lo);
+                            _mm512_mask_storeu_ps(p.add(16), ihi[v], hi);
+                        }
                     }
                 });
             });
@@ -603,7 +621,7 @@ mod x86 {
     ///
     /// # Safety
     /// As `run_tile` with `R <= 6`, `t.cols <= 8 * V`, and `t.cols > 8` when `V == 2`;
-    /// `IL` iff `t.ilv` is set (f32 only).
+    /// `IL` iff `t.ilv` is set.
     #[target_feature(enable = "avx2,fma,f16c")]
     pub unsafe fn avx2_tile<
         const R: usize,
@@ -752,26 +770,34 @@ mod x86 {
             unroll!(r < R, [0 1 2 3 4 5], {
                 unroll!(v < V, [0 1], {
                     let y = acc[r][v];
-                    // SAFETY: `ilv` row `r` holds `cols` f32 values (`E` is f32 here),
-                    // `8 * v < cols`, and C row `r` is valid for `2 * cols` writes; edge
-                    // loads and stores are masked.
+                    // SAFETY: `ilv` row `r` holds `cols` values, `8 * v < cols`, and C
+                    // row `r` is valid for `2 * cols` writes; edge loads and stores
+                    // touch only the lanes in range.
                     unsafe {
-                        let x = load256(
-                            t.ilv.add(r * t.ilv_stride + 8 * v) as *const f32,
-                            full,
-                            mask[v],
-                        );
-                        // (x0 y0 x1 y1 | x4 y4 x5 y5) and (x2 y2 x3 y3 | x6 y6 x7 y7).
-                        let (l, h) = (_mm256_unpacklo_ps(x, y), _mm256_unpackhi_ps(x, y));
-                        let lo = _mm256_permute2f128_ps::<0x20>(l, h);
-                        let hi = _mm256_permute2f128_ps::<0x31>(l, h);
-                        let p = t.c.add(r * t.ldc + 16 * v) as *mut f32;
-                        if full {
-                            _mm256_storeu_ps(p, lo);
-                            _mm256_storeu_ps(p.add(8), hi);
+                        let x = t.ilv.add(r * t.ilv_stride + 8 * v);
+                        if E::HALF {
+                            // Pairs of halves: `x` exact, `y` narrowed once.
+                            let x = ld_h8i(x as *const half::f16, lanes[v]);
+                            let y = _mm256_cvtps_ph::<ROUND_F16C>(y);
+                            let (lo, hi) = (_mm_unpacklo_epi16(x, y), _mm_unpackhi_epi16(x, y));
+                            let p = t.c.add(r * t.ldc + 16 * v) as *mut half::f16;
+                            let pairs = 2 * lanes[v];
+                            st_h8i(p, lo, pairs.min(8));
+                            st_h8i(p.add(8), hi, pairs.saturating_sub(8));
                         } else {
-                            _mm256_maskstore_ps(p, ilo[v], lo);
-                            _mm256_maskstore_ps(p.add(8), ihi[v], hi);
+                            let x = load256(x as *const f32, full, mask[v]);
+                            // (x0 y0 x1 y1 | x4 y4 x5 y5) and (x2 y2 x3 y3 | x6 y6 x7 y7).
+                            let (l, h) = (_mm256_unpacklo_ps(x, y), _mm256_unpackhi_ps(x, y));
+                            let lo = _mm256_permute2f128_ps::<0x20>(l, h);
+                            let hi = _mm256_permute2f128_ps::<0x31>(l, h);
+                            let p = t.c.add(r * t.ldc + 16 * v) as *mut f32;
+                            if full {
+                                _mm256_storeu_ps(p, lo);
+                                _mm256_storeu_ps(p.add(8), hi);
+                            } else {
+                                _mm256_maskstore_ps(p, ilo[v], lo);
+                                _mm256_maskstore_ps(p.add(8), ihi[v], hi);
+                            }
                         }
                     }
                 });
