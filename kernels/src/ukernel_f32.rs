@@ -8,12 +8,15 @@
 //! one B panel of `taps * kc` rows of `NR` packed columns. Bias, residual and activation
 //! are applied to the accumulators before the tile's single store.
 //!
-//! An f32 tile may also store its result interleaved with a second tensor `x`
+//! A tile may also store its result interleaved with a second tensor `x`
 //! ([`TileArgs::ilv`]): computed column `j` goes to C column `2j + 1` and `x`'s column
 //! `j` to `2j`, so ShuffleNetV2's `channel_shuffle(cat(x, conv(y)), 2)` is written by
 //! the conv's epilogue in one pass (a vector of results and the matching vector of `x`
 //! become two vectors of pairs: `vpermt2ps` on AVX-512, `vunpck{l,h}ps` + `vperm2f128`
-//! on AVX2, plain code on the portable path; stores are masked at the right edge).
+//! on AVX2, plain code on the portable path; stores are masked at the right edge). With
+//! half C the result is narrowed first and paired with `x`'s halves as 16-bit lanes
+//! (`vpermt2w` into one 32-half store, `punpck{l,h}wd` on AVX2), so `x` is copied
+//! exactly.
 //!
 //! | family  | ISA        | MR | NR | accumulators                  |
 //! |---------|------------|----|----|-------------------------------|
