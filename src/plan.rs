@@ -27,7 +27,7 @@ use edgelpr_kernels::conv_igemm_f16::ConvWeightsF16;
 use edgelpr_kernels::conv_igemm_f32::ConvWeights;
 use edgelpr_kernels::conv_stem_f32::StemWeights;
 use edgelpr_kernels::conv_winograd_f32::{
-    winograd_applicable, winograd_variant_for, Variant, WinogradWeights,
+    winograd_applicable, winograd_pays, winograd_variant_for, Variant, WinogradWeights,
 };
 use edgelpr_kernels::dwconv_f16::DwWeightsF16;
 use edgelpr_kernels::dwconv_f32::DwWeights;
@@ -807,17 +807,16 @@ fn build_plan_inner(
                 let bias = c.bias.clone();
                 let (g1, act, f16) = (c.geom, c.act, opts.precision == Precision::F16);
                 let (ih, iw) = sizes[n.inputs[0]];
-                // Winograd streams its transformed weights (36 x ic x oc values for
-                // F(4x4)) once per call; below ~1024 output pixels per call that
-                // traffic outweighs the saved multiplies (measured on ResNet18: 15-30%
-                // faster at 64x64..16x16, slower at 8x8 for batch 1). f16 plans take
-                // it on every path, AMX included: ResNet18's 64x64 and 32x32 layers
-                // run 0.78-0.88 ms on it against 1.0-1.9 ms as AMX implicit GEMMs
-                // (1 thread, batch 1; layer3's 16x16 has too few pixels at batch 1).
+                // Winograd streams its transformed weights once per call: small calls
+                // run as implicit GEMMs (`winograd_pays`: under 1024 pixels a batch on
+                // Intel, 64 an image on AMD's half-rate FMAs). f16 plans take it on
+                // every path, AMX included: ResNet18's 64x64 and 32x32 layers run
+                // 0.78-0.88 ms on it against 1.0-1.9 ms as AMX implicit GEMMs (1
+                // thread, batch 1, Sapphire Rapids).
                 let wino = opts.winograd
                     && winograd_applicable(&g1, c.groups)
                     && c.groups == 1
-                    && opts.batch * ih * iw >= 1024;
+                    && winograd_pays(opts.batch, ih, iw);
                 // On AMX, f16 plans leave the F(2x2) layers (8x8 images) to the tile
                 // unit: ResNet18's layer4 at batch 32, 2 threads, 12.6 ms a conv as an
                 // AMX GEMM against 17 ms by Winograd (layer3's F(4x4): 10.8 against

@@ -98,6 +98,28 @@ pub fn winograd_applicable(geom: &ConvGeom, groups: usize) -> bool {
     *geom == ConvGeom::square(3, 1, 1) && groups == 1
 }
 
+/// Whether plans run a 3x3 stride-1 conv on a batch of `batch` images of `h x w`
+/// output pixels by Winograd rather than the implicit GEMM.
+///
+/// Winograd streams its transformed weights (36 x ic x oc values for F(4x4), 16 x ic x
+/// oc for F(2x2): 9.4 MB at ResNet18's 256 channels, 16.8 MB at 512) once per call and
+/// saves 2.25-4x of the multiplies. Where FMAs are cheap that traffic decides: on the
+/// Sapphire Rapids Xeon (two 512-bit FMA units a core) calls of fewer than ~1024
+/// pixels (the whole batch's) were faster as implicit GEMMs. On AMD (Zen 4: 512-bit
+/// FMAs run as two 256-bit halves, half that FMA rate) the multiplies decide:
+/// ResNet18's 16x16 and 8x8 layers at batch 1 on Winograd took the whole network from
+/// 45.6 to 39.0 ms at 1 thread and 26.7 to 23.7 ms at 2 (f32, AVX-512, best of 5
+/// interleaved rounds; AVX2 48.3 -> 38.7 and 33.5 -> 26.4 ms), so there every image of
+/// at least 64 pixels takes it. That rule looks at one image, not the batch, so a
+/// batch's plan computes each image as the one-image plan does.
+pub fn winograd_pays(batch: usize, h: usize, w: usize) -> bool {
+    if crate::isa::cpu_is_amd() {
+        h * w >= 64
+    } else {
+        batch * h * w >= 1024
+    }
+}
+
 /// The variant to use for a layer of `ic -> oc` channels on `h x w` images, or `None`
 /// when direct convolution should be used instead.
 ///

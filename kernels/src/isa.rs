@@ -103,6 +103,26 @@ impl FromStr for Isa {
     }
 }
 
+/// Whether the CPU is AMD's (CPUID vendor string `AuthenticAMD`; false off x86-64).
+///
+/// A cost-model input, not a feature test: AMD's AVX-512 cores (Zen 4) execute a
+/// 512-bit FMA as two 256-bit halves, so their FMA rate per core is half an Intel
+/// server core's at the same cache sizes, which moves the point where saving
+/// multiplies beats streaming more weights (see
+/// [`crate::conv_winograd_f32::winograd_min_pixels`]).
+pub fn cpu_is_amd() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // CPUID leaf 0 exists on every x86-64 CPU; the vendor string is EBX, EDX, ECX.
+        let r = std::arch::x86_64::__cpuid(0);
+        [r.ebx, r.edx, r.ecx] == [b"Auth", b"enti", b"cAMD"].map(|v| u32::from_le_bytes(*v))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
