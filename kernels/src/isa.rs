@@ -109,7 +109,7 @@ impl FromStr for Isa {
 /// 512-bit FMA as two 256-bit halves, so their FMA rate per core is half an Intel
 /// server core's at the same cache sizes, which moves the point where saving
 /// multiplies beats streaming more weights (see
-/// [`crate::conv_winograd_f32::winograd_min_pixels`]).
+/// [`crate::conv_winograd_f32::winograd_pays`]).
 pub fn cpu_is_amd() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
