@@ -904,22 +904,12 @@ mod tests {
 
     /// The interleaving f16 epilogue at every tile edge: rows around MR (4, 6, 14),
     /// columns around NR and half of it (8, 16, 32) and ShuffleNetV2's branch widths
-    /// (24, 58, 116, 232), odd widths (odd half tails), short and odd K.
+    /// (24, 58, 116, 232), odd widths (odd half tails), short and odd K: the f32
+    /// interleave test's sweep.
     #[test]
     fn f16_gemm_interleave_matches_reference() {
-        let ms = [1usize, 2, 3, 5, 6, 7, 13, 14, 15, 29, 100];
-        let ns = [
-            1usize, 2, 3, 7, 8, 9, 12, 15, 16, 17, 24, 31, 32, 33, 58, 65, 116, 232,
-        ];
-        let ks = [0usize, 1, 3, 17, 58];
-        let mut case = 9000u32;
-        for &m in &ms {
-            for &n in &ns {
-                for &k in &ks {
-                    case += 1;
-                    check_interleave(m, k, n, case);
-                }
-            }
+        for (m, k, n, case) in crate::gemm_f32::tests::interleave_cases() {
+            check_interleave(m, k, n, case);
         }
     }
 

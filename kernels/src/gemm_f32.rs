@@ -538,7 +538,7 @@ pub fn gemm_f32_interleave_ref(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::channels::interleave2;
     use crate::conv_ref::{max_rel_err, test_values};
@@ -719,21 +719,30 @@ mod tests {
     /// 116, 232: not multiples of 16 or 32), with and without a residual.
     #[test]
     fn gemm_interleave_matches_reference() {
+        for (m, k, n, case) in interleave_cases() {
+            let act = ACTS[case as usize % 4];
+            check_interleave(m, k, n, case, act, case.is_multiple_of(5));
+        }
+    }
+
+    /// The interleaved GEMMs' `(m, k, n, case)` sweep, shared by the f32 and f16
+    /// tests: rows around every MR, columns around every NR and its half plus
+    /// ShuffleNetV2's branch widths, short and odd K; `case` seeds the values.
+    pub(crate) fn interleave_cases() -> Vec<(usize, usize, usize, u32)> {
         let ms = [1usize, 2, 3, 5, 6, 7, 13, 14, 15, 29, 100];
         let ns = [
             1usize, 2, 3, 7, 8, 9, 12, 15, 16, 17, 24, 31, 32, 33, 58, 65, 116, 232,
         ];
         let ks = [0usize, 1, 3, 17, 58];
-        let mut case = 9000u32;
+        let mut cases = Vec::new();
         for &m in &ms {
             for &n in &ns {
                 for &k in &ks {
-                    case += 1;
-                    let act = ACTS[case as usize % 4];
-                    check_interleave(m, k, n, case, act, case.is_multiple_of(5));
+                    cases.push((m, k, n, 9001 + cases.len() as u32));
                 }
             }
         }
+        cases
     }
 
     /// Every tile edge of every family: rows around MR (4, 6, 14), columns around NR
