@@ -1025,10 +1025,10 @@ unsafe fn run_step(
                     return;
                 }
                 let npix = px.len();
+                let a_len = (npix - 1) * a.view.stride + a.view.c;
                 // SAFETY: tasks own disjoint pixel ranges, so these are disjoint
                 // sub-spans of the output span; `a` is a sub-span of the second input's
                 // span, only read.
-                let a_len = (npix - 1) * a.view.stride + a.view.c;
                 let (o, xa) = unsafe {
                     (
                         arena.pixels_mut::<f16>(out, px.start, npix),

@@ -104,14 +104,16 @@ pub fn winograd_applicable(geom: &ConvGeom, groups: usize) -> bool {
 /// Winograd streams its transformed weights (36 x ic x oc values for F(4x4), 16 x ic x
 /// oc for F(2x2): 9.4 MB at ResNet18's 256 channels, 16.8 MB at 512) once per call and
 /// saves 2.25-4x of the multiplies. Where FMAs are cheap that traffic decides: on the
-/// Sapphire Rapids Xeon (two 512-bit FMA units a core) calls of fewer than ~1024
-/// pixels (the whole batch's) were faster as implicit GEMMs. On AMD (Zen 4: 512-bit
-/// FMAs run as two 256-bit halves, half that FMA rate) the multiplies decide:
-/// ResNet18's 16x16 and 8x8 layers at batch 1 on Winograd took the whole network from
-/// 45.6 to 39.0 ms at 1 thread and 26.7 to 23.7 ms at 2 (f32, AVX-512, best of 5
-/// interleaved rounds; AVX2 48.3 -> 38.7 and 33.5 -> 26.4 ms), so there every image of
-/// at least 64 pixels takes it. That rule looks at one image, not the batch, so a
-/// batch's plan computes each image as the one-image plan does.
+/// Sapphire Rapids Xeon (two 512-bit FMA units a core) ResNet18's 16x16 and 8x8 layers
+/// at batch 1 ran slower on Winograd than as implicit GEMMs (layer3 1.17 against 0.98
+/// ms, layer4 2.1 against 1.35 ms; BENCHMARKS.md), hence ~1024 pixels a call (the
+/// whole batch's) there. On AMD (Zen 4: 512-bit FMAs run as two 256-bit halves, half
+/// that FMA rate) the multiplies decide: ResNet18's 16x16 and 8x8 layers at batch 1 on
+/// Winograd took the whole network from 45.6 to 39.0 ms at 1 thread and 26.7 to 23.7
+/// ms at 2 (f32, AVX-512, best of 5 interleaved rounds; AVX2, best of 4: 48.3 -> 38.7
+/// and 33.5 -> 26.4 ms), so there every image of at least 64 pixels takes it. That
+/// rule looks at one image, not the batch, so a batch's plan computes each image as
+/// the one-image plan does.
 pub fn winograd_pays(batch: usize, h: usize, w: usize) -> bool {
     if crate::isa::cpu_is_amd() {
         h * w >= 64

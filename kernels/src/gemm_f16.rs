@@ -474,10 +474,6 @@ pub fn gemm_f16_interleave(
     ldc: usize,
     scratch: &mut [f32],
 ) {
-    assert!(
-        gemm_f16_interleaves(path),
-        "gemm_f16_interleave: path {path} has no interleaving epilogue"
-    );
     gemm_f16_driver(
         path,
         m,
@@ -521,8 +517,8 @@ fn gemm_f16_driver(
     let mut out = tile_out_f16(ep, m, n, c.as_mut_ptr(), ldc);
     if let Some((x, xs)) = ilv {
         assert!(
-            family_for(path).is_some(),
-            "gemm_f16: path {path} has no interleaving epilogue"
+            gemm_f16_interleaves(path),
+            "gemm_f16_interleave: path {path} has no interleaving epilogue"
         );
         assert!(
             xs >= n && x.len() >= (m - 1) * xs + n,
