@@ -7,10 +7,11 @@
 //!
 //! Why not the implicit GEMM: with K = 9 or 27 and N = 16 or 24, a GEMM tile is mostly
 //! overhead (row pointers per tap, a 32-wide panel half empty, the epilogue of a tile
-//! amortised over a handful of FMAs). Here a register tile is `P` consecutive output
-//! pixels of one row times two channel registers: each packed weight pair is loaded
-//! once per tap and input channel and feeds `P` pixels, each input value is one
-//! broadcast feeding both registers.
+//! amortised over a handful of FMAs). Here a register tile is 4-8 consecutive output
+//! pixels of one row times one to three channel registers (per path and channel count,
+//! see `stem_entry`): each packed weight register is loaded once per tap and input
+//! channel and feeds every pixel of the tile, each input value is one broadcast feeding
+//! every channel register.
 //!
 //! Padding: a tile whose horizontal taps all fall inside the image runs with no bounds
 //! checks; kernel rows in the vertical padding are skipped per tile (a branch per row,
@@ -196,6 +197,17 @@ pub(crate) struct Ctx<E> {
 
 /// Runs the kernel body for `isa` (instantiated inside a `target_feature` function).
 ///
+/// Register tiles (channel registers x pixels), measured on the ShuffleNetV2 stem
+/// (24 channels, 256 x 256 input; best of 400 calls, builds alternated, Zen 4):
+/// - AVX-512 tiles in 16-lane registers, two by 8 pixels, except where a 16-lane tail
+///   would be at least half padding and three 8-lane registers cover every channel
+///   (1-8 or 17-24 output channels): there three 8-lane registers by 6 pixels (4 over
+///   one input channel), so no FMA works on padding. 3 -> 24: 564 -> 366 us;
+///   1 -> 24: 312 -> 176 us. (Three by 8 pixels spills.)
+/// - AVX2 (16 registers) tiles two 8-lane registers by 8 pixels, and the 24 channels
+///   of a one-channel stem three by 4 (1 -> 24: 295 -> 238 us; over three input
+///   channels three by 4 was slower, 638 against 568 us).
+///
 /// # Safety
 /// `isa` is supported by this CPU; every access `ctx` and `pixels` imply is in bounds
 /// (as `conv_stem_f32` / `conv_stem_f16` check); with [`Rows::Window`], `pixels`
@@ -205,13 +217,29 @@ pub(crate) unsafe fn stem_entry<E: TileElem>(isa: Isa, ctx: &Ctx<E>, pixels: Ran
     #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma,f16c")]
     unsafe fn avx512<E: TileElem>(ctx: &Ctx<E>, pixels: Range<usize>) {
         // SAFETY: forwarded contract.
-        unsafe { run::<crate::simd::V512, E>(ctx, pixels) }
+        unsafe {
+            if ctx.oc <= 3 * 8 && (1..=8).contains(&(ctx.oc % 16)) {
+                if ctx.ic == 1 {
+                    run::<crate::simd::V256, E, 3, 4>(ctx, pixels)
+                } else {
+                    run::<crate::simd::V256, E, 3, 6>(ctx, pixels)
+                }
+            } else {
+                run::<crate::simd::V512, E, 2, P>(ctx, pixels)
+            }
+        }
     }
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma,f16c")]
     unsafe fn avx2<E: TileElem>(ctx: &Ctx<E>, pixels: Range<usize>) {
         // SAFETY: forwarded contract.
-        unsafe { run::<crate::simd::V256, E>(ctx, pixels) }
+        unsafe {
+            if ctx.ic == 1 && (17..=24).contains(&ctx.oc) {
+                run::<crate::simd::V256, E, 3, 4>(ctx, pixels)
+            } else {
+                run::<crate::simd::V256, E, 2, P>(ctx, pixels)
+            }
+        }
     }
     // SAFETY: forwarded contract; `isa` selects the features the callee enables.
     unsafe {
@@ -220,7 +248,7 @@ pub(crate) unsafe fn stem_entry<E: TileElem>(isa: Isa, ctx: &Ctx<E>, pixels: Ran
             Isa::Avx512 => avx512(ctx, pixels),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => avx2(ctx, pixels),
-            _ => run::<crate::simd::Portable, E>(ctx, pixels),
+            _ => run::<crate::simd::Portable, E, 2, P>(ctx, pixels),
         }
     }
 }
@@ -228,9 +256,13 @@ pub(crate) unsafe fn stem_entry<E: TileElem>(isa: Isa, ctx: &Ctx<E>, pixels: Ran
 /// Output pixels per register tile.
 const P: usize = 8;
 
-/// Walks the range row segment by row segment, in tiles of [`P`] pixels.
+/// Walks the range row segment by row segment, in tiles of [`P`] pixels times up to
+/// `RMAX` channel registers.
 #[inline(always)]
-unsafe fn run<V: Vf, E: TileElem>(ctx: &Ctx<E>, pixels: Range<usize>) {
+unsafe fn run<V: Vf, E: TileElem, const RMAX: usize, const PT: usize>(
+    ctx: &Ctx<E>,
+    pixels: Range<usize>,
+) {
     let g = ctx.g;
     let mut q = pixels.start;
     while q < pixels.end {
@@ -240,53 +272,30 @@ unsafe fn run<V: Vf, E: TileElem>(ctx: &Ctx<E>, pixels: Range<usize>) {
         let mut ox = ox0;
         while ox < ox0 + (end - q) {
             let left = (ox * g.sw) as isize - g.pw as isize;
-            let right = ((ox + P - 1) * g.sw + g.kw) as isize - g.pw as isize;
-            let tile = ox + P <= ox0 + (end - q) && left >= 0 && right <= ctx.iv.w as isize;
-            let n = if tile { P } else { 1 };
+            let right = ((ox + PT - 1) * g.sw + g.kw) as isize - g.pw as isize;
+            let tile = ox + PT <= ox0 + (end - q) && left >= 0 && right <= ctx.iv.w as isize;
+            let n = if tile { PT } else { 1 };
+            let at = q + (ox - ox0);
             let mut c0 = 0;
             while c0 < ctx.oc {
-                let two = c0 + V::W < ctx.ocp;
-                let at = q + (ox - ox0);
+                // Registers this tile needs: a multiple of W from `c0` stays inside the
+                // packing (`ocp` is a multiple of 16, `c0` of W).
+                let r = (ctx.oc - c0).div_ceil(V::W).min(RMAX);
                 // SAFETY: pixels `ox..ox + n` of row `oy` are inside the range and the
                 // output (caller); `tile` pixels read only in-image columns, the
-                // single-pixel path checks each column.
+                // single-pixel path checks each column; `r` registers from `c0` lie in
+                // the packing (above).
                 unsafe {
-                    if tile {
-                        // The stems of the target networks with their window and input
-                        // channels as constants: the tap loops unroll fully.
-                        match (g.kh, g.kw, ctx.ic, two) {
-                            (3, 3, 3, true) => {
-                                block::<V, E, P, true, true, 3, 3>(ctx, b, oy, ox, at, c0)
-                            }
-                            (3, 3, 3, false) => {
-                                block::<V, E, P, true, false, 3, 3>(ctx, b, oy, ox, at, c0)
-                            }
-                            (3, 3, 1, true) => {
-                                block::<V, E, P, true, true, 3, 1>(ctx, b, oy, ox, at, c0)
-                            }
-                            (3, 3, 1, false) => {
-                                block::<V, E, P, true, false, 3, 1>(ctx, b, oy, ox, at, c0)
-                            }
-                            (7, 7, 1, true) => {
-                                block::<V, E, P, true, true, 7, 1>(ctx, b, oy, ox, at, c0)
-                            }
-                            (7, 7, 1, false) => {
-                                block::<V, E, P, true, false, 7, 1>(ctx, b, oy, ox, at, c0)
-                            }
-                            (_, _, _, true) => {
-                                block::<V, E, P, true, true, 0, 0>(ctx, b, oy, ox, at, c0)
-                            }
-                            (_, _, _, false) => {
-                                block::<V, E, P, true, false, 0, 0>(ctx, b, oy, ox, at, c0)
-                            }
-                        }
-                    } else if two {
-                        block::<V, E, 1, false, true, 0, 0>(ctx, b, oy, ox, at, c0)
-                    } else {
-                        block::<V, E, 1, false, false, 0, 0>(ctx, b, oy, ox, at, c0)
+                    match (tile, r) {
+                        (true, 1) => tile_block::<V, E, 1, PT>(ctx, b, oy, ox, at, c0),
+                        (true, 2) => tile_block::<V, E, 2, PT>(ctx, b, oy, ox, at, c0),
+                        (true, _) => tile_block::<V, E, RMAX, PT>(ctx, b, oy, ox, at, c0),
+                        (false, 1) => block::<V, E, 1, false, 1, 0, 0>(ctx, b, oy, ox, at, c0),
+                        (false, 2) => block::<V, E, 1, false, 2, 0, 0>(ctx, b, oy, ox, at, c0),
+                        (false, _) => block::<V, E, 1, false, RMAX, 0, 0>(ctx, b, oy, ox, at, c0),
                     }
                 }
-                c0 += 2 * V::W;
+                c0 += r * V::W;
             }
             ox += n;
         }
@@ -294,21 +303,50 @@ unsafe fn run<V: Vf, E: TileElem>(ctx: &Ctx<E>, pixels: Range<usize>) {
     }
 }
 
-/// Output channels `c0 .. c0 + 2W` (clipped to `oc`) of pixels `ox .. ox + N` of row
-/// `oy` of image `b`; `q` is the flattened index of pixel `ox`. A non-zero `K` is the
-/// (square) window and `IC` the input channels, as constants; 0 reads both from `ctx`.
+/// One interior tile of `PT` pixels and `R` channel registers: the stems of the
+/// target networks get their window and input channels as constants, so the tap loops
+/// unroll fully.
+///
+/// # Safety
+/// As [`block`] with `INTERIOR`.
+#[inline(always)]
+unsafe fn tile_block<V: Vf, E: TileElem, const R: usize, const PT: usize>(
+    ctx: &Ctx<E>,
+    b: usize,
+    oy: usize,
+    ox: usize,
+    q: usize,
+    c0: usize,
+) {
+    // SAFETY: forwarded contract; each arm's constants equal the context's shape.
+    unsafe {
+        match (ctx.g.kh, ctx.g.kw, ctx.ic) {
+            (3, 3, 3) => block::<V, E, PT, true, R, 3, 3>(ctx, b, oy, ox, q, c0),
+            (3, 3, 1) => block::<V, E, PT, true, R, 3, 1>(ctx, b, oy, ox, q, c0),
+            (7, 7, 1) => block::<V, E, PT, true, R, 7, 1>(ctx, b, oy, ox, q, c0),
+            _ => block::<V, E, PT, true, R, 0, 0>(ctx, b, oy, ox, q, c0),
+        }
+    }
+}
+
+/// Output channels `c0 .. c0 + R * W` (clipped to `oc`) of pixels `ox .. ox + N` of
+/// row `oy` of image `b`; `q` is the flattened index of pixel `ox`. A non-zero `K` is
+/// the (square) window and `IC` the input channels, as constants; 0 reads both from
+/// `ctx`.
 ///
 /// # Safety
 /// As [`run`]: with `INTERIOR`, every tap column of the `N` pixels is inside the image;
-/// without, `N == 1`. `TWO` when channels `c0 + W..` exist in the packing. A non-zero
-/// `K` and `IC` equal `ctx.g.kh == ctx.g.kw` and `ctx.ic`.
+/// without, `N == 1`. Channels `c0 .. c0 + R * W` lie in the packing (`ocp`), and
+/// `c0 < oc`. A non-zero `K` and `IC` equal `ctx.g.kh == ctx.g.kw` and `ctx.ic`.
 #[inline(always)]
+// The FMA loop indexes the accumulators as [register][pixel] from two loop counters.
+#[allow(clippy::needless_range_loop)]
 unsafe fn block<
     V: Vf,
     E: TileElem,
     const N: usize,
     const INTERIOR: bool,
-    const TWO: bool,
+    const R: usize,
     const K: usize,
     const IC: usize,
 >(
@@ -326,8 +364,7 @@ unsafe fn block<
         debug_assert!(g.kh == K && g.kw == K && ctx.ic == IC);
         (g.kh, g.kw) = (K, K);
     }
-    let mut acc0 = [unsafe { V::zero() }; N];
-    let mut acc1 = [unsafe { V::zero() }; N];
+    let mut acc = [[unsafe { V::zero() }; N]; R];
     // Input step between the tile's consecutive pixels.
     let step = g.sw * iv.stride;
     for ky in 0..g.kh {
@@ -352,45 +389,35 @@ unsafe fn block<
             let wk = (ky * g.kw + kx) * ic;
             for ci in 0..ic {
                 let wp = (wk + ci) * ctx.ocp + c0;
-                // SAFETY: `wp + 2W <= ocp` when TWO, else `wp + W <= ocp` (`ocp` is a
-                // multiple of 16 >= W); weights are `kh * kw * ic * ocp` long.
-                let (w0, w1) = unsafe {
-                    let w0 = V::load(ctx.w.add(wp));
-                    (
-                        w0,
-                        if TWO {
-                            V::load(ctx.w.add(wp + V::W))
-                        } else {
-                            w0
-                        },
-                    )
-                };
+                // SAFETY: `wp + R * W <= ocp` (caller); weights are
+                // `kh * kw * ic * ocp` long.
+                let w: [V; R] =
+                    std::array::from_fn(|r| unsafe { V::load(ctx.w.add(wp + r * V::W)) });
                 for p in 0..N {
                     // SAFETY: in-image input value (above); register arithmetic.
                     unsafe {
                         let xv = V::splat(*xb.add(p * step + ci));
-                        acc0[p] = xv.fma(w0, acc0[p]);
-                        if TWO {
-                            acc1[p] = xv.fma(w1, acc1[p]);
+                        for r in 0..R {
+                            acc[r][p] = xv.fma(w[r], acc[r][p]);
                         }
                     }
                 }
             }
         }
     }
-    let n0 = (ctx.oc - c0).min(V::W);
-    let n1 = ctx.oc.saturating_sub(c0 + V::W).min(V::W);
-    // SAFETY: mask construction only.
-    let (m0, m1) = unsafe { (V::mask(n0), V::mask(n1)) };
-    for p in 0..N {
-        let at = q + p - ctx.p0;
-        // SAFETY: pixel `at` of the range and channels below `oc` are inside `out`,
-        // the residual and the bias (checked by the caller).
-        unsafe {
-            store::<V, E>(ctx, acc0[p], at, c0, n0, m0);
-            if n1 > 0 {
-                store::<V, E>(ctx, acc1[p], at, c0 + V::W, n1, m1);
-            }
+    for (r, acc_r) in acc.iter().enumerate() {
+        let c = c0 + r * V::W;
+        let n = ctx.oc.saturating_sub(c).min(V::W);
+        if n == 0 {
+            break;
+        }
+        // SAFETY: mask construction only.
+        let m = unsafe { V::mask(n) };
+        for (p, &v) in acc_r.iter().enumerate() {
+            let at = q + p - ctx.p0;
+            // SAFETY: pixel `at` of the range and channels below `oc` are inside
+            // `out`, the residual and the bias (checked by the caller).
+            unsafe { store::<V, E>(ctx, v, at, c, n, m) };
         }
     }
 }
@@ -520,7 +547,10 @@ mod tests {
 
     #[test]
     fn stem_matches_reference() {
-        let shapes: [Shape; 12] = [
+        // Covers every register tiling `stem_entry` picks: 8-lane registers three by 6
+        // or by 4 pixels (1-8 and 17-24 channels, over 1 or more input channels), with
+        // a masked tail; 16-lane registers two by 8; rows wider and narrower than a tile.
+        let shapes: [Shape; 15] = [
             (32, 32, 3, 16, 3, 2, 1),
             (33, 31, 3, 24, 3, 2, 1),
             (32, 32, 1, 16, 3, 2, 1),
@@ -533,6 +563,9 @@ mod tests {
             (3, 3, 1, 1, 3, 1, 1),
             (16, 16, 3, 40, 1, 2, 0),
             (20, 14, 3, 48, 3, 3, 2),
+            (30, 41, 2, 20, 3, 2, 1),
+            (26, 26, 1, 8, 3, 1, 1),
+            (18, 50, 1, 19, 3, 2, 1),
         ];
         let acts = Activation::ALL;
         let mut case = 0u32;
