@@ -123,11 +123,18 @@ pub fn profile(model: &Model, cfg: &BenchConfig, runs: usize) -> Result<Profile>
     }
     let plan = engine.plan();
     // A micro-batched engine's profile is its first shard's: the plan's steps over
-    // that shard's images.
-    let images = (cfg.batch.div_ceil(engine.shards()) / plan.options.batch.max(1)).max(1) as u64;
+    // that shard's images, except the batched head's, which run once over the batch.
+    let shard_images =
+        (cfg.batch.div_ceil(engine.shards()) / plan.options.batch.max(1)).max(1) as u64;
+    let head = engine.batched_from().unwrap_or(usize::MAX);
     let mut p = Profile::default();
     let mut kinds: Vec<(String, f64, u64)> = Vec::new();
     for (i, step) in plan.steps.iter().enumerate() {
+        let images = if i >= head {
+            cfg.batch as u64
+        } else {
+            shard_images
+        };
         let mut ts: Vec<f64> = all.iter().map(|t| t[i]).collect();
         ts.sort_by(f64::total_cmp);
         let t = ts[ts.len() / 2];

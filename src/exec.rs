@@ -277,7 +277,27 @@ impl Executor {
 
     /// Runs the network on an NCHW input of `batch x in_channels x height x width`.
     pub fn run(&mut self, input_nchw: &[f32]) -> Result<()> {
-        self.run_timed(input_nchw, None)
+        self.run_timed(input_nchw, None, usize::MAX)
+    }
+
+    /// Runs only the plan's first `steps` steps (all of them when `steps` is past the
+    /// end), recording their wall times into `times` when given (resized to the step
+    /// count; the steps not run keep 0): a micro-batched engine runs its shards' steps
+    /// up to the batched head this way (see `Engine`).
+    pub(crate) fn run_prefix(
+        &mut self,
+        input_nchw: &[f32],
+        steps: usize,
+        times: Option<&mut Vec<f64>>,
+    ) -> Result<()> {
+        match times {
+            Some(t) => {
+                t.clear();
+                t.resize(self.plan.steps.len(), 0.0);
+                self.run_timed(input_nchw, Some(t), steps)
+            }
+            None => self.run_timed(input_nchw, None, steps),
+        }
     }
 
     /// [`Executor::run`], also recording each step's wall time (seconds) into `times`
@@ -285,10 +305,16 @@ impl Executor {
     pub fn run_profiled(&mut self, input_nchw: &[f32], times: &mut Vec<f64>) -> Result<()> {
         times.clear();
         times.resize(self.plan.steps.len(), 0.0);
-        self.run_timed(input_nchw, Some(times))
+        self.run_timed(input_nchw, Some(times), usize::MAX)
     }
 
-    fn run_timed(&mut self, input_nchw: &[f32], mut times: Option<&mut Vec<f64>>) -> Result<()> {
+    /// Runs the first `steps` steps (see [`Executor::run_prefix`]).
+    fn run_timed(
+        &mut self,
+        input_nchw: &[f32],
+        mut times: Option<&mut Vec<f64>>,
+        steps: usize,
+    ) -> Result<()> {
         let o = self.plan.options;
         let want = o.batch * o.in_channels * o.height * o.width;
         if input_nchw.len() != want {
@@ -358,7 +384,7 @@ impl Executor {
             ws: Workspaces(self.workspaces.as_mut_ptr(), self.workspaces.len()),
         };
         let mut run_all = || {
-            for (i, step) in plan.steps.iter().enumerate() {
+            for (i, step) in plan.steps.iter().enumerate().take(steps) {
                 let t0 = times.as_ref().map(|_| std::time::Instant::now());
                 // SAFETY: `build_plan` checked that every step's output span is inside
                 // the arena and disjoint from its input spans; steps run one after
@@ -442,8 +468,9 @@ impl Executor {
     }
 
     /// Writes a region's values as dense f32 into `out` (`pixels * c` values): no
-    /// allocation, so [`Executor::read_into`] keeps inference allocation-free.
-    fn gather_into(&self, r: Region, out: &mut [f32]) {
+    /// allocation, so [`Executor::read_into`] keeps inference allocation-free. `r` is a
+    /// region of this executor's plan.
+    pub(crate) fn gather_into(&self, r: Region, out: &mut [f32]) {
         let v = r.view;
         let bytes: &[u8] = bytemuck::cast_slice(&self.arena);
         for (p, dst) in out

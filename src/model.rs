@@ -6,10 +6,12 @@ use crate::exec::Executor;
 use crate::ir::Graph;
 use crate::models::{self, Family};
 use crate::passes::{self, PassReport};
-use crate::plan::{build_plan, build_qplan, Plan, PlanOptions};
+use crate::plan::{build_plan, build_qplan, Elem, GemmW, Kernel, Plan, PlanOptions};
 use crate::quant::QuantModel;
 use crate::spin::SpinPool;
-use edgelpr_kernels::{Isa, Nhwc};
+use edgelpr_kernels::eltwise_f32::l2_normalize_rows_f32;
+use edgelpr_kernels::gemm_f32::gemm_f32_panels;
+use edgelpr_kernels::{Epilogue, Isa, Nhwc};
 use edgelpr_weights::quant_format::{QuantTables, PREFIX as QUANT_PREFIX};
 use edgelpr_weights::{KeyMap, WeightFile};
 use std::collections::BTreeMap;
@@ -341,31 +343,154 @@ pub struct Engine {
     /// (micro-batched engines only; a single executor is read directly).
     raw: Vec<f32>,
     l2: Vec<f32>,
+    /// The plan step where a micro-batched engine's batched head starts (see
+    /// [`batched_head`]): the shards stop before it, and the head runs once over the
+    /// whole batch's pooled features.
+    head: Option<usize>,
+    /// The pooled features the head reads, `batch x head_k` (micro-batched engines with
+    /// a batched head only).
+    pooled: Vec<f32>,
+    /// The head's input channels.
+    head_k: usize,
+}
+
+/// Where a micro-batched plan's descriptor head starts, when its last two steps are
+/// the head as the backbones end: an f32 linear layer on one pooled pixel (writing
+/// `descriptor`) and its L2 norm (`descriptor_l2`). The engine runs that head once over
+/// the batch, a GEMM of `batch` rows that reads the weights once, instead of a
+/// one-row GEMM per image that streams them from memory every time (MobileNetV3's
+/// 960 x 1000 head: 0.49 ms an image at batch 32, 1 thread). The GEMM computes each
+/// row with the same kernel and reduction order whatever the row count, so results
+/// stay the batch-1 plan's, bit for bit. `None` for any other tail (f16 heads among
+/// them), which then runs per image as before.
+fn batched_head(plan: &Plan) -> Option<usize> {
+    let n = plan.steps.len();
+    let (lin, norm) = (plan.steps.get(n.checked_sub(2)?)?, plan.steps.get(n - 1)?);
+    let linear = matches!(
+        &lin.kernel,
+        Kernel::Pointwise {
+            w: GemmW::F32(_),
+            ..
+        }
+    ) && lin.inputs.len() == 1
+        && lin.inputs[0].elem == Elem::F32
+        && lin.inputs[0].view.pixels() == 1
+        && lin.output.elem == Elem::F32
+        && plan.output("descriptor") == Some(lin.output);
+    let l2 = matches!(norm.kernel, Kernel::L2Norm)
+        && norm.inputs == [lin.output]
+        && plan.output("descriptor_l2") == Some(norm.output);
+    (linear && l2).then_some(n - 2)
+}
+
+/// The descriptor rows a batched head writes, shared by the tasks that split its
+/// columns.
+#[derive(Clone, Copy)]
+struct RowsPtr(*mut f32);
+// SAFETY: the head's tasks write disjoint column blocks of the rows (`run_head`).
+unsafe impl Send for RowsPtr {}
+// SAFETY: as above.
+unsafe impl Sync for RowsPtr {}
+
+impl RowsPtr {
+    /// The pointer (a method, so closures capture the `Sync` wrapper, not the field).
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// Runs the batched head (plan step `s`, see [`batched_head`]) over `rows` pooled
+/// feature rows of `k` values: the linear layer into `raw`, its L2 norm into `l2`
+/// (`rows x d` each), its column panels split over `pool`'s threads when given. The
+/// steps' wall times are added to `times[s]` and `times[s + 1]`.
+fn run_head(
+    plan: &Plan,
+    s: usize,
+    pooled: &[f32],
+    (rows, k): (usize, usize),
+    (raw, l2): (&mut [f32], &mut [f32]),
+    pool: Option<&SpinPool>,
+    times: Option<&mut Vec<f64>>,
+) -> Result<()> {
+    let Some(Kernel::Pointwise {
+        w: GemmW::F32(w),
+        bias,
+        act,
+    }) = plan.steps.get(s).map(|st| &st.kernel)
+    else {
+        return Err(Error::input(
+            "batched head: the plan's head step is not a linear layer",
+        ));
+    };
+    let (isa, d) = (plan.options.isa, w.n);
+    if pooled.len() != rows * k || raw.len() != rows * d || l2.len() != rows * d || w.k != k {
+        return Err(Error::input(
+            "batched head: buffer sizes do not match the plan",
+        ));
+    }
+    let ep = Epilogue {
+        bias: bias.as_deref(),
+        act: *act,
+        residual: None,
+    };
+    let t0 = std::time::Instant::now();
+    let (c, c_len, panels) = (RowsPtr(raw.as_mut_ptr()), raw.len(), w.panels());
+    let n = pool.map_or(1, SpinPool::threads).min(panels).max(1);
+    let per = panels.div_ceil(n);
+    let task = |i: usize, _thread: usize| {
+        let p = (i * per).min(panels)..((i + 1) * per).min(panels);
+        // SAFETY: `c` holds `rows x d` values (checked above) and outlives the tasks;
+        // task `i` alone writes the columns of its panels.
+        unsafe { gemm_f32_panels(isa, rows, pooled, k, w, &ep, c.get(), c_len, d, p) };
+    };
+    match pool {
+        Some(pool) if n > 1 => pool.run_on(n, &task),
+        _ => task(0, 0),
+    }
+    let t1 = std::time::Instant::now();
+    l2.copy_from_slice(raw);
+    l2_normalize_rows_f32(isa, l2, rows, d, d);
+    if let Some(t) = times {
+        if let Some(x) = t.get_mut(s) {
+            *x += (t1 - t0).as_secs_f64();
+        }
+        if let Some(x) = t.get_mut(s + 1) {
+            *x += t1.elapsed().as_secs_f64();
+        }
+    }
+    Ok(())
 }
 
 /// Pointers the tasks of one micro-batched run share: the shard executors and the
 /// engine's raw and L2-normalised descriptor rows. Task `i` alone uses shard `i` and
 /// its images' rows (see `Engine::run_timed`).
 #[derive(Clone, Copy)]
-struct ShardPtrs(*mut Executor, *mut f32, *mut f32);
+struct ShardPtrs(*mut Executor, *mut f32, *mut f32, *mut f32);
 // SAFETY: only dereferenced by the tasks of one run, each on its own shard and rows.
 unsafe impl Send for ShardPtrs {}
 // SAFETY: as above.
 unsafe impl Sync for ShardPtrs {}
 
 impl ShardPtrs {
-    /// Shard `i` and rows `imgs` (`d` values each) of the raw and L2 descriptors.
+    /// Shard `i`, rows `imgs` (`d` values each) of the raw and L2 descriptors, and
+    /// rows `imgs` (`k` values each) of the pooled features.
     ///
     /// # Safety
-    /// Shard `i` exists, `imgs` lies inside the batch the descriptor vectors hold, all
-    /// three outlive the borrows, and nothing else uses shard `i` or those rows while
-    /// the borrows live.
+    /// Shard `i` exists, `imgs` lies inside the batch the descriptor and pooled vectors
+    /// hold (the pooled one `k` values an image, `k` = 0 when it is empty), all four
+    /// outlive the borrows, and nothing else uses shard `i` or those rows while the
+    /// borrows live.
     unsafe fn take<'a>(
         self,
         i: usize,
         imgs: std::ops::Range<usize>,
-        d: usize,
-    ) -> (&'a mut Executor, &'a mut [f32], &'a mut [f32]) {
+        (d, k): (usize, usize),
+    ) -> (
+        &'a mut Executor,
+        &'a mut [f32],
+        &'a mut [f32],
+        &'a mut [f32],
+    ) {
         let (at, len) = (imgs.start * d, imgs.len() * d);
         // SAFETY: guaranteed by the caller.
         unsafe {
@@ -373,6 +498,7 @@ impl ShardPtrs {
                 &mut *self.0.add(i),
                 std::slice::from_raw_parts_mut(self.1.add(at), len),
                 std::slice::from_raw_parts_mut(self.2.add(at), len),
+                std::slice::from_raw_parts_mut(self.3.add(imgs.start * k), imgs.len() * k),
             )
         }
     }
@@ -455,6 +581,12 @@ impl Engine {
             (vec![Executor::new(plan, threads)?], None)
         };
         let out = if micro { opts.batch * dim } else { 0 };
+        let head = if micro {
+            batched_head(shards[0].plan())
+        } else {
+            None
+        };
+        let head_k = head.map_or(0, |s| shards[0].plan().steps[s].inputs[0].view.c);
         Ok(Engine {
             shards,
             pool,
@@ -462,6 +594,9 @@ impl Engine {
             dim,
             raw: vec![0.0; out],
             l2: vec![0.0; out],
+            head,
+            pooled: vec![0.0; opts.batch * head_k],
+            head_k,
         })
     }
 
@@ -479,6 +614,13 @@ impl Engine {
     /// Executors the batch is spread over (1 unless micro-batched; each owns an arena).
     pub fn shards(&self) -> usize {
         self.shards.len()
+    }
+
+    /// The plan step from which a micro-batched engine runs its steps once over the
+    /// whole batch instead of per image (the descriptor head: its linear layer and L2
+    /// norm), if it does.
+    pub fn batched_from(&self) -> Option<usize> {
+        self.head
     }
 
     /// Multiply-accumulates per run (the whole batch).
@@ -524,25 +666,37 @@ impl Engine {
             )));
         }
         let (d, per) = (self.dim, self.batch.div_ceil(self.shards.len()));
-        // One shard's share: its images in order, descriptors gathered after each.
+        let (head, k) = (self.head, self.head_k);
+        // One shard's share: its images in order, and after each its descriptors, or
+        // its pooled features when the head runs batched.
         let shard = |ex: &mut Executor,
                      x: &[f32],
                      raw: &mut [f32],
                      l2: &mut [f32],
+                     pooled: &mut [f32],
                      mut times: Option<&mut Vec<f64>>|
          -> Result<()> {
             let mut step_times = Vec::new();
+            let steps = head.unwrap_or(usize::MAX);
             for (i, xi) in x.chunks(img).enumerate() {
                 match times.as_deref_mut() {
                     Some(t) => {
-                        ex.run_profiled(xi, &mut step_times)?;
+                        ex.run_prefix(xi, steps, Some(&mut step_times))?;
                         t.resize(step_times.len(), 0.0);
                         t.iter_mut().zip(&step_times).for_each(|(a, b)| *a += b);
                     }
-                    None => ex.run(xi)?,
+                    None => ex.run_prefix(xi, steps, None)?,
                 }
-                ex.read_into("descriptor", &mut raw[i * d..(i + 1) * d])?;
-                ex.read_into("descriptor_l2", &mut l2[i * d..(i + 1) * d])?;
+                match head {
+                    Some(s) => {
+                        let r = ex.plan().steps[s].inputs[0];
+                        ex.gather_into(r, &mut pooled[i * k..(i + 1) * k]);
+                    }
+                    None => {
+                        ex.read_into("descriptor", &mut raw[i * d..(i + 1) * d])?;
+                        ex.read_into("descriptor_l2", &mut l2[i * d..(i + 1) * d])?;
+                    }
+                }
             }
             Ok(())
         };
@@ -552,13 +706,26 @@ impl Engine {
         }
         let Some(pool) = &self.pool else {
             // One shard (one thread): every image in turn, on the caller's thread.
-            return shard(
+            shard(
                 &mut self.shards[0],
                 input_nchw,
                 &mut self.raw,
                 &mut self.l2,
-                times,
-            );
+                &mut self.pooled,
+                times.as_deref_mut(),
+            )?;
+            return match head {
+                Some(s) => run_head(
+                    self.shards[0].plan(),
+                    s,
+                    &self.pooled,
+                    (self.batch, k),
+                    (&mut self.raw, &mut self.l2),
+                    None,
+                    times,
+                ),
+                None => Ok(()),
+            };
         };
         // The first shard records the step times, if asked; the first error wins.
         let times = std::sync::Mutex::new(times);
@@ -568,27 +735,48 @@ impl Engine {
             self.shards.as_mut_ptr(),
             self.raw.as_mut_ptr(),
             self.l2.as_mut_ptr(),
+            self.pooled.as_mut_ptr(),
         );
         let work = |i: usize, _thread: usize| {
             let imgs = (i * per).min(self.batch)..((i + 1) * per).min(self.batch);
             // SAFETY: the pool runs each task index `i < n` once, and the shards' image
             // ranges are disjoint and inside the batch, so shard `i` and these rows are
             // this task's alone while it runs.
-            let (ex, raw, l2) = unsafe { ptrs.take(i, imgs.clone(), d) };
+            let (ex, raw, l2, pooled) = unsafe { ptrs.take(i, imgs.clone(), (d, k)) };
             let x = &input_nchw[imgs.start * img..imgs.end * img];
             let r = if i == 0 {
                 match times.lock() {
-                    Ok(mut t) => shard(ex, x, raw, l2, t.as_deref_mut()),
+                    Ok(mut t) => shard(ex, x, raw, l2, pooled, t.as_deref_mut()),
                     Err(_) => Err(Error::input("profiling lock poisoned")),
                 }
             } else {
-                shard(ex, x, raw, l2, None)
+                shard(ex, x, raw, l2, pooled, None)
             };
             if let (Err(e), Ok(mut f)) = (r, failed.lock()) {
                 f.get_or_insert(e);
             }
         };
-        pool.session(|| pool.run_on(n, &work));
+        pool.session(|| {
+            pool.run_on(n, &work);
+            let (Some(s), Ok(None)) = (head, failed.lock().as_deref()) else {
+                return;
+            };
+            let r = match times.lock() {
+                Ok(mut t) => run_head(
+                    self.shards[0].plan(),
+                    s,
+                    &self.pooled,
+                    (self.batch, k),
+                    (&mut self.raw, &mut self.l2),
+                    Some(pool),
+                    t.as_deref_mut(),
+                ),
+                Err(_) => Err(Error::input("profiling lock poisoned")),
+            };
+            if let (Err(e), Ok(mut f)) = (r, failed.lock()) {
+                f.get_or_insert(e);
+            }
+        });
         match failed.into_inner() {
             Ok(None) => Ok(()),
             Ok(Some(e)) => Err(e),

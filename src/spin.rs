@@ -109,7 +109,6 @@ impl SpinPool {
     }
 
     /// Threads that run tasks (the caller's included).
-    #[cfg(test)]
     pub(crate) fn threads(&self) -> usize {
         self.workers.len() + 1
     }

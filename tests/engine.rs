@@ -55,15 +55,19 @@ fn batch_of_n_equals_n_batches_of_one() {
     for name in TINY {
         let m = tiny(name);
         let x = input(5, 3, 64, 7);
-        let all = embed(&m, 5, 3, 64, &x, 2);
         let per = 3 * 64 * 64;
-        for b in 0..5 {
-            let one = embed(&m, 1, 3, 64, &x[b * per..(b + 1) * per], 1);
-            assert_eq!(
-                &all.raw[b * all.d..(b + 1) * all.d],
-                &one.raw[..],
-                "{name} image {b}"
-            );
+        let ones: Vec<_> = (0..5)
+            .map(|b| embed(&m, 1, 3, 64, &x[b * per..(b + 1) * per], 1))
+            .collect();
+        // One thread runs a micro-batched head on the caller's thread, two split its
+        // columns over the pool.
+        for threads in [1, 2] {
+            let all = embed(&m, 5, 3, 64, &x, threads);
+            for (b, one) in ones.iter().enumerate() {
+                let rows = b * all.d..(b + 1) * all.d;
+                assert_eq!(&all.raw[rows.clone()], &one.raw[..], "{name} image {b}");
+                assert_eq!(&all.l2[rows], &one.l2[..], "{name} image {b} (L2)");
+            }
         }
     }
 }
@@ -358,6 +362,12 @@ fn depthwise_networks_are_micro_batched_and_resnet_is_not() {
             "{name}"
         );
         assert_eq!(e.arena_bytes(), e.shards() * e.plan().arena_bytes());
+        // A micro-batched f32 engine runs its descriptor head once over the batch.
+        assert_eq!(
+            e.batched_from(),
+            micro.then(|| e.plan().steps.len() - 2),
+            "{name}"
+        );
         assert_eq!(e.macs(), e.plan().macs() * (5 / plan_batch) as u64);
         let x = input(5, 3, 64, 3);
         let t = e.run_profiled(&x).unwrap();
