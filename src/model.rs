@@ -347,11 +347,9 @@ pub struct Engine {
     /// [`batched_head`]): the shards stop before it, and the head runs once over the
     /// whole batch's pooled features.
     head: Option<usize>,
-    /// The pooled features the head reads, `batch x head_k` (micro-batched engines with
-    /// a batched head only).
+    /// The pooled features the head reads, `batch x` the head's input channels
+    /// (micro-batched engines with a batched head only; empty otherwise).
     pooled: Vec<f32>,
-    /// The head's input channels.
-    head_k: usize,
 }
 
 /// Where a micro-batched plan's descriptor head starts, when its last two steps are
@@ -596,7 +594,6 @@ impl Engine {
             l2: vec![0.0; out],
             head,
             pooled: vec![0.0; opts.batch * head_k],
-            head_k,
         })
     }
 
@@ -666,7 +663,8 @@ impl Engine {
             )));
         }
         let (d, per) = (self.dim, self.batch.div_ceil(self.shards.len()));
-        let (head, k) = (self.head, self.head_k);
+        // The head's input channels (0 without a batched head).
+        let (head, k) = (self.head, self.pooled.len() / self.batch.max(1));
         // One shard's share: its images in order, and after each its descriptors, or
         // its pooled features when the head runs batched.
         let shard = |ex: &mut Executor,
