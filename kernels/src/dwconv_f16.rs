@@ -24,7 +24,7 @@
 // Kernel signatures mirror the f32 kernels: raw slices, views, strides, a range.
 #![allow(clippy::too_many_arguments)]
 
-use crate::dwconv_f32::{dw_entry, Ctx, DW_CHANNEL_PAD};
+use crate::dwconv_f32::{dw_entry, pack_block_major, wblock, Ctx, DW_CHANNEL_PAD};
 use crate::epilogue_f16::EpilogueF16;
 use crate::isa_f16::HalfPath;
 use crate::{ConvGeom, Nhwc};
@@ -34,9 +34,11 @@ use std::ops::Range;
 /// Channel padding of the f16 weight packing: the native path's 32 half lanes (a
 /// multiple of the f32 kernel's [`DW_CHANNEL_PAD`]).
 pub const DW_CHANNEL_PAD_F16: usize = 2 * DW_CHANNEL_PAD;
+const _: () = assert!(DW_CHANNEL_PAD_F16 == wblock::<f16>());
 
-/// Depthwise weights packed as f16 `[tap][cpad]`, `cpad = c` rounded up to
-/// [`DW_CHANNEL_PAD`].
+/// Depthwise weights packed as f16 `[cpad / DW_CHANNEL_PAD_F16][tap][DW_CHANNEL_PAD_F16]`
+/// (block-major, as [`crate::dwconv_f32`] reads them), `cpad = c` rounded up to
+/// [`DW_CHANNEL_PAD_F16`].
 #[derive(Clone, Debug)]
 pub struct DwWeightsF16 {
     /// Window geometry.
@@ -54,13 +56,7 @@ impl DwWeightsF16 {
     pub fn from_oihw(w: &[f32], c: usize, geom: ConvGeom) -> DwWeightsF16 {
         let taps = geom.kh * geom.kw;
         assert_eq!(w.len(), c * taps);
-        let cpad = c.div_ceil(DW_CHANNEL_PAD_F16) * DW_CHANNEL_PAD_F16;
-        let mut data = vec![f16::ZERO; taps * cpad];
-        for ch in 0..c {
-            for t in 0..taps {
-                data[t * cpad + ch] = f16::from_f32(w[ch * taps + t]);
-            }
-        }
+        let (cpad, data) = pack_block_major(w, c, taps, f16::ZERO, f16::from_f32);
         DwWeightsF16 {
             geom,
             c,
@@ -107,7 +103,6 @@ pub fn dwconv_f16(
         iw: in_view.w,
         is: in_view.stride,
         wts: w.data.as_ptr(),
-        cpad: w.cpad,
         c,
         g,
         oh,

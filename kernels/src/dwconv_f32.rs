@@ -1,21 +1,25 @@
 //! Depthwise convolution (groups == channels), any kernel size, stride, padding and
 //! dilation, with the epilogue (bias, residual, activation) fused in registers.
 //!
-//! Layout: NHWC views; weights packed at plan time as `[kh * kw][cpad]` (tap-major,
-//! channels contiguous and zero-padded to a multiple of [`DW_CHANNEL_PAD`]) so every
-//! weight load is a full, unmasked vector whatever the ISA.
+//! Layout: NHWC views; weights packed at plan time block-major, `[cpad / B][kh * kw][B]`
+//! with `B` = [`DW_CHANNEL_PAD`] (64 bytes of weights), channels zero-padded to a
+//! multiple of `B`, so every weight load is a full, unmasked vector whatever the ISA,
+//! and one channel block's taps sit `B` values apart: compile-time displacements from
+//! one pointer, where a tap-major `[tap][cpad]` packing needs a runtime offset (a
+//! register, spilled on AVX2's 16) per tap.
 //!
-//! Loop order: the pixel range is cut into output-row segments. Within a segment each
-//! channel block of one register width (16 lanes AVX-512, 8 AVX2, 4 portable) sweeps
-//! the row, so its `kh * kw` weight vectors stay in L1 (and mostly in registers) while
-//! the block walks the row. Each row is split into
+//! Loop order: the pixel range is cut into output-row segments. Each row is split into
 //! - a left and right border (taps that fall into the horizontal padding): a generic
 //!   per-pixel path that checks each tap;
 //! - the interior: for 3x3 and 5x5, stride 1 and 2, no dilation, a register tile of
-//!   `P` consecutive output pixels (4 on every path; see `simd_entry!`) with no bounds checks
-//!   at all. Each weight vector is loaded once per tile and reused by its `P`
+//!   `P` consecutive output pixels (4 on every path; see `dw_entry`) with no bounds
+//!   checks at all. Each weight vector is loaded once per tile and reused by its `P`
 //!   accumulators, and with stride 1 each input vector feeds up to `k` of them.
 //!   Rows cut by the vertical padding simply run fewer kernel rows.
+//!
+//! At each border pixel and tile position every channel block of one register width
+//! (16 lanes AVX-512, 8 AVX2, 4 portable) runs in turn, so the input is read in
+//! address order and each cache line is used whole (see [`run`]).
 //!
 //! A channel tail (channels not a multiple of the width) runs the same code with masked
 //! input loads and output stores: no read past the view, no write to channels beyond
@@ -30,9 +34,10 @@ use std::ops::Range;
 /// Packed weight channel counts are rounded up to a multiple of this (the widest
 /// register), with zero weights in the padding.
 pub const DW_CHANNEL_PAD: usize = 16;
+const _: () = assert!(DW_CHANNEL_PAD == wblock::<f32>());
 
-/// Depthwise weights packed as `[tap][cpad]`, `cpad = c` rounded up to
-/// [`DW_CHANNEL_PAD`]; the same packing serves every ISA.
+/// Depthwise weights packed as `[cpad / DW_CHANNEL_PAD][tap][DW_CHANNEL_PAD]`, `cpad = c`
+/// rounded up to [`DW_CHANNEL_PAD`]; the same packing serves every ISA.
 #[derive(Clone, Debug)]
 pub struct DwWeights {
     /// Window geometry.
@@ -50,13 +55,7 @@ impl DwWeights {
     pub fn from_oihw(w: &[f32], c: usize, geom: ConvGeom) -> DwWeights {
         let taps = geom.kh * geom.kw;
         assert_eq!(w.len(), c * taps);
-        let cpad = c.div_ceil(DW_CHANNEL_PAD) * DW_CHANNEL_PAD;
-        let mut data = vec![0.0; taps * cpad];
-        for ch in 0..c {
-            for t in 0..taps {
-                data[t * cpad + ch] = w[ch * taps + t];
-            }
-        }
+        let (cpad, data) = pack_block_major(w, c, taps, 0.0, |v| v);
         DwWeights {
             geom,
             c,
@@ -64,6 +63,33 @@ impl DwWeights {
             data,
         }
     }
+}
+
+/// Values of one channel block's tap in the packing: 64 bytes of `W`, so
+/// [`DW_CHANNEL_PAD`] f32 values or [`crate::dwconv_f16::DW_CHANNEL_PAD_F16`] halves.
+#[inline(always)]
+pub(crate) const fn wblock<W>() -> usize {
+    64 / std::mem::size_of::<W>()
+}
+
+/// Packs PyTorch weights `[c][1][taps]` block-major, `[cpad / B][taps][B]` with
+/// `B = wblock::<W>()`, converting each value with `conv`; returns `(cpad, data)`.
+pub(crate) fn pack_block_major<W: Copy>(
+    w: &[f32],
+    c: usize,
+    taps: usize,
+    zero: W,
+    conv: impl Fn(f32) -> W,
+) -> (usize, Vec<W>) {
+    let b = wblock::<W>();
+    let cpad = c.div_ceil(b) * b;
+    let mut data = vec![zero; taps * cpad];
+    for ch in 0..c {
+        for t in 0..taps {
+            data[(ch / b * taps + t) * b + ch % b] = conv(w[ch * taps + t]);
+        }
+    }
+    (cpad, data)
 }
 
 /// Everything the inner loops need, as raw pointers (bounds are checked once, at entry).
@@ -76,7 +102,6 @@ pub(crate) struct Ctx<E, W> {
     pub iw: usize,
     pub is: usize,
     pub wts: *const W,
-    pub cpad: usize,
     pub c: usize,
     pub g: ConvGeom,
     pub oh: usize,
@@ -139,7 +164,6 @@ pub fn dwconv_f32(
         iw: in_view.w,
         is: in_view.stride,
         wts: w.data.as_ptr(),
-        cpad: w.cpad,
         c: w.c,
         g,
         oh,
@@ -192,81 +216,82 @@ pub(crate) unsafe fn dw_entry<E: TileElem, W: TileElem>(
     }
 }
 
-/// Bytes of input rows one band of output rows may span (see [`run`]): well inside L2.
-const BAND_BYTES: usize = 256 * 1024;
+/// Runs `$body` for every channel block of segment `$s`: the full blocks with
+/// `$t = false` and an unmasked `$m`, then the tail (if any) with `$t = true` and a mask
+/// of its lanes. `$bv` is the block's bias vector. (A macro: the body is instantiated
+/// for both values of the const `T`.)
+macro_rules! each_block {
+    ($V:ty, $ctx:expr, $s:expr, |$sb:ident, $m:ident, $bv:ident, $t:ident| $body:expr) => {{
+        let full = $ctx.c / <$V>::W * <$V>::W;
+        let mut c0 = 0;
+        while c0 < full {
+            const $t: bool = false;
+            let $m = <$V>::mask(0);
+            let $sb = Seg { c0, ..$s };
+            let $bv = bias::<$V, E, W, $t>($ctx, c0, $m);
+            $body;
+            c0 += <$V>::W;
+        }
+        if full < $ctx.c {
+            const $t: bool = true;
+            let $m = <$V>::mask($ctx.c - full);
+            let $sb = Seg { c0: full, ..$s };
+            let $bv = bias::<$V, E, W, $t>($ctx, full, $m);
+            $body;
+        }
+    }};
+}
 
-/// Cuts the pixel range into bands of whole output rows, then walks each band's
-/// channel blocks, each over the band's row segments.
+/// Walks the pixel range row segment by row segment; each segment runs all its channel
+/// blocks at each register-tile position ([`row`]).
 ///
-/// Channel blocks are the outer loop inside a band: one block's input rows (`k` rows of
-/// `w` pixels, one vector each) stay in L1 while consecutive output rows reuse them,
-/// where a pixel-outer order streams every channel of `k` rows through L1 for each
-/// output row (for c = 672 at 16 x 16 that is 130 KB, from L2 each time). The band
-/// bounds what the block passes re-read to an L2-sized slab of input, so a large
-/// layer (128 x 128 x 64 is 4 MB) is not streamed from memory once per block.
+/// Channels are the inner loop: consecutive channel blocks read consecutive 32- or
+/// 64-byte pieces of the same input pixels, so every input cache line fetched is used
+/// whole while it is in L1, and the input streams through the caches once, in order.
+/// (A channel-block-outer order sweeps the image once per block, touching a fraction of
+/// each line each time: on a 512 KiB-L2 machine it ran 1.5-3x slower.) The weights of
+/// all blocks (`taps * c` values: 24 KiB for 3x3 over 672 channels) are re-read per
+/// tile from L1 or L2, as a block-outer order re-reads them per tile from L1.
 #[inline(always)]
 pub(crate) unsafe fn run<V: Vf, E: TileElem, W: TileElem, const P: usize>(
     ctx: &Ctx<E, W>,
     pixels: Range<usize>,
 ) {
-    let row_bytes = ctx.iw * ctx.is * std::mem::size_of::<E>() * ctx.g.sh;
-    let band = (BAND_BYTES / row_bytes.max(1)).max(1) * ctx.ow;
-    let mut q = pixels.start;
-    while q < pixels.end {
-        // End the band on a row boundary.
-        let end = ((q / ctx.ow + 1) * ctx.ow + band - ctx.ow).min(pixels.end);
-        let mut c0 = 0;
-        while c0 < ctx.c {
-            if ctx.c - c0 >= V::W {
-                blocks::<V, E, W, P, false>(ctx, q..end, pixels.start, c0, V::mask(0));
-            } else {
-                blocks::<V, E, W, P, true>(ctx, q..end, pixels.start, c0, V::mask(ctx.c - c0));
-            }
-            c0 += V::W;
-        }
-        q = end;
-    }
-}
-
-/// One channel block over the pixels `pixels` (output index 0 is pixel `first`).
-#[inline(always)]
-unsafe fn blocks<V: Vf, E: TileElem, W: TileElem, const P: usize, const T: bool>(
-    ctx: &Ctx<E, W>,
-    pixels: Range<usize>,
-    first: usize,
-    c0: usize,
-    m: V::M,
-) {
     let g = ctx.g;
     let square = g.kh == g.kw && g.sh == g.sw && g.dh == 1 && g.dw == 1;
     let kind = if square { (g.kh, g.sh) } else { (0, 0) };
-    let bv = bias::<V, E, W, T>(ctx, c0, m);
     let mut q = pixels.start;
+    // Divide once: a 64-bit division per row segment costs as much as a small row.
+    let rem = q % (ctx.oh * ctx.ow);
+    let (mut img, mut oy, mut ox0) = (q / (ctx.oh * ctx.ow), rem / ctx.ow, rem % ctx.ow);
     while q < pixels.end {
-        let img = q / (ctx.oh * ctx.ow);
-        let rem = q % (ctx.oh * ctx.ow);
-        let (oy, ox0) = (rem / ctx.ow, rem % ctx.ow);
         let ox1 = ctx.ow.min(ox0 + (pixels.end - q));
         let s = Seg {
             img,
             oy,
             ox0,
             ox1,
-            i0: q - first,
-            c0,
+            i0: q - pixels.start,
+            c0: 0,
         };
         match kind {
-            (3, 1) => row::<V, E, W, 3, 1, P, T>(ctx, s, m, bv),
-            (3, 2) => row::<V, E, W, 3, 2, P, T>(ctx, s, m, bv),
-            (5, 1) => row::<V, E, W, 5, 1, P, T>(ctx, s, m, bv),
-            (5, 2) => row::<V, E, W, 5, 2, P, T>(ctx, s, m, bv),
+            (3, 1) => row::<V, E, W, 3, 1, P>(ctx, s),
+            (3, 2) => row::<V, E, W, 3, 2, P>(ctx, s),
+            (5, 1) => row::<V, E, W, 5, 1, P>(ctx, s),
+            (5, 2) => row::<V, E, W, 5, 2, P>(ctx, s),
             _ => {
                 for ox in ox0..ox1 {
-                    pixel::<V, E, W, T>(ctx, s, ox, m, bv);
+                    each_block!(V, ctx, s, |s, m, bv, T| pixel::<V, E, W, T>(
+                        ctx, s, ox, m, bv
+                    ));
                 }
             }
         }
         q += ox1 - ox0;
+        (ox0, oy) = (0, oy + 1);
+        if oy == ctx.oh {
+            (oy, img) = (0, img + 1);
+        }
     }
 }
 
@@ -283,21 +308,11 @@ struct Seg {
 }
 
 /// One segment of a `K x K`, stride `S`, dilation 1 convolution: borders through
-/// [`edge`], the interior through `P`-pixel tiles.
+/// [`edge`], the interior through `P`-pixel tiles, all channel blocks at each position.
 #[inline(always)]
-unsafe fn row<
-    V: Vf,
-    E: TileElem,
-    W: TileElem,
-    const K: usize,
-    const S: usize,
-    const P: usize,
-    const T: bool,
->(
+unsafe fn row<V: Vf, E: TileElem, W: TileElem, const K: usize, const S: usize, const P: usize>(
     ctx: &Ctx<E, W>,
     s: Seg,
-    m: V::M,
-    bv: V,
 ) {
     // Kernel rows inside the image.
     let iy0 = (s.oy * S) as isize - ctx.g.ph as isize;
@@ -314,28 +329,40 @@ unsafe fn row<
     let a = xi0.clamp(s.ox0, s.ox1);
     let b = xi1.clamp(a, s.ox1);
     for ox in s.ox0..a {
-        edge::<V, E, W, K, S, T>(ctx, s, r, ox, m, bv);
+        each_block!(V, ctx, s, |s, m, bv, T| edge::<V, E, W, K, S, T>(
+            ctx, s, r, ox, m, bv
+        ));
     }
     let mut ox = a;
     debug_assert!(P.is_power_of_two() && P <= 8);
     while ox + P <= b {
-        tile::<V, E, W, K, S, P, T>(ctx, s, r, ox, m, bv);
+        each_block!(V, ctx, s, |s, m, bv, T| tile::<V, E, W, K, S, P, T>(
+            ctx, s, r, ox, m, bv
+        ));
         ox += P;
     }
     // The rest in halving tiles (a 16-wide row has 14 interior pixels: 8 + 4 + 2).
     if P > 4 && ox + 4 <= b {
-        tile::<V, E, W, K, S, 4, T>(ctx, s, r, ox, m, bv);
+        each_block!(V, ctx, s, |s, m, bv, T| tile::<V, E, W, K, S, 4, T>(
+            ctx, s, r, ox, m, bv
+        ));
         ox += 4;
     }
     if ox + 2 <= b {
-        tile::<V, E, W, K, S, 2, T>(ctx, s, r, ox, m, bv);
+        each_block!(V, ctx, s, |s, m, bv, T| tile::<V, E, W, K, S, 2, T>(
+            ctx, s, r, ox, m, bv
+        ));
         ox += 2;
     }
     if ox < b {
-        tile::<V, E, W, K, S, 1, T>(ctx, s, r, ox, m, bv);
+        each_block!(V, ctx, s, |s, m, bv, T| tile::<V, E, W, K, S, 1, T>(
+            ctx, s, r, ox, m, bv
+        ));
     }
     for ox in b..s.ox1 {
-        edge::<V, E, W, K, S, T>(ctx, s, r, ox, m, bv);
+        each_block!(V, ctx, s, |s, m, bv, T| edge::<V, E, W, K, S, T>(
+            ctx, s, r, ox, m, bv
+        ));
     }
 }
 
@@ -346,6 +373,14 @@ struct Rows {
     iy0: isize,
     ky0: usize,
     ky1: usize,
+}
+
+/// Tap 0 of the channel block starting at channel `c0` (tap `t` is `t * wblock::<W>()`
+/// values further).
+#[inline(always)]
+unsafe fn wblk<E, W>(ctx: &Ctx<E, W>, c0: usize) -> *const W {
+    let b = wblock::<W>();
+    ctx.wts.add((c0 / b * ctx.g.kh * ctx.g.kw) * b + c0 % b)
 }
 
 #[inline(always)]
@@ -399,17 +434,21 @@ unsafe fn edge<V: Vf, E: TileElem, W: TileElem, const K: usize, const S: usize, 
     let mut acc = V::zero();
     for ky in r.ky0..r.ky1 {
         let iy = (r.iy0 + ky as isize) as usize;
-        let wp = ctx.wts.add(ky * K * ctx.cpad + s.c0);
+        let wp = wblk(ctx, s.c0).add(ky * K * wblock::<W>());
         let rowp = ctx.inp.add((s.img * ctx.ih + iy) * ctx.iw * is + s.c0);
         for kx in 0..K {
             if kx >= kx0 && kx < kx1 {
                 let x = lde::<V, E, T>(rowp.add((ix0 + kx as isize) as usize * is), m);
-                acc = x.fma(lde::<V, W, false>(wp.add(kx * ctx.cpad), m), acc);
+                acc = x.fma(lde::<V, W, false>(wp.add(kx * wblock::<W>()), m), acc);
             }
         }
     }
     finish::<V, E, W, T>(ctx, acc, bv, s.i0 + ox - s.ox0, s.c0, m);
 }
+
+/// Input columns a tile reads in one kernel row, at most: `(P - 1) * S + K` for
+/// `P <= 8`, `S <= 2`, `K <= 5`.
+const MAX_COLS: usize = 19;
 
 /// `P` interior output pixels `ox..ox + P` of one channel block: no bounds checks.
 #[inline(always)]
@@ -442,13 +481,19 @@ unsafe fn tile<
         if ky < r.ky0 || ky >= r.ky1 {
             continue;
         }
-        let rowp = base.wrapping_offset(ky as isize * row_elems);
-        let wp = ctx.wts.add(ky * K * ctx.cpad + s.c0);
+        // The row's input columns, each loaded once (with stride 1 a column feeds up
+        // to K accumulators).
+        let mut xs = [V::zero(); MAX_COLS];
+        let mut cp = base.wrapping_offset(ky as isize * row_elems);
+        for x in xs.iter_mut().take((P - 1) * S + K) {
+            *x = lde::<V, E, T>(cp, m);
+            cp = cp.wrapping_add(is);
+        }
+        let wp = wblk(ctx, s.c0).add(ky * K * wblock::<W>());
         for kx in 0..K {
-            let wv = lde::<V, W, false>(wp.add(kx * ctx.cpad), m);
+            let wv = lde::<V, W, false>(wp.add(kx * wblock::<W>()), m);
             for (j, a) in acc.iter_mut().enumerate() {
-                let x = lde::<V, E, T>(rowp.add((j * S + kx) * is), m);
-                *a = x.fma(wv, *a);
+                *a = xs[j * S + kx].fma(wv, *a);
             }
         }
     }
@@ -493,7 +538,7 @@ unsafe fn pixel<V: Vf, E: TileElem, W: TileElem, const T: bool>(
             }
             let at = ((img * ctx.ih + iy as usize) * ctx.iw + ix as usize) * ctx.is + c0;
             let x = lde::<V, E, T>(ctx.inp.add(at), m);
-            let wv = lde::<V, W, false>(ctx.wts.add((ky * g.kw + kx) * ctx.cpad + c0), m);
+            let wv = lde::<V, W, false>(wblk(ctx, c0).add((ky * g.kw + kx) * wblock::<W>()), m);
             acc = x.fma(wv, acc);
         }
     }
