@@ -24,7 +24,7 @@
 // Kernel signatures mirror the f32 kernels: raw slices, views, strides, a range.
 #![allow(clippy::too_many_arguments)]
 
-use crate::dwconv_f32::{dw_entry, pack_block_major, wblock, Ctx, DW_CHANNEL_PAD};
+use crate::dwconv_f32::{dw_entry, odd_strides, pack_block_major, wblock, Ctx, DW_CHANNEL_PAD};
 use crate::epilogue_f16::EpilogueF16;
 use crate::isa_f16::HalfPath;
 use crate::{ConvGeom, Nhwc};
@@ -115,6 +115,7 @@ pub fn dwconv_f16(
         act: ep.act,
         out: out.as_mut_ptr(),
         os: out_view.stride,
+        is_odd: odd_strides(in_view.stride),
     };
     #[cfg(target_arch = "x86_64")]
     if path == HalfPath::Avx512Fp16 {

@@ -114,6 +114,14 @@ pub(crate) struct Ctx<E, W> {
     pub act: Activation,
     pub out: *mut E,
     pub os: usize,
+    /// `[3, 5, 7, 9] * is`, the odd column offsets a tile needs beyond what an x86
+    /// address scales `is` by (1, 2, 4, 8): see [`col`].
+    pub is_odd: [usize; 4],
+}
+
+/// `[3, 5, 7, 9] * is`, for [`Ctx::is_odd`].
+pub(crate) fn odd_strides(is: usize) -> [usize; 4] {
+    [3 * is, 5 * is, 7 * is, 9 * is]
 }
 
 /// Computes output pixels `pixels` of `out = epilogue(depthwise_conv(input, w))`; `out`
@@ -176,6 +184,7 @@ pub fn dwconv_f32(
         act: ep.act,
         out: out.as_mut_ptr(),
         os: out_view.stride,
+        is_odd: odd_strides(in_view.stride),
     };
     // SAFETY: the asserts above bound every access the kernels make (see `Ctx`).
     unsafe { dw_entry(isa, &ctx, pixels) }
@@ -446,6 +455,33 @@ unsafe fn edge<V: Vf, E: TileElem, W: TileElem, const K: usize, const S: usize, 
     finish::<V, E, W, T>(ctx, acc, bv, s.i0 + ox - s.ox0, s.c0, m);
 }
 
+/// Offset of input column `n` (a constant once unrolled) from a tile row's first:
+/// `n * is` built from `is` times 1, 2, 4 or 8 and the odd multiples in `is_odd`,
+/// which the kernel reads from `Ctx` and cannot see are multiples of `is`. So every
+/// column address is `row pointer + one register * scale` with at most five offset
+/// registers, where offsets LLVM derives itself become one address register per
+/// column and tile row (18 for 3x3), spilled on AVX2's 16 and reloaded per load.
+#[inline(always)]
+fn col<E, W>(ctx: &Ctx<E, W>, n: usize) -> usize {
+    let (is, o) = (ctx.is, ctx.is_odd);
+    match n {
+        0 => 0,
+        1 => is,
+        2 => 2 * is,
+        3 => o[0],
+        4 => 4 * is,
+        5 => o[1],
+        6 => 2 * o[0],
+        7 => o[2],
+        8 => 8 * is,
+        9 => o[3],
+        10 => 2 * o[1],
+        12 => 4 * o[0],
+        14 => 2 * o[2],
+        _ => n * is,
+    }
+}
+
 /// Input columns a tile reads in one kernel row, at most: `(P - 1) * S + K` for
 /// `P <= 8`, `S <= 2`, `K <= 5`.
 const MAX_COLS: usize = 19;
@@ -477,6 +513,10 @@ unsafe fn tile<
         .inp
         .wrapping_offset(((s.img * ctx.ih) as isize + r.iy0) * row_elems)
         .wrapping_add(ix * is + s.c0);
+    // Opaque, so the column addresses stay `base + row offset + column offset` (see
+    // [`col`]) instead of being hoisted out of the channel-block loop as one
+    // precomputed address per column and row.
+    let base = std::hint::black_box(base);
     for ky in 0..K {
         if ky < r.ky0 || ky >= r.ky1 {
             continue;
@@ -484,10 +524,9 @@ unsafe fn tile<
         // The row's input columns, each loaded once (with stride 1 a column feeds up
         // to K accumulators).
         let mut xs = [V::zero(); MAX_COLS];
-        let mut cp = base.wrapping_offset(ky as isize * row_elems);
-        for x in xs.iter_mut().take((P - 1) * S + K) {
-            *x = lde::<V, E, T>(cp, m);
-            cp = cp.wrapping_add(is);
+        let rowp = base.wrapping_offset(ky as isize * row_elems);
+        for (n, x) in xs.iter_mut().take((P - 1) * S + K).enumerate() {
+            *x = lde::<V, E, T>(rowp.wrapping_add(col(ctx, n)), m);
         }
         let wp = wblk(ctx, s.c0).add(ky * K * wblock::<W>());
         for kx in 0..K {
