@@ -204,9 +204,13 @@ pub(crate) struct Ctx<E> {
 ///   (1-8 or 17-24 output channels): there three 8-lane registers by 6 pixels (4 over
 ///   one input channel), so no FMA works on padding. 3 -> 24: 564 -> 366 us;
 ///   1 -> 24: 312 -> 176 us. (Three by 8 pixels spills.)
-/// - AVX2 (16 registers) tiles two 8-lane registers by 8 pixels, and the 24 channels
-///   of a one-channel stem three by 4 (1 -> 24: 295 -> 238 us; over three input
-///   channels three by 4 was slower, 638 against 568 us).
+/// - AVX2 (16 registers) tiles the 24 channels of a one-channel stem three 8-lane
+///   registers by 4 (1 -> 24: 295 -> 238 us; over three input channels three by 4 was
+///   slower, 638 against 568 us), and the rest two registers by 4 pixels (at most 16
+///   channels over more than one input), 6 (other 3x3 stems) or 8 (larger kernels).
+///   Measured on Zen 2/3 class AVX2 (no AVX-512), the same way: 3 -> 16 372 -> 322 us,
+///   1 -> 16 196 -> 146-177 us, 3 -> 24 569 -> 520 us against two by 8 everywhere; two
+///   by 8 stays for 7x7 (1 -> 64: 2.37 ms, 2.78 by 6).
 ///
 /// # Safety
 /// `isa` is supported by this CPU; every access `ctx` and `pixels` imply is in bounds
@@ -234,10 +238,16 @@ pub(crate) unsafe fn stem_entry<E: TileElem>(isa: Isa, ctx: &Ctx<E>, pixels: Ran
     unsafe fn avx2<E: TileElem>(ctx: &Ctx<E>, pixels: Range<usize>) {
         // SAFETY: forwarded contract.
         unsafe {
+            // Two registers by 8 pixels puts all 16 ymm registers in accumulators:
+            // kept only where it measured fastest (7x7), see above.
             if ctx.ic == 1 && (17..=24).contains(&ctx.oc) {
                 run::<crate::simd::V256, E, 3, 4>(ctx, pixels)
-            } else {
+            } else if ctx.g.kw > 3 {
                 run::<crate::simd::V256, E, 2, P>(ctx, pixels)
+            } else if ctx.ic > 1 && ctx.oc <= 16 {
+                run::<crate::simd::V256, E, 2, 4>(ctx, pixels)
+            } else {
+                run::<crate::simd::V256, E, 2, 6>(ctx, pixels)
             }
         }
     }
@@ -549,7 +559,9 @@ mod tests {
     fn stem_matches_reference() {
         // Covers every register tiling `stem_entry` picks: 8-lane registers three by 6
         // or by 4 pixels (1-8 and 17-24 channels, over 1 or more input channels), with
-        // a masked tail; 16-lane registers two by 8; rows wider and narrower than a tile.
+        // a masked tail; 16-lane registers two by 8; on AVX2, two 8-lane registers by
+        // 4 (3 -> 16, 2 -> 5), 6 (1 -> 16, 3 -> 24, 3 -> 40) or 8 pixels (the 5x5 and
+        // 7x7 shapes); rows wider and narrower than a tile.
         let shapes: [Shape; 15] = [
             (32, 32, 3, 16, 3, 2, 1),
             (33, 31, 3, 24, 3, 2, 1),
