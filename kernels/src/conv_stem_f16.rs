@@ -3,7 +3,8 @@
 //! ([`crate::conv_stem_f32`]) on f16 tensors.
 //!
 //! Layout: NHWC f16 input, residual and output; the weights are the f32 stem packing
-//! ([`StemWeights`], `[kh][kw][ic][ocp]`, kept in f32: a few KB). For each output row
+//! ([`StemWeights`], block-major `[ocp / 16][kh][kw][ic][16]`, kept in f32: a few KB).
+//! For each output row
 //! of the range, the `kh` input rows its window reads are widened once (the path's
 //! vector conversion) into the caller's f32 scratch, `kh * w * ic` values; the f32
 //! kernel body (8-pixel register tiles, branch-free interior) then runs on them with
@@ -106,7 +107,6 @@ pub fn conv_stem_f16(
             w: w.w.as_ptr(),
             ic,
             oc: w.oc,
-            ocp: w.ocp,
             g,
             oh,
             ow,

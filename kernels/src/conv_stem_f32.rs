@@ -1,9 +1,10 @@
 //! Direct convolution for few input channels: the networks' first layer (a BEV image
 //! of 1 or 3 channels into 16-64 channels, 3x3 stride 2 or 7x7 stride 2).
 //!
-//! Layout: NHWC input/output views; weights packed at plan time as `[kh][kw][ic][ocp]`
-//! with `ocp = oc` rounded up to [`STEM_CHANNEL_PAD`] (zeros beyond `oc`), so every
-//! weight load is a whole register.
+//! Layout: NHWC input/output views; weights packed at plan time block-major,
+//! `[ocp / 16][kh][kw][ic][16]` with `ocp = oc` rounded up to [`STEM_CHANNEL_PAD`] = 16
+//! (zeros beyond `oc`), so every weight load is a whole register at a constant
+//! displacement from its block.
 //!
 //! Why not the implicit GEMM: with K = 9 or 27 and N = 16 or 24, a GEMM tile is mostly
 //! overhead (row pointers per tap, a 32-wide panel half empty, the epilogue of a tile
@@ -45,7 +46,10 @@ pub struct StemWeights {
     pub oc: usize,
     /// `oc` rounded up to [`STEM_CHANNEL_PAD`].
     pub ocp: usize,
-    /// `[kh][kw][ic][ocp]`.
+    /// Block-major, `[ocp / 16][kh][kw][ic][16]` ([`STEM_CHANNEL_PAD`] = 16): one
+    /// register's weights for consecutive taps sit 64 bytes apart, a constant
+    /// displacement in the unrolled tap loop (a `[tap][ocp]` packing puts each tap at
+    /// a runtime multiple of `ocp`, one offset register per tap, spilled on AVX2).
     pub w: Vec<f32>,
 }
 
@@ -74,12 +78,14 @@ impl StemWeights {
         let (kh, kw) = (geom.kh, geom.kw);
         assert_eq!(w.len(), oc * ic * kh * kw, "stem conv: weight length");
         let ocp = oc.div_ceil(STEM_CHANNEL_PAD) * STEM_CHANNEL_PAD;
-        let mut packed = vec![0.0; kh * kw * ic * ocp];
+        let taps = kh * kw * ic;
+        let b = STEM_CHANNEL_PAD;
+        let mut packed = vec![0.0; taps * ocp];
         for o in 0..oc {
             for i in 0..ic {
                 for y in 0..kh {
                     for x in 0..kw {
-                        packed[((y * kw + x) * ic + i) * ocp + o] =
+                        packed[(o / b * taps + (y * kw + x) * ic + i) * b + o % b] =
                             w[((o * ic + i) * kh + y) * kw + x];
                     }
                 }
@@ -144,7 +150,6 @@ pub fn conv_stem_f32(
         w: w.w.as_ptr(),
         ic: w.ic,
         oc: w.oc,
-        ocp: w.ocp,
         g,
         oh,
         ow,
@@ -182,7 +187,6 @@ pub(crate) struct Ctx<E> {
     pub w: *const f32,
     pub ic: usize,
     pub oc: usize,
-    pub ocp: usize,
     pub g: ConvGeom,
     pub oh: usize,
     pub ow: usize,
@@ -210,7 +214,10 @@ pub(crate) struct Ctx<E> {
 ///   channels over more than one input), 6 (other 3x3 stems) or 8 (larger kernels).
 ///   Measured on Zen 2/3 class AVX2 (no AVX-512), the same way: 3 -> 16 372 -> 322 us,
 ///   1 -> 16 196 -> 146-177 us, 3 -> 24 569 -> 520 us against two by 8 everywhere; two
-///   by 8 stays for 7x7 (1 -> 64: 2.37 ms, 2.78 by 6).
+///   by 8 stays for 7x7 (1 -> 64: 2.37 ms, 2.78 by 6). With the block-major packing
+///   these became 258, 137 and 455 us, and re-measuring the alternatives (two by 6
+///   for 3 -> 16: 326 us; three by 4 for 3 -> 24: 465 us; two by 8: 412, 188, 570 us)
+///   kept these choices.
 ///
 /// # Safety
 /// `isa` is supported by this CPU; every access `ctx` and `pixels` imply is in bounds
@@ -375,6 +382,14 @@ unsafe fn block<
         (g.kh, g.kw) = (K, K);
     }
     let mut acc = [[unsafe { V::zero() }; N]; R];
+    // Tap 0 of each register's channels in the block-major packing.
+    let taps = g.kh * g.kw * ic;
+    let b16 = STEM_CHANNEL_PAD;
+    let wr: [*const f32; R] = std::array::from_fn(|r| {
+        let c = c0 + r * V::W;
+        // SAFETY: `c < ocp` (caller), so the block `c / 16` is inside the packing.
+        unsafe { ctx.w.add((c / b16 * taps) * b16 + c % b16) }
+    });
     // Input step between the tile's consecutive pixels.
     let step = g.sw * iv.stride;
     for ky in 0..g.kh {
@@ -398,11 +413,9 @@ unsafe fn block<
             let xb = unsafe { ctx.x.add((row + ix0 as usize) * iv.stride) };
             let wk = (ky * g.kw + kx) * ic;
             for ci in 0..ic {
-                let wp = (wk + ci) * ctx.ocp + c0;
-                // SAFETY: `wp + R * W <= ocp` (caller); weights are
-                // `kh * kw * ic * ocp` long.
+                // SAFETY: tap `wk + ci < taps` of a block inside the packing (above).
                 let w: [V; R] =
-                    std::array::from_fn(|r| unsafe { V::load(ctx.w.add(wp + r * V::W)) });
+                    std::array::from_fn(|r| unsafe { V::load(wr[r].add((wk + ci) * b16)) });
                 for p in 0..N {
                     // SAFETY: in-image input value (above); register arithmetic.
                     unsafe {
