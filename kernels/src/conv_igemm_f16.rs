@@ -352,6 +352,7 @@ pub unsafe fn conv2d_igemm_f16_cols(
                 &og,
                 &mut ptrs,
                 cols.start / packed.nr..cols.end.div_ceil(packed.nr),
+                family.mr(),
                 fill,
             )
         };

@@ -282,6 +282,7 @@ pub unsafe fn conv2d_igemm_f32_panels(
                     &og,
                     ptrs,
                     panels.clone(),
+                    family.mr(),
                     fill,
                 )
             };
@@ -312,6 +313,7 @@ pub unsafe fn conv2d_igemm_f32_panels(
                     &og,
                     ptrs,
                     panels.clone(),
+                    family.mr(),
                     fill,
                 )
             };

@@ -606,6 +606,7 @@ fn gemm_f16_driver(
                 &out,
                 &mut ptrs,
                 0..panels,
+                family.mr(),
                 &mut fill,
             )
         };
@@ -637,6 +638,7 @@ fn gemm_f16_driver(
                 &out.shifted(p0 * nr),
                 &mut ptrs,
                 0..p1 - p0,
+                family.mr(),
                 &mut fill,
             )
         };

@@ -19,7 +19,10 @@
 //! the target networks a whole-K row tile fits L1 or streams well from L2 (measured in
 //! `benches/gemm.rs`), and an unblocked K keeps the epilogue a single pass.
 
-use crate::ukernel_f32::{run_tile, Family, TileArgs, TileElem, MAX_MR};
+use crate::ukernel_f32::{
+    has_tall_half_tile, run_tall_half_tile, run_tile, Family, TileArgs, TileElem, AVX2_TALL_MR,
+    MAX_MR,
+};
 use crate::{Activation, Epilogue, Isa};
 use std::ops::Range;
 
@@ -196,7 +199,9 @@ impl<E> TileOut<E> {
 ///
 /// `fill(i0, rows, ptrs)` writes the A row pointers of output rows `i0..i0 + rows`:
 /// `ptrs[t * MR + r]` for tap `t < taps`, row `r < rows`, each valid for `kc` reads;
-/// `b.k == taps * kc`.
+/// `b.k == taps * kc`. `rows` is at most MR, or at most `fill_rows` when that is
+/// larger (a fill that writes only pointers, with one tap, can serve the tall tiles of
+/// a half-width last panel: [`run_tall_half_tile`]).
 ///
 /// # Safety
 /// `family` must run on this CPU and match `b.nr`; `b.data` must hold every panel; the
@@ -213,6 +218,7 @@ pub(crate) unsafe fn run_tiles<E: TileElem, B: TileElem>(
     out: &TileOut<E>,
     ptrs: &mut [*const f32],
     panel_range: Range<usize>,
+    fill_rows: usize,
     mut fill: impl FnMut(usize, usize, &mut [*const f32]),
 ) {
     let (mr, nr) = (family.mr(), family.nr());
@@ -223,14 +229,37 @@ pub(crate) unsafe fn run_tiles<E: TileElem, B: TileElem>(
     debug_assert!(b.data.len() >= b.count() * b.k * nr);
     let panel_bytes = (b.k * nr * std::mem::size_of::<B>()).max(1);
     let block = (L2_B_BYTES / panel_bytes).clamp(1, b.count().max(1));
+    // A half-width last panel runs as tall tiles (AVX2: 12 x 8, twice the rows) on
+    // every other row tile, when there are rows enough and one row pointer per row.
+    let last = b.count().saturating_sub(1);
+    let tall = (taps == 1
+        && fill_rows >= AVX2_TALL_MR
+        && rows > mr
+        && panels == b.count()
+        && panel_range.start <= last
+        && has_tall_half_tile(family, b.n - last * nr))
+    .then_some(last);
+    debug_assert!(tall.is_none() || (AVX2_TALL_MR == 2 * mr && ptrs.len() >= AVX2_TALL_MR));
     let mut p0 = panel_range.start;
     while p0 < panels {
         let p1 = (p0 + block).min(panels);
         let mut i0 = 0;
         while i0 < rows {
             let tr = (rows - i0).min(mr);
-            fill(i0, tr, ptrs);
+            // On even row tiles with the tall panel in this block, the pointers of
+            // the next row tile too (with one tap, row `r`'s pointer is `ptrs[r]`).
+            let tall_rows = match tall {
+                Some(t) if (p0..p1).contains(&t) && (i0 / mr).is_multiple_of(2) => {
+                    (rows - i0).min(2 * mr)
+                }
+                _ => 0,
+            };
+            fill(i0, tr.max(tall_rows), ptrs);
             for p in p0..p1 {
+                if tall == Some(p) && tall_rows == 0 {
+                    // Done by the previous (even) row tile.
+                    continue;
+                }
                 let ch0 = p * nr;
                 let o = out.shifted(ch0);
                 let res = if o.res.is_null() {
@@ -258,6 +287,12 @@ pub(crate) unsafe fn run_tiles<E: TileElem, B: TileElem>(
                     ilv,
                     ilv_stride: out.ilv_stride,
                 };
+                if tall == Some(p) {
+                    // SAFETY: as below, for rows `i0..i0 + tall_rows` (`fill` set their
+                    // pointers; one tap), and `has_tall_half_tile` held for `cols`.
+                    unsafe { run_tall_half_tile(family, tall_rows, &t) };
+                    continue;
+                }
                 // SAFETY: rows `i0..i0 + tr` and columns `ch0..ch0 + cols` lie inside
                 // the extents the caller guarantees; `fill` set `tr` row pointers per
                 // tap; the panel holds `taps * kc * nr` values.
@@ -434,6 +469,7 @@ unsafe fn gemm_panels(
             &out,
             &mut ptrs,
             panels,
+            MAX_MR,
             |i0, rows, ptrs| {
                 for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
                     *p = a.wrapping_add((i0 + r) * lda);

@@ -27,7 +27,9 @@
 //! Rows are a const generic, so an edge tile with fewer rows runs a kernel compiled for
 //! exactly that many rows (no wasted FMAs, no branch in the K loop). A right-edge tile
 //! with at most half a panel of columns uses the one-vector variant (`V = 1`), the rest
-//! use masked loads and stores in the epilogue only.
+//! use masked loads and stores in the epilogue only. On AVX2 a plain GEMM (one tap)
+//! runs that half panel with twice the rows, `12 x 8` ([`run_tall_half_tile`]), so it
+//! keeps 12 accumulators in flight instead of 6.
 //!
 //! The same kernels serve the f16 GEMM and convolutions ([`TileElem`] = `f16`): B
 //! panels, residual and C are then IEEE half, widened with `vcvtph2ps` as each B row is
@@ -259,6 +261,42 @@ pub unsafe fn run_tile<E: TileElem, B: TileElem>(family: Family, rows: usize, t:
         }
         #[cfg(not(target_arch = "x86_64"))]
         _ => unreachable!("x86 family on a non-x86 target"),
+    }
+}
+
+/// Rows of the tall tile [`run_tall_half_tile`] runs on a half-width AVX2 panel.
+pub const AVX2_TALL_MR: usize = 12;
+
+/// Whether `family` has a tall tile for a right-edge panel of `cols` columns: AVX2,
+/// at most half its panel. There the `6 x 8` tile keeps only 6 accumulators, fewer than
+/// the FMA pipes' latency x throughput (10 on Zen 2), so the FMAs wait on each other;
+/// `12 x 8` keeps 12.
+pub fn has_tall_half_tile(family: Family, cols: usize) -> bool {
+    cfg!(target_arch = "x86_64") && family == Family::Avx2 && cols <= 8
+}
+
+/// Runs the `rows x t.cols` tile of a right-edge panel with the tall AVX2 kernel.
+///
+/// # Safety
+/// As [`run_tile`], except `1 <= rows <= AVX2_TALL_MR`; [`has_tall_half_tile`] holds
+/// for `family` and `t.cols`, and `t.taps == 1` (the row pointers are `t.a[0..rows]`).
+#[inline]
+pub unsafe fn run_tall_half_tile<E: TileElem, B: TileElem>(
+    family: Family,
+    rows: usize,
+    t: &TileArgs<E, B>,
+) {
+    debug_assert!(has_tall_half_tile(family, t.cols) && t.taps == 1);
+    let il = !t.ilv.is_null();
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: forwarded contract (AVX2 + FMA + F16C, as `Isa::Avx2` requires).
+    unsafe {
+        dispatch_il!(il, rows, 1, avx2_tile, t, [1 2 3 4 5 6 7 8 9 10 11 12])
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (family, rows, il);
+        unreachable!("tall AVX2 tile on a non-x86 target")
     }
 }
 
@@ -624,7 +662,8 @@ mod x86 {
     ///
     /// # Safety
     /// As `run_tile` with `R <= 6`, `t.cols <= 8 * V`, and `t.cols > 8` when `V == 2`;
-    /// `IL` iff `t.ilv` is set.
+    /// or, with `V == 1`, `R <= AVX2_TALL_MR` and `t.taps == 1` (as
+    /// `run_tall_half_tile`); `IL` iff `t.ilv` is set.
     #[target_feature(enable = "avx2,fma,f16c")]
     pub unsafe fn avx2_tile<
         const R: usize,
@@ -770,7 +809,7 @@ mod x86 {
         }
         if IL {
             // Unrolled by the macro (see `epilogue512`).
-            unroll!(r < R, [0 1 2 3 4 5], {
+            unroll!(r < R, [0 1 2 3 4 5 6 7 8 9 10 11], {
                 unroll!(v < V, [0 1], {
                     let y = acc[r][v];
                     // SAFETY: `ilv` row `r` holds `cols` values, `8 * v < cols`, and C
