@@ -19,7 +19,7 @@
 //!
 //! At each border pixel and tile position every channel block of one register width
 //! (16 lanes AVX-512, 8 AVX2, 4 portable) runs in turn, so the input is read in
-//! address order and each cache line is used whole (see [`run`]).
+//! address order and each cache line is used whole (see `run`).
 //!
 //! A channel tail (channels not a multiple of the width) runs the same code with masked
 //! input loads and output stores: no read past the view, no write to channels beyond
