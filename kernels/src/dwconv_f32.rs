@@ -10,7 +10,9 @@
 //!
 //! Loop order: the pixel range is cut into output-row segments. Each row is split into
 //! - a left and right border (taps that fall into the horizontal padding): a generic
-//!   per-pixel path that checks each tap;
+//!   per-pixel path that checks each tap, or on stride-1 maps up to 32 wide (where
+//!   borders are a large share of each row) register tiles that skip the padding
+//!   columns;
 //! - the interior: for 3x3 and 5x5, stride 1 and 2, no dilation, a register tile of
 //!   `P` consecutive output pixels (4 on every path; see `dw_entry`) with no bounds
 //!   checks at all. Each weight vector is loaded once per tile and reused by its `P`
@@ -337,38 +339,70 @@ unsafe fn row<V: Vf, E: TileElem, W: TileElem, const K: usize, const S: usize, c
     };
     let a = xi0.clamp(s.ox0, s.ox1);
     let b = xi1.clamp(a, s.ox1);
-    for ox in s.ox0..a {
+    debug_assert!(P.is_power_of_two() && (2..=8).contains(&P));
+    macro_rules! tiles {
+        ($p:expr, $clip:literal, $ox:expr) => {
+            each_block!(
+                V,
+                ctx,
+                s,
+                |s, m, bv, T| tile::<V, E, W, K, S, $p, T, $clip>(ctx, s, r, $ox, m, bv)
+            )
+        };
+    }
+    // On small stride-1 maps the borders are a large share of the row (4 of 8 pixels
+    // for 5x5 at 8 x 8) and the per-pixel border path does one FMA per two loads:
+    // there the borders run as tiles that skip the padding columns. Measured, best of
+    // 5 x 300 calls on AVX2: 8 x 8 x 960 5x5 80 -> 64 us, 16 x 16 x 672 3x3 88 -> 81
+    // us; on larger maps and with stride 2 the tiles' column checks cost more than the
+    // border pixels (64 x 64 x 72 5x5 s2: 79 -> 85 us), so those keep the pixel path.
+    let clip = S == 1 && ctx.ow <= 32;
+    let mut ox = s.ox0;
+    while clip && ox < a && ox + P <= s.ox1 {
+        tiles!(P, true, ox);
+        ox += P;
+    }
+    while ox < a {
         each_block!(V, ctx, s, |s, m, bv, T| edge::<V, E, W, K, S, T>(
             ctx, s, r, ox, m, bv
         ));
+        ox += 1;
     }
-    let mut ox = a;
-    debug_assert!(P.is_power_of_two() && P <= 8);
+    // Interior: no checks at all.
     while ox + P <= b {
-        each_block!(V, ctx, s, |s, m, bv, T| tile::<V, E, W, K, S, P, T>(
-            ctx, s, r, ox, m, bv
-        ));
+        tiles!(P, false, ox);
         ox += P;
     }
-    // The rest in halving tiles (a 16-wide row has 14 interior pixels: 8 + 4 + 2).
+    if clip {
+        // The interior's remainder and the right border in halving clipped tiles.
+        while ox + P <= s.ox1 {
+            tiles!(P, true, ox);
+            ox += P;
+        }
+        if ox + 2 <= s.ox1 {
+            tiles!(2, true, ox);
+            ox += 2;
+        }
+        if ox < s.ox1 {
+            tiles!(1, true, ox);
+        }
+        return;
+    }
+    // The rest of the interior in halving tiles (a 16-wide row has 14 interior
+    // pixels: 8 + 4 + 2), then the right border pixel by pixel.
     if P > 4 && ox + 4 <= b {
-        each_block!(V, ctx, s, |s, m, bv, T| tile::<V, E, W, K, S, 4, T>(
-            ctx, s, r, ox, m, bv
-        ));
+        tiles!(4, false, ox);
         ox += 4;
     }
     if ox + 2 <= b {
-        each_block!(V, ctx, s, |s, m, bv, T| tile::<V, E, W, K, S, 2, T>(
-            ctx, s, r, ox, m, bv
-        ));
+        tiles!(2, false, ox);
         ox += 2;
     }
     if ox < b {
-        each_block!(V, ctx, s, |s, m, bv, T| tile::<V, E, W, K, S, 1, T>(
-            ctx, s, r, ox, m, bv
-        ));
+        tiles!(1, false, ox);
+        ox += 1;
     }
-    for ox in b..s.ox1 {
+    for ox in ox..s.ox1 {
         each_block!(V, ctx, s, |s, m, bv, T| edge::<V, E, W, K, S, T>(
             ctx, s, r, ox, m, bv
         ));
@@ -496,6 +530,7 @@ unsafe fn tile<
     const S: usize,
     const P: usize,
     const T: bool,
+    const CLIP: bool,
 >(
     ctx: &Ctx<E, W>,
     s: Seg,
@@ -505,14 +540,23 @@ unsafe fn tile<
     bv: V,
 ) {
     let is = ctx.is;
-    let ix = ox * S - ctx.g.pw;
+    let ix = (ox * S) as isize - ctx.g.pw as isize;
+    // With CLIP, only columns lo..hi lie inside the image: the others are the
+    // horizontal padding, skipped (their taps are not computed, as in the reference).
+    let (lo, hi) = if CLIP {
+        let lo = (-ix).max(0) as usize;
+        (lo, (ctx.iw as isize - ix).max(lo as isize) as usize)
+    } else {
+        (0, usize::MAX)
+    };
     let mut acc = [V::zero(); P];
     let row_elems = (ctx.iw * is) as isize;
-    // Input pixel (iy0, ix), which may lie above the image: only rows ky0..ky1 are read.
+    // Input pixel (iy0, ix), which may lie above the image or left of it: only rows
+    // ky0..ky1 and columns lo..hi are read.
     let base = ctx
         .inp
-        .wrapping_offset(((s.img * ctx.ih) as isize + r.iy0) * row_elems)
-        .wrapping_add(ix * is + s.c0);
+        .wrapping_offset(((s.img * ctx.ih) as isize + r.iy0) * row_elems + ix * is as isize)
+        .wrapping_add(s.c0);
     // Opaque, so the column addresses stay `base + row offset + column offset` (see
     // [`col`]) instead of being hoisted out of the channel-block loop as one
     // precomputed address per column and row.
@@ -526,13 +570,18 @@ unsafe fn tile<
         let mut xs = [V::zero(); MAX_COLS];
         let rowp = base.wrapping_offset(ky as isize * row_elems);
         for (n, x) in xs.iter_mut().take((P - 1) * S + K).enumerate() {
-            *x = lde::<V, E, T>(rowp.wrapping_add(col(ctx, n)), m);
+            if !CLIP || (n >= lo && n < hi) {
+                *x = lde::<V, E, T>(rowp.wrapping_add(col(ctx, n)), m);
+            }
         }
         let wp = wblk(ctx, s.c0).add(ky * K * wblock::<W>());
         for kx in 0..K {
             let wv = lde::<V, W, false>(wp.add(kx * wblock::<W>()), m);
             for (j, a) in acc.iter_mut().enumerate() {
-                *a = xs[j * S + kx].fma(wv, *a);
+                let n = j * S + kx;
+                if !CLIP || (n >= lo && n < hi) {
+                    *a = xs[n].fma(wv, *a);
+                }
             }
         }
     }
