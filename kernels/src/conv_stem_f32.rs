@@ -212,7 +212,7 @@ pub(crate) struct Ctx<E> {
 ///   registers by 4 (1 -> 24: 295 -> 238 us; over three input channels three by 4 was
 ///   slower, 638 against 568 us), and the rest two registers by 4 pixels (at most 16
 ///   channels over more than one input), 6 (other 3x3 stems) or 8 (larger kernels).
-///   Measured on Zen 2/3 class AVX2 (no AVX-512), the same way: 3 -> 16 372 -> 322 us,
+///   Measured on Zen 3 (EPYC Milan: AVX2, no AVX-512), the same way: 3 -> 16 372 -> 322 us,
 ///   1 -> 16 196 -> 146-177 us, 3 -> 24 569 -> 520 us against two by 8 everywhere; two
 ///   by 8 stays for 7x7 (1 -> 64: 2.37 ms, 2.78 by 6). With the block-major packing
 ///   these became 258, 137 and 455 us, and re-measuring the alternatives (two by 6

@@ -260,7 +260,8 @@ macro_rules! each_block {
 /// 64-byte pieces of the same input pixels, so every input cache line fetched is used
 /// whole while it is in L1, and the input streams through the caches once, in order.
 /// (A channel-block-outer order sweeps the image once per block, touching a fraction of
-/// each line each time: on a 512 KiB-L2 machine it ran 1.5-3x slower.) The weights of
+/// each line each time: on a 512 KiB-L2 Zen 3 it ran up to 1.6x slower, 1.25x over
+/// the networks' 14 depthwise shapes.) The weights of
 /// all blocks (`taps * c` values: 24 KiB for 3x3 over 672 channels) are re-read per
 /// tile from L1 or L2, as a block-outer order re-reads them per tile from L1.
 #[inline(always)]

@@ -269,7 +269,7 @@ pub const AVX2_TALL_MR: usize = 12;
 
 /// Whether `family` has a tall tile for a right-edge panel of `cols` columns: AVX2,
 /// at most half its panel. There the `6 x 8` tile keeps only 6 accumulators, fewer than
-/// the FMA pipes' latency x throughput (10 on Zen 2), so the FMAs wait on each other;
+/// the FMA pipes' latency x throughput (8 on Zen 3), so the FMAs wait on each other;
 /// `12 x 8` keeps 12.
 pub fn has_tall_half_tile(family: Family, cols: usize) -> bool {
     cfg!(target_arch = "x86_64") && family == Family::Avx2 && cols <= 8
