@@ -436,9 +436,9 @@ pub fn nchw_to_nhwc_f32(
             .zip(out[..n * c * hw].chunks_exact_mut(c * hw))
         {
             match c {
-                2 => interleave_planes::<2>(img, hw, dst),
-                3 => interleave_planes::<3>(img, hw, dst),
-                _ => interleave_planes::<4>(img, hw, dst),
+                2 => interleave_planes::<2>(planes(img, hw), dst),
+                3 => interleave_planes::<3>(planes(img, hw), dst),
+                _ => interleave_planes::<4>(planes(img, hw), dst),
             }
         }
         return;
@@ -459,10 +459,16 @@ pub fn nchw_to_nhwc_f32(
     }
 }
 
-/// `out[p * C + ch] = src[ch * hw + p]`: one image's `C` planes interleaved.
-fn interleave_planes<const C: usize>(src: &[f32], hw: usize, out: &mut [f32]) {
-    let planes: [&[f32]; C] = std::array::from_fn(|ch| &src[ch * hw..(ch + 1) * hw]);
-    for (p, px) in out[..hw * C].chunks_exact_mut(C).enumerate() {
+/// The `C` planes of `hw` values each at the start of `src`.
+pub(crate) fn planes<const C: usize>(src: &[f32], hw: usize) -> [&[f32]; C] {
+    std::array::from_fn(|ch| &src[ch * hw..(ch + 1) * hw])
+}
+
+/// `out[p * C + ch] = planes[ch][p]` for every `p` of the (equally long) planes: `C`
+/// channel planes interleaved into pixels.
+pub(crate) fn interleave_planes<const C: usize>(planes: [&[f32]; C], out: &mut [f32]) {
+    let n = planes[0].len();
+    for (p, px) in out[..n * C].chunks_exact_mut(C).enumerate() {
         for (ch, v) in px.iter_mut().enumerate() {
             *v = planes[ch][p];
         }
