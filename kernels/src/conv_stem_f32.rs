@@ -23,6 +23,7 @@
 //! output stores. Per output the order is: taps in (ky, kx, ic) order with FMA from
 //! zero, then bias, residual, activation, on every path.
 
+use crate::layout::{pack_block_major, wblock};
 use crate::simd::{act, lde, ste, Vf};
 use crate::ukernel_f32::TileElem;
 use crate::{ConvGeom, Epilogue, Isa, Nhwc};
@@ -31,6 +32,7 @@ use std::ops::Range;
 /// Packed output channel counts are rounded up to a multiple of this (the widest
 /// register).
 pub const STEM_CHANNEL_PAD: usize = 16;
+const _: () = assert!(STEM_CHANNEL_PAD == wblock::<f32>());
 
 /// Largest input channel count the kernel takes (beyond it the implicit GEMM wins).
 pub const STEM_MAX_IC: usize = 4;
@@ -46,10 +48,8 @@ pub struct StemWeights {
     pub oc: usize,
     /// `oc` rounded up to [`STEM_CHANNEL_PAD`].
     pub ocp: usize,
-    /// Block-major, `[ocp / 16][kh][kw][ic][16]` ([`STEM_CHANNEL_PAD`] = 16): one
-    /// register's weights for consecutive taps sit 64 bytes apart, a constant
-    /// displacement in the unrolled tap loop (a `[tap][ocp]` packing puts each tap at
-    /// a runtime multiple of `ocp`, one offset register per tap, spilled on AVX2).
+    /// Block-major, `[ocp / 16][kh][kw][ic][16]` ([`STEM_CHANNEL_PAD`] = 16; the
+    /// depthwise kernels' packing, `pack_block_major` in [`crate::layout`]).
     pub w: Vec<f32>,
 }
 
@@ -77,20 +77,11 @@ impl StemWeights {
         );
         let (kh, kw) = (geom.kh, geom.kw);
         assert_eq!(w.len(), oc * ic * kh * kw, "stem conv: weight length");
-        let ocp = oc.div_ceil(STEM_CHANNEL_PAD) * STEM_CHANNEL_PAD;
-        let taps = kh * kw * ic;
-        let b = STEM_CHANNEL_PAD;
-        let mut packed = vec![0.0; taps * ocp];
-        for o in 0..oc {
-            for i in 0..ic {
-                for y in 0..kh {
-                    for x in 0..kw {
-                        packed[(o / b * taps + (y * kw + x) * ic + i) * b + o % b] =
-                            w[((o * ic + i) * kh + y) * kw + x];
-                    }
-                }
-            }
-        }
+        // Tap `(y * kw + x) * ic + i` of output channel `o`.
+        let (ocp, packed) = pack_block_major(oc, kh * kw * ic, 0.0, |o, t| {
+            let (yx, i) = (t / ic, t % ic);
+            w[((o * ic + i) * kh + yx / kw) * kw + yx % kw]
+        });
         StemWeights {
             geom,
             ic,

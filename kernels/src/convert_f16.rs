@@ -332,16 +332,7 @@ pub fn nchw_f32_to_nhwc_f16(
                 let len = (hw - p0).min(BLK);
                 let tmp = &mut buf[..len * c];
                 let part = |ch: usize| &img[ch * hw + p0..ch * hw + p0 + len];
-                match c {
-                    2 => crate::eltwise_f32::interleave_planes::<2>([part(0), part(1)], tmp),
-                    3 => {
-                        crate::eltwise_f32::interleave_planes::<3>([part(0), part(1), part(2)], tmp)
-                    }
-                    _ => crate::eltwise_f32::interleave_planes::<4>(
-                        [part(0), part(1), part(2), part(3)],
-                        tmp,
-                    ),
-                }
+                crate::eltwise_f32::interleave_planes(c, part, tmp);
                 f32_to_f16(
                     path,
                     tmp,

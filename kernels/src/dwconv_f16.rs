@@ -1,32 +1,34 @@
 //! f16 depthwise convolution (groups == channels), any kernel size, stride, padding
 //! and dilation, any channel count (masked tails), vectorised over channels.
 //!
-//! Layout: NHWC f16 views; weights packed at plan time as f16 `[kh * kw][cpad]`
-//! (tap-major, channels contiguous, zero-padded to [`DW_CHANNEL_PAD`] like the f32
-//! packing).
+//! Layout: NHWC f16 views; weights packed at plan time block-major as f16,
+//! `[cpad / 32][kh * kw][32]` (the f32 packing's 64-byte blocks, of halves), channels
+//! zero-padded to [`DW_CHANNEL_PAD_F16`].
 //!
-//! Every path runs the f32 depthwise kernel ([`crate::dwconv_f32`]: channel blocks
-//! sweeping row bands, 4-pixel register tiles over a branch-free interior)
+//! Every path runs the f32 depthwise kernel ([`crate::dwconv_f32`]: all channel blocks
+//! at each position of 4-pixel register tiles over a branch-free interior)
 //! instantiated for half input, weights, residual and output: every load widens
 //! (`vcvtph2ps`), the single store narrows, the math is f32 as in the f32 kernel.
 //!
 //! `Avx512Fp16` runs the same kernel body on 32 half lanes with native half
 //! arithmetic (`simd::V512h`: `vfmadd231ph` per tap, the epilogue in half;
 //! weights packed to a multiple of 32 channels, [`DW_CHANNEL_PAD_F16`]): the same
-//! channel blocks, row bands and 4-pixel tiles, no conversions, twice the lanes. On
-//! MobileNetV3's layers of 64-960 channels it takes 0.34-0.51x the f32 kernel's
-//! time (BENCHMARKS.md; an earlier native kernel that walked one pixel at a time
-//! was 2x slower than the f32-accumulating one). Each tap's FMA rounds to half, so
-//! its error grows with the taps (~10x the f32-accumulating paths' on random data;
-//! on the MobileNetV3 fixture 7.6e-3 against 7.2e-3 of the 1e-2 bound): plans pick
-//! it per layer (channels >= 32).
+//! channel blocks and 4-pixel tiles, no conversions, twice the lanes. On the Xeon,
+//! with the kernel's earlier channel-block-outer loop order, MobileNetV3's layers of
+//! 64-960 channels took 0.34-0.51x the f32 kernel's time (BENCHMARKS.md; not
+//! re-measured since, for lack of an AVX512-FP16 machine; an earlier native kernel
+//! that walked one pixel at a time was 2x slower than the f32-accumulating one). Each
+//! tap's FMA rounds to half, so its error grows with the taps (~10x the
+//! f32-accumulating paths' on random data; on the MobileNetV3 fixture 7.6e-3 against
+//! 7.2e-3 of the 1e-2 bound): plans pick it per layer (channels >= 32).
 
 // Kernel signatures mirror the f32 kernels: raw slices, views, strides, a range.
 #![allow(clippy::too_many_arguments)]
 
-use crate::dwconv_f32::{dw_entry, odd_strides, pack_block_major, wblock, Ctx, DW_CHANNEL_PAD};
+use crate::dwconv_f32::{dw_entry, Ctx, DW_CHANNEL_PAD};
 use crate::epilogue_f16::EpilogueF16;
 use crate::isa_f16::HalfPath;
+use crate::layout::{pack_block_major, wblock};
 use crate::{ConvGeom, Nhwc};
 use half::f16;
 use std::ops::Range;
@@ -56,7 +58,8 @@ impl DwWeightsF16 {
     pub fn from_oihw(w: &[f32], c: usize, geom: ConvGeom) -> DwWeightsF16 {
         let taps = geom.kh * geom.kw;
         assert_eq!(w.len(), c * taps);
-        let (cpad, data) = pack_block_major(w, c, taps, f16::ZERO, f16::from_f32);
+        let (cpad, data) =
+            pack_block_major(c, taps, f16::ZERO, |ch, t| f16::from_f32(w[ch * taps + t]));
         DwWeightsF16 {
             geom,
             c,
@@ -115,7 +118,6 @@ pub fn dwconv_f16(
         act: ep.act,
         out: out.as_mut_ptr(),
         os: out_view.stride,
-        is_odd: odd_strides(in_view.stride),
     };
     #[cfg(target_arch = "x86_64")]
     if path == HalfPath::Avx512Fp16 {

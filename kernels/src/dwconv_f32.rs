@@ -28,6 +28,7 @@
 //! `c` of a channel-slice view. Accumulation order per output is the reference's
 //! (kernel rows, then columns), with FMA.
 
+use crate::layout::{block_major_at, pack_block_major, wblock};
 use crate::simd::{act, act_n, ld, lde, ste, Vf};
 use crate::ukernel_f32::TileElem;
 use crate::{Activation, ConvGeom, Epilogue, Isa, Nhwc};
@@ -57,7 +58,7 @@ impl DwWeights {
     pub fn from_oihw(w: &[f32], c: usize, geom: ConvGeom) -> DwWeights {
         let taps = geom.kh * geom.kw;
         assert_eq!(w.len(), c * taps);
-        let (cpad, data) = pack_block_major(w, c, taps, 0.0, |v| v);
+        let (cpad, data) = pack_block_major(c, taps, 0.0, |ch, t| w[ch * taps + t]);
         DwWeights {
             geom,
             c,
@@ -65,33 +66,6 @@ impl DwWeights {
             data,
         }
     }
-}
-
-/// Values of one channel block's tap in the packing: 64 bytes of `W`, so
-/// [`DW_CHANNEL_PAD`] f32 values or [`crate::dwconv_f16::DW_CHANNEL_PAD_F16`] halves.
-#[inline(always)]
-pub(crate) const fn wblock<W>() -> usize {
-    64 / std::mem::size_of::<W>()
-}
-
-/// Packs PyTorch weights `[c][1][taps]` block-major, `[cpad / B][taps][B]` with
-/// `B = wblock::<W>()`, converting each value with `conv`; returns `(cpad, data)`.
-pub(crate) fn pack_block_major<W: Copy>(
-    w: &[f32],
-    c: usize,
-    taps: usize,
-    zero: W,
-    conv: impl Fn(f32) -> W,
-) -> (usize, Vec<W>) {
-    let b = wblock::<W>();
-    let cpad = c.div_ceil(b) * b;
-    let mut data = vec![zero; taps * cpad];
-    for ch in 0..c {
-        for t in 0..taps {
-            data[(ch / b * taps + t) * b + ch % b] = conv(w[ch * taps + t]);
-        }
-    }
-    (cpad, data)
 }
 
 /// Everything the inner loops need, as raw pointers (bounds are checked once, at entry).
@@ -116,14 +90,6 @@ pub(crate) struct Ctx<E, W> {
     pub act: Activation,
     pub out: *mut E,
     pub os: usize,
-    /// `[3, 5, 7, 9] * is`, the odd column offsets a tile needs beyond what an x86
-    /// address scales `is` by (1, 2, 4, 8): see [`col`].
-    pub is_odd: [usize; 4],
-}
-
-/// `[3, 5, 7, 9] * is`, for [`Ctx::is_odd`].
-pub(crate) fn odd_strides(is: usize) -> [usize; 4] {
-    [3 * is, 5 * is, 7 * is, 9 * is]
 }
 
 /// Computes output pixels `pixels` of `out = epilogue(depthwise_conv(input, w))`; `out`
@@ -186,7 +152,6 @@ pub fn dwconv_f32(
         act: ep.act,
         out: out.as_mut_ptr(),
         os: out_view.stride,
-        is_odd: odd_strides(in_view.stride),
     };
     // SAFETY: the asserts above bound every access the kernels make (see `Ctx`).
     unsafe { dw_entry(isa, &ctx, pixels) }
@@ -419,12 +384,10 @@ struct Rows {
     ky1: usize,
 }
 
-/// Tap 0 of the channel block starting at channel `c0` (tap `t` is `t * wblock::<W>()`
-/// values further).
+/// Tap 0 of channel `c0`'s weights (tap `t` is `t * wblock::<W>()` values further).
 #[inline(always)]
 unsafe fn wblk<E, W>(ctx: &Ctx<E, W>, c0: usize) -> *const W {
-    let b = wblock::<W>();
-    ctx.wts.add((c0 / b * ctx.g.kh * ctx.g.kw) * b + c0 % b)
+    ctx.wts.add(block_major_at::<W>(c0, ctx.g.kh * ctx.g.kw))
 }
 
 #[inline(always)]
@@ -490,33 +453,6 @@ unsafe fn edge<V: Vf, E: TileElem, W: TileElem, const K: usize, const S: usize, 
     finish::<V, E, W, T>(ctx, acc, bv, s.i0 + ox - s.ox0, s.c0, m);
 }
 
-/// Offset of input column `n` (a constant once unrolled) from a tile row's first:
-/// `n * is` built from `is` times 1, 2, 4 or 8 and the odd multiples in `is_odd`,
-/// which the kernel reads from `Ctx` and cannot see are multiples of `is`. So every
-/// column address is `row pointer + one register * scale` with at most five offset
-/// registers, where offsets LLVM derives itself become one address register per
-/// column and tile row (18 for 3x3), spilled on AVX2's 16 and reloaded per load.
-#[inline(always)]
-fn col<E, W>(ctx: &Ctx<E, W>, n: usize) -> usize {
-    let (is, o) = (ctx.is, ctx.is_odd);
-    match n {
-        0 => 0,
-        1 => is,
-        2 => 2 * is,
-        3 => o[0],
-        4 => 4 * is,
-        5 => o[1],
-        6 => 2 * o[0],
-        7 => o[2],
-        8 => 8 * is,
-        9 => o[3],
-        10 => 2 * o[1],
-        12 => 4 * o[0],
-        14 => 2 * o[2],
-        _ => n * is,
-    }
-}
-
 /// Input columns a tile reads in one kernel row, at most: `(P - 1) * S + K` for
 /// `P <= 8`, `S <= 2`, `K <= 5`.
 const MAX_COLS: usize = 19;
@@ -558,9 +494,9 @@ unsafe fn tile<
         .inp
         .wrapping_offset(((s.img * ctx.ih) as isize + r.iy0) * row_elems + ix * is as isize)
         .wrapping_add(s.c0);
-    // Opaque, so the column addresses stay `base + row offset + column offset` (see
-    // [`col`]) instead of being hoisted out of the channel-block loop as one
-    // precomputed address per column and row.
+    // Opaque, so the column addresses stay `base + row offset + column offset` instead
+    // of being hoisted out of the channel-block loop as one precomputed address per
+    // column and row (18 for 3x3), spilled on AVX2 and reloaded before each load.
     let base = std::hint::black_box(base);
     for ky in 0..K {
         if ky < r.ky0 || ky >= r.ky1 {
@@ -572,7 +508,7 @@ unsafe fn tile<
         let rowp = base.wrapping_offset(ky as isize * row_elems);
         for (n, x) in xs.iter_mut().take((P - 1) * S + K).enumerate() {
             if !CLIP || (n >= lo && n < hi) {
-                *x = lde::<V, E, T>(rowp.wrapping_add(col(ctx, n)), m);
+                *x = lde::<V, E, T>(rowp.wrapping_add(n * is), m);
             }
         }
         let wp = wblk(ctx, s.c0).add(ky * K * wblock::<W>());

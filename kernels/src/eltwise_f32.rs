@@ -435,11 +435,7 @@ pub fn nchw_to_nhwc_f32(
             .chunks_exact(c * hw)
             .zip(out[..n * c * hw].chunks_exact_mut(c * hw))
         {
-            match c {
-                2 => interleave_planes::<2>(planes(img, hw), dst),
-                3 => interleave_planes::<3>(planes(img, hw), dst),
-                _ => interleave_planes::<4>(planes(img, hw), dst),
-            }
+            interleave_planes(c, |ch| &img[ch * hw..(ch + 1) * hw], dst);
         }
         return;
     }
@@ -459,19 +455,22 @@ pub fn nchw_to_nhwc_f32(
     }
 }
 
-/// The `C` planes of `hw` values each at the start of `src`.
-pub(crate) fn planes<const C: usize>(src: &[f32], hw: usize) -> [&[f32]; C] {
-    std::array::from_fn(|ch| &src[ch * hw..(ch + 1) * hw])
-}
-
-/// `out[p * C + ch] = planes[ch][p]` for every `p` of the (equally long) planes: `C`
-/// channel planes interleaved into pixels.
-pub(crate) fn interleave_planes<const C: usize>(planes: [&[f32]; C], out: &mut [f32]) {
-    let n = planes[0].len();
-    for (p, px) in out[..n * C].chunks_exact_mut(C).enumerate() {
-        for (ch, v) in px.iter_mut().enumerate() {
-            *v = planes[ch][p];
+/// `out[p * c + ch] = plane(ch)[p]` for every `p` of the `c` (2 to 4, equally long)
+/// planes: channel planes interleaved into pixels, with `c` a constant in the loop.
+pub(crate) fn interleave_planes<'a>(c: usize, plane: impl Fn(usize) -> &'a [f32], out: &mut [f32]) {
+    fn body<const C: usize>(planes: [&[f32]; C], out: &mut [f32]) {
+        let n = planes[0].len();
+        for (p, px) in out[..n * C].chunks_exact_mut(C).enumerate() {
+            for (ch, v) in px.iter_mut().enumerate() {
+                *v = planes[ch][p];
+            }
         }
+    }
+    match c {
+        2 => body::<2>(std::array::from_fn(plane), out),
+        3 => body::<3>(std::array::from_fn(plane), out),
+        4 => body::<4>(std::array::from_fn(plane), out),
+        _ => panic!("interleave_planes: {c} planes (2 to 4 supported)"),
     }
 }
 

@@ -162,3 +162,41 @@ impl<'a> Epilogue<'a> {
         self.act.apply_slice(acc);
     }
 }
+
+/// Values of one channel block's tap in a block-major packing: 64 bytes of `W` (16 f32
+/// values, 32 halves), the widest register.
+#[inline(always)]
+pub(crate) const fn wblock<W>() -> usize {
+    64 / std::mem::size_of::<W>()
+}
+
+/// Index of channel `ch`'s tap 0 in a block-major packing of `taps` taps (tap `t` is
+/// `t * wblock::<W>()` values further).
+#[inline(always)]
+pub(crate) const fn block_major_at<W>(ch: usize, taps: usize) -> usize {
+    let b = wblock::<W>();
+    (ch / b * taps) * b + ch % b
+}
+
+/// Packs per-channel weights block-major, `[cpad / B][taps][B]` with
+/// `B = wblock::<W>()` and `cpad = c` rounded up to `B` (zeros in the padding), so one
+/// register's weights for consecutive taps sit 64 bytes apart, a constant displacement
+/// in an unrolled tap loop: a tap-major `[tap][cpad]` packing puts each tap at a
+/// runtime multiple of `cpad`, one offset register per tap, spilled on AVX2's 16.
+/// `value(ch, t)` is channel `ch`'s tap `t`; returns `(cpad, data)`.
+pub(crate) fn pack_block_major<W: Copy>(
+    c: usize,
+    taps: usize,
+    zero: W,
+    value: impl Fn(usize, usize) -> W,
+) -> (usize, Vec<W>) {
+    let b = wblock::<W>();
+    let cpad = c.div_ceil(b) * b;
+    let mut data = vec![zero; taps * cpad];
+    for ch in 0..c {
+        for t in 0..taps {
+            data[block_major_at::<W>(ch, taps) + t * b] = value(ch, t);
+        }
+    }
+    (cpad, data)
+}
