@@ -20,8 +20,8 @@
 //! `benches/gemm.rs`), and an unblocked K keeps the epilogue a single pass.
 
 use crate::ukernel_f32::{
-    has_tall_half_tile, run_tall_half_tile, run_tile, Family, TileArgs, TileElem, AVX2_TALL_MR,
-    MAX_MR,
+    has_row_tiles, has_tall_half_tile, run_row_tiles, run_tall_half_tile, run_tile, Family,
+    TileArgs, TileElem, AVX2_TALL_MR, MAX_MR, ROW_PANELS,
 };
 use crate::{Activation, Epilogue, Isa};
 use std::ops::Range;
@@ -240,6 +240,65 @@ pub(crate) unsafe fn run_tiles<E: TileElem, B: TileElem>(
         && has_tall_half_tile(family, b.n - last * nr))
     .then_some(last);
     debug_assert!(tall.is_none() || (AVX2_TALL_MR == 2 * mr && ptrs.len() >= AVX2_TALL_MR));
+    // Tile `(panel p, rows from i0)`, its A row pointers at `a`.
+    let args = |p: usize, i0: usize, a: *const *const f32| {
+        let ch0 = p * nr;
+        let o = out.shifted(ch0);
+        let res = if o.res.is_null() {
+            o.res
+        } else {
+            o.res.wrapping_add(i0 * out.res_stride)
+        };
+        let ilv = if o.ilv.is_null() {
+            o.ilv
+        } else {
+            o.ilv.wrapping_add(i0 * out.ilv_stride)
+        };
+        TileArgs {
+            taps,
+            kc,
+            a,
+            b: b.data[p * b.k * nr..].as_ptr(),
+            bias: o.bias,
+            res,
+            res_stride: out.res_stride,
+            act: out.act,
+            c: o.c.wrapping_add(i0 * out.ldc),
+            ldc: out.ldc,
+            cols: (b.n - ch0).min(nr),
+            ilv,
+            ilv_stride: out.ilv_stride,
+        }
+    };
+    if rows == 1 && has_row_tiles(family, nr) {
+        // One row (a GEMV): up to ROW_PANELS full panels side by side, a half-width
+        // last panel alone. No panel blocks: the one A row stays in L1 regardless.
+        fill(0, 1, ptrs);
+        let a = ptrs.as_ptr();
+        let mut p = panel_range.start;
+        while p < panels {
+            let mut g = 0;
+            while g < ROW_PANELS && p + g < panels && has_row_tiles(family, args(p + g, 0, a).cols)
+            {
+                g += 1;
+            }
+            if g == 0 {
+                // SAFETY: as the general case below, for row 0 and panel `p`.
+                unsafe { run_tile(family, 1, &args(p, 0, a)) };
+                p += 1;
+                continue;
+            }
+            let mut ts = [args(p, 0, a); ROW_PANELS];
+            for (j, t) in ts.iter_mut().enumerate().take(g).skip(1) {
+                *t = args(p + j, 0, a);
+            }
+            // SAFETY: as the general case below, for row 0 and panels `p..p + g`, whose
+            // widths `has_row_tiles` accepted.
+            unsafe { run_row_tiles(family, &ts[..g]) };
+            p += g;
+        }
+        return;
+    }
     let mut p0 = panel_range.start;
     while p0 < panels {
         let p1 = (p0 + block).min(panels);
@@ -260,33 +319,7 @@ pub(crate) unsafe fn run_tiles<E: TileElem, B: TileElem>(
                     // Done by the previous (even) row tile.
                     continue;
                 }
-                let ch0 = p * nr;
-                let o = out.shifted(ch0);
-                let res = if o.res.is_null() {
-                    o.res
-                } else {
-                    o.res.wrapping_add(i0 * out.res_stride)
-                };
-                let ilv = if o.ilv.is_null() {
-                    o.ilv
-                } else {
-                    o.ilv.wrapping_add(i0 * out.ilv_stride)
-                };
-                let t = TileArgs {
-                    taps,
-                    kc,
-                    a: ptrs.as_ptr(),
-                    b: b.data[p * b.k * nr..].as_ptr(),
-                    bias: o.bias,
-                    res,
-                    res_stride: out.res_stride,
-                    act: out.act,
-                    c: o.c.wrapping_add(i0 * out.ldc),
-                    ldc: out.ldc,
-                    cols: (b.n - ch0).min(nr),
-                    ilv,
-                    ilv_stride: out.ilv_stride,
-                };
+                let t = args(p, i0, ptrs.as_ptr());
                 if tall == Some(p) {
                     // SAFETY: as below, for rows `i0..i0 + tall_rows` (`fill` set their
                     // pointers; one tap), and `has_tall_half_tile` held for `cols`.
@@ -825,6 +858,58 @@ pub(crate) mod tests {
             for act in ACTS {
                 case += 1;
                 check(m, k, n, case, act, true, case.is_multiple_of(2));
+            }
+        }
+    }
+
+    /// One-row products (the GEMV path: up to four panels side by side, a half-width
+    /// last panel alone) against the reference over panel counts that leave every
+    /// group size and tail, and equal to their row of a taller product bit for bit: a
+    /// batch-1 descriptor must not depend on the batch it ran in.
+    #[test]
+    fn one_row_products_match_reference_and_their_row() {
+        let ns = [
+            9usize, 17, 24, 33, 48, 49, 65, 72, 96, 120, 129, 168, 240, 1000,
+        ];
+        let (m, mut case) = (13usize, 7000u32);
+        for &n in &ns {
+            for k in [0usize, 1, 5, 120, 961] {
+                case += 1;
+                let act = ACTS[case as usize % 4];
+                check(
+                    1,
+                    k,
+                    n,
+                    case,
+                    act,
+                    !case.is_multiple_of(3),
+                    case.is_multiple_of(2),
+                );
+                let (lda, rs) = (k + 1, n + 3);
+                let a = test_values(m * lda, case, 1.0);
+                let bias_v = test_values(n, case + 2000, 1.0);
+                let res_v = test_values(m * rs, case + 3000, 2.0);
+                let b = test_values(k * n, case + 1000, 1.0);
+                for isa in Isa::supported() {
+                    let packed =
+                        PackedB::pack_with(k, n, PackedB::nr_for(isa), |kk, j| b[kk * n + j]);
+                    let ep = |r0: usize| Epilogue {
+                        bias: Some(&bias_v[..]),
+                        act,
+                        residual: Some((&res_v[r0 * rs..], rs)),
+                    };
+                    let mut all = vec![0.0f32; m * n];
+                    gemm_f32(isa, m, &a, lda, &packed, &ep(0), &mut all, n);
+                    for i in 0..m {
+                        let mut one = vec![0.0f32; n];
+                        gemm_f32(isa, 1, &a[i * lda..], lda, &packed, &ep(i), &mut one, n);
+                        assert_eq!(
+                            one,
+                            all[i * n..(i + 1) * n],
+                            "k={k} n={n} {act:?} isa={isa}: row {i} alone"
+                        );
+                    }
+                }
             }
         }
     }

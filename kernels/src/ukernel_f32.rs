@@ -29,7 +29,9 @@
 //! with at most half a panel of columns uses the one-vector variant (`V = 1`), the rest
 //! use masked loads and stores in the epilogue only. On AVX2 a plain GEMM (one tap)
 //! runs that half panel with twice the rows, `12 x 8` ([`run_tall_half_tile`]), so it
-//! keeps 12 accumulators in flight instead of 6.
+//! keeps 12 accumulators in flight instead of 6. A one-row product (a GEMV: the SE
+//! block's linears, the head at batch 1) runs four panels side by side
+//! ([`run_row_tiles`]): 8 accumulators and four B streams instead of two and one.
 //!
 //! The same kernels serve the f16 GEMM and convolutions ([`TileElem`] = `f16`): B
 //! panels, residual and C are then IEEE half, widened with `vcvtph2ps` as each B row is
@@ -300,6 +302,60 @@ pub unsafe fn run_tall_half_tile<E: TileElem, B: TileElem>(
     }
 }
 
+/// Panels a one-row product multiplies side by side ([`run_row_tiles`]).
+pub const ROW_PANELS: usize = 4;
+
+/// Whether `family` has the multi-panel one-row kernel for a panel of `cols` columns:
+/// the x86 families, on panels wider than half of `NR` (two vectors a panel).
+///
+/// A one-row tile (a GEMV: the SE block's two small linears, the descriptor head at
+/// batch 1) keeps only two accumulators and walks one panel at a time: each K step
+/// waits on the previous FMA and one panel is one memory stream. Side by side, four
+/// panels keep 8 accumulators and 4 streams in flight.
+pub fn has_row_tiles(family: Family, cols: usize) -> bool {
+    cfg!(target_arch = "x86_64") && family != Family::Scalar && 2 * cols > family.nr()
+}
+
+/// Runs the one-row tiles `ts` (at most [`ROW_PANELS`], each with its own panel and
+/// output columns, all with the same `taps`, `kc` and A row pointers) in one pass over
+/// K. Each column's accumulator takes the same FMAs in the same order as in
+/// [`run_tile`], and the same epilogue, so results are bit-identical to it.
+///
+/// # Safety
+/// As [`run_tile`] with `rows == 1`, for every tile of `ts`; `1 <= ts.len() <=
+/// ROW_PANELS` and [`has_row_tiles`] holds for `family` and each tile's `cols`.
+pub unsafe fn run_row_tiles<E: TileElem, B: TileElem>(family: Family, ts: &[TileArgs<E, B>]) {
+    debug_assert!((1..=ROW_PANELS).contains(&ts.len()));
+    debug_assert!(ts
+        .iter()
+        .all(|t| has_row_tiles(family, t.cols) && t.taps == ts[0].taps && t.kc == ts[0].kc));
+    let il = !ts[0].ilv.is_null();
+    macro_rules! groups {
+        ($kern:ident) => {
+            match (ts.len(), il) {
+                (1, false) => $kern::<1, false, E, B>(ts),
+                (2, false) => $kern::<2, false, E, B>(ts),
+                (3, false) => $kern::<3, false, E, B>(ts),
+                (4, false) => $kern::<4, false, E, B>(ts),
+                (1, true) => $kern::<1, true, E, B>(ts),
+                (2, true) => $kern::<2, true, E, B>(ts),
+                (3, true) => $kern::<3, true, E, B>(ts),
+                (4, true) => $kern::<4, true, E, B>(ts),
+                _ => unreachable!("row tiles: {} panels", ts.len()),
+            }
+        };
+    }
+    match family {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: forwarded contract (AVX2 + FMA + F16C, as `Isa::Avx2` requires).
+        Family::Avx2 => unsafe { groups!(avx2_row) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: forwarded contract (AVX-512F/BW/VL).
+        Family::Avx512 => unsafe { groups!(avx512_row) },
+        _ => unreachable!("no row tiles for {family:?}"),
+    }
+}
+
 /// Portable kernel: `R x 8` with `wide::f32x8` accumulators (SSE2 pairs on x86-64,
 /// NEON pairs on aarch64).
 ///
@@ -375,7 +431,7 @@ unsafe fn scalar_tile<const R: usize, const V: usize, const IL: bool, E: TileEle
 }
 
 #[cfg(target_arch = "x86_64")]
-use x86::{avx2_tile, avx512_tile};
+use x86::{avx2_row, avx2_tile, avx512_row, avx512_tile};
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
@@ -472,6 +528,63 @@ mod x86 {
                 Activation::Relu => epilogue512::<R, V, ACT_RELU, IL, E, B>(acc, t),
                 Activation::Hardswish => epilogue512::<R, V, ACT_HSWISH, IL, E, B>(acc, t),
                 Activation::Hardsigmoid => epilogue512::<R, V, ACT_HSIGMOID, IL, E, B>(acc, t),
+            }
+        }
+    }
+
+    /// AVX-512 one-row kernel over `G` panels side by side: `G x 2` accumulators.
+    ///
+    /// # Safety
+    /// As `run_row_tiles` with `ts.len() == G`; `IL` iff the tiles' `ilv` is set.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,fma")]
+    pub unsafe fn avx512_row<const G: usize, const IL: bool, E: TileElem, B: TileElem>(
+        ts: &[TileArgs<E, B>],
+    ) {
+        const MR: usize = Family::Avx512.mr();
+        const NR: usize = Family::Avx512.nr();
+        let (taps, kc, ap) = (ts[0].taps, ts[0].kc, ts[0].a);
+        let mut acc = [[_mm512_setzero_ps(); 2]; G];
+        let mut b = [ts[0].b; G];
+        for g in 0..G {
+            b[g] = ts[g].b;
+        }
+        for tap in 0..taps {
+            // SAFETY: `a` holds `taps * MR` pointers (contract); row 0 is read.
+            let a = unsafe { *ap.add(tap * MR) };
+            for kk in 0..kc {
+                // SAFETY: row 0 is valid for `kc` reads (contract).
+                let x = _mm512_set1_ps(unsafe { *a.add(kk) });
+                for g in 0..G {
+                    for v in 0..2 {
+                        // SAFETY: `b[g]` is at row `tap * kc + kk` of panel `g`.
+                        let bv = unsafe {
+                            if B::HALF {
+                                _mm512_cvtph_ps(_mm256_loadu_si256(
+                                    b[g].add(16 * v) as *const __m256i
+                                ))
+                            } else {
+                                _mm512_loadu_ps(b[g].add(16 * v) as *const f32)
+                            }
+                        };
+                        acc[g][v] = _mm512_fmadd_ps(x, bv, acc[g][v]);
+                    }
+                    // SAFETY: stays within (or one past) the panel.
+                    b[g] = unsafe { b[g].add(NR) };
+                }
+            }
+        }
+        for g in 0..G {
+            let t = &ts[g];
+            // SAFETY: forwarded contract (tile `g`'s C, bias and residual extents).
+            unsafe {
+                match t.act {
+                    Activation::None => epilogue512::<1, 2, ACT_NONE, IL, E, B>([acc[g]], t),
+                    Activation::Relu => epilogue512::<1, 2, ACT_RELU, IL, E, B>([acc[g]], t),
+                    Activation::Hardswish => epilogue512::<1, 2, ACT_HSWISH, IL, E, B>([acc[g]], t),
+                    Activation::Hardsigmoid => {
+                        epilogue512::<1, 2, ACT_HSIGMOID, IL, E, B>([acc[g]], t)
+                    }
+                }
             }
         }
     }
@@ -714,6 +827,61 @@ mod x86 {
                 Activation::Relu => epilogue256::<R, V, ACT_RELU, IL, E, B>(acc, t),
                 Activation::Hardswish => epilogue256::<R, V, ACT_HSWISH, IL, E, B>(acc, t),
                 Activation::Hardsigmoid => epilogue256::<R, V, ACT_HSIGMOID, IL, E, B>(acc, t),
+            }
+        }
+    }
+
+    /// AVX2 one-row kernel over `G` panels side by side: `G x 2` accumulators.
+    ///
+    /// # Safety
+    /// As `run_row_tiles` with `ts.len() == G`; `IL` iff the tiles' `ilv` is set.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub unsafe fn avx2_row<const G: usize, const IL: bool, E: TileElem, B: TileElem>(
+        ts: &[TileArgs<E, B>],
+    ) {
+        const MR: usize = Family::Avx2.mr();
+        const NR: usize = Family::Avx2.nr();
+        let (taps, kc, ap) = (ts[0].taps, ts[0].kc, ts[0].a);
+        let mut acc = [[_mm256_setzero_ps(); 2]; G];
+        let mut b = [ts[0].b; G];
+        for g in 0..G {
+            b[g] = ts[g].b;
+        }
+        for tap in 0..taps {
+            // SAFETY: `a` holds `taps * MR` pointers (contract); row 0 is read.
+            let a = unsafe { *ap.add(tap * MR) };
+            for kk in 0..kc {
+                // SAFETY: row 0 is valid for `kc` reads (contract).
+                let x = _mm256_set1_ps(unsafe { *a.add(kk) });
+                for g in 0..G {
+                    for v in 0..2 {
+                        // SAFETY: `b[g]` is at row `tap * kc + kk` of panel `g`.
+                        let bv = unsafe {
+                            if B::HALF {
+                                _mm256_cvtph_ps(_mm_loadu_si128(b[g].add(8 * v) as *const __m128i))
+                            } else {
+                                _mm256_loadu_ps(b[g].add(8 * v) as *const f32)
+                            }
+                        };
+                        acc[g][v] = _mm256_fmadd_ps(x, bv, acc[g][v]);
+                    }
+                    // SAFETY: stays within (or one past) the panel.
+                    b[g] = unsafe { b[g].add(NR) };
+                }
+            }
+        }
+        for g in 0..G {
+            let t = &ts[g];
+            // SAFETY: forwarded contract (tile `g`'s C, bias and residual extents).
+            unsafe {
+                match t.act {
+                    Activation::None => epilogue256::<1, 2, ACT_NONE, IL, E, B>([acc[g]], t),
+                    Activation::Relu => epilogue256::<1, 2, ACT_RELU, IL, E, B>([acc[g]], t),
+                    Activation::Hardswish => epilogue256::<1, 2, ACT_HSWISH, IL, E, B>([acc[g]], t),
+                    Activation::Hardsigmoid => {
+                        epilogue256::<1, 2, ACT_HSIGMOID, IL, E, B>([acc[g]], t)
+                    }
+                }
             }
         }
     }
