@@ -140,7 +140,7 @@ pub fn dwconv_f16(
 #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512dq,avx512vl,avx2,fma,f16c")]
 unsafe fn native(ctx: &Ctx<f16, f16>, pixels: Range<usize>) {
     // SAFETY: forwarded contract.
-    unsafe { crate::dwconv_f32::run::<crate::simd::V512h, f16, f16, 4>(ctx, pixels) }
+    unsafe { crate::dwconv_f32::run::<crate::simd::V512h, f16, f16, 4, 4>(ctx, pixels) }
 }
 
 #[cfg(test)]

@@ -14,8 +14,8 @@
 //!   borders are a large share of each row) register tiles that skip the padding
 //!   columns;
 //! - the interior: for 3x3 and 5x5, stride 1 and 2, no dilation, a register tile of
-//!   `P` consecutive output pixels (4 on every path; see `dw_entry`) with no bounds
-//!   checks at all. Each weight vector is loaded once per tile and reused by its `P`
+//!   `P` consecutive output pixels (4; 6 for stride 1 on AVX2 on maps at least 32
+//!   wide; see `dw_entry`) with no bounds checks at all. Each weight vector is loaded once per tile and reused by its `P`
 //!   accumulators, and with stride 1 each input vector feeds up to `k` of them.
 //!   Rows cut by the vertical padding simply run fewer kernel rows.
 //!
@@ -33,6 +33,9 @@ use crate::simd::{act, act_n, ld, lde, ste, Vf};
 use crate::ukernel_f32::TileElem;
 use crate::{Activation, ConvGeom, Epilogue, Isa, Nhwc};
 use std::ops::Range;
+
+/// Output width from which stride-1 rows use the wide tile (`run`'s `PW`).
+const WIDE_MAP: usize = 32;
 
 /// Packed weight channel counts are rounded up to a multiple of this (the widest
 /// register), with zero weights in the padding.
@@ -172,13 +175,22 @@ pub(crate) unsafe fn dw_entry<E: TileElem, W: TileElem>(
     #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma,f16c")]
     unsafe fn avx512<E: TileElem, W: TileElem>(ctx: &Ctx<E, W>, pixels: Range<usize>) {
         // SAFETY: forwarded contract.
-        unsafe { run::<crate::simd::V512, E, W, 4>(ctx, pixels) }
+        unsafe { run::<crate::simd::V512, E, W, 4, 4>(ctx, pixels) }
     }
+    // AVX2, stride 1 on maps at least `WIDE_MAP` wide: 6-pixel tiles. A 4-pixel tile
+    // keeps 4 accumulators, each a chain of dependent FMAs, fewer than Zen 3's FMA
+    // latency x throughput (8); 6 pixels keep 6 and still fit the 16 registers with
+    // their 8 (3x3) or 10 (5x5) input columns and one weight (8 pixels spill and
+    // measured no better). Best of 300 calls, builds alternated 5 times (Zen 3):
+    // 128 x 128 x 16 3x3 113-117 -> 100-110 us, 64 x 64 x 72 3x3 104-106 -> 100-102
+    // us, 32 x 32 x 120 5x5 106-108 -> 99-100 us; the 14 network shapes 959-969 ->
+    // 925-950 us. On 16- and 8-wide maps 6 pixels leave a remainder in every row and
+    // measured 2-8% slower, so those keep 4.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma,f16c")]
     unsafe fn avx2<E: TileElem, W: TileElem>(ctx: &Ctx<E, W>, pixels: Range<usize>) {
         // SAFETY: forwarded contract.
-        unsafe { run::<crate::simd::V256, E, W, 4>(ctx, pixels) }
+        unsafe { run::<crate::simd::V256, E, W, 4, 6>(ctx, pixels) }
     }
     // SAFETY: forwarded contract; `isa` selects the features the callee enables.
     unsafe {
@@ -187,7 +199,7 @@ pub(crate) unsafe fn dw_entry<E: TileElem, W: TileElem>(
             Isa::Avx512 => avx512(ctx, pixels),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => avx2(ctx, pixels),
-            _ => run::<crate::simd::Portable, E, W, 4>(ctx, pixels),
+            _ => run::<crate::simd::Portable, E, W, 4, 4>(ctx, pixels),
         }
     }
 }
@@ -229,13 +241,17 @@ macro_rules! each_block {
 /// the networks' 14 depthwise shapes.) The weights of
 /// all blocks (`taps * c` values: 24 KiB for 3x3 over 672 channels) are re-read per
 /// tile from L1 or L2, as a block-outer order re-reads them per tile from L1.
+///
+/// Interior tiles are `P` pixels wide, or `PW` for stride 1 on maps at least
+/// [`WIDE_MAP`] wide.
 #[inline(always)]
-pub(crate) unsafe fn run<V: Vf, E: TileElem, W: TileElem, const P: usize>(
+pub(crate) unsafe fn run<V: Vf, E: TileElem, W: TileElem, const P: usize, const PW: usize>(
     ctx: &Ctx<E, W>,
     pixels: Range<usize>,
 ) {
     let g = ctx.g;
     let square = g.kh == g.kw && g.sh == g.sw && g.dh == 1 && g.dw == 1;
+    let wide = ctx.ow >= WIDE_MAP;
     let kind = if square { (g.kh, g.sh) } else { (0, 0) };
     let mut q = pixels.start;
     // Divide once: a 64-bit division per row segment costs as much as a small row.
@@ -252,8 +268,10 @@ pub(crate) unsafe fn run<V: Vf, E: TileElem, W: TileElem, const P: usize>(
             c0: 0,
         };
         match kind {
+            (3, 1) if wide => row::<V, E, W, 3, 1, PW>(ctx, s),
             (3, 1) => row::<V, E, W, 3, 1, P>(ctx, s),
             (3, 2) => row::<V, E, W, 3, 2, P>(ctx, s),
+            (5, 1) if wide => row::<V, E, W, 5, 1, PW>(ctx, s),
             (5, 1) => row::<V, E, W, 5, 1, P>(ctx, s),
             (5, 2) => row::<V, E, W, 5, 2, P>(ctx, s),
             _ => {
@@ -305,7 +323,7 @@ unsafe fn row<V: Vf, E: TileElem, W: TileElem, const K: usize, const S: usize, c
     };
     let a = xi0.clamp(s.ox0, s.ox1);
     let b = xi1.clamp(a, s.ox1);
-    debug_assert!(P.is_power_of_two() && (2..=8).contains(&P));
+    debug_assert!((2..=8).contains(&P));
     macro_rules! tiles {
         ($p:expr, $clip:literal, $ox:expr) => {
             each_block!(
@@ -344,6 +362,10 @@ unsafe fn row<V: Vf, E: TileElem, W: TileElem, const K: usize, const S: usize, c
         while ox + P <= s.ox1 {
             tiles!(P, true, ox);
             ox += P;
+        }
+        if P > 4 && ox + 4 <= s.ox1 {
+            tiles!(4, true, ox);
+            ox += 4;
         }
         if ox + 2 <= s.ox1 {
             tiles!(2, true, ox);
@@ -704,6 +726,37 @@ mod tests {
                             case,
                         );
                     }
+                }
+            }
+        }
+    }
+
+    /// Stride-1 rows of wide maps (the AVX2 path's 6-pixel tiles): widths around
+    /// `WIDE_MAP` and ones that leave every remainder of 6, channel tails included.
+    #[test]
+    fn wide_stride_one_maps_match_reference() {
+        let mut case = 3000u32;
+        for w in [31usize, 32, 34, 37, 40, 64, 65] {
+            for c in [5usize, 8, 16, 20] {
+                for kk in [3usize, 5] {
+                    case += 1;
+                    let i = case as usize;
+                    check(
+                        &Case {
+                            n: 1,
+                            h: 3 + i % 3,
+                            w,
+                            c,
+                            geom: ConvGeom::square(kk, 1, kk / 2),
+                            in_extra: i % 3 * 5,
+                            out_extra: i % 2 * 3,
+                            act: ACTS[i % 4],
+                            bias: !i.is_multiple_of(5),
+                            residual: i % 3 == 1,
+                            splits: 1 + i % 3,
+                        },
+                        case,
+                    );
                 }
             }
         }
