@@ -22,6 +22,10 @@
 //! | mv3_b7_expand   | MobileNetV3-Large | 16x16, 80 -> 240            | 256    | 80  | 240  |
 //! | mv3_b11_expand  | MobileNetV3-Large | 16x16, 112 -> 672           | 256    | 112 | 672  |
 //! | mv3_b14_expand  | MobileNetV3-Large | 8x8, 160 -> 960             | 64     | 160 | 960  |
+//! | mv3_b14_se_fc1  | MobileNetV3-Large | SE squeeze, 960 -> 240      | 1      | 960 | 240  |
+//! | mv3_b14_se_fc2  | MobileNetV3-Large | SE excite, 240 -> 960       | 1      | 240 | 960  |
+//! | mv3_head        | MobileNetV3-Large | descriptor head, batch 1    | 1      | 960 | 1000 |
+//! | shv2_head       | ShuffleNetV2 x1.0 | descriptor head, batch 1    | 1      | 1024| 1000 |
 //! | square512       | -                 | large square GEMM           | 512    | 512 | 512  |
 //!
 //! KxK convolutions as implicit GEMM (`k = kh * kw * in_ch`), NHWC, pad = k / 2:
@@ -57,6 +61,10 @@ const GEMMS: &[(&str, usize, usize, usize)] = &[
     ("mv3_b7_expand", 16 * 16, 80, 240),
     ("mv3_b11_expand", 16 * 16, 112, 672),
     ("mv3_b14_expand", 8 * 8, 160, 960),
+    ("mv3_b14_se_fc1", 1, 960, 240),
+    ("mv3_b14_se_fc2", 1, 240, 960),
+    ("mv3_head", 1, 960, 1000),
+    ("shv2_head", 1, 1024, 1000),
     ("square512", 512, 512, 512),
 ];
 
