@@ -20,8 +20,8 @@
 //! `benches/gemm.rs`), and an unblocked K keeps the epilogue a single pass.
 
 use crate::ukernel_f32::{
-    has_row_tiles, has_tall_half_tile, run_row_tiles, run_tall_half_tile, run_tile, Family,
-    TileArgs, TileElem, AVX2_TALL_MR, MAX_MR, ROW_PANELS,
+    has_panel_runs, has_row_tiles, has_tall_half_tile, run_row_tiles, run_tall_half_tile, run_tile,
+    run_tile_panels, Family, TileArgs, TileElem, AVX2_TALL_MR, MAX_MR, ROW_PANELS,
 };
 use crate::{Activation, Epilogue, Isa};
 use std::ops::Range;
@@ -314,7 +314,23 @@ pub(crate) unsafe fn run_tiles<E: TileElem, B: TileElem>(
                 _ => 0,
             };
             fill(i0, tr.max(tall_rows), ptrs);
+            let mut next = p0;
             for p in p0..p1 {
+                if p < next {
+                    // Done by the panel run below.
+                    continue;
+                }
+                // A run of full panels (not the tall one) in one call.
+                let run = (p..p1)
+                    .take_while(|&q| tall != Some(q) && (q + 1) * nr <= b.n)
+                    .count();
+                if run > 1 && has_panel_runs(family) {
+                    let t = args(p, i0, ptrs.as_ptr());
+                    // SAFETY: as `run_tile` below, for panels `p..p + run`, each full.
+                    unsafe { run_tile_panels(family, tr, &t, run, b.k * nr) };
+                    next = p + run;
+                    continue;
+                }
                 if tall == Some(p) && tall_rows == 0 {
                     // Done by the previous (even) row tile.
                     continue;

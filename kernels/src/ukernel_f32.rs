@@ -266,6 +266,62 @@ pub unsafe fn run_tile<E: TileElem, B: TileElem>(family: Family, rows: usize, t:
     }
 }
 
+/// Whether `family` runs a row of full panels in one call ([`run_tile_panels`]).
+pub fn has_panel_runs(family: Family) -> bool {
+    cfg!(target_arch = "x86_64") && family == Family::Avx2
+}
+
+/// Runs the `rows x NR` tiles of `panels` consecutive full panels: `t` is the first
+/// (its `cols == NR`), panel `j`'s B at `t.b + j * stride` and its columns `j * NR`
+/// further right (C `2 * j * NR` when interleaved). The same kernel as [`run_tile`],
+/// tile after tile, so the same bits; what it saves is the driver's per-tile work
+/// (rebuilding the arguments, dispatching on family, rows and store), which shows on
+/// short-K layers: best of 200 calls, alternated, 16384 x 16 x 64 494-498 -> 485 us,
+/// 256 x 112 x 672 402-403 -> 390-391 us, most other layer shapes within 1%; over 5
+/// alternated runs MobileNetV3 at 1 thread 7.98 -> 7.90 ms and ShuffleNetV2 5.47 ->
+/// 5.39 ms (medians).
+///
+/// # Safety
+/// As [`run_tile`] for each of the `panels` tiles; [`has_panel_runs`] holds for
+/// `family`.
+pub unsafe fn run_tile_panels<E: TileElem, B: TileElem>(
+    family: Family,
+    rows: usize,
+    t: &TileArgs<E, B>,
+    panels: usize,
+    stride: usize,
+) {
+    debug_assert!(has_panel_runs(family) && t.cols == family.nr());
+    let il = !t.ilv.is_null();
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: forwarded contract (AVX2 + FMA + F16C, as `Isa::Avx2` requires).
+    unsafe {
+        macro_rules! rows {
+            ($il:literal) => {
+                match rows {
+                    1 => avx2_panels::<1, $il, E, B>(t, panels, stride),
+                    2 => avx2_panels::<2, $il, E, B>(t, panels, stride),
+                    3 => avx2_panels::<3, $il, E, B>(t, panels, stride),
+                    4 => avx2_panels::<4, $il, E, B>(t, panels, stride),
+                    5 => avx2_panels::<5, $il, E, B>(t, panels, stride),
+                    6 => avx2_panels::<6, $il, E, B>(t, panels, stride),
+                    _ => unreachable!("tile rows out of range"),
+                }
+            };
+        }
+        if il {
+            rows!(true)
+        } else {
+            rows!(false)
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (family, rows, t, panels, stride, il);
+        unreachable!("AVX2 panel runs on a non-x86 target")
+    }
+}
+
 /// Rows of the tall tile [`run_tall_half_tile`] runs on a half-width AVX2 panel.
 pub const AVX2_TALL_MR: usize = 12;
 
@@ -431,7 +487,7 @@ unsafe fn scalar_tile<const R: usize, const V: usize, const IL: bool, E: TileEle
 }
 
 #[cfg(target_arch = "x86_64")]
-use x86::{avx2_row, avx2_tile, avx512_row, avx512_tile};
+use x86::{avx2_panels, avx2_row, avx2_tile, avx512_row, avx512_tile};
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
@@ -827,6 +883,35 @@ mod x86 {
                 Activation::Relu => epilogue256::<R, V, ACT_RELU, IL, E, B>(acc, t),
                 Activation::Hardswish => epilogue256::<R, V, ACT_HSWISH, IL, E, B>(acc, t),
                 Activation::Hardsigmoid => epilogue256::<R, V, ACT_HSIGMOID, IL, E, B>(acc, t),
+            }
+        }
+    }
+
+    /// [`avx2_tile`] (two vectors) over `panels` consecutive full panels.
+    ///
+    /// # Safety
+    /// As `run_tile_panels`.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub unsafe fn avx2_panels<const R: usize, const IL: bool, E: TileElem, B: TileElem>(
+        t: &TileArgs<E, B>,
+        panels: usize,
+        stride: usize,
+    ) {
+        const NR: usize = Family::Avx2.nr();
+        let mut u = *t;
+        for _ in 0..panels {
+            // SAFETY: tile `j` lies inside the extents the caller guarantees.
+            unsafe { avx2_tile::<R, 2, IL, E, B>(&u) };
+            u.b = u.b.wrapping_add(stride);
+            u.c = u.c.wrapping_add(if IL { 2 * NR } else { NR });
+            if !u.bias.is_null() {
+                u.bias = u.bias.wrapping_add(NR);
+            }
+            if !u.res.is_null() {
+                u.res = u.res.wrapping_add(NR);
+            }
+            if !u.ilv.is_null() {
+                u.ilv = u.ilv.wrapping_add(NR);
             }
         }
     }
