@@ -693,6 +693,24 @@ mod tests {
         }
     }
 
+    /// A case whose strides, epilogue and range splits are chosen by `case`.
+    fn seeded(n: usize, h: usize, w: usize, c: usize, geom: ConvGeom, case: u32) -> Case {
+        let i = case as usize;
+        Case {
+            n,
+            h,
+            w,
+            c,
+            geom,
+            in_extra: i % 3 * 5,
+            out_extra: i % 2 * 3,
+            act: ACTS[i % 4],
+            bias: !i.is_multiple_of(5),
+            residual: i % 3 == 1,
+            splits: 1 + i % 4,
+        }
+    }
+
     #[test]
     fn specialised_shapes_match_reference() {
         let sizes = [1usize, 2, 3, 5, 7, 16, 33];
@@ -708,23 +726,8 @@ mod tests {
                         if h * w * c > 33 * 16 * 24 && !case.is_multiple_of(5) {
                             continue;
                         }
-                        let i = case as usize;
-                        check(
-                            &Case {
-                                n: 2,
-                                h,
-                                w,
-                                c,
-                                geom: ConvGeom::square(kk, s, kk / 2),
-                                in_extra: i % 3 * 5,
-                                out_extra: i % 2 * 3,
-                                act: ACTS[i % 4],
-                                bias: !i.is_multiple_of(5),
-                                residual: i % 3 == 1,
-                                splits: 1 + i % 4,
-                            },
-                            case,
-                        );
+                        let geom = ConvGeom::square(kk, s, kk / 2);
+                        check(&seeded(2, h, w, c, geom, case), case);
                     }
                 }
             }
@@ -740,23 +743,9 @@ mod tests {
             for c in [5usize, 8, 16, 20] {
                 for kk in [3usize, 5] {
                     case += 1;
-                    let i = case as usize;
-                    check(
-                        &Case {
-                            n: 1,
-                            h: 3 + i % 3,
-                            w,
-                            c,
-                            geom: ConvGeom::square(kk, 1, kk / 2),
-                            in_extra: i % 3 * 5,
-                            out_extra: i % 2 * 3,
-                            act: ACTS[i % 4],
-                            bias: !i.is_multiple_of(5),
-                            residual: i % 3 == 1,
-                            splits: 1 + i % 3,
-                        },
-                        case,
-                    );
+                    let h = 3 + case as usize % 3;
+                    let geom = ConvGeom::square(kk, 1, kk / 2);
+                    check(&seeded(1, h, w, c, geom, case), case);
                 }
             }
         }

@@ -699,6 +699,22 @@ pub(crate) mod tests {
         }
     }
 
+    /// [`check`] with the activation, bias and residual chosen by `case`; returns the
+    /// activation.
+    fn check_seeded(m: usize, k: usize, n: usize, case: u32) -> Activation {
+        let act = ACTS[case as usize % 4];
+        check(
+            m,
+            k,
+            n,
+            case,
+            act,
+            !case.is_multiple_of(3),
+            case.is_multiple_of(2),
+        );
+        act
+    }
+
     /// One interleaved GEMM case on every supported path (and packing): against
     /// [`gemm_f32_interleave_ref`]; `x`'s columns copied exactly and C's gap columns
     /// untouched; equal bit for bit to the plain GEMM followed by `interleave2`, to
@@ -842,16 +858,7 @@ pub(crate) mod tests {
             for &n in &ns {
                 for &k in &ks {
                     case += 1;
-                    let act = ACTS[case as usize % 4];
-                    check(
-                        m,
-                        k,
-                        n,
-                        case,
-                        act,
-                        !case.is_multiple_of(3),
-                        case.is_multiple_of(2),
-                    );
+                    check_seeded(m, k, n, case);
                 }
             }
         }
@@ -891,16 +898,7 @@ pub(crate) mod tests {
         for &n in &ns {
             for k in [0usize, 1, 5, 120, 961] {
                 case += 1;
-                let act = ACTS[case as usize % 4];
-                check(
-                    1,
-                    k,
-                    n,
-                    case,
-                    act,
-                    !case.is_multiple_of(3),
-                    case.is_multiple_of(2),
-                );
+                let act = check_seeded(1, k, n, case);
                 let (lda, rs) = (k + 1, n + 3);
                 let a = test_values(m * lda, case, 1.0);
                 let bias_v = test_values(n, case + 2000, 1.0);

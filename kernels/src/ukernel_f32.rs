@@ -588,63 +588,6 @@ mod x86 {
         }
     }
 
-    /// AVX-512 one-row kernel over `G` panels side by side: `G x 2` accumulators.
-    ///
-    /// # Safety
-    /// As `run_row_tiles` with `ts.len() == G`; `IL` iff the tiles' `ilv` is set.
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl,fma")]
-    pub unsafe fn avx512_row<const G: usize, const IL: bool, E: TileElem, B: TileElem>(
-        ts: &[TileArgs<E, B>],
-    ) {
-        const MR: usize = Family::Avx512.mr();
-        const NR: usize = Family::Avx512.nr();
-        let (taps, kc, ap) = (ts[0].taps, ts[0].kc, ts[0].a);
-        let mut acc = [[_mm512_setzero_ps(); 2]; G];
-        let mut b = [ts[0].b; G];
-        for g in 0..G {
-            b[g] = ts[g].b;
-        }
-        for tap in 0..taps {
-            // SAFETY: `a` holds `taps * MR` pointers (contract); row 0 is read.
-            let a = unsafe { *ap.add(tap * MR) };
-            for kk in 0..kc {
-                // SAFETY: row 0 is valid for `kc` reads (contract).
-                let x = _mm512_set1_ps(unsafe { *a.add(kk) });
-                for g in 0..G {
-                    for v in 0..2 {
-                        // SAFETY: `b[g]` is at row `tap * kc + kk` of panel `g`.
-                        let bv = unsafe {
-                            if B::HALF {
-                                _mm512_cvtph_ps(_mm256_loadu_si256(
-                                    b[g].add(16 * v) as *const __m256i
-                                ))
-                            } else {
-                                _mm512_loadu_ps(b[g].add(16 * v) as *const f32)
-                            }
-                        };
-                        acc[g][v] = _mm512_fmadd_ps(x, bv, acc[g][v]);
-                    }
-                    // SAFETY: stays within (or one past) the panel.
-                    b[g] = unsafe { b[g].add(NR) };
-                }
-            }
-        }
-        for g in 0..G {
-            let t = &ts[g];
-            // SAFETY: forwarded contract (tile `g`'s C, bias and residual extents).
-            unsafe {
-                match t.act {
-                    Activation::None => epilogue512::<1, 2, ACT_NONE, IL, E, B>([acc[g]], t),
-                    Activation::Relu => epilogue512::<1, 2, ACT_RELU, IL, E, B>([acc[g]], t),
-                    Activation::Hardswish => epilogue512::<1, 2, ACT_HSWISH, IL, E, B>([acc[g]], t),
-                    Activation::Hardsigmoid => {
-                        epilogue512::<1, 2, ACT_HSIGMOID, IL, E, B>([acc[g]], t)
-                    }
-                }
-            }
-        }
-    }
-
     /// Bias, residual, activation `ACT` and the masked store of an `R x 16V` tile
     /// (interleaved with `t.ilv` when `IL`). The activation and the
     /// interleave are consts so the loops have no branch and unroll fully, keeping every
@@ -916,60 +859,85 @@ mod x86 {
         }
     }
 
-    /// AVX2 one-row kernel over `G` panels side by side: `G x 2` accumulators.
-    ///
-    /// # Safety
-    /// As `run_row_tiles` with `ts.len() == G`; `IL` iff the tiles' `ilv` is set.
-    #[target_feature(enable = "avx2,fma,f16c")]
-    pub unsafe fn avx2_row<const G: usize, const IL: bool, E: TileElem, B: TileElem>(
-        ts: &[TileArgs<E, B>],
-    ) {
-        const MR: usize = Family::Avx2.mr();
-        const NR: usize = Family::Avx2.nr();
-        let (taps, kc, ap) = (ts[0].taps, ts[0].kc, ts[0].a);
-        let mut acc = [[_mm256_setzero_ps(); 2]; G];
-        let mut b = [ts[0].b; G];
-        for g in 0..G {
-            b[g] = ts[g].b;
-        }
-        for tap in 0..taps {
-            // SAFETY: `a` holds `taps * MR` pointers (contract); row 0 is read.
-            let a = unsafe { *ap.add(tap * MR) };
-            for kk in 0..kc {
-                // SAFETY: row 0 is valid for `kc` reads (contract).
-                let x = _mm256_set1_ps(unsafe { *a.add(kk) });
+    /// The one-row kernels of `run_row_tiles`, one per ISA (the same body over that
+    /// ISA's vectors): `G` panels side by side, `G x 2` accumulators, each tile's own
+    /// epilogue.
+    macro_rules! row_kernel {
+        (
+            $(#[$doc:meta])*
+            $name:ident, $feat:literal, $fam:expr, $lanes:literal, $epi:ident,
+            $zero:ident, $set1:ident, $fma:ident, $ldps:ident, $cvtph:ident, $ldh:ident, $hty:ty
+        ) => {
+            $(#[$doc])*
+            ///
+            /// # Safety
+            /// As `run_row_tiles` with `ts.len() == G`; `IL` iff the tiles' `ilv` is set.
+            #[target_feature(enable = $feat)]
+            pub unsafe fn $name<const G: usize, const IL: bool, E: TileElem, B: TileElem>(
+                ts: &[TileArgs<E, B>],
+            ) {
+                const MR: usize = $fam.mr();
+                const NR: usize = $fam.nr();
+                let (taps, kc, ap) = (ts[0].taps, ts[0].kc, ts[0].a);
+                let mut acc = [[$zero(); 2]; G];
+                let mut b = [ts[0].b; G];
                 for g in 0..G {
-                    for v in 0..2 {
-                        // SAFETY: `b[g]` is at row `tap * kc + kk` of panel `g`.
-                        let bv = unsafe {
-                            if B::HALF {
-                                _mm256_cvtph_ps(_mm_loadu_si128(b[g].add(8 * v) as *const __m128i))
-                            } else {
-                                _mm256_loadu_ps(b[g].add(8 * v) as *const f32)
+                    b[g] = ts[g].b;
+                }
+                for tap in 0..taps {
+                    // SAFETY: `a` holds `taps * MR` pointers (contract); row 0 is read.
+                    let a = unsafe { *ap.add(tap * MR) };
+                    for kk in 0..kc {
+                        // SAFETY: row 0 is valid for `kc` reads (contract).
+                        let x = $set1(unsafe { *a.add(kk) });
+                        for g in 0..G {
+                            for v in 0..2 {
+                                // SAFETY: `b[g]` is at row `tap * kc + kk` of panel `g`.
+                                let bv = unsafe {
+                                    if B::HALF {
+                                        $cvtph($ldh(b[g].add($lanes * v) as *const $hty))
+                                    } else {
+                                        $ldps(b[g].add($lanes * v) as *const f32)
+                                    }
+                                };
+                                acc[g][v] = $fma(x, bv, acc[g][v]);
                             }
-                        };
-                        acc[g][v] = _mm256_fmadd_ps(x, bv, acc[g][v]);
-                    }
-                    // SAFETY: stays within (or one past) the panel.
-                    b[g] = unsafe { b[g].add(NR) };
-                }
-            }
-        }
-        for g in 0..G {
-            let t = &ts[g];
-            // SAFETY: forwarded contract (tile `g`'s C, bias and residual extents).
-            unsafe {
-                match t.act {
-                    Activation::None => epilogue256::<1, 2, ACT_NONE, IL, E, B>([acc[g]], t),
-                    Activation::Relu => epilogue256::<1, 2, ACT_RELU, IL, E, B>([acc[g]], t),
-                    Activation::Hardswish => epilogue256::<1, 2, ACT_HSWISH, IL, E, B>([acc[g]], t),
-                    Activation::Hardsigmoid => {
-                        epilogue256::<1, 2, ACT_HSIGMOID, IL, E, B>([acc[g]], t)
+                            // SAFETY: stays within (or one past) the panel.
+                            b[g] = unsafe { b[g].add(NR) };
+                        }
                     }
                 }
+                for g in 0..G {
+                    let t = &ts[g];
+                    let a = [acc[g]];
+                    // SAFETY: forwarded contract (tile `g`'s C, bias and residual).
+                    unsafe {
+                        match t.act {
+                            Activation::None => $epi::<1, 2, ACT_NONE, IL, E, B>(a, t),
+                            Activation::Relu => $epi::<1, 2, ACT_RELU, IL, E, B>(a, t),
+                            Activation::Hardswish => $epi::<1, 2, ACT_HSWISH, IL, E, B>(a, t),
+                            Activation::Hardsigmoid => {
+                                $epi::<1, 2, ACT_HSIGMOID, IL, E, B>(a, t)
+                            }
+                        }
+                    }
+                }
             }
-        }
+        };
     }
+
+    row_kernel!(
+        /// AVX2 one-row kernel over `G` panels side by side.
+        avx2_row, "avx2,fma,f16c", Family::Avx2, 8, epilogue256,
+        _mm256_setzero_ps, _mm256_set1_ps, _mm256_fmadd_ps, _mm256_loadu_ps,
+        _mm256_cvtph_ps, _mm_loadu_si128, __m128i
+    );
+    row_kernel!(
+        /// AVX-512 one-row kernel over `G` panels side by side.
+        avx512_row, "avx512f,avx512bw,avx512vl,fma", Family::Avx512, 16, epilogue512,
+        _mm512_setzero_ps, _mm512_set1_ps, _mm512_fmadd_ps, _mm512_loadu_ps,
+        _mm512_cvtph_ps, _mm256_loadu_si256, __m256i
+    );
 
     /// The AVX2 epilogue (see [`epilogue512`]); full tiles use plain loads and stores,
     /// right-edge tiles masked ones.
