@@ -66,6 +66,8 @@ pub struct Executor {
     /// Each step's tasks for this executor's thread count (entry `i` is step `i`'s;
     /// empty for steps that split their work as they run, or not at all).
     tasks: Vec<Vec<Task>>,
+    /// The tasks of the plan's 1-channel first step ([`Plan::mono`]), if it has one.
+    mono_tasks: Vec<Task>,
     /// One workspace per thread (index 0 is the caller's): allocated once, never per run.
     workspaces: Vec<Workspace>,
     /// Worker threads; `None` for one thread, which runs every step on the caller's
@@ -237,10 +239,15 @@ impl Executor {
             .iter()
             .map(|s| step_tasks(s, isa, threads))
             .collect();
+        let mono_tasks = plan
+            .mono
+            .as_ref()
+            .map_or(Vec::new(), |m| step_tasks(&m.step, isa, threads));
         let (ptrs, vals) = plan
             .steps
             .iter()
             .zip(&tasks)
+            .chain(plan.mono.as_ref().map(|m| (&m.step, &mono_tasks)))
             .map(|(s, t)| scratch_len(s, t, &plan))
             .fold((0, 0), |(p, v), (sp, sv)| (p.max(sp), v.max(sv)));
         let workspaces = (0..threads)
@@ -253,6 +260,7 @@ impl Executor {
             plan,
             arena,
             tasks,
+            mono_tasks,
             workspaces,
             pool,
             threads,
@@ -328,14 +336,31 @@ impl Executor {
             )));
         }
         let plan = Arc::clone(&self.plan);
-        let r = plan.input;
         let arena = ArenaPtr(self.arena.as_mut_ptr() as *mut u8);
+        let plane = o.height * o.width;
+        // A replicated input runs the first conv over one channel (`Plan::mono`).
+        let mono = plan
+            .mono
+            .as_ref()
+            .filter(|_| replicated(input_nchw, o.batch, o.in_channels, plane));
+        let r = mono.map_or(plan.input, |m| m.input);
         match r.elem {
+            Elem::F32 if mono.is_some() => {
+                // SAFETY: the 1-channel region lies inside the input region (planned),
+                // f32-aligned; nothing else holds a reference into the arena here.
+                let dst = unsafe { arena.slice_mut::<f32>(r.offset, r.view.min_len()) };
+                for (img, d) in input_nchw
+                    .chunks_exact(o.in_channels * plane)
+                    .zip(dst.chunks_exact_mut(plane))
+                {
+                    d.copy_from_slice(&img[..plane]);
+                }
+            }
             Elem::U8 => {
                 let q = plan.input_q.expect("u8 input has quantisation parameters");
                 // SAFETY: as below, u8 needs no alignment.
                 let dst = unsafe { arena.slice_mut::<u8>(r.offset, r.view.min_len()) };
-                let (c, plane) = (o.in_channels, o.height * o.width);
+                let c = o.in_channels;
                 let v = r.view;
                 for b in 0..o.batch {
                     for p in 0..plane {
@@ -378,6 +403,7 @@ impl Executor {
         let threads = self.threads;
         let (isa, half, qpath) = (o.isa, plan.half, plan.qpath);
         let tasks = &self.tasks;
+        let mono_tasks = &self.mono_tasks;
         let par = Par {
             threads,
             pool: self.pool.as_ref(),
@@ -391,7 +417,13 @@ impl Executor {
                 // another, so during a step nothing else touches these regions; the
                 // arena outlives this loop (it is `self.arena`, borrowed mutably), and so
                 // do the workspaces (`self.workspaces`, one per thread of `par`).
-                unsafe { run_step(step, &tasks[i], arena, par, isa, half, qpath) };
+                let (step, tasks) = match mono {
+                    Some(m) if m.index == i => (&m.step, mono_tasks),
+                    _ => (step, &tasks[i]),
+                };
+                // SAFETY: as above; the 1-channel step is planned like the step it
+                // replaces (same output, reading a part of the input region).
+                unsafe { run_step(step, tasks, arena, par, isa, half, qpath) };
                 if let (Some(t), Some(t0)) = (times.as_deref_mut(), t0) {
                     t[i] += t0.elapsed().as_secs_f64();
                 }
@@ -518,6 +550,25 @@ fn zeroed_arena(lines: usize) -> Result<Vec<Line>> {
     // `[Line; lines]` (what `Vec<Line>` with capacity `lines` uses), and all-zero bytes
     // are valid `Line`s.
     Ok(unsafe { Vec::from_raw_parts(p, lines, lines) })
+}
+
+/// Whether every image of an NCHW batch (`n` images of `c` planes of `plane` values)
+/// holds the same plane in each channel, bit for bit. Planes are compared in blocks so
+/// a non-replicated input is told apart within its first differing block.
+fn replicated(x: &[f32], n: usize, c: usize, plane: usize) -> bool {
+    const BLOCK: usize = 1024;
+    c > 1
+        && x.len() == n * c * plane
+        && x.chunks_exact(c * plane).all(|img| {
+            let first: &[u32] = bytemuck::cast_slice(&img[..plane]);
+            (1..c).all(|ch| {
+                let other: &[u32] = bytemuck::cast_slice(&img[ch * plane..(ch + 1) * plane]);
+                first
+                    .chunks(BLOCK)
+                    .zip(other.chunks(BLOCK))
+                    .all(|(a, b)| a == b)
+            })
+        })
 }
 
 /// Step `s`'s tasks on `threads` threads (the executor's `tasks`): computed once, when

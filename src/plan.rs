@@ -394,6 +394,29 @@ pub struct Plan {
     pub taps: Vec<(String, Region)>,
     /// Sum of all activation buffer sizes without reuse, in bytes (for reports).
     pub unshared_len: usize,
+    /// The first convolution over one input channel, for runs whose three input
+    /// channels turn out to be one image replicated (see [`MonoStem`]).
+    pub mono: Option<MonoStem>,
+}
+
+/// A 3-channel f32 plan's first convolution as a 1-channel one, for inputs whose
+/// three channels are bit for bit the same image (a BEV image replicated, as the
+/// networks are fed): the executor checks each run's input and, when every image is
+/// replicated, writes only its first channel and runs this step in place of step
+/// `index`. Its weights are summed over the input channels, as for a plan built with
+/// [`PlanOptions::in_channels`] = 1, whose results it gives bit for bit; a third of the
+/// first layer's work. Built only where the 1-channel conv runs on the direct stem
+/// kernel, nothing but that conv reads the input, and the plan keeps no
+/// intermediate tensors readable.
+#[derive(Clone, Debug)]
+pub struct MonoStem {
+    /// The step it replaces.
+    pub index: usize,
+    /// The replacement: same output, 1-channel weights, reading [`MonoStem::input`].
+    pub step: Step,
+    /// Where the 1-channel input goes: dense `[n, h, w, 1]` from the start of
+    /// [`Plan::input`].
+    pub input: Region,
 }
 
 impl Plan {
@@ -940,9 +963,23 @@ fn build_plan_inner(
         }
     }
 
+    // f32 only: on the MobileNetV3 fixture the f16 plan's error to the golden went from
+    // 6.7e-3 to 1.1e-2 over one channel (past the 1e-2 bound); the network amplifies
+    // the first layer's changed f16 roundings (BENCHMARKS.md).
+    let mono = if opts.precision == Precision::F32
+        && opts.in_channels == 3
+        && !input_u8
+        && !opts.keep_all
+        && !opts.keep_taps
+    {
+        mono_stem(g, &steps, region(g.input), &uses, &sizes)
+    } else {
+        None
+    };
     let named =
         |list: &[(String, TensorId)]| list.iter().map(|(k, t)| (k.clone(), region(*t))).collect();
     Ok(Plan {
+        mono,
         options: opts,
         half,
         qpath,
@@ -1137,6 +1174,56 @@ fn fuse_interleave(e: Step, d: Step) -> Result<Step> {
         inputs: vec![e.inputs[0], d.inputs[0]],
         output: d.output,
         macs: e.macs,
+    })
+}
+
+/// The 1-channel variant of the step that runs the graph's first convolution (see
+/// [`MonoStem`]), where there is one: the input's only reader is a dense 3-channel
+/// conv whose 1-channel form the direct stem kernel takes, planned as a step of its
+/// own reading the whole input region.
+fn mono_stem(
+    g: &Graph,
+    steps: &[Step],
+    input: Region,
+    uses: &[usize],
+    sizes: &[(usize, usize)],
+) -> Option<MonoStem> {
+    if uses[g.input] != 1 || g.is_observed(g.input) {
+        return None;
+    }
+    let n = g.nodes.iter().find(|n| n.inputs.contains(&g.input))?;
+    let Op::Conv(c) = &n.op else { return None };
+    if c.ic != 3 || c.groups != 1 || n.inputs.len() != 1 || !StemWeights::preferred(&c.geom, 1, 1) {
+        return None;
+    }
+    let index = steps.iter().position(|s| s.name == n.name)?;
+    let old = &steps[index];
+    if old.inputs.len() != 1 || old.inputs[0] != input {
+        return None;
+    }
+    let taps = c.geom.kh * c.geom.kw;
+    let weight = sum_over_input_channels(&c.weight, c.oc, 3, taps);
+    let v = input.view;
+    let mono_in = Region {
+        view: Nhwc::dense(v.n, v.h, v.w, 1),
+        ..input
+    };
+    let (oh, ow) = sizes[n.output];
+    let step = Step {
+        name: old.name.clone(),
+        kernel: Kernel::Stem {
+            w: StemWeights::from_oihw(&weight, c.oc, 1, c.geom),
+            bias: c.bias.clone(),
+            act: c.act,
+        },
+        inputs: vec![mono_in],
+        output: old.output,
+        macs: (v.n * oh * ow * c.oc * taps) as u64,
+    };
+    Some(MonoStem {
+        index,
+        step,
+        input: mono_in,
     })
 }
 

@@ -5,7 +5,7 @@ mod common;
 
 use common::*;
 use edgelpr::models::synth::{state_dict, SynthArch};
-use edgelpr::{Engine, EngineOptions, ErrorKind, Isa, LoadOptions, Model};
+use edgelpr::{Engine, EngineOptions, ErrorKind, Isa, LoadOptions, Model, Precision};
 use edgelpr_weights::{serialize_safetensors, OwnedTensor, WeightFile};
 use std::collections::BTreeMap;
 
@@ -446,7 +446,8 @@ fn f16_mobilenet_v3_plan_fuses_block2_expansion() {
         assert_eq!(w.pw.path, pw.path, "{isa}: GEMM path");
         assert_eq!(w.dw_path, *dw_path, "{isa}: depthwise path");
         assert!(fused.arena_len < unfused.arena_len);
-        let x = edgelpr::bench::bev_like_input(1, 256, 3);
+        // Not replicated: both plans run the 3-channel first conv.
+        let x = unreplicated_input(1, 256, 3);
         let run = |plan, threads| {
             let mut e = Executor::new(Arc::new(plan), threads).unwrap_or_else(|e| panic!("{e}"));
             e.run(&x).unwrap_or_else(|e| panic!("{e}"));
@@ -462,5 +463,71 @@ fn f16_mobilenet_v3_plan_fuses_block2_expansion() {
             small.steps.iter().all(|s| s.kernel.name() != "expand_dw"),
             "{isa}: fused at 128 x 128"
         );
+    }
+}
+
+#[test]
+fn replicated_three_channel_input_runs_the_one_channel_first_conv() {
+    let plane = 64 * 64;
+    for name in TINY {
+        let m = tiny(name);
+        for precision in [Precision::F32, Precision::F16] {
+            let tol = 1e-5;
+            for (n, threads) in [(1, 1), (3, 2)] {
+                let opts = |c: usize, keep_taps: bool| EngineOptions {
+                    batch: n,
+                    in_channels: c,
+                    threads,
+                    precision,
+                    keep_taps,
+                    ..EngineOptions::new(64)
+                };
+                let engine = |c, keep_taps| {
+                    Engine::new(&m, opts(c, keep_taps)).unwrap_or_else(|e| panic!("{e}"))
+                };
+                let (mut e3, mut full) = (engine(3, false), engine(3, true));
+                let case = format!("{name} {precision:?} batch {n}");
+                if precision == Precision::F16 {
+                    assert!(
+                        e3.plan().mono.is_none(),
+                        "{case}: f16 plans keep 3 channels"
+                    );
+                    continue;
+                }
+                assert!(e3.plan().mono.is_some(), "{case}: no 1-channel first conv");
+                assert!(
+                    full.plan().mono.is_none(),
+                    "{case}: a plan with taps has one"
+                );
+                assert!(
+                    engine(1, false).plan().mono.is_none(),
+                    "{case}: 1-channel plan"
+                );
+                // Replicated: the same bits as the 1-channel plan on the one plane.
+                let (x3, x1) = (input(n, 3, 64, 11), input(n, 1, 64, 11));
+                let mono = e3.embed(&x3).unwrap();
+                let one = engine(1, false).embed(&x1).unwrap();
+                assert_eq!(mono.raw, one.raw, "{case}: replicated input");
+                let err = rel_max_abs(&mono.raw, &full.embed(&x3).unwrap().raw);
+                assert!(
+                    err < tol,
+                    "{case}: replicated input, against the 3-channel conv: {err}"
+                );
+                // One channel of the last image differs in a block of pixels: the
+                // three-channel conv runs, and sees the difference.
+                let mut x = x3.clone();
+                for v in &mut x[(n - 1) * 3 * plane + 2 * plane + 1000..][..256] {
+                    *v += 0.5;
+                }
+                let (got, want) = (e3.embed(&x).unwrap(), full.embed(&x).unwrap());
+                let err = rel_max_abs(&got.raw, &want.raw);
+                assert!(err < tol, "{case}: not replicated: {err}");
+                let moved = rel_max_abs(&want.raw, &mono.raw);
+                assert!(
+                    moved > 10.0 * tol,
+                    "{case}: the change moved the descriptor by {moved}"
+                );
+            }
+        }
     }
 }

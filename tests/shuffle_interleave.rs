@@ -80,7 +80,8 @@ fn check(model: &Model, what: &str, sizes: &[usize], precision: Precision) {
                     units,
                     "{tag}: the reference plan should run each interleave as its own step"
                 );
-                let x = edgelpr::bench::bev_like_input(batch, size, size as u64);
+                // Not replicated: both plans run the 3-channel first conv.
+                let x = unreplicated_input(batch, size, size as u64);
                 let want = descriptor(unfused, threads, &x);
                 let got = descriptor(fused, threads, &x);
                 assert!(want.iter().all(|v| v.is_finite()), "{tag}");

@@ -102,3 +102,18 @@ pub fn shared(var: &str, sub: &str, test: &str) -> Option<PathBuf> {
     println!("{test}: skipped ({} not found; set {var})", dir.display());
     None
 }
+
+/// A BEV-like NCHW batch (`bench::bev_like_input`) whose third channel is halved, so
+/// its channels are not one image replicated: plans with and without the 1-channel
+/// first conv (`Plan::mono`, which plans keeping every tensor do not have) then run
+/// the same kernels.
+pub fn unreplicated_input(batch: usize, size: usize, seed: u64) -> Vec<f32> {
+    let mut x = edgelpr::bench::bev_like_input(batch, size, seed);
+    let plane = size * size;
+    for img in x.chunks_exact_mut(3 * plane) {
+        for v in &mut img[2 * plane..] {
+            *v *= 0.5;
+        }
+    }
+    x
+}
