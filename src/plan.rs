@@ -403,11 +403,11 @@ pub struct Plan {
 /// three channels are bit for bit the same image (a BEV image replicated, as the
 /// networks are fed): the executor checks each run's input and, when every image is
 /// replicated, writes only its first channel and runs this step in place of step
-/// `index`. Its weights are summed over the input channels, as for a plan built with
-/// [`PlanOptions::in_channels`] = 1, whose results it gives bit for bit; a third of the
-/// first layer's work. Built only where the 1-channel conv runs on the direct stem
-/// kernel, nothing but that conv reads the input, and the plan keeps no
-/// intermediate tensors readable.
+/// `index`. Its weights are summed over the input channels and it runs on the kernel a
+/// plan built with [`PlanOptions::in_channels`] = 1 picks (the direct stem kernel or
+/// the implicit GEMM), so its results are that plan's, bit for bit; a third of the
+/// first layer's work. Built only where nothing but that conv reads the input and the
+/// plan keeps no intermediate tensors readable.
 #[derive(Clone, Debug)]
 pub struct MonoStem {
     /// The step it replaces.
@@ -864,7 +864,7 @@ fn build_plan_inner(
                         WinogradWeights::from_oihw_variant(&weight, c.oc, ic, v, opts.isa)
                     };
                     Kernel::Winograd { w, bias, act }
-                } else if StemWeights::preferred(&g1, ic, c.groups) {
+                } else if StemWeights::preferred(&g1, ic, c.groups, if f16 { half.isa() } else { opts.isa }) {
                     // f16 too: f32-packed weights (a few KB), widened input rows.
                     Kernel::Stem { w: StemWeights::from_oihw(&weight, c.oc, ic, g1), bias, act }
                 } else {
@@ -972,7 +972,7 @@ fn build_plan_inner(
         && !opts.keep_all
         && !opts.keep_taps
     {
-        mono_stem(g, &steps, region(g.input), &uses, &sizes)
+        mono_stem(g, &steps, region(g.input), &uses, &sizes, opts.isa)
     } else {
         None
     };
@@ -1187,13 +1187,22 @@ fn mono_stem(
     input: Region,
     uses: &[usize],
     sizes: &[(usize, usize)],
+    isa: Isa,
 ) -> Option<MonoStem> {
     if uses[g.input] != 1 || g.is_observed(g.input) {
         return None;
     }
     let n = g.nodes.iter().find(|n| n.inputs.contains(&g.input))?;
     let Op::Conv(c) = &n.op else { return None };
-    if c.ic != 3 || c.groups != 1 || n.inputs.len() != 1 || !StemWeights::preferred(&c.geom, 1, 1) {
+    // The kernel a 1-channel plan would run it on: the direct stem kernel or the
+    // implicit GEMM (not the pointwise GEMM or Winograd, which it could also pick).
+    let g1 = c.geom;
+    if c.ic != 3
+        || c.groups != 1
+        || n.inputs.len() != 1
+        || g1 == ConvGeom::square(1, 1, 0)
+        || winograd_applicable(&g1, 1)
+    {
         return None;
     }
     let index = steps.iter().position(|s| s.name == n.name)?;
@@ -1201,8 +1210,22 @@ fn mono_stem(
     if old.inputs.len() != 1 || old.inputs[0] != input {
         return None;
     }
-    let taps = c.geom.kh * c.geom.kw;
+    let taps = g1.kh * g1.kw;
     let weight = sum_over_input_channels(&c.weight, c.oc, 3, taps);
+    let (bias, act) = (c.bias.clone(), c.act);
+    let kernel = if StemWeights::preferred(&g1, 1, 1, isa) {
+        Kernel::Stem {
+            w: StemWeights::from_oihw(&weight, c.oc, 1, g1),
+            bias,
+            act,
+        }
+    } else {
+        Kernel::Conv {
+            w: ConvW::F32(ConvWeights::from_oihw(&weight, c.oc, 1, 1, g1, isa)),
+            bias,
+            act,
+        }
+    };
     let v = input.view;
     let mono_in = Region {
         view: Nhwc::dense(v.n, v.h, v.w, 1),
@@ -1211,11 +1234,7 @@ fn mono_stem(
     let (oh, ow) = sizes[n.output];
     let step = Step {
         name: old.name.clone(),
-        kernel: Kernel::Stem {
-            w: StemWeights::from_oihw(&weight, c.oc, 1, c.geom),
-            bias: c.bias.clone(),
-            act: c.act,
-        },
+        kernel,
         inputs: vec![mono_in],
         output: old.output,
         macs: (v.n * oh * ow * c.oc * taps) as u64,

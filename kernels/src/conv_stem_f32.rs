@@ -60,13 +60,19 @@ impl StemWeights {
         groups == 1 && geom.dh == 1 && geom.dw == 1 && (1..=STEM_MAX_IC).contains(&ic)
     }
 
-    /// Whether the kernel is the faster choice over the implicit GEMM: applicable, and a
-    /// reduction of at most 64 (`kh * kw * ic`). Measured (`benches/stem.rs`, AVX-512,
-    /// 256 x 256 input): 3x3 s2 stems 1.3-1.8x faster than the implicit GEMM at 1 or 3
-    /// input channels, the 7x7 s2 stem 1.25x faster over 1 channel (K = 49) but 0.73x
-    /// over 3 (K = 147, where the GEMM's row-merged taps win).
-    pub fn preferred(geom: &ConvGeom, ic: usize, groups: usize) -> bool {
-        StemWeights::applicable(geom, ic, groups) && geom.kh * geom.kw * ic <= 64
+    /// Whether the kernel is the faster choice over the implicit GEMM on `isa` (for f16
+    /// plans, their path's ISA): applicable, and a reduction (`kh * kw * ic`) of at
+    /// most 64, or 27 on AVX2. Measured (`benches/stem.rs`, 256 x 256 input): on
+    /// AVX-512 (Sapphire Rapids), 3x3 s2 stems 1.3-1.8x faster than the implicit GEMM
+    /// at 1 or 3 input channels, the 7x7 s2 stem 1.25x faster over 1 channel (K = 49)
+    /// but 0.73x over 3 (K = 147, where the GEMM's row-merged taps win). On AVX2 (Zen 3,
+    /// best of 100-400 calls) the 3x3 stems are 1.4-2.8x faster (1 -> 24: 246 against
+    /// 488 us; 1 -> 16: 146 against 412; 3 -> 24: 455 against 634), but the 7x7 over
+    /// 1 channel is slower: 2.39 ms against 1.78 (its 16 accumulators leave no register
+    /// for the weights).
+    pub fn preferred(geom: &ConvGeom, ic: usize, groups: usize, isa: Isa) -> bool {
+        let max_k = if isa == Isa::Avx2 { 27 } else { 64 };
+        StemWeights::applicable(geom, ic, groups) && geom.kh * geom.kw * ic <= max_k
     }
 
     /// Packs PyTorch OIHW weights (`[oc][ic][kh][kw]`).
