@@ -205,16 +205,16 @@ pub(crate) struct Ctx<E> {
 ///   (1-8 or 17-24 output channels): there three 8-lane registers by 6 pixels (4 over
 ///   one input channel), so no FMA works on padding. 3 -> 24: 564 -> 366 us;
 ///   1 -> 24: 312 -> 176 us. (Three by 8 pixels spills.)
-/// - AVX2 (16 registers) tiles the 24 channels of a one-channel stem three 8-lane
-///   registers by 4 (1 -> 24: 295 -> 238 us; over three input channels three by 4 was
-///   slower, 638 against 568 us), and the rest two registers by 4 pixels (at most 16
-///   channels over more than one input), 6 (other 3x3 stems) or 8 (larger kernels).
-///   Measured on Zen 3 (EPYC Milan: AVX2, no AVX-512), the same way: 3 -> 16 372 -> 322 us,
-///   1 -> 16 196 -> 146-177 us, 3 -> 24 569 -> 520 us against two by 8 everywhere; two
-///   by 8 stays for 7x7 (1 -> 64: 2.37 ms, 2.78 by 6). With the block-major packing
-///   these became 258, 137 and 455 us, and re-measuring the alternatives (two by 6
-///   for 3 -> 16: 326 us; three by 4 for 3 -> 24: 465 us; two by 8: 412, 188, 570 us)
-///   kept these choices.
+/// - AVX2 (16 registers), measured on Zen 3 (EPYC Milan) the same way: the 24
+///   channels of a one-channel stem as three 8-lane registers by 3 pixels (1 -> 24:
+///   186-204 us, against 244-258 by 4, 260 by 5 and 295 for two by 8; the larger
+///   tiles spill accumulators). Otherwise two registers by 4 pixels for at most 16
+///   channels over more than one input (3 -> 16: 258 us, 326 by 6, 412 by 8), by 6
+///   for the other 3x3 stems (1 -> 16: 137-146 us, against 157 by 5, 169 by 4 and 188
+///   by 8; 3 -> 24: 455 us, 465 for three by 4, 570 for two by 8) and by 8 for larger
+///   kernels (1 -> 64 7x7: 2.37 ms,
+///   2.78 by 6; the implicit GEMM, 1.78 ms, is preferred for it on AVX2, see
+///   [`StemWeights::preferred`]).
 ///
 /// # Safety
 /// `isa` is supported by this CPU; every access `ctx` and `pixels` imply is in bounds
@@ -245,7 +245,7 @@ pub(crate) unsafe fn stem_entry<E: TileElem>(isa: Isa, ctx: &Ctx<E>, pixels: Ran
             // Two registers by 8 pixels puts all 16 ymm registers in accumulators:
             // kept only where it measured fastest (7x7), see above.
             if ctx.ic == 1 && (17..=24).contains(&ctx.oc) {
-                run::<crate::simd::V256, E, 3, 4>(ctx, pixels)
+                run::<crate::simd::V256, E, 3, 3>(ctx, pixels)
             } else if ctx.g.kw > 3 {
                 run::<crate::simd::V256, E, 2, P>(ctx, pixels)
             } else if ctx.ic > 1 && ctx.oc <= 16 {
@@ -569,9 +569,10 @@ mod tests {
     fn stem_matches_reference() {
         // Covers every register tiling `stem_entry` picks: 8-lane registers three by 6
         // or by 4 pixels (1-8 and 17-24 channels, over 1 or more input channels), with
-        // a masked tail; 16-lane registers two by 8; on AVX2, two 8-lane registers by
-        // 4 (3 -> 16, 2 -> 5), 6 (1 -> 16, 3 -> 24, 3 -> 40) or 8 pixels (the 5x5 and
-        // 7x7 shapes); rows wider and narrower than a tile.
+        // a masked tail; 16-lane registers two by 8; on AVX2, three 8-lane registers
+        // by 3 (1 -> 24, 1 -> 19), two by 4 (3 -> 16, 2 -> 5), 6 (1 -> 16, 3 -> 24,
+        // 3 -> 40) or 8 pixels (the 5x5 and 7x7 shapes); rows wider and narrower than
+        // a tile.
         let shapes: [Shape; 15] = [
             (32, 32, 3, 16, 3, 2, 1),
             (33, 31, 3, 24, 3, 2, 1),
@@ -611,5 +612,11 @@ mod tests {
         d.dh = 2;
         d.dw = 2;
         assert!(!StemWeights::applicable(&d, 3, 1));
+        // The 7x7 over one channel (K = 49) is left to the implicit GEMM on AVX2 only.
+        let g7 = ConvGeom::square(7, 2, 3);
+        assert!(StemWeights::preferred(&g, 3, 1, Isa::Avx2));
+        assert!(!StemWeights::preferred(&g7, 1, 1, Isa::Avx2));
+        assert!(StemWeights::preferred(&g7, 1, 1, Isa::Avx512));
+        assert!(!StemWeights::preferred(&g7, 3, 1, Isa::Avx512));
     }
 }
