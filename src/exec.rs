@@ -343,7 +343,7 @@ impl Executor {
             .mono
             .as_ref()
             .filter(|_| replicated(input_nchw, o.batch, o.in_channels, plane));
-        let r = mono.map_or(plan.input, |m| m.input);
+        let r = mono.map_or(plan.input, |m| m.step.inputs[0]);
         match r.elem {
             Elem::F32 if mono.is_some() => {
                 // SAFETY: the 1-channel region lies inside the input region (planned),

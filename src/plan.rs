@@ -403,20 +403,19 @@ pub struct Plan {
 /// three channels are bit for bit the same image (a BEV image replicated, as the
 /// networks are fed): the executor checks each run's input and, when every image is
 /// replicated, writes only its first channel and runs this step in place of step
-/// `index`. Its weights are summed over the input channels and it runs on the kernel a
-/// plan built with [`PlanOptions::in_channels`] = 1 picks (the direct stem kernel or
-/// the implicit GEMM), so its results are that plan's, bit for bit; a third of the
-/// first layer's work. Built only where nothing but that conv reads the input and the
-/// plan keeps no intermediate tensors readable.
+/// `index`. It is planned as in a plan built with [`PlanOptions::in_channels`] = 1
+/// (weights summed over the input channels, the kernel that plan picks), so its results
+/// are that plan's, bit for bit; a third of the first layer's work. Built only where
+/// nothing but that conv reads the input and the plan keeps no intermediate tensors
+/// readable.
 #[derive(Clone, Debug)]
 pub struct MonoStem {
     /// The step it replaces.
     pub index: usize,
-    /// The replacement: same output, 1-channel weights, reading [`MonoStem::input`].
-    pub step: Step,
-    /// Where the 1-channel input goes: dense `[n, h, w, 1]` from the start of
+    /// The replacement: same output, 1-channel weights, reading its one input (where
+    /// the 1-channel input goes): dense `[n, h, w, 1]` from the start of
     /// [`Plan::input`].
-    pub input: Region,
+    pub step: Step,
 }
 
 impl Plan {
@@ -728,6 +727,19 @@ fn build_plan_inner(
     };
     let qpath = QPath::best_for(opts.isa);
     let mut steps = Vec::new();
+    // A 3-channel f32 plan's first conv is also planned over one channel (`Plan::mono`)
+    // where nothing else reads the input and no intermediate tensor is kept readable.
+    // f32 only: on the MobileNetV3 fixture the f16 plan's error to the golden went from
+    // 6.7e-3 to 1.1e-2 over one channel (past the 1e-2 bound); the network amplifies
+    // the first layer's changed f16 roundings (BENCHMARKS.md).
+    let mono_wanted = opts.precision == Precision::F32
+        && opts.in_channels == 3
+        && !input_u8
+        && !opts.keep_all
+        && !opts.keep_taps
+        && uses[g.input] == 1
+        && !g.is_observed(g.input);
+    let mut mono: Option<(String, Kernel, u64)> = None;
     // A fused expansion's or interleaved conv's step, waiting for the node after it.
     let mut expansion: Option<Step> = None;
     for (ni, n) in g.nodes.iter().enumerate() {
@@ -817,66 +829,74 @@ fn build_plan_inner(
         }
         let (kernel, macs) = match &n.op {
             Op::Conv(c) => {
-                let mut weight = std::borrow::Cow::Borrowed(&c.weight[..]);
-                let mut ic = c.ic;
-                if n.inputs[0] == g.input && opts.in_channels == 1 && c.ic == 3 {
+                let first = n.inputs[0] == g.input && c.ic == 3;
+                let summed = || sum_over_input_channels(&c.weight, c.oc, 3, c.geom.kh * c.geom.kw);
+                // The kernel (and its MACs) for this conv over `ic` input channels.
+                let plan_conv = |weight: &[f32], ic: usize| {
+                    let macs = pixels * (c.oc * (ic / c.groups) * c.geom.kh * c.geom.kw) as u64;
+                    let bias = c.bias.clone();
+                    let (g1, act, f16) = (c.geom, c.act, opts.precision == Precision::F16);
+                    let (ih, iw) = sizes[n.inputs[0]];
+                    // Winograd streams its transformed weights once per call: small calls
+                    // run as implicit GEMMs (`winograd_pays`: under 1024 pixels a batch on
+                    // Intel, 64 an image on AMD's half-rate FMAs). f16 plans take it on
+                    // every path, AMX included: ResNet18's 64x64 and 32x32 layers run
+                    // 0.78-0.88 ms on it against 1.0-1.9 ms as AMX implicit GEMMs (1
+                    // thread, batch 1, Sapphire Rapids).
+                    let wino = opts.winograd
+                        && winograd_applicable(&g1, c.groups)
+                        && c.groups == 1
+                        && winograd_pays(opts.batch, ih, iw);
+                    // On AMX, f16 plans leave the F(2x2) layers (8x8 images) to the tile
+                    // unit: ResNet18's layer4 at batch 32, 2 threads, 12.6 ms a conv as an
+                    // AMX GEMM against 17 ms by Winograd (layer3's F(4x4): 10.8 against
+                    // 12.7 ms, so it stays).
+                    let amx_f16 = f16 && half == HalfPath::AmxBf16x3;
+                    let variant = winograd_variant_for(ic, c.oc, ih, iw)
+                        .filter(|&v| wino && !(amx_f16 && v == Variant::F2x2));
+                    let kernel = if c.groups == ic && c.groups == c.oc && ic > 1 {
+                        let w = if f16 { DwW::F16(DwWeightsF16::from_oihw(weight, ic, g1), dw_half(ic)) } else { DwW::F32(DwWeights::from_oihw(weight, ic, g1)) };
+                        Kernel::Depthwise { w, bias, act }
+                    } else if g1 == ConvGeom::square(1, 1, 0) && c.groups == 1 {
+                        let w = if f16 { GemmW::F16(PackedBF16::from_out_in(weight, c.oc, ic, gemm_half(half, ic, c.oc, image_pixels))) } else { GemmW::F32(PackedB::from_out_in(weight, c.oc, ic, opts.isa)) };
+                        Kernel::Pointwise { w, bias, act }
+                    } else if let Some(v) = variant {
+                        // f16: the same variant, transformed weights stored in half and
+                        // widened in the tile GEMMs (half the memory of f32 ones; on the
+                        // ResNet18 fixture 1.5e-3 relative to the golden vs 5.4e-4 with
+                        // f32-stored ones, and faster at 32x32).
+                        let w = if f16 {
+                            WinogradWeights::from_oihw_variant_f16(weight, c.oc, ic, v, half)
+                        } else {
+                            WinogradWeights::from_oihw_variant(weight, c.oc, ic, v, opts.isa)
+                        };
+                        Kernel::Winograd { w, bias, act }
+                    } else if StemWeights::preferred(&g1, ic, c.groups, if f16 { half.isa() } else { opts.isa }) {
+                        // f16 too: f32-packed weights (a few KB), widened input rows.
+                        Kernel::Stem { w: StemWeights::from_oihw(weight, c.oc, ic, g1), bias, act }
+                    } else {
+                        let w = if f16 {
+                            let hp = conv_half(half, ic / c.groups, g1, c.oc / c.groups, image_pixels);
+                            ConvW::F16(ConvWeightsF16::from_oihw(weight, c.oc, ic, c.groups, g1, hp))
+                        } else {
+                            ConvW::F32(ConvWeights::from_oihw(weight, c.oc, ic, c.groups, g1, opts.isa))
+                        };
+                        Kernel::Conv { w, bias, act }
+                    };
+                    (kernel, macs)
+                };
+                if first && opts.in_channels == 1 {
                     if c.groups != 1 {
                         return Err(Error::model(format!("`{}`: grouped first conv cannot take a 1-channel input", n.name)));
                     }
-                    weight = std::borrow::Cow::Owned(sum_over_input_channels(&c.weight, c.oc, 3, c.geom.kh * c.geom.kw));
-                    ic = 1;
-                }
-                let macs = pixels * (c.oc * (ic / c.groups) * c.geom.kh * c.geom.kw) as u64;
-                let bias = c.bias.clone();
-                let (g1, act, f16) = (c.geom, c.act, opts.precision == Precision::F16);
-                let (ih, iw) = sizes[n.inputs[0]];
-                // Winograd streams its transformed weights once per call: small calls
-                // run as implicit GEMMs (`winograd_pays`: under 1024 pixels a batch on
-                // Intel, 64 an image on AMD's half-rate FMAs). f16 plans take it on
-                // every path, AMX included: ResNet18's 64x64 and 32x32 layers run
-                // 0.78-0.88 ms on it against 1.0-1.9 ms as AMX implicit GEMMs (1
-                // thread, batch 1, Sapphire Rapids).
-                let wino = opts.winograd
-                    && winograd_applicable(&g1, c.groups)
-                    && c.groups == 1
-                    && winograd_pays(opts.batch, ih, iw);
-                // On AMX, f16 plans leave the F(2x2) layers (8x8 images) to the tile
-                // unit: ResNet18's layer4 at batch 32, 2 threads, 12.6 ms a conv as an
-                // AMX GEMM against 17 ms by Winograd (layer3's F(4x4): 10.8 against
-                // 12.7 ms, so it stays).
-                let amx_f16 = f16 && half == HalfPath::AmxBf16x3;
-                let variant = winograd_variant_for(ic, c.oc, ih, iw)
-                    .filter(|&v| wino && !(amx_f16 && v == Variant::F2x2));
-                let kernel = if c.groups == ic && c.groups == c.oc && ic > 1 {
-                    let w = if f16 { DwW::F16(DwWeightsF16::from_oihw(&weight, ic, g1), dw_half(ic)) } else { DwW::F32(DwWeights::from_oihw(&weight, ic, g1)) };
-                    Kernel::Depthwise { w, bias, act }
-                } else if g1 == ConvGeom::square(1, 1, 0) && c.groups == 1 {
-                    let w = if f16 { GemmW::F16(PackedBF16::from_out_in(&weight, c.oc, ic, gemm_half(half, ic, c.oc, image_pixels))) } else { GemmW::F32(PackedB::from_out_in(&weight, c.oc, ic, opts.isa)) };
-                    Kernel::Pointwise { w, bias, act }
-                } else if let Some(v) = variant {
-                    // f16: the same variant, transformed weights stored in half and
-                    // widened in the tile GEMMs (half the memory of f32 ones; on the
-                    // ResNet18 fixture 1.5e-3 relative to the golden vs 5.4e-4 with
-                    // f32-stored ones, and faster at 32x32).
-                    let w = if f16 {
-                        WinogradWeights::from_oihw_variant_f16(&weight, c.oc, ic, v, half)
-                    } else {
-                        WinogradWeights::from_oihw_variant(&weight, c.oc, ic, v, opts.isa)
-                    };
-                    Kernel::Winograd { w, bias, act }
-                } else if StemWeights::preferred(&g1, ic, c.groups, if f16 { half.isa() } else { opts.isa }) {
-                    // f16 too: f32-packed weights (a few KB), widened input rows.
-                    Kernel::Stem { w: StemWeights::from_oihw(&weight, c.oc, ic, g1), bias, act }
+                    plan_conv(&summed(), 1)
                 } else {
-                    let w = if f16 {
-                        let hp = conv_half(half, ic / c.groups, g1, c.oc / c.groups, image_pixels);
-                        ConvW::F16(ConvWeightsF16::from_oihw(&weight, c.oc, ic, c.groups, g1, hp))
-                    } else {
-                        ConvW::F32(ConvWeights::from_oihw(&weight, c.oc, ic, c.groups, g1, opts.isa))
-                    };
-                    Kernel::Conv { w, bias, act }
-                };
-                (kernel, macs)
+                    if first && c.groups == 1 && mono_wanted {
+                        let (kernel, macs) = plan_conv(&summed(), 1);
+                        mono = Some((n.name.clone(), kernel, macs));
+                    }
+                    plan_conv(&c.weight, c.ic)
+                }
             }
             Op::Linear { weight, bias } => {
                 let k = g.channels(n.inputs[0]);
@@ -963,19 +983,8 @@ fn build_plan_inner(
         }
     }
 
-    // f32 only: on the MobileNetV3 fixture the f16 plan's error to the golden went from
-    // 6.7e-3 to 1.1e-2 over one channel (past the 1e-2 bound); the network amplifies
-    // the first layer's changed f16 roundings (BENCHMARKS.md).
-    let mono = if opts.precision == Precision::F32
-        && opts.in_channels == 3
-        && !input_u8
-        && !opts.keep_all
-        && !opts.keep_taps
-    {
-        mono_stem(g, &steps, region(g.input), &uses, &sizes, opts.isa)
-    } else {
-        None
-    };
+    let mono = mono
+        .and_then(|(name, kernel, macs)| mono_stem(&steps, region(g.input), &name, kernel, macs));
     let named =
         |list: &[(String, TensorId)]| list.iter().map(|(k, t)| (k.clone(), region(*t))).collect();
     Ok(Plan {
@@ -1177,73 +1186,33 @@ fn fuse_interleave(e: Step, d: Step) -> Result<Step> {
     })
 }
 
-/// The 1-channel variant of the step that runs the graph's first convolution (see
-/// [`MonoStem`]), where there is one: the input's only reader is a dense 3-channel
-/// conv whose 1-channel form the direct stem kernel takes, planned as a step of its
-/// own reading the whole input region.
+/// The 1-channel variant (see [`MonoStem`]) of the step named `name`, the graph's first
+/// convolution, planned over one channel as `kernel` doing `macs`: where that step is
+/// a step of its own reading the whole input region.
 fn mono_stem(
-    g: &Graph,
     steps: &[Step],
     input: Region,
-    uses: &[usize],
-    sizes: &[(usize, usize)],
-    isa: Isa,
+    name: &str,
+    kernel: Kernel,
+    macs: u64,
 ) -> Option<MonoStem> {
-    if uses[g.input] != 1 || g.is_observed(g.input) {
-        return None;
-    }
-    let n = g.nodes.iter().find(|n| n.inputs.contains(&g.input))?;
-    let Op::Conv(c) = &n.op else { return None };
-    // The kernel a 1-channel plan would run it on: the direct stem kernel or the
-    // implicit GEMM (not the pointwise GEMM or Winograd, which it could also pick).
-    let g1 = c.geom;
-    if c.ic != 3
-        || c.groups != 1
-        || n.inputs.len() != 1
-        || g1 == ConvGeom::square(1, 1, 0)
-        || winograd_applicable(&g1, 1)
-    {
-        return None;
-    }
-    let index = steps.iter().position(|s| s.name == n.name)?;
+    let index = steps.iter().position(|s| s.name == name)?;
     let old = &steps[index];
     if old.inputs.len() != 1 || old.inputs[0] != input {
         return None;
     }
-    let taps = g1.kh * g1.kw;
-    let weight = sum_over_input_channels(&c.weight, c.oc, 3, taps);
-    let (bias, act) = (c.bias.clone(), c.act);
-    let kernel = if StemWeights::preferred(&g1, 1, 1, isa) {
-        Kernel::Stem {
-            w: StemWeights::from_oihw(&weight, c.oc, 1, g1),
-            bias,
-            act,
-        }
-    } else {
-        Kernel::Conv {
-            w: ConvW::F32(ConvWeights::from_oihw(&weight, c.oc, 1, 1, g1, isa)),
-            bias,
-            act,
-        }
-    };
     let v = input.view;
-    let mono_in = Region {
-        view: Nhwc::dense(v.n, v.h, v.w, 1),
-        ..input
-    };
-    let (oh, ow) = sizes[n.output];
     let step = Step {
         name: old.name.clone(),
         kernel,
-        inputs: vec![mono_in],
+        inputs: vec![Region {
+            view: Nhwc::dense(v.n, v.h, v.w, 1),
+            ..input
+        }],
         output: old.output,
-        macs: (v.n * oh * ow * c.oc * taps) as u64,
+        macs,
     };
-    Some(MonoStem {
-        index,
-        step,
-        input: mono_in,
-    })
+    Some(MonoStem { index, step })
 }
 
 /// Sums OIHW weights over the input channels: the exact 1-channel equivalent of a conv

@@ -15,8 +15,9 @@
 //!   columns;
 //! - the interior: for 3x3 and 5x5, stride 1 and 2, no dilation, a register tile of
 //!   `P` consecutive output pixels (4; 6 for stride 1 on AVX2 on maps at least 32
-//!   wide; see `dw_entry`) with no bounds checks at all. Each weight vector is loaded once per tile and reused by its `P`
-//!   accumulators, and with stride 1 each input vector feeds up to `k` of them.
+//!   wide; see `dw_entry`) with no bounds checks at all. Each weight vector is loaded
+//!   once per tile and reused by its `P` accumulators, and with stride 1 each input
+//!   vector feeds up to `k` of them.
 //!   Rows cut by the vertical padding simply run fewer kernel rows.
 //!
 //! At each border pixel and tile position every channel block of one register width

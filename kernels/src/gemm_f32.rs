@@ -240,6 +240,8 @@ pub(crate) unsafe fn run_tiles<E: TileElem, B: TileElem>(
         && has_tall_half_tile(family, b.n - last * nr))
     .then_some(last);
     debug_assert!(tall.is_none() || (AVX2_TALL_MR == 2 * mr && ptrs.len() >= AVX2_TALL_MR));
+    // Columns of panel `p`.
+    let cols = |p: usize| (b.n - p * nr).min(nr);
     // Tile `(panel p, rows from i0)`, its A row pointers at `a`.
     let args = |p: usize, i0: usize, a: *const *const f32| {
         let ch0 = p * nr;
@@ -265,7 +267,7 @@ pub(crate) unsafe fn run_tiles<E: TileElem, B: TileElem>(
             act: out.act,
             c: o.c.wrapping_add(i0 * out.ldc),
             ldc: out.ldc,
-            cols: (b.n - ch0).min(nr),
+            cols: cols(p),
             ilv,
             ilv_stride: out.ilv_stride,
         }
@@ -278,8 +280,7 @@ pub(crate) unsafe fn run_tiles<E: TileElem, B: TileElem>(
         let mut p = panel_range.start;
         while p < panels {
             let mut g = 0;
-            while g < ROW_PANELS && p + g < panels && has_row_tiles(family, args(p + g, 0, a).cols)
-            {
+            while g < ROW_PANELS && p + g < panels && has_row_tiles(family, cols(p + g)) {
                 g += 1;
             }
             if g == 0 {
