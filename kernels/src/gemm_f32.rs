@@ -13,8 +13,8 @@
 //! [`gemm_f32_interleave_panels`] stores each C row interleaved with a row of a second
 //! tensor (ShuffleNetV2's concat + 2-group channel shuffle) from the same epilogue.
 //!
-//! Cache blocking: panels are taken in blocks whose packed B fits a share of L2
-//! ([`L2_B_BYTES`]); within a block each MR-row tile of A (which stays in L1) is
+//! Cache blocking: panels are taken in blocks whose packed B fits half of this core's
+//! L2 ([`b_block_bytes`]); within a block each MR-row tile of A (which stays in L1) is
 //! multiplied by every panel of the block. K is not blocked: for the layer shapes of
 //! the target networks a whole-K row tile fits L1 or streams well from L2 (measured in
 //! `benches/gemm.rs`), and an unblocked K keeps the epilogue a single pass.
@@ -26,8 +26,13 @@ use crate::ukernel_f32::{
 use crate::{Activation, Epilogue, Isa};
 use std::ops::Range;
 
-/// Bytes of packed B a panel block may take (about half of a 2 MiB L2).
-pub const L2_B_BYTES: usize = 1 << 20;
+/// Bytes of packed B a panel block may take: half of one core's L2
+/// ([`crate::isa::l2_bytes_per_core`]), so a block read from L3 once serves every row
+/// tile from L2. 1 MiB on a 2 MiB-L2 core; on a 512 KiB-L2 Zen 3, 256 KiB instead of
+/// 1 MiB made MobileNetV3's 8 x 8 layers (B 614 KB, 64 rows) 6-8% faster.
+pub fn b_block_bytes() -> usize {
+    crate::isa::l2_bytes_per_core() / 2
+}
 
 /// B (`k x n`) packed into `ceil(n / nr)` panels, each `k x nr`, row-major, zero-padded.
 ///
@@ -228,7 +233,7 @@ pub(crate) unsafe fn run_tiles<E: TileElem, B: TileElem>(
     let panels = panel_range.end.min(b.count());
     debug_assert!(b.data.len() >= b.count() * b.k * nr);
     let panel_bytes = (b.k * nr * std::mem::size_of::<B>()).max(1);
-    let block = (L2_B_BYTES / panel_bytes).clamp(1, b.count().max(1));
+    let block = (b_block_bytes() / panel_bytes).clamp(1, b.count().max(1));
     // A half-width last panel runs as tall tiles (AVX2: 12 x 8, twice the rows) on
     // every other row tile, when there are rows enough and one row pointer per row.
     let last = b.count().saturating_sub(1);

@@ -123,9 +123,47 @@ pub fn cpu_is_amd() -> bool {
     }
 }
 
+/// L2 cache bytes of one core, as CPUID leaf `0x8000_0006` reports it (Intel and AMD
+/// both fill ECX bits 31..16 with the size in KiB); 1 MiB when the leaf is missing,
+/// reports 0, or off x86-64. Read once per process.
+///
+/// A tuning input only: GEMM panel blocking ([`crate::gemm_f32`]) sizes its blocks from
+/// it, which changes the order tiles run in but never a result.
+pub fn l2_bytes_per_core() -> usize {
+    static L2: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *L2.get_or_init(|| {
+        const FALLBACK: usize = 1 << 20;
+        #[cfg(target_arch = "x86_64")]
+        {
+            // CPUID leaf 0x8000_0000 exists on every x86-64 CPU and gives the highest
+            // extended leaf.
+            let max = std::arch::x86_64::__cpuid(0x8000_0000).eax;
+            if max >= 0x8000_0006 {
+                let kib = (std::arch::x86_64::__cpuid(0x8000_0006).ecx >> 16) as usize;
+                if kib > 0 {
+                    return kib << 10;
+                }
+            }
+            FALLBACK
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            FALLBACK
+        }
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn l2_size_is_plausible_and_stable() {
+        let l2 = l2_bytes_per_core();
+        assert!((64 << 10..=64 << 20).contains(&l2), "L2 of {l2} bytes");
+        assert_eq!(l2 % 1024, 0);
+        assert_eq!(l2_bytes_per_core(), l2);
+    }
 
     #[test]
     fn parse_and_order() {
