@@ -269,7 +269,7 @@ impl Vf for Portable {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use x86::{transpose8x8, V256, V512};
+pub(crate) use x86::{store_prefix_ps, transpose8x8, V256, V512};
 
 // The AVX-512 intrinsics (and `target_feature(enable = "avx512f")`) are stable since
 // Rust 1.89: this module needs 1.89 even though the workspace still declares 1.80.
@@ -327,6 +327,41 @@ mod x86 {
     }
 
     /// AVX2 + FMA, 8 lanes.
+    /// Stores the first `n` (0..=8) lanes of `v` at `p` with plain stores: all 8, or
+    /// 4, 2 and 1 lanes as `n` needs. AVX2's masked store (`vmaskmovps`) is microcoded
+    /// on AMD Zen: about 12 cycles a store against 2-4 for a plain one, measured on
+    /// Zen 3, and channel tails (ShuffleNetV2's 58 and 116 channels) store one
+    /// vector in 8 or 15 that way.
+    ///
+    /// # Safety
+    /// `p` is valid for `n` writes.
+    #[inline(always)]
+    pub(crate) unsafe fn store_prefix_ps(p: *mut f32, v: __m256, n: usize) {
+        // SAFETY: every store below writes lanes `..n` of `p` only.
+        unsafe {
+            if n >= 8 {
+                _mm256_storeu_ps(p, v);
+                return;
+            }
+            let (mut x, mut q, mut r) = (_mm256_castps256_ps128(v), p, n);
+            if r >= 4 {
+                _mm_storeu_ps(q, x);
+                x = _mm256_extractf128_ps::<1>(v);
+                q = q.add(4);
+                r -= 4;
+            }
+            if r >= 2 {
+                _mm_storel_epi64(q.cast(), _mm_castps_si128(x));
+                x = _mm_movehl_ps(x, x);
+                q = q.add(2);
+                r -= 2;
+            }
+            if r == 1 {
+                _mm_store_ss(q, x);
+            }
+        }
+    }
+
     #[derive(Clone, Copy)]
     pub(crate) struct V256(pub(crate) __m256);
 
@@ -362,7 +397,9 @@ mod x86 {
         }
         #[inline(always)]
         unsafe fn store_m(self, p: *mut f32, m: __m256i) {
-            _mm256_maskstore_ps(p, m, self.0)
+            // The mask is a prefix of lanes (`mask`): its length is the highest set bit.
+            let bits = _mm256_movemask_ps(_mm256_castsi256_ps(m)) as u32;
+            store_prefix_ps(p, self.0, (32 - bits.leading_zeros()) as usize)
         }
         #[inline(always)]
         unsafe fn load_h(p: *const f16) -> Self {
@@ -762,7 +799,8 @@ pub(crate) use simd_entry;
 mod tests {
     use super::*;
 
-    /// Masked half loads and stores touch exactly the mask's lanes, on every path.
+    /// Masked half loads and stores, and masked f32 stores, touch exactly the mask's
+    /// lanes, on every path.
     #[test]
     fn masked_half_loads_and_stores_keep_to_their_lanes() {
         #[inline(always)]
@@ -777,6 +815,16 @@ mod tests {
                     for (i, &g) in got[..V::W].iter().enumerate() {
                         let want = if i < n { i as f32 + 0.5 } else { 0.0 };
                         assert_eq!(g, want, "load, {n} lanes of {}", V::W);
+                    }
+                    let mut dst32 = vec![-1.0f32; V::W + 2];
+                    V::load(got.as_ptr()).store_m(dst32[1..].as_mut_ptr(), m);
+                    for (i, &d) in dst32.iter().enumerate() {
+                        let want = if (1..=n).contains(&i) {
+                            got[i - 1]
+                        } else {
+                            -1.0
+                        };
+                        assert_eq!(d, want, "f32 store, {n} lanes of {}", V::W);
                     }
                     let mut dst = vec![f16::from_f32(-1.0); V::W + 2];
                     V::load_h(src.as_ptr()).store_hm(dst[1..].as_mut_ptr(), m);

@@ -497,6 +497,7 @@ mod x86 {
 
     use super::{Family, TileArgs, TileElem};
     use crate::convert_f16::x86::{ld_h8i, st_h8i, ROUND, ROUND_F16C};
+    use crate::simd::store_prefix_ps;
     use crate::Activation;
     use std::arch::x86_64::*;
 
@@ -1023,7 +1024,7 @@ mod x86 {
                     } else if full {
                         _mm256_storeu_ps(p as *mut f32, y)
                     } else {
-                        _mm256_maskstore_ps(p as *mut f32, mask[v], y)
+                        store_prefix_ps(p as *mut f32, y, lanes[v])
                     }
                 }
             }
@@ -1058,8 +1059,9 @@ mod x86 {
                                 _mm256_storeu_ps(p, lo);
                                 _mm256_storeu_ps(p.add(8), hi);
                             } else {
-                                _mm256_maskstore_ps(p, ilo[v], lo);
-                                _mm256_maskstore_ps(p.add(8), ihi[v], hi);
+                                let pairs = 2 * lanes[v];
+                                store_prefix_ps(p, lo, pairs.min(8));
+                                store_prefix_ps(p.add(8), hi, pairs.saturating_sub(8));
                             }
                         }
                     }
