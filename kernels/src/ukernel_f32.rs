@@ -27,7 +27,8 @@
 //! Rows are a const generic, so an edge tile with fewer rows runs a kernel compiled for
 //! exactly that many rows (no wasted FMAs, no branch in the K loop). A right-edge tile
 //! with at most half a panel of columns uses the one-vector variant (`V = 1`), the rest
-//! use masked loads and stores in the epilogue only. On AVX2 a plain GEMM (one tap)
+//! use masked loads and stores in the epilogue only (AVX2 stores a partial vector as
+//! plain 4-, 2- and 1-lane stores: its masked store is microcoded on AMD). On AVX2 a plain GEMM (one tap)
 //! runs that half panel with twice the rows, `12 x 8` ([`run_tall_half_tile`]), so it
 //! keeps 12 accumulators in flight instead of 6. A one-row product (a GEMV: the SE
 //! block's linears, the head at batch 1) runs four panels side by side
@@ -962,15 +963,9 @@ mod x86 {
         let mut mask = [_mm256_setzero_si256(); V];
         let mut lanes = [0usize; V];
         let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-        // Interleaved stores: vector `v`'s `n` columns become `2n` values, the low 8
-        // (pairs 0..4) and the high 8 (pairs 4..8) stored under these masks.
-        let (mut ilo, mut ihi) = ([_mm256_setzero_si256(); V], [_mm256_setzero_si256(); V]);
         for v in 0..V {
             lanes[v] = t.cols.saturating_sub(8 * v).min(8);
             mask[v] = _mm256_cmpgt_epi32(_mm256_set1_epi32(lanes[v] as i32), lane);
-            let pairs = 2 * lanes[v];
-            ilo[v] = _mm256_cmpgt_epi32(_mm256_set1_epi32(pairs.min(8) as i32), lane);
-            ihi[v] = _mm256_cmpgt_epi32(_mm256_set1_epi32(pairs.saturating_sub(8) as i32), lane);
         }
         if !t.bias.is_null() {
             for v in 0..V {
@@ -1059,6 +1054,8 @@ mod x86 {
                                 _mm256_storeu_ps(p, lo);
                                 _mm256_storeu_ps(p.add(8), hi);
                             } else {
+                                // Vector `v`'s `n` columns became `2n` values: the
+                                // low 8 (pairs 0..4), then the high 8 (pairs 4..8).
                                 let pairs = 2 * lanes[v];
                                 store_prefix_ps(p, lo, pairs.min(8));
                                 store_prefix_ps(p.add(8), hi, pairs.saturating_sub(8));
