@@ -619,8 +619,13 @@ fn step_tasks(s: &Step, isa: Isa, threads: usize) -> Vec<Task> {
         | Kernel::Conv { .. }
         | Kernel::Pointwise { .. }
         | Kernel::PointwiseInterleave { .. }
-        | Kernel::Depthwise { .. }
         | Kernel::Stem { .. } => pixels(chunks(ov.pixels(), threads, 8)),
+        // One contiguous range a thread: a depthwise step is short (4-150 us at 2
+        // threads) and bound by its loads, and a thread's consecutive rows share the
+        // input rows of their windows; per-step profile at 2 threads, the steps' sum:
+        // ShuffleNetV2 228-238 -> 190 us, MobileNetV3 1212-1242 -> 1010-1048 us
+        // against 4 chunks a thread.
+        Kernel::Depthwise { .. } => pixels(chunks_per_thread(ov.pixels(), threads, 1, 8)),
         Kernel::Winograd { .. } => pixels(winograd_parts(ov.n * ov.h, threads)),
         Kernel::ExpandDw { .. } => pixels(row_parts(ov.n * ov.h, threads)),
         _ => Vec::new(),
@@ -689,6 +694,16 @@ fn scratch_len(s: &Step, tasks: &[Task], plan: &Plan) -> (usize, usize) {
 /// [`MIN_PIXELS_PER_TASK`] units, each a multiple of `grain` (a Winograd tile's rows,
 /// a microkernel's rows).
 fn chunks(total: usize, threads: usize, grain: usize) -> Vec<Range<usize>> {
+    chunks_per_thread(total, threads, 4, grain)
+}
+
+/// [`chunks`] with at most `per_thread` chunks a thread.
+fn chunks_per_thread(
+    total: usize,
+    threads: usize,
+    per_thread: usize,
+    grain: usize,
+) -> Vec<Range<usize>> {
     if threads <= 1 || total < 2 * MIN_PIXELS_PER_TASK.min(2 * grain) {
         return std::iter::once(0..total).collect();
     }
@@ -697,7 +712,7 @@ fn chunks(total: usize, threads: usize, grain: usize) -> Vec<Range<usize>> {
     } else {
         MIN_PIXELS_PER_TASK
     };
-    let n = (threads * 4).min(total / min).max(1);
+    let n = (threads * per_thread).min(total / min).max(1);
     let per = total.div_ceil(n).div_ceil(grain) * grain;
     (0..total)
         .step_by(per)
@@ -1495,6 +1510,38 @@ mod tests {
     use super::*;
 
     /// Every (pixel, panel) pair is in exactly one task; pixel cuts fall on tile rows.
+    #[test]
+    fn chunks_cover_the_range_once_in_grain_multiples() {
+        for &(total, threads, per, grain) in &[
+            (4096, 2, 1, 8),
+            (4096, 2, 4, 8),
+            (256, 2, 1, 8),
+            (64, 2, 1, 8),
+            (63, 2, 1, 8),
+            (1000, 3, 1, 8),
+            (1000, 3, 4, 6),
+            (17, 4, 4, 1),
+            (5, 1, 1, 8),
+        ] {
+            let cs = chunks_per_thread(total, threads, per, grain);
+            assert!(
+                cs.len() <= (threads * per).max(1),
+                "{total} {threads}x{per}: {cs:?}"
+            );
+            let mut next = 0;
+            for c in &cs {
+                assert!(
+                    !c.is_empty() && c.start == next && c.start % grain == 0,
+                    "{cs:?}"
+                );
+                next = c.end;
+            }
+            assert_eq!(next, total, "{total} {threads}x{per}: {cs:?}");
+        }
+        // One chunk a thread where there is work for each.
+        assert_eq!(chunks_per_thread(4096, 2, 1, 8), vec![0..2048, 2048..4096]);
+    }
+
     #[test]
     fn gemm_tasks_cover_each_block_once() {
         for &(pixels, panels, nr, mr, threads) in &[
