@@ -741,8 +741,8 @@ fn row_parts(rows: usize, threads: usize) -> Vec<Range<usize>> {
 }
 
 /// Tasks of a GEMM-like step (`pixels` output rows times `panels` column panels of
-/// `nr` channels): pixel ranges (multiples of the tile height `mr`) crossed with panel
-/// ranges. Every task re-reads the weights of its panels and the inputs of its pixels,
+/// `nr` channels): pixel ranges (multiples of 8, or of the tile height `mr` when
+/// crossed with panel ranges) crossed with panel ranges. Every task re-reads the weights of its panels and the inputs of its pixels,
 /// so the cheaper one is split: by pixels while there are at least as many pixels as
 /// output channels (each extra pixel chunk re-reads B, `k x n`), by panels below that
 /// (each extra panel chunk re-reads A, `m x k`): the late, small layers and the head.
@@ -759,7 +759,11 @@ fn gemm_tasks(
         return vec![(0..pixels, whole)];
     }
     if threads <= 1 || pixels >= panels * nr || panels < 2 {
-        return chunks(pixels, threads, 8)
+        // One pixel range a thread, as for depthwise steps: alternated 4 rounds at 2
+        // threads, batch 1, against four a thread, ShuffleNetV2 2.636-2.648 ->
+        // 2.557-2.562 ms, MobileNetV3 and ResNet18 within the noise (4.096-4.110 ->
+        // 4.080-4.129, 17.03 -> 16.56 ms).
+        return chunks_per_thread(pixels, threads, 1, 8)
             .into_iter()
             .map(|p| (p, whole.clone()))
             .collect();
