@@ -741,11 +741,14 @@ fn row_parts(rows: usize, threads: usize) -> Vec<Range<usize>> {
 }
 
 /// Tasks of a GEMM-like step (`pixels` output rows times `panels` column panels of
-/// `nr` channels): pixel ranges (multiples of 8, or of the tile height `mr` when
-/// crossed with panel ranges) crossed with panel ranges. Every task re-reads the weights of its panels and the inputs of its pixels,
-/// so the cheaper one is split: by pixels while there are at least as many pixels as
-/// output channels (each extra pixel chunk re-reads B, `k x n`), by panels below that
-/// (each extra panel chunk re-reads A, `m x k`): the late, small layers and the head.
+/// `nr` channels): pixel ranges, one a thread, or, on layers with few pixels, pixel
+/// ranges (multiples of the tile height `mr`) crossed with panel ranges. Every task
+/// re-reads the weights of its panels and the inputs of its pixels: each extra pixel
+/// range re-reads B (`k x n`), each extra panel range A (`m x k`). Pixel ranges also
+/// keep a thread on the pixels its neighbouring steps (depthwise, elementwise) give
+/// it, which stay in its core's L2; so the split is by pixels while `pixels *`
+/// [`PIXEL_SPLIT_RATIO`] is at least the output channels, by panels below that (the
+/// late, small layers and the head).
 fn gemm_tasks(
     pixels: usize,
     k: usize,
@@ -758,7 +761,7 @@ fn gemm_tasks(
     if pixels * k * panels * nr < MIN_PARALLEL_MACS {
         return vec![(0..pixels, whole)];
     }
-    if threads <= 1 || pixels >= panels * nr || panels < 2 {
+    if threads <= 1 || pixels * PIXEL_SPLIT_RATIO >= panels * nr || panels < 2 {
         // One pixel range a thread, as for depthwise steps: alternated 4 rounds at 2
         // threads, batch 1, against four a thread, ShuffleNetV2 2.636-2.648 ->
         // 2.557-2.562 ms, MobileNetV3 and ResNet18 within the noise (4.096-4.110 ->
@@ -782,6 +785,13 @@ fn gemm_tasks(
     }
     tasks
 }
+
+/// How many times fewer pixels than output channels a GEMM step may have and still be
+/// split by pixels (see [`gemm_tasks`]). Alternated at 2 threads, batch 1, against 1
+/// (split by pixels only while pixels >= channels): MobileNetV3 4.24-4.35 -> 4.05-4.25
+/// ms (its 16 x 16 layers, 256 pixels to 480-672 channels), ResNet18 17.30 -> 16.84
+/// ms, ShuffleNetV2 even; 16 was 2.4% slower on ShuffleNetV2.
+const PIXEL_SPLIT_RATIO: usize = 4;
 
 /// Multiply-accumulates below which a GEMM-like step runs as one task: the small 1-pixel
 /// convolutions of MobileNetV3's SE blocks (the smallest, 72 -> 24 channels, is 1728
@@ -1571,7 +1581,7 @@ mod tests {
                 seen.iter().all(|&c| c == 1),
                 "{pixels} px, {panels} panels, {threads} threads: {tasks:?}"
             );
-            if threads > 1 && pixels < panels * nr && panels >= 2 {
+            if threads > 1 && pixels * PIXEL_SPLIT_RATIO < panels * nr && panels >= 2 {
                 assert!(tasks.len() >= threads, "{tasks:?}");
             }
         }
