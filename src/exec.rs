@@ -1523,7 +1523,8 @@ unsafe fn run_step(
 mod tests {
     use super::*;
 
-    /// Every (pixel, panel) pair is in exactly one task; pixel cuts fall on tile rows.
+    /// Chunks tile the range in order, each starting on a grain multiple, at most
+    /// `per_thread` a thread.
     #[test]
     fn chunks_cover_the_range_once_in_grain_multiples() {
         for &(total, threads, per, grain) in &[
@@ -1556,6 +1557,7 @@ mod tests {
         assert_eq!(chunks_per_thread(4096, 2, 1, 8), vec![0..2048, 2048..4096]);
     }
 
+    /// Every (pixel, panel) pair is in exactly one task; pixel cuts fall on tile rows.
     #[test]
     fn gemm_tasks_cover_each_block_once() {
         for &(pixels, panels, nr, mr, threads) in &[
