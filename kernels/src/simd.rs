@@ -326,7 +326,6 @@ mod x86 {
         }
     }
 
-    /// AVX2 + FMA, 8 lanes.
     /// Stores the first `n` (0..=8) lanes of `v` at `p` with plain stores: all 8, or
     /// 4, 2 and 1 lanes as `n` needs. AVX2's masked store (`vmaskmovps`) is microcoded
     /// on AMD Zen: about 12 cycles a store against 2-4 for a plain one, measured on
@@ -362,6 +361,7 @@ mod x86 {
         }
     }
 
+    /// AVX2 + FMA, 8 lanes.
     #[derive(Clone, Copy)]
     pub(crate) struct V256(pub(crate) __m256);
 

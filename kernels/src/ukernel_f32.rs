@@ -28,9 +28,9 @@
 //! exactly that many rows (no wasted FMAs, no branch in the K loop). A right-edge tile
 //! with at most half a panel of columns uses the one-vector variant (`V = 1`), the rest
 //! use masked loads and stores in the epilogue only (AVX2 stores a partial vector as
-//! plain 4-, 2- and 1-lane stores: its masked store is microcoded on AMD). On AVX2 a plain GEMM (one tap)
-//! runs that half panel with twice the rows, `12 x 8` ([`run_tall_half_tile`]), so it
-//! keeps 12 accumulators in flight instead of 6. A one-row product (a GEMV: the SE
+//! plain 4-, 2- and 1-lane stores: its masked store is microcoded on AMD). On AVX2 a
+//! plain GEMM (one tap) runs that half panel with twice the rows, `12 x 8`
+//! ([`run_tall_half_tile`]), so it keeps 12 accumulators in flight instead of 6. A one-row product (a GEMV: the SE
 //! block's linears, the head at batch 1) runs four panels side by side
 //! ([`run_row_tiles`]): 8 accumulators and four B streams instead of two and one.
 //!
