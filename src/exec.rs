@@ -552,13 +552,14 @@ fn zeroed_arena(lines: usize) -> Result<Vec<Line>> {
     Ok(unsafe { Vec::from_raw_parts(p, lines, lines) })
 }
 
-/// Whether every image of an NCHW batch (`n` images of `c` planes of `plane` values)
-/// holds the same plane in each channel, bit for bit. Planes are compared in blocks so
-/// a non-replicated input is told apart within its first differing block.
+/// Whether every image of an NCHW batch (`n` images of `c` planes of `plane` values,
+/// a length the caller has checked) holds the same plane in each channel, bit for
+/// bit. Planes are compared in blocks so a non-replicated input is told apart within
+/// its first differing block.
 fn replicated(x: &[f32], n: usize, c: usize, plane: usize) -> bool {
     const BLOCK: usize = 1024;
+    debug_assert_eq!(x.len(), n * c * plane);
     c > 1
-        && x.len() == n * c * plane
         && x.chunks_exact(c * plane).all(|img| {
             let first: &[u32] = bytemuck::cast_slice(&img[..plane]);
             (1..c).all(|ch| {
@@ -621,8 +622,8 @@ fn step_tasks(s: &Step, isa: Isa, threads: usize) -> Vec<Task> {
         | Kernel::PointwiseInterleave { .. }
         | Kernel::Stem { .. } => pixels(chunks(ov.pixels(), threads, 8)),
         // One contiguous range a thread: a depthwise step is short (4-150 us at 2
-        // threads) and bound by its loads, and a thread's consecutive rows share the
-        // input rows of their windows; per-step profile at 2 threads, the steps' sum:
+        // threads), and a thread's consecutive rows share the input rows of their
+        // windows; per-step profile at 2 threads, the steps' sum:
         // ShuffleNetV2 228-238 -> 190 us, MobileNetV3 1212-1242 -> 1010-1048 us
         // against 4 chunks a thread.
         Kernel::Depthwise { .. } => pixels(chunks_per_thread(ov.pixels(), threads, 1, 8)),
@@ -690,14 +691,14 @@ fn scratch_len(s: &Step, tasks: &[Task], plan: &Plan) -> (usize, usize) {
     }
 }
 
-/// Splits `0..total` into at most `threads * 4` chunks of at least
-/// [`MIN_PIXELS_PER_TASK`] units, each a multiple of `grain` (a Winograd tile's rows,
-/// a microkernel's rows).
+/// [`chunks_per_thread`] with four chunks a thread.
 fn chunks(total: usize, threads: usize, grain: usize) -> Vec<Range<usize>> {
     chunks_per_thread(total, threads, 4, grain)
 }
 
-/// [`chunks`] with at most `per_thread` chunks a thread.
+/// Splits `0..total` into at most `threads * per_thread` chunks of at least
+/// [`MIN_PIXELS_PER_TASK`] units, each a multiple of `grain` (a Winograd tile's rows,
+/// a microkernel's rows).
 fn chunks_per_thread(
     total: usize,
     threads: usize,
