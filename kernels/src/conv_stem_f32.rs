@@ -26,7 +26,7 @@
 use crate::layout::{pack_block_major, wblock};
 use crate::simd::{act, lde, ste, Vf};
 use crate::ukernel_f32::TileElem;
-use crate::{ConvGeom, Epilogue, Isa, Nhwc};
+use crate::{Activation, ConvGeom, Epilogue, Isa, Nhwc};
 use std::ops::Range;
 
 /// Packed output channel counts are rounded up to a multiple of this (the widest
@@ -207,8 +207,9 @@ pub(crate) struct Ctx<E> {
 ///   1 -> 24: 312 -> 176 us. (Three by 8 pixels spills.)
 /// - AVX2 (16 registers), measured on Zen 3 (EPYC Milan) the same way: the 24
 ///   channels of a one-channel stem as three 8-lane registers by 3 pixels (1 -> 24:
-///   186-204 us, against 244-258 by 4, 260 by 5 and 295 for two by 8; why was not
-///   traced). Otherwise two registers by 4 pixels for at most 16 channels over more
+///   186-204 us, against 244-258 by 4, 260 by 5 and 295 for two by 8, with an
+///   epilogue that chose the activation per register and pixel; with [`finish`]
+///   choosing it once a tile, 155-165 us by 3 and still about 200 by 4). Otherwise two registers by 4 pixels for at most 16 channels over more
 ///   than one input (3 -> 16: 258 us, 326 by 6, 412 by 8), by 6 for the other 3x3
 ///   stems (1 -> 16: 137-146 us, against 157 by 5, 169 by 4 and 188 by 8; 3 -> 24:
 ///   455 us, 465 for three by 4, 570 for two by 8) and by 8 for larger kernels
@@ -424,69 +425,97 @@ unsafe fn block<
             }
         }
     }
-    for (r, acc_r) in acc.iter().enumerate() {
-        let c = c0 + r * V::W;
-        let n = ctx.oc.saturating_sub(c).min(V::W);
-        if n == 0 {
-            break;
-        }
-        // SAFETY: mask construction only.
-        let m = unsafe { V::mask(n) };
-        for (p, &v) in acc_r.iter().enumerate() {
-            let at = q + p - ctx.p0;
-            // SAFETY: pixel `at` of the range and channels below `oc` are inside
-            // `out`, the residual and the bias (checked by the caller).
-            unsafe { store::<V, E>(ctx, v, at, c, n, m) };
+    // The activation is chosen once per tile, as a constant of the epilogue: chosen
+    // per register and pixel, it was a jump-table branch each and kept the
+    // accumulators on the stack (ShuffleNetV2's 1 -> 24 stem on AVX2, Zen 3, in the
+    // model: 186-191 -> 155-165 us; MobileNetV3's 1 -> 16: 148 -> 131-133 us).
+    // SAFETY: forwarded contract.
+    unsafe {
+        match ctx.act {
+            Activation::None => finish::<V, E, N, R, 0>(ctx, &mut acc, q, c0),
+            Activation::Relu => finish::<V, E, N, R, 1>(ctx, &mut acc, q, c0),
+            Activation::Hardswish => finish::<V, E, N, R, 2>(ctx, &mut acc, q, c0),
+            Activation::Hardsigmoid => finish::<V, E, N, R, 3>(ctx, &mut acc, q, c0),
         }
     }
 }
 
-/// Epilogue and store of `n <= W` channels from `c` of range pixel `at`.
+/// Epilogue and store of a tile's accumulators (`acc[r][p]`: channels `c0 + r * W`,
+/// range pixel `q + p`): bias (loaded once a register), residual, then activation
+/// `Activation::ALL[A]`, masked stores for a channel tail.
 ///
 /// # Safety
 /// As [`block`].
 #[inline(always)]
-unsafe fn store<V: Vf, E: TileElem>(
+unsafe fn finish<V: Vf, E: TileElem, const N: usize, const R: usize, const A: usize>(
     ctx: &Ctx<E>,
-    mut v: V,
-    at: usize,
-    c: usize,
-    n: usize,
-    m: V::M,
+    acc: &mut [[V; N]; R],
+    q: usize,
+    c0: usize,
 ) {
-    // SAFETY: forwarded: channels `c..c + n` exist in bias, residual and output.
-    unsafe {
-        if n == V::W {
-            v = epilogue::<V, E, false>(ctx, v, at, c, m);
-            ste::<V, E, false>(v, ctx.out.add(at * ctx.os + c), m);
-        } else {
-            v = epilogue::<V, E, true>(ctx, v, at, c, m);
-            ste::<V, E, true>(v, ctx.out.add(at * ctx.os + c), m);
-        }
+    const { assert!(R <= 3, "stem tiles have at most three channel registers") };
+    let at = q - ctx.p0;
+    // Register by register with constant indices (a loop over `r` is not unrolled and
+    // leaves the accumulators on the stack); registers past `oc` are skipped.
+    macro_rules! reg {
+        ($r:literal) => {
+            let c = c0 + $r * V::W;
+            if $r < R && c < ctx.oc {
+                let n = (ctx.oc - c).min(V::W);
+                // SAFETY: pixels `at..at + N` of the range and channels below `oc` are
+                // inside `out`, the residual and the bias (checked by the caller);
+                // mask construction only.
+                unsafe {
+                    let m = V::mask(n);
+                    if n == V::W {
+                        finish_reg::<V, E, false, N, A>(ctx, &mut acc[$r], at, c, m);
+                    } else {
+                        finish_reg::<V, E, true, N, A>(ctx, &mut acc[$r], at, c, m);
+                    }
+                }
+            }
+        };
     }
+    reg!(0);
+    reg!(1);
+    reg!(2);
 }
 
-/// Bias, residual and activation on one register.
+/// [`finish`] for one channel register (masked to `m` when `T`).
 ///
 /// # Safety
-/// As [`store`].
+/// As [`finish`], for channels `c..c + W`.
 #[inline(always)]
-unsafe fn epilogue<V: Vf, E: TileElem, const T: bool>(
+unsafe fn finish_reg<V: Vf, E: TileElem, const T: bool, const N: usize, const A: usize>(
     ctx: &Ctx<E>,
-    mut v: V,
+    acc: &mut [V; N],
     at: usize,
     c: usize,
     m: V::M,
-) -> V {
+) {
     // SAFETY: forwarded.
     unsafe {
         if !ctx.bias.is_null() {
-            v = v.add(lde::<V, f32, T>(ctx.bias.add(c), m));
+            let b = lde::<V, f32, T>(ctx.bias.add(c), m);
+            for v in acc.iter_mut() {
+                *v = v.add(b);
+            }
         }
         if !ctx.res.is_null() {
-            v = v.add(lde::<V, E, T>(ctx.res.add(at * ctx.res_stride + c), m));
+            for (p, v) in acc.iter_mut().enumerate() {
+                *v = v.add(lde::<V, E, T>(
+                    ctx.res.add((at + p) * ctx.res_stride + c),
+                    m,
+                ));
+            }
         }
-        act(v, ctx.act)
+        for (p, v) in acc.iter().enumerate() {
+            ste::<V, E, T>(
+                act(*v, Activation::ALL[A]),
+                ctx.out.add((at + p) * ctx.os + c),
+                m,
+            );
+        }
     }
 }
 
