@@ -206,26 +206,18 @@ unsafe fn maxpool_impl<V: Vf, E: TileElem>(
             .rev()
             .find(|&ky| iy0 + ((ky * g.dh) as isize) < iv.h as isize)
             .map_or(0, |k| k + 1);
-        let generic = |ox: usize| {
-            let ix0 = (ox * g.sw) as isize - g.pw as isize;
-            let o = o_row.add(ox * ov.stride);
-            let mut c0 = 0;
-            while c0 < full {
-                let v = window::<V, E, false>(inp, iv, g, b, iy0, ix0, c0, m);
-                ste::<V, E, false>(v, o.add(c0), m);
-                c0 += V::W;
-            }
-            if c0 < c {
-                let v = window::<V, E, true>(inp, iv, g, b, iy0, ix0, c0, m);
-                ste::<V, E, true>(v, o.add(c0), m);
-            }
-        };
+        // Border pixels, each tap checked. (A loop, not a closure: a closure does not
+        // inherit the entry's target features, so its intrinsics were calls.)
         if ky0 >= ky1 {
             // No window row inside the image (padding taller than the image).
-            (0..ov.w).for_each(&generic);
+            for ox in 0..ov.w {
+                border_pixel::<V, E>(inp, iv, g, b, iy0, ox, o_row.add(ox * ov.stride), m);
+            }
             continue;
         }
-        (0..ox_lo).for_each(&generic);
+        for ox in 0..ox_lo {
+            border_pixel::<V, E>(inp, iv, g, b, iy0, ox, o_row.add(ox * ov.stride), m);
+        }
         let first_row = inp
             .add(((b * iv.h) as isize + iy0 + (ky0 * g.dh) as isize) as usize * iv.w * iv.stride);
         let win = Win {
@@ -260,7 +252,40 @@ unsafe fn maxpool_impl<V: Vf, E: TileElem>(
                 }
             }
         }
-        (ox_hi..ov.w).for_each(generic);
+        for ox in ox_hi..ov.w {
+            border_pixel::<V, E>(inp, iv, g, b, iy0, ox, o_row.add(ox * ov.stride), m);
+        }
+    }
+}
+
+/// Output pixel `ox` of an output row (window top row `iy0`, output at `o`), every
+/// tap checked against the image.
+///
+/// # Safety
+/// As [`maxpool_entry`], for one pixel of one output row of image `b`.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+unsafe fn border_pixel<V: Vf, E: TileElem>(
+    inp: *const E,
+    iv: Nhwc,
+    g: ConvGeom,
+    b: usize,
+    iy0: isize,
+    ox: usize,
+    o: *mut E,
+    m: V::M,
+) {
+    let (c, full) = (iv.c, iv.c / V::W * V::W);
+    let ix0 = (ox * g.sw) as isize - g.pw as isize;
+    let mut c0 = 0;
+    while c0 < full {
+        let v = window::<V, E, false>(inp, iv, g, b, iy0, ix0, c0, m);
+        ste::<V, E, false>(v, o.add(c0), m);
+        c0 += V::W;
+    }
+    if c0 < c {
+        let v = window::<V, E, true>(inp, iv, g, b, iy0, ix0, c0, m);
+        ste::<V, E, true>(v, o.add(c0), m);
     }
 }
 
