@@ -209,12 +209,13 @@ pub(crate) struct Ctx<E> {
 ///   channels of a one-channel stem as three 8-lane registers by 3 pixels (1 -> 24:
 ///   186-204 us, against 244-258 by 4, 260 by 5 and 295 for two by 8, with an
 ///   epilogue that chose the activation per register and pixel; with [`finish`]
-///   choosing it once a tile, 155-165 us by 3 and still about 200 by 4). Otherwise two registers by 4 pixels for at most 16 channels over more
-///   than one input (3 -> 16: 258 us, 326 by 6, 412 by 8), by 6 for the other 3x3
-///   stems (1 -> 16: 137-146 us, against 157 by 5, 169 by 4 and 188 by 8; 3 -> 24:
-///   455 us, 465 for three by 4, 570 for two by 8) and by 8 for larger kernels
-///   (1 -> 64 7x7: 2.37 ms, 2.78 by 6; the implicit GEMM, 1.78 ms, is preferred for
-///   it on AVX2, see [`StemWeights::preferred`]).
+///   choosing it once a tile, 155-165 us by 3 and still about 200 by 4). Otherwise
+///   two registers by 4 pixels for at most 16 channels over more than one input
+///   (3 -> 16: 258 us, 326 by 6, 412 by 8), by 6 for the other 3x3 stems (1 -> 16:
+///   137-146 us, against 157 by 5, 169 by 4 and 188 by 8; 3 -> 24: 455 us, 465 for
+///   three by 4, 570 for two by 8) and by 8 for larger kernels (1 -> 64 7x7: 2.37 ms,
+///   2.78 by 6; the implicit GEMM, 1.78 ms, is preferred for it on AVX2, see
+///   [`StemWeights::preferred`]).
 ///
 /// # Safety
 /// `isa` is supported by this CPU; every access `ctx` and `pixels` imply is in bounds
