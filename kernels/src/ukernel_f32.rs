@@ -30,9 +30,10 @@
 //! use masked loads and stores in the epilogue only (AVX2 stores a partial vector as
 //! plain 4-, 2- and 1-lane stores: its masked store is microcoded on AMD). On AVX2 a
 //! plain GEMM (one tap) runs that half panel with twice the rows, `12 x 8`
-//! ([`run_tall_half_tile`]), so it keeps 12 accumulators in flight instead of 6. A one-row product (a GEMV: the SE
-//! block's linears, the head at batch 1) runs four panels side by side
-//! ([`run_row_tiles`]): 8 accumulators and four B streams instead of two and one.
+//! ([`run_tall_half_tile`]), so it keeps 12 accumulators in flight instead of 6. A
+//! one-row product (a GEMV: the SE block's linears, the head at batch 1) runs four
+//! panels side by side ([`run_row_tiles`]): 8 accumulators and four B streams instead
+//! of two and one.
 //!
 //! The same kernels serve the f16 GEMM and convolutions ([`TileElem`] = `f16`): B
 //! panels, residual and C are then IEEE half, widened with `vcvtph2ps` as each B row is
