@@ -20,6 +20,12 @@
 //!   vector feeds up to `k` of them.
 //!   Rows cut by the vertical padding simply run fewer kernel rows.
 //!
+//! Whole rows of "same"-padded 3x3 and 5x5 convs whose output width is a multiple of 8
+//! (most of MobileNetV3's and ShuffleNetV2's; `streams` says which) skip that split:
+//! they run as 8-pixel streaming tiles, the kernel row's weights in registers and each
+//! input column loaded once into one register (`stream_tile`). Only the first and last
+//! tile of a row touch the padding, at places fixed at compile time.
+//!
 //! At each border pixel and tile position every channel block of one register width
 //! (16 lanes AVX-512, 8 AVX2, 4 portable) runs in turn, so the input is read in
 //! address order and each cache line is used whole (see `run`).
@@ -325,6 +331,10 @@ unsafe fn row<V: Vf, E: TileElem, W: TileElem, const K: usize, const S: usize, c
     let a = xi0.clamp(s.ox0, s.ox1);
     let b = xi1.clamp(a, s.ox1);
     debug_assert!((2..=8).contains(&P));
+    if streams(ctx, s, K, S) {
+        stream_row::<V, E, W, K, S>(ctx, s, r);
+        return;
+    }
     macro_rules! tiles {
         ($p:expr, $clip:literal, $ox:expr) => {
             each_block!(
@@ -395,6 +405,160 @@ unsafe fn row<V: Vf, E: TileElem, W: TileElem, const K: usize, const S: usize, c
         each_block!(V, ctx, s, |s, m, bv, T| edge::<V, E, W, K, S, T>(
             ctx, s, r, ox, m, bv
         ));
+    }
+}
+
+/// Pixels of a streaming tile ([`stream_tile`]); it reads `S * (SP - 1) + K <= 19`
+/// input columns a kernel row.
+const SP: usize = 8;
+
+/// Whether segment `s` of a `K x K`, stride-`stride` conv runs as [`stream_row`]: a
+/// whole output row, "same" padding (`K / 2` each side, so the input is `stride`
+/// times as wide as the output), a width that is a multiple of [`SP`], and a shape
+/// where streaming measured faster than the 4- and 6-pixel tiles. Best of 1000 calls,
+/// three runs alternated (AVX2, Zen 3):
+/// - 3x3 stride 1, every width: 16 x 16 x 672 82-84 -> 63 us, 16 x 16 x 480 60-61 ->
+///   42-44, 64 x 64 x 72 126-127 -> 114-116, 128 x 128 x 16 108-109 -> 92-94, 8 x 8 x
+///   232 7.4 -> 4.8-6.4;
+/// - 5x5 stride 1 below [`WIDE_MAP`]: 8 x 8 x 960 68 -> 34, 16 x 16 x 120 30 -> 22,
+///   24 x 24 x 64 35-36 -> 31; but 32 x 32 x 120 105-109 -> 104-120 and 64 x 64 x 24
+///   80-81 -> 96-97, where the 6-pixel tile loads fewer columns a pixel;
+/// - stride 2 up to [`WIDE_MAP`] outputs wide (input sizes): 16 x 16 x 672 5x5 60-65
+///   -> 43-45, 32 x 32 x 240 3x3 42-47 -> 34, 64 x 64 x 72 5x5 98-104 -> 85-89, 16 x
+///   16 x 232 3x3 9.5-10.2 -> 6.3-6.8, 64 x 64 x 58 3x3 even; 128 x 128 x 64 3x3
+///   (64 wide) 180-188 -> 185-194.
+#[inline(always)]
+fn streams<E, W>(ctx: &Ctx<E, W>, s: Seg, k: usize, stride: usize) -> bool {
+    let shape = match (k, stride) {
+        (3, 1) => true,
+        (_, 1) => ctx.ow < WIDE_MAP,
+        _ => ctx.ow <= WIDE_MAP,
+    };
+    shape
+        && s.ox0 == 0
+        && s.ox1 == ctx.ow
+        && ctx.g.pw == k / 2
+        && ctx.iw == stride * ctx.ow
+        && ctx.ow.is_multiple_of(SP)
+}
+
+/// A whole output row in [`SP`]-pixel tiles, all channel blocks at each tile; only
+/// the first and last tiles touch the horizontal padding, and where they do is a
+/// constant of the tile.
+#[inline(always)]
+unsafe fn stream_row<V: Vf, E: TileElem, W: TileElem, const K: usize, const S: usize>(
+    ctx: &Ctx<E, W>,
+    s: Seg,
+    r: Rows,
+) {
+    macro_rules! tiles {
+        ($l:literal, $r:literal, $ox:expr) => {
+            each_block!(V, ctx, s, |s, m, bv, T| stream_tile::<
+                V,
+                E,
+                W,
+                K,
+                S,
+                $l,
+                $r,
+                T,
+            >(ctx, s, r, $ox, m, bv))
+        };
+    }
+    let ow = ctx.ow;
+    if ow == SP {
+        tiles!(true, true, 0);
+        return;
+    }
+    tiles!(true, false, 0);
+    let mut ox = SP;
+    while ox + SP < ow {
+        tiles!(false, false, ox);
+        ox += SP;
+    }
+    tiles!(false, true, ox);
+}
+
+/// [`SP`] output pixels `ox..ox + SP` of a "same"-padded row, one channel block.
+/// The kernel row's `K` weights stay in registers while its `S * (SP - 1) + K` input
+/// columns stream through one register each, every column feeding the accumulators
+/// it touches (up to `K` with stride 1, `ceil(K / 2)` with stride 2): `SP`
+/// independent accumulators, where the 4-pixel tile keeps 4 (fewer than FMA latency
+/// x throughput). `L` / `R`: the tile starts / ends at the row's edge, so its first
+/// `K / 2` columns / those from `S * SP + K / 2` on are padding (skipped, as in the
+/// reference). Each output's taps are accumulated in the reference's order (kernel
+/// rows, then columns).
+#[inline(always)]
+unsafe fn stream_tile<
+    V: Vf,
+    E: TileElem,
+    W: TileElem,
+    const K: usize,
+    const S: usize,
+    const L: bool,
+    const R: bool,
+    const T: bool,
+>(
+    ctx: &Ctx<E, W>,
+    s: Seg,
+    r: Rows,
+    ox: usize,
+    m: V::M,
+    bv: V,
+) {
+    let pad = K / 2;
+    let is = ctx.is;
+    let row_elems = (ctx.iw * is) as isize;
+    let ix = (ox * S) as isize - pad as isize;
+    let base = ctx
+        .inp
+        .wrapping_offset(((s.img * ctx.ih) as isize + r.iy0) * row_elems + ix * is as isize)
+        .wrapping_add(s.c0);
+    // Opaque, as in `tile`: column addresses stay a base plus offsets.
+    let base = std::hint::black_box(base);
+    let mut acc = [V::zero(); SP];
+    for ky in 0..K {
+        if ky < r.ky0 || ky >= r.ky1 {
+            continue;
+        }
+        let wp = wblk(ctx, s.c0).add(ky * K * wblock::<W>());
+        let mut w = [V::zero(); K];
+        for (kx, wv) in w.iter_mut().enumerate() {
+            *wv = lde::<V, W, false>(wp.add(kx * wblock::<W>()), m);
+        }
+        let rowp = base.wrapping_offset(ky as isize * row_elems);
+        // Unrolled by hand: LLVM left some instances of this loop rolled, with the
+        // accumulators on the stack (half the speed).
+        macro_rules! column {
+            ($($n:literal)*) => {$(
+                let n: usize = $n;
+                if n < S * (SP - 1) + K && !((L && n < pad) || (R && n >= S * SP + pad)) {
+                    let x = lde::<V, E, T>(rowp.wrapping_add(n * is), m);
+                    for (kx, wv) in w.iter().enumerate() {
+                        if n >= kx && (n - kx) % S == 0 && (n - kx) / S < SP {
+                            let j = (n - kx) / S;
+                            acc[j] = x.fma(*wv, acc[j]);
+                        }
+                    }
+                }
+            )*};
+        }
+        column!(0 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18);
+    }
+    let i = s.i0 + ox - s.ox0;
+    if ctx.has_bias {
+        for a in acc.iter_mut() {
+            *a = a.add(bv);
+        }
+    }
+    if ctx.has_res {
+        for (j, a) in acc.iter_mut().enumerate() {
+            *a = a.add(lde::<V, E, T>(ctx.res.add((i + j) * ctx.rs + s.c0), m));
+        }
+    }
+    act_n(&mut acc, ctx.act);
+    for (j, a) in acc.iter().enumerate() {
+        ste::<V, E, T>(*a, ctx.out.add((i + j) * ctx.os + s.c0), m);
     }
 }
 
@@ -747,6 +911,30 @@ mod tests {
                     let h = 3 + case as usize % 3;
                     let geom = ConvGeom::square(kk, 1, kk / 2);
                     check(&seeded(1, h, w, c, geom, case), case);
+                }
+            }
+        }
+    }
+
+    /// Whole rows as streaming tiles, stride 1 and 2: output widths that are
+    /// multiples of `SP` (one tile with both edges padded at 8, then interior tiles),
+    /// next to widths that are not (and odd stride-2 inputs); heights that cut kernel
+    /// rows; channel tails; split pixel ranges (partial rows take the other tiles).
+    #[test]
+    fn streaming_rows_match_reference() {
+        let mut case = 5000u32;
+        for (s, widths) in [
+            (1usize, [8usize, 9, 16, 24, 32, 64]),
+            (2, [16, 17, 18, 32, 48, 64]),
+        ] {
+            for w in widths {
+                for c in [3usize, 8, 20, 58] {
+                    for kk in [3usize, 5] {
+                        case += 1;
+                        let h = 1 + case as usize % 6 * s;
+                        let geom = ConvGeom::square(kk, s, kk / 2);
+                        check(&seeded(1 + case as usize % 2, h, w, c, geom, case), case);
+                    }
                 }
             }
         }
