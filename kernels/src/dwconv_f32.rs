@@ -545,21 +545,7 @@ unsafe fn stream_tile<
         }
         column!(0 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18);
     }
-    let i = s.i0 + ox - s.ox0;
-    if ctx.has_bias {
-        for a in acc.iter_mut() {
-            *a = a.add(bv);
-        }
-    }
-    if ctx.has_res {
-        for (j, a) in acc.iter_mut().enumerate() {
-            *a = a.add(lde::<V, E, T>(ctx.res.add((i + j) * ctx.rs + s.c0), m));
-        }
-    }
-    act_n(&mut acc, ctx.act);
-    for (j, a) in acc.iter().enumerate() {
-        ste::<V, E, T>(*a, ctx.out.add((i + j) * ctx.os + s.c0), m);
-    }
+    finish_tile::<V, E, W, T, _>(ctx, acc, s, ox, m, bv);
 }
 
 /// The kernel rows `ky0..ky1` of an output row that fall inside the image; input row
@@ -608,6 +594,34 @@ unsafe fn finish<V: Vf, E: TileElem, W: TileElem, const T: bool>(
         v = v.add(lde::<V, E, T>(ctx.res.add(i * ctx.rs + c0), m));
     }
     ste::<V, E, T>(act(v, ctx.act), ctx.out.add(i * ctx.os + c0), m);
+}
+
+/// Bias, residual, activation and the stores of a tile's `N` consecutive output
+/// pixels from `ox`, one channel block.
+#[inline(always)]
+unsafe fn finish_tile<V: Vf, E: TileElem, W: TileElem, const T: bool, const N: usize>(
+    ctx: &Ctx<E, W>,
+    mut acc: [V; N],
+    s: Seg,
+    ox: usize,
+    m: V::M,
+    bv: V,
+) {
+    let i = s.i0 + ox - s.ox0;
+    if ctx.has_bias {
+        for a in acc.iter_mut() {
+            *a = a.add(bv);
+        }
+    }
+    if ctx.has_res {
+        for (j, a) in acc.iter_mut().enumerate() {
+            *a = a.add(lde::<V, E, T>(ctx.res.add((i + j) * ctx.rs + s.c0), m));
+        }
+    }
+    act_n(&mut acc, ctx.act);
+    for (j, a) in acc.iter().enumerate() {
+        ste::<V, E, T>(*a, ctx.out.add((i + j) * ctx.os + s.c0), m);
+    }
 }
 
 /// A border pixel of a `K x K`, stride `S` row: the taps inside the image, kernel
@@ -709,21 +723,7 @@ unsafe fn tile<
             }
         }
     }
-    let i = s.i0 + ox - s.ox0;
-    if ctx.has_bias {
-        for a in acc.iter_mut() {
-            *a = a.add(bv);
-        }
-    }
-    if ctx.has_res {
-        for (j, a) in acc.iter_mut().enumerate() {
-            *a = a.add(lde::<V, E, T>(ctx.res.add((i + j) * ctx.rs + s.c0), m));
-        }
-    }
-    act_n(&mut acc, ctx.act);
-    for (j, a) in acc.iter().enumerate() {
-        ste::<V, E, T>(*a, ctx.out.add((i + j) * ctx.os + s.c0), m);
-    }
+    finish_tile::<V, E, W, T, _>(ctx, acc, s, ox, m, bv);
 }
 
 /// One output pixel of one channel block, any geometry, each tap checked.
