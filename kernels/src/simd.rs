@@ -103,24 +103,28 @@ pub(crate) unsafe fn ste<V: Vf, E: TileElem, const T: bool>(v: V, p: *mut E, m: 
     }
 }
 
-/// The activation on a register. `x * clamp(x + 3, 0, 6) * (1 / 6)` for hardswish (the
-/// reference divides by 6: results differ by at most an ulp or so).
+/// The activation on a register. Hardsigmoid is `clamp(x * (1 / 6) + 0.5, 0, 1)`, one
+/// FMA and two compares, and hardswish `x` times that: the GEMM epilogue's form, one
+/// operation fewer than `x * clamp(x + 3, 0, 6) / 6`. Results differ from the
+/// reference's by an ulp or so. A NaN gives NaN through hardswish but 0 through
+/// hardsigmoid (maxps semantics), where the reference gives NaN.
 #[inline(always)]
 pub(crate) unsafe fn act<V: Vf>(x: V, a: Activation) -> V {
     match a {
         Activation::None => x,
         // maxps(x, 0) returns 0 for NaN, as f32::max does.
         Activation::Relu => x.max(V::zero()),
-        Activation::Hardswish => {
-            let r = x.add(V::splat(3.0)).max(V::zero()).min(V::splat(6.0));
-            x.mul(r).mul(V::splat(1.0 / 6.0))
-        }
-        Activation::Hardsigmoid => x
-            .add(V::splat(3.0))
-            .max(V::zero())
-            .min(V::splat(6.0))
-            .mul(V::splat(1.0 / 6.0)),
+        Activation::Hardswish => x.mul(hardsigmoid(x)),
+        Activation::Hardsigmoid => hardsigmoid(x),
     }
+}
+
+/// `clamp(x * (1 / 6) + 0.5, 0, 1)`.
+#[inline(always)]
+unsafe fn hardsigmoid<V: Vf>(x: V) -> V {
+    x.fma(V::splat(1.0 / 6.0), V::splat(0.5))
+        .max(V::zero())
+        .min(V::splat(1.0))
 }
 
 /// The activation on `N` registers, choosing the activation once. (Plain loops, no
