@@ -843,6 +843,49 @@ fn par_image_pixels(
     })
 }
 
+/// Channels per task, at least, when a reduction over pixels is split by channels: a
+/// whole number of 64-byte lines of f32, so tasks read disjoint lines of each pixel.
+const CHANNEL_QUANTUM: usize = 16;
+
+/// Runs `f(image, channels)` over the images of `v` and disjoint channel ranges
+/// covering each: one task an image, each image's channels cut into `threads` ranges
+/// when the tensor is large enough to split ([`MIN_PARALLEL_ELEMS`]). For reductions
+/// over pixels (global average pooling), which a pixel split would leave to one
+/// thread at batch 1: MobileNetV3's SE pools read 0.3-0.7 MB each.
+fn par_image_channels(par: Par, v: Nhwc, f: impl Fn(usize, Range<usize>) + Sync) {
+    let (n, c) = (v.n, v.c);
+    if n == 0 || c == 0 {
+        return;
+    }
+    let parts = if par.threads > 1 && v.min_len() >= MIN_PARALLEL_ELEMS {
+        par.threads.min(c.div_ceil(CHANNEL_QUANTUM))
+    } else {
+        1
+    };
+    let per = c.div_ceil(parts).div_ceil(CHANNEL_QUANTUM) * CHANNEL_QUANTUM;
+    let chunks = c.div_ceil(per);
+    let task = |i: usize| {
+        let (b, j) = (i / chunks, i % chunks);
+        f(b, j * per..((j + 1) * per).min(c))
+    };
+    match par.pool {
+        Some(pool) if n * chunks > 1 => pool.run(n * chunks, &task),
+        _ => (0..n * chunks).for_each(task),
+    }
+}
+
+/// Channels `ch` of image `b` of a tensor (`x` with view `v`) as a slice from the first
+/// of them and a one-image view of `ch.len()` channels with `v`'s pixel stride.
+fn image_channels<'a, T>(x: &'a [T], v: Nhwc, b: usize, ch: &Range<usize>) -> (&'a [T], Nhwc) {
+    let hw = v.h * v.w;
+    let view = Nhwc {
+        n: 1,
+        c: ch.len(),
+        ..v
+    };
+    (&x[b * hw * v.stride + ch.start..], view)
+}
+
 /// Pixels `r` of a tensor (`x` with view `v`) as a slice from the first of them and a
 /// `1 x 1 x len` view.
 fn sub<'a, T>(x: &'a [T], v: Nhwc, r: &Range<usize>) -> (&'a [T], Nhwc) {
@@ -953,7 +996,6 @@ unsafe fn run_step(
         arena.slice::<f16>(step.inputs[i].offset, step.inputs[i].view.min_len())
     };
     let whole_out = || unsafe { arena.slice_mut::<f32>(out.offset, ov.min_len()) };
-    let whole_out16 = || unsafe { arena.slice_mut::<f16>(out.offset, ov.min_len()) };
     let f16 = out.elem == Elem::F16;
     let u8 = out.elem == Elem::U8;
     let input8 = |i: usize| unsafe {
@@ -1428,9 +1470,28 @@ unsafe fn run_step(
             maxpool_f32_rows(isa, input(0), iv(0), *geom, o, ov, rows)
         }),
         Kernel::GlobalAvgPool if f16 => {
-            global_avgpool_f16(half, input16(0), iv(0), whole_out16(), ov.stride)
+            let (x, xv) = (input16(0), iv(0));
+            par_image_channels(par, xv, |b, ch| {
+                let (xs, xsv) = image_channels(x, xv, b, &ch);
+                // SAFETY: tasks own disjoint (image, channel range) cells of the output
+                // rows, which lie inside the step's output span.
+                let o = unsafe {
+                    arena.slice_mut::<f16>(out.offset + 2 * (b * ov.stride + ch.start), ch.len())
+                };
+                global_avgpool_f16(half, xs, xsv, o, ov.stride)
+            })
         }
-        Kernel::GlobalAvgPool => global_avgpool_f32(isa, input(0), iv(0), whole_out(), ov.stride),
+        Kernel::GlobalAvgPool => {
+            let (x, xv) = (input(0), iv(0));
+            par_image_channels(par, xv, |b, ch| {
+                let (xs, xsv) = image_channels(x, xv, b, &ch);
+                // SAFETY: as for the f16 pool.
+                let o = unsafe {
+                    arena.slice_mut::<f32>(out.offset + 4 * (b * ov.stride + ch.start), ch.len())
+                };
+                global_avgpool_f32(isa, xs, xsv, o, ov.stride)
+            })
+        }
         Kernel::Add(act) if f16 => par_pixels(par, ov.pixels(), ov.c, |r| {
             let ((a, av), (b, bv)) = (sub(input16(0), iv(0), &r), sub(input16(1), iv(1), &r));
             // SAFETY: tasks own disjoint pixel ranges of the output span.
