@@ -843,15 +843,17 @@ fn par_image_pixels(
     })
 }
 
-/// Channels per task, at least, when a reduction over pixels is split by channels: a
-/// whole number of 64-byte lines of f32, so tasks read disjoint lines of each pixel.
+/// The unit in which a reduction over pixels is split by channels: 16 channels, one
+/// 64-byte line of f32 (half a line of f16), so that on line-aligned pixels two tasks
+/// never read the same f32 line.
 const CHANNEL_QUANTUM: usize = 16;
 
 /// Runs `f(image, channels)` over the images of `v` and disjoint channel ranges
-/// covering each: one task an image, each image's channels cut into `threads` ranges
-/// when the tensor is large enough to split ([`MIN_PARALLEL_ELEMS`]). For reductions
-/// over pixels (global average pooling), which a pixel split would leave to one
-/// thread at batch 1: MobileNetV3's SE pools read 0.3-0.7 MB each.
+/// covering each: a task an image, each image's channels cut into up to `threads`
+/// ranges when the tensor is large enough to split ([`MIN_PARALLEL_ELEMS`]). For
+/// reductions over pixels (global average pooling): split by pixels they would need
+/// partial sums, and another summation order than one thread's. MobileNetV3's SE
+/// pools read 0.2-0.7 MB each.
 fn par_image_channels(par: Par, v: Nhwc, f: impl Fn(usize, Range<usize>) + Sync) {
     let (n, c) = (v.n, v.c);
     if n == 0 || c == 0 {
