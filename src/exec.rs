@@ -876,6 +876,31 @@ fn par_image_channels(par: Par, v: Nhwc, f: impl Fn(usize, Range<usize>) + Sync)
     }
 }
 
+/// A reduction over each image's pixels (global average pooling) of `x` (view `xv`)
+/// into `out`'s rows, split by channels ([`par_image_channels`]): `pool(x, view, o)`
+/// reduces one image's channel range into the cell `o` of its output row.
+///
+/// # Safety
+/// `out`'s span is inside the arena and written by this step alone.
+unsafe fn pool_by_channels<T: bytemuck::Pod + Sync>(
+    par: Par,
+    arena: ArenaPtr,
+    out: Region,
+    x: &[T],
+    xv: Nhwc,
+    pool: impl Fn(&[T], Nhwc, &mut [T]) + Sync,
+) {
+    let ov = out.view;
+    par_image_channels(par, xv, |b, ch| {
+        let (xs, xsv) = image_channels(x, xv, b, &ch);
+        let at = out.offset + std::mem::size_of::<T>() * (b * ov.stride + ch.start);
+        // SAFETY: tasks own disjoint (image, channel range) cells of the output rows,
+        // which lie inside the step's output span (the caller's contract).
+        let o = unsafe { arena.slice_mut::<T>(at, ch.len()) };
+        pool(xs, xsv, o)
+    })
+}
+
 /// Channels `ch` of image `b` of a tensor (`x` with view `v`) as a slice from the first
 /// of them and a one-image view of `ch.len()` channels with `v`'s pixel stride.
 fn image_channels<'a, T>(x: &'a [T], v: Nhwc, b: usize, ch: &Range<usize>) -> (&'a [T], Nhwc) {
@@ -1472,27 +1497,20 @@ unsafe fn run_step(
             maxpool_f32_rows(isa, input(0), iv(0), *geom, o, ov, rows)
         }),
         Kernel::GlobalAvgPool if f16 => {
-            let (x, xv) = (input16(0), iv(0));
-            par_image_channels(par, xv, |b, ch| {
-                let (xs, xsv) = image_channels(x, xv, b, &ch);
-                // SAFETY: tasks own disjoint (image, channel range) cells of the output
-                // rows, which lie inside the step's output span.
-                let o = unsafe {
-                    arena.slice_mut::<f16>(out.offset + 2 * (b * ov.stride + ch.start), ch.len())
-                };
-                global_avgpool_f16(half, xs, xsv, o, ov.stride)
-            })
+            // SAFETY: the step's output span is written by this step alone.
+            unsafe {
+                pool_by_channels(par, arena, out, input16(0), iv(0), |x, xv, o| {
+                    global_avgpool_f16(half, x, xv, o, ov.stride)
+                })
+            }
         }
         Kernel::GlobalAvgPool => {
-            let (x, xv) = (input(0), iv(0));
-            par_image_channels(par, xv, |b, ch| {
-                let (xs, xsv) = image_channels(x, xv, b, &ch);
-                // SAFETY: as for the f16 pool.
-                let o = unsafe {
-                    arena.slice_mut::<f32>(out.offset + 4 * (b * ov.stride + ch.start), ch.len())
-                };
-                global_avgpool_f32(isa, xs, xsv, o, ov.stride)
-            })
+            // SAFETY: as for the f16 pool.
+            unsafe {
+                pool_by_channels(par, arena, out, input(0), iv(0), |x, xv, o| {
+                    global_avgpool_f32(isa, x, xv, o, ov.stride)
+                })
+            }
         }
         Kernel::Add(act) if f16 => par_pixels(par, ov.pixels(), ov.c, |r| {
             let ((a, av), (b, bv)) = (sub(input16(0), iv(0), &r), sub(input16(1), iv(1), &r));

@@ -509,13 +509,7 @@ unsafe fn stream_tile<
     let pad = K / 2;
     let is = ctx.is;
     let row_elems = (ctx.iw * is) as isize;
-    let ix = (ox * S) as isize - pad as isize;
-    let base = ctx
-        .inp
-        .wrapping_offset(((s.img * ctx.ih) as isize + r.iy0) * row_elems + ix * is as isize)
-        .wrapping_add(s.c0);
-    // Opaque, as in `tile`: column addresses stay a base plus offsets.
-    let base = std::hint::black_box(base);
+    let base = tile_base(ctx, s, r, (ox * S) as isize - pad as isize);
     let mut acc = [V::zero(); SP];
     for ky in 0..K {
         if ky < r.ky0 || ky >= r.ky1 {
@@ -654,6 +648,21 @@ unsafe fn edge<V: Vf, E: TileElem, W: TileElem, const K: usize, const S: usize, 
     finish::<V, E, W, T>(ctx, acc, bv, s.i0 + ox - s.ox0, s.c0, m);
 }
 
+/// Input pixel (`r.iy0`, `ix`) of a tile at channel block `s.c0`, which may lie above
+/// the image or left of it (the caller reads only the taps inside). Opaque to the
+/// optimiser, so the column addresses stay `base + row offset + column offset` instead
+/// of being hoisted out of the channel-block loop as one precomputed address per
+/// column and row (18 for 3x3), spilled on AVX2 and reloaded before each load.
+#[inline(always)]
+fn tile_base<E: TileElem, W: TileElem>(ctx: &Ctx<E, W>, s: Seg, r: Rows, ix: isize) -> *const E {
+    let row_elems = (ctx.iw * ctx.is) as isize;
+    let base = ctx
+        .inp
+        .wrapping_offset(((s.img * ctx.ih) as isize + r.iy0) * row_elems + ix * ctx.is as isize)
+        .wrapping_add(s.c0);
+    std::hint::black_box(base)
+}
+
 /// Input columns a tile reads in one kernel row, at most: `(P - 1) * S + K` for
 /// `P <= 8`, `S <= 2`, `K <= 5`.
 const MAX_COLS: usize = 19;
@@ -689,16 +698,8 @@ unsafe fn tile<
     };
     let mut acc = [V::zero(); P];
     let row_elems = (ctx.iw * is) as isize;
-    // Input pixel (iy0, ix), which may lie above the image or left of it: only rows
-    // ky0..ky1 and columns lo..hi are read.
-    let base = ctx
-        .inp
-        .wrapping_offset(((s.img * ctx.ih) as isize + r.iy0) * row_elems + ix * is as isize)
-        .wrapping_add(s.c0);
-    // Opaque, so the column addresses stay `base + row offset + column offset` instead
-    // of being hoisted out of the channel-block loop as one precomputed address per
-    // column and row (18 for 3x3), spilled on AVX2 and reloaded before each load.
-    let base = std::hint::black_box(base);
+    // Only rows ky0..ky1 and columns lo..hi are read.
+    let base = tile_base(ctx, s, r, ix);
     for ky in 0..K {
         if ky < r.ky0 || ky >= r.ky1 {
             continue;
