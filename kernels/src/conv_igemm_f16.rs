@@ -353,6 +353,7 @@ pub unsafe fn conv2d_igemm_f16_cols(
                 &mut ptrs,
                 cols.start / packed.nr..cols.end.div_ceil(packed.nr),
                 family.mr(),
+                None,
                 fill,
             )
         };

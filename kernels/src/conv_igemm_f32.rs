@@ -283,6 +283,7 @@ pub unsafe fn conv2d_igemm_f32_panels(
                     ptrs,
                     panels.clone(),
                     family.mr(),
+                    None,
                     fill,
                 )
             };
@@ -314,6 +315,7 @@ pub unsafe fn conv2d_igemm_f32_panels(
                     ptrs,
                     panels.clone(),
                     family.mr(),
+                    None,
                     fill,
                 )
             };

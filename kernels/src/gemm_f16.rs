@@ -607,6 +607,7 @@ fn gemm_f16_driver(
                 &mut ptrs,
                 0..panels,
                 family.mr(),
+                None,
                 &mut fill,
             )
         };
@@ -639,6 +640,7 @@ fn gemm_f16_driver(
                 &mut ptrs,
                 0..p1 - p0,
                 family.mr(),
+                None,
                 &mut fill,
             )
         };

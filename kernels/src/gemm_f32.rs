@@ -20,8 +20,9 @@
 //! `benches/gemm.rs`), and an unblocked K keeps the epilogue a single pass.
 
 use crate::ukernel_f32::{
-    has_panel_runs, has_row_tiles, has_tall_half_tile, run_row_tiles, run_tall_half_tile, run_tile,
-    run_tile_panels, Family, TileArgs, TileElem, AVX2_TALL_MR, MAX_MR, ROW_PANELS,
+    has_gemm_strips, has_panel_runs, has_row_tiles, has_tall_half_tile, run_gemm_strip,
+    run_row_tiles, run_tall_half_tile, run_tile, run_tile_panels, Family, Strip, TileArgs,
+    TileElem, AVX2_TALL_MR, MAX_MR, ROW_PANELS,
 };
 use crate::{Activation, Epilogue, Isa};
 use std::ops::Range;
@@ -208,6 +209,11 @@ impl<E> TileOut<E> {
 /// larger (a fill that writes only pointers, with one tap, can serve the tall tiles of
 /// a half-width last panel: [`run_tall_half_tile`]).
 ///
+/// `lda` is `Some` when A is plain rows at that stride (one tap, row `i`'s pointer
+/// `ptrs[0] + i * lda` after `fill(0, 1, ptrs)`): the whole row tiles of each panel
+/// block then run in one call where the family has it ([`run_gemm_strip`]), and only
+/// the last partial row tile tile by tile.
+///
 /// # Safety
 /// `family` must run on this CPU and match `b.nr`; `b.data` must hold every panel; the
 /// pointers `fill` writes must be valid as stated; `out.c` (and `out.res`, `out.bias`
@@ -224,6 +230,7 @@ pub(crate) unsafe fn run_tiles<E: TileElem, B: TileElem>(
     ptrs: &mut [*const f32],
     panel_range: Range<usize>,
     fill_rows: usize,
+    lda: Option<usize>,
     mut fill: impl FnMut(usize, usize, &mut [*const f32]),
 ) {
     let (mr, nr) = (family.mr(), family.nr());
@@ -309,6 +316,30 @@ pub(crate) unsafe fn run_tiles<E: TileElem, B: TileElem>(
     while p0 < panels {
         let p1 = (p0 + block).min(panels);
         let mut i0 = 0;
+        if let Some(lda) = lda.filter(|_| taps == 1 && has_gemm_strips(family)) {
+            // Whole row tiles in one strip; an even count with the tall panel in this
+            // block, so the row tile after the strip starts a tall pair as below.
+            let tall = tall.is_some_and(|t| (p0..p1).contains(&t));
+            let tiles = rows / mr - if tall { (rows / mr) % 2 } else { 0 };
+            if tiles > 0 {
+                fill(0, 1, ptrs);
+                let s = Strip {
+                    a: ptrs[0],
+                    lda,
+                    tiles,
+                    panels: p1 - p0,
+                    stride: b.k * nr,
+                    last_cols: cols(p1 - 1),
+                    tall,
+                };
+                // SAFETY: as `run_tile` below, for row tiles `0..tiles` and panels
+                // `p0..p1` (all full but the last of B), the A rows at stride `lda`
+                // (caller); `tall` only with an even `tiles` and the tall panel, which
+                // `has_tall_half_tile` accepted.
+                unsafe { run_gemm_strip(family, &args(p0, 0, ptrs.as_ptr()), &s) };
+                i0 = tiles * mr;
+            }
+        }
         while i0 < rows {
             let tr = (rows - i0).min(mr);
             // On even row tiles with the tall panel in this block, the pointers of
@@ -525,6 +556,7 @@ unsafe fn gemm_panels(
             &mut ptrs,
             panels,
             MAX_MR,
+            Some(lda),
             |i0, rows, ptrs| {
                 for (r, p) in ptrs.iter_mut().enumerate().take(rows) {
                     *p = a.wrapping_add((i0 + r) * lda);
@@ -701,6 +733,20 @@ pub(crate) mod tests {
                     };
                 }
                 assert_eq!(split, got, "m={m} k={k} n={n} isa={isa}: panel split");
+                // Calls of at most 5 rows (less than a row tile of AVX2 and AVX-512,
+                // so never a strip: `run_gemm_strip`) equal the whole product bit for
+                // bit.
+                let mut chunks = vec![0.5f32; m * ldc];
+                for i0 in (0..m).step_by(5) {
+                    let rows = (m - i0).min(5);
+                    let ep = Epilogue {
+                        residual: ep.residual.map(|(r, rs)| (&r[i0 * rs..], rs)),
+                        ..ep
+                    };
+                    let c = &mut chunks[i0 * ldc..(i0 + rows - 1) * ldc + n];
+                    gemm_f32(isa, rows, &a[i0 * lda..], lda, &packed, &ep, c, ldc);
+                }
+                assert_eq!(chunks, got, "m={m} k={k} n={n} isa={isa}: 5-row calls");
             }
         }
     }
@@ -853,10 +899,12 @@ pub(crate) mod tests {
     }
 
     /// Every tile edge of every family: rows around MR (4, 6, 14), columns around NR
-    /// (8, 16, 32) and its half (the one-vector kernels), short and odd K.
+    /// (8, 16, 32) and its half (the one-vector kernels), short and odd K; odd and even
+    /// counts of AVX2 row tiles (13, 19 and 29 rows: 2, 3 and 4 tiles and a rest), as
+    /// the strips pair them for the tall half-panel tiles.
     #[test]
     fn gemm_matches_reference_at_tile_edges() {
-        let ms = [1usize, 2, 3, 4, 5, 6, 7, 11, 13, 14, 15, 29];
+        let ms = [1usize, 2, 3, 4, 5, 6, 7, 11, 13, 14, 15, 19, 29];
         let ns = [1usize, 2, 3, 7, 8, 9, 15, 16, 17, 31, 32, 33, 65];
         let ks = [0usize, 1, 2, 3, 17, 64];
         let mut case = 0u32;

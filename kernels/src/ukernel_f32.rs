@@ -414,6 +414,72 @@ pub unsafe fn run_row_tiles<E: TileElem, B: TileElem>(family: Family, ts: &[Tile
     }
 }
 
+/// A strip of whole row tiles of a one-tap product over a block of panels, run in
+/// one call by [`run_gemm_strip`].
+#[derive(Clone, Copy, Debug)]
+pub struct Strip {
+    /// A row 0 of the strip; row `i` at `a + i * lda`, each valid for `kc` reads.
+    pub a: *const f32,
+    /// A row stride.
+    pub lda: usize,
+    /// Row tiles of `MR` rows (even when `tall`).
+    pub tiles: usize,
+    /// Panels of the block, all full but maybe the last.
+    pub panels: usize,
+    /// B values from one panel to the next.
+    pub stride: usize,
+    /// Columns of the block's last panel, `1..=NR`.
+    pub last_cols: usize,
+    /// Run a last panel of at most half `NR` columns as tall tiles
+    /// ([`run_tall_half_tile`]) on every even row tile, over it and the next.
+    pub tall: bool,
+}
+
+/// Whether `family` runs a plain GEMM's whole row tiles in one call per panel block
+/// ([`run_gemm_strip`]).
+pub fn has_gemm_strips(family: Family) -> bool {
+    cfg!(target_arch = "x86_64") && family == Family::Avx2
+}
+
+/// Runs `s.tiles` consecutive `MR`-row tiles of a one-tap product over `s.panels`
+/// consecutive panels: tile (row tile `i`, panel `j`) reads A rows `i * MR ..` of the
+/// strip and B at `t.b + j * s.stride`, and writes C rows `i * MR ..` from `t.c` (row
+/// stride `t.ldc`) at columns `j * NR ..` (`2 * j * NR ..` interleaved); bias,
+/// residual and `ilv` advance alike. `t` is the first tile's arguments (its `a` and
+/// `cols` are not read).
+///
+/// The same accumulation and epilogue per output as [`run_tile`], so the same bits;
+/// what it saves is the driver's per-tile work (row pointers, arguments, dispatch on
+/// family, rows, store and activation), about 300 of the 800 instructions a tile of a
+/// 16-deep GEMM took (callgrind, 16384 x 16 x 16).
+///
+/// # Safety
+/// As [`run_tile`] for every tile, the A rows as [`Strip::a`] says; when `s.tall`,
+/// `s.tiles` is even and `s.last_cols <= NR / 2`; [`has_gemm_strips`] holds for
+/// `family`.
+pub unsafe fn run_gemm_strip<E: TileElem, B: TileElem>(
+    family: Family,
+    t: &TileArgs<E, B>,
+    s: &Strip,
+) {
+    debug_assert!(has_gemm_strips(family) && t.taps == 1);
+    debug_assert!(!s.tall || (s.tiles.is_multiple_of(2) && 2 * s.last_cols <= family.nr()));
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: forwarded contract (AVX2 + FMA + F16C, as `Isa::Avx2` requires).
+    unsafe {
+        if t.ilv.is_null() {
+            x86::avx2_strip::<false, E, B>(t, s)
+        } else {
+            x86::avx2_strip::<true, E, B>(t, s)
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (family, t, s);
+        unreachable!("AVX2 strips on a non-x86 target")
+    }
+}
+
 /// Portable kernel: `R x 8` with `wide::f32x8` accumulators (SSE2 pairs on x86-64,
 /// NEON pairs on aarch64).
 ///
@@ -497,7 +563,7 @@ mod x86 {
     // into one register per element; iterator chains obscure that.
     #![allow(clippy::needless_range_loop)]
 
-    use super::{Family, TileArgs, TileElem};
+    use super::{Family, Strip, TileArgs, TileElem};
     use crate::convert_f16::x86::{ld_h8i, st_h8i, ROUND, ROUND_F16C};
     use crate::simd::store_prefix_ps;
     use crate::Activation;
@@ -789,39 +855,8 @@ mod x86 {
     >(
         t: &TileArgs<E, B>,
     ) {
-        const MR: usize = Family::Avx2.mr();
-        const NR: usize = Family::Avx2.nr();
-        let mut acc = [[_mm256_setzero_ps(); V]; R];
-        let mut b = t.b;
-        for tap in 0..t.taps {
-            let mut a = [std::ptr::null::<f32>(); R];
-            for r in 0..R {
-                // SAFETY: `a` holds `taps * MR` pointers (contract).
-                a[r] = unsafe { *t.a.add(tap * MR + r) };
-            }
-            for kk in 0..t.kc {
-                let mut bv = [_mm256_setzero_ps(); V];
-                for v in 0..V {
-                    // SAFETY: `b` is at panel row `tap * kc + kk`; `8 * v + 8 <= NR`.
-                    bv[v] = unsafe {
-                        if B::HALF {
-                            _mm256_cvtph_ps(_mm_loadu_si128(b.add(8 * v) as *const __m128i))
-                        } else {
-                            _mm256_loadu_ps(b.add(8 * v) as *const f32)
-                        }
-                    };
-                }
-                for r in 0..R {
-                    // SAFETY: row pointer `r < R` is valid for `kc` reads (contract).
-                    let x = _mm256_set1_ps(unsafe { *a[r].add(kk) });
-                    for v in 0..V {
-                        acc[r][v] = _mm256_fmadd_ps(x, bv[v], acc[r][v]);
-                    }
-                }
-                // SAFETY: stays within (or one past) the panel.
-                b = unsafe { b.add(NR) };
-            }
-        }
+        // SAFETY: forwarded contract (A rows, B panel).
+        let acc = unsafe { avx2_acc::<R, V, E, B>(t) };
         // SAFETY: forwarded contract (C, bias and residual extents).
         unsafe {
             match t.act {
@@ -829,6 +864,157 @@ mod x86 {
                 Activation::Relu => epilogue256::<R, V, ACT_RELU, IL, E, B>(acc, t),
                 Activation::Hardswish => epilogue256::<R, V, ACT_HSWISH, IL, E, B>(acc, t),
                 Activation::Hardsigmoid => epilogue256::<R, V, ACT_HSIGMOID, IL, E, B>(acc, t),
+            }
+        }
+    }
+
+    /// The K loop of [`avx2_tile`]: the tile's `R x V` accumulators, each the FMAs of
+    /// its column over `taps * kc` steps in order from zero.
+    ///
+    /// Not a `target_feature` function, so that it can be `#[inline(always)]`: it is
+    /// only called from AVX2 kernels, where its intrinsics inline.
+    ///
+    /// # Safety
+    /// As [`avx2_tile`] (the A rows and the B panel); AVX2 + FMA + F16C are available.
+    #[inline(always)]
+    unsafe fn avx2_acc<const R: usize, const V: usize, E: TileElem, B: TileElem>(
+        t: &TileArgs<E, B>,
+    ) -> [[__m256; V]; R] {
+        const MR: usize = Family::Avx2.mr();
+        const NR: usize = Family::Avx2.nr();
+        let mut acc = [[_mm256_setzero_ps(); V]; R];
+        for tap in 0..t.taps {
+            let mut a = [std::ptr::null::<f32>(); R];
+            for r in 0..R {
+                // SAFETY: `a` holds `taps * MR` pointers (contract).
+                a[r] = unsafe { *t.a.add(tap * MR + r) };
+            }
+            // SAFETY: tap `tap`'s rows and its `kc` rows of the panel (contract).
+            acc = unsafe { avx2_k::<R, V, B>(acc, &a, t.b.wrapping_add(tap * t.kc * NR), t.kc) };
+        }
+        acc
+    }
+
+    /// `kc` reduction steps of an `R x V` tile: A rows `a`, the panel's rows from `b`.
+    ///
+    /// # Safety
+    /// Each `a[r]` is valid for `kc` reads and `b` for `kc * NR`; AVX2 + FMA + F16C are
+    /// available (see [`avx2_acc`]).
+    #[inline(always)]
+    unsafe fn avx2_k<const R: usize, const V: usize, B: TileElem>(
+        mut acc: [[__m256; V]; R],
+        a: &[*const f32; R],
+        mut b: *const B,
+        kc: usize,
+    ) -> [[__m256; V]; R] {
+        const NR: usize = Family::Avx2.nr();
+        for kk in 0..kc {
+            let mut bv = [_mm256_setzero_ps(); V];
+            for v in 0..V {
+                // SAFETY: `b` is at panel row `kk`; `8 * v + 8 <= NR`.
+                bv[v] = unsafe {
+                    if B::HALF {
+                        _mm256_cvtph_ps(_mm_loadu_si128(b.add(8 * v) as *const __m128i))
+                    } else {
+                        _mm256_loadu_ps(b.add(8 * v) as *const f32)
+                    }
+                };
+            }
+            for r in 0..R {
+                // SAFETY: row pointer `r` is valid for `kc` reads (contract).
+                let x = _mm256_set1_ps(unsafe { *a[r].add(kk) });
+                for v in 0..V {
+                    acc[r][v] = _mm256_fmadd_ps(x, bv[v], acc[r][v]);
+                }
+            }
+            // SAFETY: stays within (or one past) the panel.
+            b = unsafe { b.add(NR) };
+        }
+        acc
+    }
+
+    /// `run_gemm_strip` on AVX2: the activation picked once for the whole strip.
+    ///
+    /// # Safety
+    /// As `run_gemm_strip`; `IL` iff `t.ilv` is set.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub unsafe fn avx2_strip<const IL: bool, E: TileElem, B: TileElem>(
+        t: &TileArgs<E, B>,
+        s: &Strip,
+    ) {
+        // SAFETY: forwarded contract.
+        unsafe {
+            match t.act {
+                Activation::None => avx2_strip_act::<ACT_NONE, IL, E, B>(t, s),
+                Activation::Relu => avx2_strip_act::<ACT_RELU, IL, E, B>(t, s),
+                Activation::Hardswish => avx2_strip_act::<ACT_HSWISH, IL, E, B>(t, s),
+                Activation::Hardsigmoid => avx2_strip_act::<ACT_HSIGMOID, IL, E, B>(t, s),
+            }
+        }
+    }
+
+    /// The strip loop of [`avx2_strip`] for one activation: row tile after row tile,
+    /// and within one the block's panels left to right, each tile [`avx2_acc`] and
+    /// [`epilogue256`] as in [`avx2_tile`] (a half-width last panel as the tall
+    /// `12 x 8` tile on even row tiles when `s.tall`, else `6 x 8`).
+    ///
+    /// # Safety
+    /// As `run_gemm_strip`; `IL` iff `t.ilv` is set.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn avx2_strip_act<const ACT: u8, const IL: bool, E: TileElem, B: TileElem>(
+        t: &TileArgs<E, B>,
+        s: &Strip,
+    ) {
+        const MR: usize = Family::Avx2.mr();
+        const NR: usize = Family::Avx2.nr();
+        const TALL: usize = super::AVX2_TALL_MR;
+        let step = |p: *const E, by: usize| if p.is_null() { p } else { p.wrapping_add(by) };
+        let c_step = if IL { 2 * NR } else { NR };
+        let zero = [[_mm256_setzero_ps(); 2]; MR];
+        let last = s.panels - 1;
+        for i in 0..s.tiles {
+            let base = s.a.wrapping_add(i * MR * s.lda);
+            let a: [*const f32; MR] = std::array::from_fn(|r| base.wrapping_add(r * s.lda));
+            let mut u = *t;
+            u.c = t.c.wrapping_add(i * MR * t.ldc);
+            u.res = step(t.res, i * MR * t.res_stride);
+            u.ilv = step(t.ilv, i * MR * t.ilv_stride);
+            u.cols = NR;
+            for _ in 0..last {
+                // SAFETY: a full tile (row tile `i`, a panel before the last) inside the
+                // extents the caller guarantees.
+                unsafe {
+                    let acc = avx2_k::<MR, 2, B>(zero, &a, u.b, u.kc);
+                    epilogue256::<MR, 2, ACT, IL, E, B>(acc, &u);
+                }
+                u.b = u.b.wrapping_add(s.stride);
+                u.c = u.c.wrapping_add(c_step);
+                u.bias = if u.bias.is_null() {
+                    u.bias
+                } else {
+                    u.bias.wrapping_add(NR)
+                };
+                u.res = step(u.res, NR);
+                u.ilv = step(u.ilv, NR);
+            }
+            u.cols = s.last_cols;
+            // SAFETY: the last panel's tile of row tile `i` (of rows `i * MR ..
+            // i * MR + TALL` for the tall one, which `s.tall` allows on even row tiles
+            // of an even count), inside the extents the caller guarantees.
+            unsafe {
+                if u.cols > 8 {
+                    let acc = avx2_k::<MR, 2, B>(zero, &a, u.b, u.kc);
+                    epilogue256::<MR, 2, ACT, IL, E, B>(acc, &u);
+                } else if !s.tall {
+                    let acc = avx2_k::<MR, 1, B>([[_mm256_setzero_ps(); 1]; MR], &a, u.b, u.kc);
+                    epilogue256::<MR, 1, ACT, IL, E, B>(acc, &u);
+                } else if i % 2 == 0 {
+                    let a: [*const f32; TALL] =
+                        std::array::from_fn(|r| base.wrapping_add(r * s.lda));
+                    let acc = avx2_k::<TALL, 1, B>([[_mm256_setzero_ps(); 1]; TALL], &a, u.b, u.kc);
+                    epilogue256::<TALL, 1, ACT, IL, E, B>(acc, &u);
+                }
             }
         }
     }
@@ -947,8 +1133,7 @@ mod x86 {
     ///
     /// # Safety
     /// As [`avx2_tile`].
-    #[target_feature(enable = "avx2,fma,f16c")]
-    #[inline]
+    #[inline(always)]
     unsafe fn epilogue256<
         const R: usize,
         const V: usize,
