@@ -33,7 +33,9 @@
 //! ([`run_tall_half_tile`]), so it keeps 12 accumulators in flight instead of 6. A
 //! one-row product (a GEMV: the SE block's linears, the head at batch 1) runs four
 //! panels side by side ([`run_row_tiles`]): 8 accumulators and four B streams instead
-//! of two and one.
+//! of two and one. A plain GEMM (one tap, A rows at one stride) runs its whole row
+//! tiles on AVX2 as a strip ([`run_gemm_strip`]): the driver's per-tile work (row
+//! pointers, arguments, dispatch) done once for all of them.
 //!
 //! The same kernels serve the f16 GEMM and convolutions ([`TileElem`] = `f16`): B
 //! panels, residual and C are then IEEE half, widened with `vcvtph2ps` as each B row is
