@@ -215,7 +215,8 @@ impl<E> TileOut<E> {
 /// `lda` is `Some` when A is plain rows at that stride (one tap, row `i`'s pointer
 /// `ptrs[0] + i * lda` after `fill(0, 1, ptrs)`): the whole row tiles of each panel
 /// block then run in one call where the family has it ([`run_gemm_strip`]), and only
-/// the last partial row tile tile by tile.
+/// the rows after them tile by tile (a partial row tile, and with the tall panel in
+/// the block an odd last whole one).
 ///
 /// # Safety
 /// `family` must run on this CPU and match `b.nr`; `b.data` must hold every panel; the

@@ -452,8 +452,8 @@ pub fn has_gemm_strips(family: Family) -> bool {
 ///
 /// The same accumulation and epilogue per output as [`run_tile`], so the same bits;
 /// what it saves is the driver's per-tile work (row pointers, arguments, dispatch on
-/// family, rows, store and activation), about 300 of the 800 instructions a tile of a
-/// 16-deep GEMM took (callgrind, 16384 x 16 x 16).
+/// family, rows, store and activation): a tile of a 16-deep GEMM took 800
+/// instructions and takes 593 (callgrind, 16384 x 16 x 16).
 ///
 /// # Safety
 /// As [`run_tile`] for every tile, the A rows as [`Strip::a`] says; when `s.tall`,
