@@ -203,6 +203,24 @@ pub struct TileArgs<E: TileElem = f32, B: TileElem = E> {
     pub ilv_stride: usize,
 }
 
+impl<E: TileElem, B: TileElem> TileArgs<E, B> {
+    /// Steps these arguments from one panel's tile to the next one's on the same rows:
+    /// B by `stride` values, C by `nr` columns (`2 * nr` interleaved, `il`), and bias,
+    /// residual and `ilv` (where set) by `nr`. Wrapping arithmetic, so a step past
+    /// the last panel is harmless until dereferenced.
+    #[inline(always)]
+    fn next_panel(&mut self, nr: usize, stride: usize, il: bool) {
+        let step = |p: *const E| if p.is_null() { p } else { p.wrapping_add(nr) };
+        self.b = self.b.wrapping_add(stride);
+        self.c = self.c.wrapping_add(if il { 2 * nr } else { nr });
+        if !self.bias.is_null() {
+            self.bias = self.bias.wrapping_add(nr);
+        }
+        self.res = step(self.res);
+        self.ilv = step(self.ilv);
+    }
+}
+
 macro_rules! dispatch_rows {
     ($rows:expr, $v:literal, $il:literal, $kern:ident, $t:expr, [$($r:literal)*]) => {
         match $rows {
@@ -589,6 +607,31 @@ mod x86 {
     const ACT_HSWISH: u8 = 2;
     const ACT_HSIGMOID: u8 = 3;
 
+    /// `$body` with `$a` bound to the `ACT_*` const of the activation `$act`: one
+    /// monomorphised body per activation, picked by one runtime match.
+    macro_rules! with_act {
+        ($act:expr, $a:ident => $body:expr) => {
+            match $act {
+                Activation::None => {
+                    const $a: u8 = ACT_NONE;
+                    $body
+                }
+                Activation::Relu => {
+                    const $a: u8 = ACT_RELU;
+                    $body
+                }
+                Activation::Hardswish => {
+                    const $a: u8 = ACT_HSWISH;
+                    $body
+                }
+                Activation::Hardsigmoid => {
+                    const $a: u8 = ACT_HSIGMOID;
+                    $body
+                }
+            }
+        };
+    }
+
     /// AVX-512 kernel: `R x 32` (`V = 2`) or `R x 16` (`V = 1`) accumulators.
     ///
     /// # Safety
@@ -649,14 +692,7 @@ mod x86 {
             }
         }
         // SAFETY: forwarded contract (C, bias and residual extents).
-        unsafe {
-            match t.act {
-                Activation::None => epilogue512::<R, V, ACT_NONE, IL, E, B>(acc, t),
-                Activation::Relu => epilogue512::<R, V, ACT_RELU, IL, E, B>(acc, t),
-                Activation::Hardswish => epilogue512::<R, V, ACT_HSWISH, IL, E, B>(acc, t),
-                Activation::Hardsigmoid => epilogue512::<R, V, ACT_HSIGMOID, IL, E, B>(acc, t),
-            }
-        }
+        unsafe { with_act!(t.act, ACT => epilogue512::<R, V, ACT, IL, E, B>(acc, t)) }
     }
 
     /// Bias, residual, activation `ACT` and the masked store of an `R x 16V` tile
@@ -860,14 +896,7 @@ mod x86 {
         // SAFETY: forwarded contract (A rows, B panel).
         let acc = unsafe { avx2_acc::<R, V, E, B>(t) };
         // SAFETY: forwarded contract (C, bias and residual extents).
-        unsafe {
-            match t.act {
-                Activation::None => epilogue256::<R, V, ACT_NONE, IL, E, B>(acc, t),
-                Activation::Relu => epilogue256::<R, V, ACT_RELU, IL, E, B>(acc, t),
-                Activation::Hardswish => epilogue256::<R, V, ACT_HSWISH, IL, E, B>(acc, t),
-                Activation::Hardsigmoid => epilogue256::<R, V, ACT_HSIGMOID, IL, E, B>(acc, t),
-            }
-        }
+        unsafe { with_act!(t.act, ACT => epilogue256::<R, V, ACT, IL, E, B>(acc, t)) }
     }
 
     /// The K loop of [`avx2_tile`]: the tile's `R x V` accumulators, each the FMAs of
@@ -945,14 +974,7 @@ mod x86 {
         s: &Strip,
     ) {
         // SAFETY: forwarded contract.
-        unsafe {
-            match t.act {
-                Activation::None => avx2_strip_act::<ACT_NONE, IL, E, B>(t, s),
-                Activation::Relu => avx2_strip_act::<ACT_RELU, IL, E, B>(t, s),
-                Activation::Hardswish => avx2_strip_act::<ACT_HSWISH, IL, E, B>(t, s),
-                Activation::Hardsigmoid => avx2_strip_act::<ACT_HSIGMOID, IL, E, B>(t, s),
-            }
-        }
+        unsafe { with_act!(t.act, ACT => avx2_strip_act::<ACT, IL, E, B>(t, s)) }
     }
 
     /// The strip loop of [`avx2_strip`] for one activation: row tile after row tile,
@@ -972,7 +994,6 @@ mod x86 {
         const NR: usize = Family::Avx2.nr();
         const TALL: usize = super::AVX2_TALL_MR;
         let step = |p: *const E, by: usize| if p.is_null() { p } else { p.wrapping_add(by) };
-        let c_step = if IL { 2 * NR } else { NR };
         let zero = [[_mm256_setzero_ps(); 2]; MR];
         let last = s.panels - 1;
         for i in 0..s.tiles {
@@ -990,15 +1011,7 @@ mod x86 {
                     let acc = avx2_k::<MR, 2, B>(zero, &a, u.b, u.kc);
                     epilogue256::<MR, 2, ACT, IL, E, B>(acc, &u);
                 }
-                u.b = u.b.wrapping_add(s.stride);
-                u.c = u.c.wrapping_add(c_step);
-                u.bias = if u.bias.is_null() {
-                    u.bias
-                } else {
-                    u.bias.wrapping_add(NR)
-                };
-                u.res = step(u.res, NR);
-                u.ilv = step(u.ilv, NR);
+                u.next_panel(NR, s.stride, IL);
             }
             u.cols = s.last_cols;
             // SAFETY: the last panel's tile of row tile `i` (of rows `i * MR ..
@@ -1036,17 +1049,7 @@ mod x86 {
         for _ in 0..panels {
             // SAFETY: tile `j` lies inside the extents the caller guarantees.
             unsafe { avx2_tile::<R, 2, IL, E, B>(&u) };
-            u.b = u.b.wrapping_add(stride);
-            u.c = u.c.wrapping_add(if IL { 2 * NR } else { NR });
-            if !u.bias.is_null() {
-                u.bias = u.bias.wrapping_add(NR);
-            }
-            if !u.res.is_null() {
-                u.res = u.res.wrapping_add(NR);
-            }
-            if !u.ilv.is_null() {
-                u.ilv = u.ilv.wrapping_add(NR);
-            }
+            u.next_panel(NR, stride, IL);
         }
     }
 
@@ -1103,14 +1106,7 @@ mod x86 {
                     let a = [acc[g]];
                     // SAFETY: forwarded contract (tile `g`'s C, bias and residual).
                     unsafe {
-                        match t.act {
-                            Activation::None => $epi::<1, 2, ACT_NONE, IL, E, B>(a, t),
-                            Activation::Relu => $epi::<1, 2, ACT_RELU, IL, E, B>(a, t),
-                            Activation::Hardswish => $epi::<1, 2, ACT_HSWISH, IL, E, B>(a, t),
-                            Activation::Hardsigmoid => {
-                                $epi::<1, 2, ACT_HSIGMOID, IL, E, B>(a, t)
-                            }
-                        }
+                        with_act!(t.act, ACT => $epi::<1, 2, ACT, IL, E, B>(a, t))
                     }
                 }
             }
