@@ -203,6 +203,8 @@ pub struct TileArgs<E: TileElem = f32, B: TileElem = E> {
     pub ilv_stride: usize,
 }
 
+// Only the x86 kernels step from panel to panel themselves.
+#[cfg(target_arch = "x86_64")]
 impl<E: TileElem, B: TileElem> TileArgs<E, B> {
     /// Steps these arguments from one panel's tile to the next one's on the same rows:
     /// B by `stride` values, C by `nr` columns (`2 * nr` interleaved, `il`), and bias,
