@@ -13,8 +13,9 @@
 //! [`gemm_f32_interleave_panels`] stores each C row interleaved with a row of a second
 //! tensor (ShuffleNetV2's concat + 2-group channel shuffle) from the same epilogue.
 //! On AVX2 a plain GEMM's whole row tiles run as one strip per panel block
-//! ([`crate::ukernel_f32::run_gemm_strip`]): one call instead of one a tile, which is
-//! what a short-K layer's tiles spent most of their non-FMA instructions on.
+//! ([`crate::ukernel_f32::run_gemm_strip`]): one call instead of one a tile. The
+//! driver and dispatch around each tile were the largest share of a short-K tile's
+//! non-FMA instructions (about 280 of 608 at K = 16, callgrind).
 //!
 //! Cache blocking: panels are taken in blocks whose packed B fits half of this core's
 //! L2 ([`b_block_bytes`]); within a block each MR-row tile of A (which stays in L1) is

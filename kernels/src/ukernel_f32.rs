@@ -34,8 +34,8 @@
 //! one-row product (a GEMV: the SE block's linears, the head at batch 1) runs four
 //! panels side by side ([`run_row_tiles`]): 8 accumulators and four B streams instead
 //! of two and one. A plain GEMM (one tap, A rows at one stride) runs its whole row
-//! tiles on AVX2 as a strip ([`run_gemm_strip`]): the driver's per-tile work (row
-//! pointers, arguments, dispatch) done once for all of them.
+//! tiles on AVX2 as a strip ([`run_gemm_strip`]): the dispatch done once for the
+//! strip, the row pointers and arguments once a row tile instead of once a tile.
 //!
 //! The same kernels serve the f16 GEMM and convolutions ([`TileElem`] = `f16`): B
 //! panels, residual and C are then IEEE half, widened with `vcvtph2ps` as each B row is
