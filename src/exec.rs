@@ -578,7 +578,7 @@ fn replicated(x: &[f32], n: usize, c: usize, plane: usize) -> bool {
 fn step_tasks(s: &Step, isa: Isa, threads: usize) -> Vec<Task> {
     let ov = s.output.view;
     let pixels = |tasks: Vec<Range<usize>>| tasks.into_iter().map(|r| (r, 0..0)).collect();
-    match &s.kernel {
+    match &*s.kernel {
         Kernel::Conv {
             w: ConvW::F32(w), ..
         } => {
@@ -642,7 +642,7 @@ fn max_rows(tasks: &[Task]) -> usize {
 /// values)`.
 fn scratch_len(s: &Step, tasks: &[Task], plan: &Plan) -> (usize, usize) {
     let iv = s.inputs[0].view;
-    match &s.kernel {
+    match &*s.kernel {
         Kernel::Conv {
             w: ConvW::F32(w), ..
         } => conv2d_igemm_f32_scratch_len(plan.options.isa, w, iv),
@@ -1029,7 +1029,7 @@ unsafe fn run_step(
         arena.slice::<u8>(step.inputs[i].offset, step.inputs[i].view.min_len())
     };
     let whole_out8 = || unsafe { arena.slice_mut::<u8>(out.offset, ov.min_len()) };
-    match &step.kernel {
+    match &*step.kernel {
         Kernel::QConv { w, rq } => {
             let x = input8(0);
             let x_v = iv(0);
@@ -1395,7 +1395,7 @@ unsafe fn run_step(
                         residual: res,
                     };
                     let x = input16(0);
-                    match &step.kernel {
+                    match &*step.kernel {
                         Kernel::Depthwise {
                             w: DwW::F16(w, path),
                             ..
@@ -1432,7 +1432,7 @@ unsafe fn run_step(
                         residual: res,
                     };
                     let x = input(0);
-                    match &step.kernel {
+                    match &*step.kernel {
                         Kernel::Depthwise { w: DwW::F32(w), .. } => {
                             dwconv_f32(isa, x, x_v, w, &ep, o, ov, range)
                         }

@@ -365,7 +365,7 @@ fn batched_head(plan: &Plan) -> Option<usize> {
     let n = plan.steps.len();
     let (lin, norm) = (plan.steps.get(n.checked_sub(2)?)?, plan.steps.get(n - 1)?);
     let linear = matches!(
-        &lin.kernel,
+        &*lin.kernel,
         Kernel::Pointwise {
             w: GemmW::F32(_),
             ..
@@ -375,7 +375,7 @@ fn batched_head(plan: &Plan) -> Option<usize> {
         && lin.inputs[0].view.pixels() == 1
         && lin.output.elem == Elem::F32
         && plan.output("descriptor") == Some(lin.output);
-    let l2 = matches!(norm.kernel, Kernel::L2Norm)
+    let l2 = matches!(*norm.kernel, Kernel::L2Norm)
         && norm.inputs == [lin.output]
         && plan.output("descriptor_l2") == Some(norm.output);
     (linear && l2).then_some(n - 2)
@@ -414,7 +414,7 @@ fn run_head(
         w: GemmW::F32(w),
         bias,
         act,
-    }) = plan.steps.get(s).map(|st| &st.kernel)
+    }) = plan.steps.get(s).map(|st| &*st.kernel)
     else {
         return Err(Error::input(
             "batched head: the plan's head step is not a linear layer",

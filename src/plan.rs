@@ -43,6 +43,7 @@ use edgelpr_kernels::qgemm_u8s8::QPackedB;
 use edgelpr_kernels::qpath::QPath;
 use edgelpr_kernels::requant::QRequant;
 use edgelpr_kernels::{Activation, ConvGeom, Isa, Nhwc};
+use std::sync::Arc;
 
 /// Arena offsets are multiples of this many bytes (one cache line, one zmm register).
 pub const ARENA_ALIGN: usize = 64;
@@ -355,8 +356,9 @@ impl Kernel {
 pub struct Step {
     /// Source node name.
     pub name: String,
-    /// What runs.
-    pub kernel: Kernel,
+    /// What runs (shared: a micro-batched engine's batched tail runs the one-image
+    /// plan's kernels, packed weights and all, on a plan for a group of images).
+    pub kernel: Arc<Kernel>,
     /// Regions read (the residual, if any, last).
     pub inputs: Vec<Region>,
     /// Region written.
@@ -819,7 +821,7 @@ fn build_plan_inner(
             if let Some((kernel, macs)) = qk {
                 steps.push(Step {
                     name: n.name.clone(),
-                    kernel,
+                    kernel: Arc::new(kernel),
                     inputs: ins,
                     output: out,
                     macs,
@@ -925,7 +927,7 @@ fn build_plan_inner(
                     if !in_place[t] {
                         steps.push(Step {
                             name: format!("{} (copy {})", n.name, g.tensors[t].name),
-                            kernel: Kernel::CopyChannels(ch0),
+                            kernel: Arc::new(Kernel::CopyChannels(ch0)),
                             inputs: vec![*r],
                             output: out,
                             macs: 0,
@@ -945,7 +947,7 @@ fn build_plan_inner(
         };
         let step = Step {
             name: n.name.clone(),
-            kernel,
+            kernel: Arc::new(kernel),
             inputs: ins,
             output: out,
             macs,
@@ -953,7 +955,7 @@ fn build_plan_inner(
         if fused[ni] {
             expansion = Some(step);
         } else if let Some(e) = expansion.take() {
-            steps.push(match step.kernel {
+            steps.push(match *step.kernel {
                 Kernel::Interleave => fuse_interleave(e, step)?,
                 _ => fuse_expansion(e, step)?,
             });
@@ -1082,7 +1084,10 @@ fn fuse_expansion(e: Step, d: Step) -> Result<Step> {
             act: pw_act,
         },
         Kernel::Depthwise { w: dw, bias, act },
-    ) = (e.kernel, d.kernel)
+    ) = (
+        Arc::unwrap_or_clone(e.kernel),
+        Arc::unwrap_or_clone(d.kernel),
+    )
     else {
         return Err(Error::model(format!(
             "internal planning error: `{}` fused into `{}` is not a pointwise + depthwise pair",
@@ -1105,13 +1110,13 @@ fn fuse_expansion(e: Step, d: Step) -> Result<Step> {
     inputs[0] = e.inputs[0];
     Ok(Step {
         name: format!("{} + {}", e.name, d.name),
-        kernel: Kernel::ExpandDw {
+        kernel: Arc::new(Kernel::ExpandDw {
             w,
             pw_bias,
             pw_act,
             bias,
             act,
-        },
+        }),
         inputs,
         output: d.output,
         macs: e.macs + d.macs,
@@ -1163,7 +1168,7 @@ fn fused_interleaves(
 /// interleaves) and the interleave step `d` that reads its output as its second
 /// input: `d`'s output, `e`'s input and `d`'s first input.
 fn fuse_interleave(e: Step, d: Step) -> Result<Step> {
-    let Kernel::Pointwise { w, bias, act } = e.kernel else {
+    let Kernel::Pointwise { w, bias, act } = Arc::unwrap_or_clone(e.kernel) else {
         return Err(Error::model(format!(
             "internal planning error: `{}` fused into `{}` is not a pointwise conv",
             e.name, d.name
@@ -1179,7 +1184,7 @@ fn fuse_interleave(e: Step, d: Step) -> Result<Step> {
     }
     Ok(Step {
         name: format!("{} + {}", e.name, d.name),
-        kernel: Kernel::PointwiseInterleave { w, bias, act },
+        kernel: Arc::new(Kernel::PointwiseInterleave { w, bias, act }),
         inputs: vec![e.inputs[0], d.inputs[0]],
         output: d.output,
         macs: e.macs,
@@ -1204,7 +1209,7 @@ fn mono_stem(
     let v = input.view;
     let step = Step {
         name: old.name.clone(),
-        kernel,
+        kernel: Arc::new(kernel),
         inputs: vec![Region {
             view: Nhwc::dense(v.n, v.h, v.w, 1),
             ..input

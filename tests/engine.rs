@@ -419,7 +419,7 @@ fn f16_mobilenet_v3_plan_fuses_block2_expansion() {
         let Kernel::ExpandDw {
             w: ExpandDwW::F16(w),
             ..
-        } = &pairs[0].kernel
+        } = &*pairs[0].kernel
         else {
             panic!("{isa}: not an f16 fused pair");
         };
@@ -432,14 +432,14 @@ fn f16_mobilenet_v3_plan_fuses_block2_expansion() {
         };
         let Kernel::Pointwise {
             w: GemmW::F16(pw), ..
-        } = &step(pw_name).kernel
+        } = &*step(pw_name).kernel
         else {
             panic!("{isa}: `{pw_name}` is not an f16 GEMM");
         };
         let Kernel::Depthwise {
             w: DwW::F16(_, dw_path),
             ..
-        } = &step(dw_name).kernel
+        } = &*step(dw_name).kernel
         else {
             panic!("{isa}: `{dw_name}` is not an f16 depthwise conv");
         };
