@@ -320,7 +320,7 @@ impl Executor {
     fn run_timed(
         &mut self,
         input_nchw: &[f32],
-        mut times: Option<&mut Vec<f64>>,
+        times: Option<&mut Vec<f64>>,
         steps: usize,
     ) -> Result<()> {
         let o = self.plan.options;
@@ -400,6 +400,33 @@ impl Executor {
                 );
             }
         }
+        self.run_steps_inner(0..steps, mono.is_some(), times);
+        Ok(())
+    }
+
+    /// Runs plan steps `steps` (clipped to the plan) on what the arena holds, without
+    /// loading an input: the batched tail of a micro-batched engine runs this way once
+    /// its input region is filled (see [`Executor::load_image_from`]). Step times go
+    /// into `times` when given (resized to the step count; entry `i` is step `i`).
+    pub(crate) fn run_steps(&mut self, steps: Range<usize>, mut times: Option<&mut Vec<f64>>) {
+        if let Some(t) = times.as_deref_mut() {
+            t.resize(self.plan.steps.len(), 0.0);
+        }
+        self.run_steps_inner(steps, false, times);
+    }
+
+    /// The step loop of a run: steps `steps`, the first convolution's 1-channel form in
+    /// place of its step when `mono` (the loaded input is replicated).
+    fn run_steps_inner(
+        &mut self,
+        steps: Range<usize>,
+        mono: bool,
+        mut times: Option<&mut Vec<f64>>,
+    ) {
+        let plan = Arc::clone(&self.plan);
+        let o = plan.options;
+        let arena = ArenaPtr(self.arena.as_mut_ptr() as *mut u8);
+        let mono = plan.mono.as_ref().filter(|_| mono);
         let threads = self.threads;
         let (isa, half, qpath) = (o.isa, plan.half, plan.qpath);
         let tasks = &self.tasks;
@@ -410,7 +437,8 @@ impl Executor {
             ws: Workspaces(self.workspaces.as_mut_ptr(), self.workspaces.len()),
         };
         let mut run_all = || {
-            for (i, step) in plan.steps.iter().enumerate().take(steps) {
+            let end = steps.end.min(plan.steps.len());
+            for (i, step) in plan.steps.iter().enumerate().take(end).skip(steps.start) {
                 let t0 = times.as_ref().map(|_| std::time::Instant::now());
                 // SAFETY: `build_plan` checked that every step's output span is inside
                 // the arena and disjoint from its input spans; steps run one after
@@ -432,6 +460,40 @@ impl Executor {
         match &self.pool {
             Some(pool) => pool.session(run_all),
             None => run_all(),
+        }
+    }
+
+    /// Copies tensor `src` of image 0 of `from`'s arena (a region of `from`'s plan, one
+    /// image) into image slot `slot` of this executor's input region: how a
+    /// micro-batched engine hands one image's activations at the cut to its batched
+    /// tail. The regions must agree in size, channels and element type.
+    pub(crate) fn load_image_from(
+        &mut self,
+        from: &Executor,
+        src: Region,
+        slot: usize,
+    ) -> Result<()> {
+        let dst = self.plan.input;
+        let (s, d) = (src.view, dst.view);
+        if (s.h, s.w, s.c, src.elem) != (d.h, d.w, d.c, dst.elem) || slot >= d.n {
+            return Err(Error::input(format!(
+                "batched tail: cannot load a {}x{}x{} {:?} tensor into image {slot} of a {}x{}x{}x{} {:?} input",
+                s.h, s.w, s.c, src.elem, d.n, d.h, d.w, d.c, dst.elem
+            )));
+        }
+        let (es, plane) = (src.elem.size(), s.h * s.w);
+        let bytes: &[u8] = bytemuck::cast_slice(&from.arena);
+        let out: &mut [u8] = bytemuck::cast_slice_mut(&mut self.arena);
+        let px = s.c * es;
+        for p in 0..plane {
+            let a = src.offset + p * s.stride * es;
+            let b = dst.offset + (slot * plane + p) * d.stride * es;
+            let (Some(from), Some(to)) = (bytes.get(a..a + px), out.get_mut(b..b + px)) else {
+                return Err(Error::input(
+                    "batched tail: a region lies outside its arena",
+                ));
+            };
+            to.copy_from_slice(from);
         }
         Ok(())
     }

@@ -115,6 +115,7 @@ pub mod pointcloud;
 pub mod quant;
 pub mod retrieval;
 mod spin;
+mod tail;
 
 /// Fuzz-target bodies shared by `fuzz/` and `tests/fuzz_replay.rs` (see FUZZING.md).
 #[doc(hidden)]

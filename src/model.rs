@@ -6,9 +6,10 @@ use crate::exec::Executor;
 use crate::ir::Graph;
 use crate::models::{self, Family};
 use crate::passes::{self, PassReport};
-use crate::plan::{build_plan, build_qplan, Elem, GemmW, Kernel, Plan, PlanOptions};
+use crate::plan::{build_plan, build_qplan, Elem, GemmW, Kernel, Plan, PlanOptions, Region};
 use crate::quant::QuantModel;
 use crate::spin::SpinPool;
+use crate::tail::{plan_tail, TAIL_BATCH};
 use edgelpr_kernels::eltwise_f32::l2_normalize_rows_f32;
 use edgelpr_kernels::gemm_f32::gemm_f32_panels;
 use edgelpr_kernels::{Epilogue, Isa, Nhwc};
@@ -350,10 +351,31 @@ pub struct Engine {
     /// The pooled features the head reads, `batch x` the head's input channels
     /// (micro-batched engines with a batched head only; empty otherwise).
     pooled: Vec<f32>,
+    /// The batched tail (see [`crate::tail`]): where it starts, and one executor per
+    /// shard (micro-batched f32 and f16 engines whose shards each get a group of
+    /// images; `None` otherwise).
+    tail: Option<TailRun>,
+}
+
+/// A micro-batched engine's batched tail: each shard runs its images up to step `from`
+/// one at a time, hands each image's `src` tensor to its tail executor, and runs the
+/// tail's first `steps` steps once over every group of the tail's batch size. A
+/// shard's last images short of a group run image by image, all steps.
+struct TailRun {
+    /// The one-image plan's step where the tail starts.
+    from: usize,
+    /// The tensor the tail starts from, in the one-image plan.
+    src: Region,
+    /// Tail steps to run: up to the batched head when the engine has one, else all.
+    steps: usize,
+    /// Images per group.
+    images: usize,
+    /// One tail executor per shard.
+    execs: Vec<Executor>,
 }
 
 /// Where a micro-batched plan's descriptor head starts, when its last two steps are
-/// the head as the backbones end: an f32 linear layer on one pooled pixel (writing
+/// the head as the backbones end: an f32 linear layer on one pooled pixel an image (writing
 /// `descriptor`) and its L2 norm (`descriptor_l2`). The engine runs that head once over
 /// the batch, a GEMM of `batch` rows that reads the weights once, instead of a
 /// one-row GEMM per image that streams them from memory every time (MobileNetV3's
@@ -372,7 +394,7 @@ fn batched_head(plan: &Plan) -> Option<usize> {
         }
     ) && lin.inputs.len() == 1
         && lin.inputs[0].elem == Elem::F32
-        && lin.inputs[0].view.pixels() == 1
+        && (lin.inputs[0].view.h, lin.inputs[0].view.w) == (1, 1)
         && lin.output.elem == Elem::F32
         && plan.output("descriptor") == Some(lin.output);
     let l2 = matches!(*norm.kernel, Kernel::L2Norm)
@@ -459,25 +481,35 @@ fn run_head(
     Ok(())
 }
 
+/// Adds step times `src` into `dst` from entry `at` on (`dst` grows as needed).
+fn add_times(dst: &mut Vec<f64>, src: &[f64], at: usize) {
+    if dst.len() < at + src.len() {
+        dst.resize(at + src.len(), 0.0);
+    }
+    dst[at..].iter_mut().zip(src).for_each(|(a, b)| *a += b);
+}
+
 /// Pointers the tasks of one micro-batched run share: the shard executors and the
 /// engine's raw and L2-normalised descriptor rows. Task `i` alone uses shard `i` and
 /// its images' rows (see `Engine::run_timed`).
 #[derive(Clone, Copy)]
-struct ShardPtrs(*mut Executor, *mut f32, *mut f32, *mut f32);
+struct ShardPtrs(*mut Executor, *mut f32, *mut f32, *mut f32, *mut Executor);
 // SAFETY: only dereferenced by the tasks of one run, each on its own shard and rows.
 unsafe impl Send for ShardPtrs {}
 // SAFETY: as above.
 unsafe impl Sync for ShardPtrs {}
 
 impl ShardPtrs {
-    /// Shard `i`, rows `imgs` (`d` values each) of the raw and L2 descriptors, and
-    /// rows `imgs` (`k` values each) of the pooled features.
+    /// Shard `i`, rows `imgs` (`d` values each) of the raw and L2 descriptors, rows
+    /// `imgs` (`k` values each) of the pooled features, and shard `i`'s tail executor
+    /// (none when the tail pointer is null).
     ///
     /// # Safety
-    /// Shard `i` exists, `imgs` lies inside the batch the descriptor and pooled vectors
-    /// hold (the pooled one `k` values an image, `k` = 0 when it is empty), all four
-    /// outlive the borrows, and nothing else uses shard `i` or those rows while the
-    /// borrows live.
+    /// Shard `i` exists (and tail executor `i`, when the pointer is not null), `imgs`
+    /// lies inside the batch the descriptor and pooled vectors hold (the pooled one `k`
+    /// values an image, `k` = 0 when it is empty), all of them outlive the borrows, and
+    /// nothing else uses shard `i`, its tail executor or those rows while the borrows
+    /// live.
     unsafe fn take<'a>(
         self,
         i: usize,
@@ -488,6 +520,7 @@ impl ShardPtrs {
         &'a mut [f32],
         &'a mut [f32],
         &'a mut [f32],
+        Option<&'a mut Executor>,
     ) {
         let (at, len) = (imgs.start * d, imgs.len() * d);
         // SAFETY: guaranteed by the caller.
@@ -497,6 +530,7 @@ impl ShardPtrs {
                 std::slice::from_raw_parts_mut(self.1.add(at), len),
                 std::slice::from_raw_parts_mut(self.2.add(at), len),
                 std::slice::from_raw_parts_mut(self.3.add(imgs.start * k), imgs.len() * k),
+                (!self.4.is_null()).then(|| &mut *self.4.add(i)),
             )
         }
     }
@@ -585,6 +619,37 @@ impl Engine {
             None
         };
         let head_k = head.map_or(0, |s| shards[0].plan().steps[s].inputs[0].view.c);
+        // Groups of at most the largest shard's share (a shard with fewer images runs
+        // them one at a time); int8 plans are lowered from the quantised model, not
+        // cut from its graph, and keep every step per image.
+        let share = opts.batch.div_ceil(shards.len());
+        let tail = if micro && opts.precision != Precision::Int8 && share >= 2 {
+            plan_tail(graph, shards[0].plan(), share.min(TAIL_BATCH))
+        } else {
+            None
+        };
+        let tail = match tail {
+            Some(t) => {
+                let steps = match (head, batched_head(&t.plan)) {
+                    (Some(s), Some(ts)) if t.from + ts == s => Some(ts),
+                    (None, None) => Some(t.plan.steps.len()),
+                    _ => None,
+                };
+                match steps {
+                    Some(steps) => Some(TailRun {
+                        from: t.from,
+                        src: t.src,
+                        steps,
+                        images: t.images(),
+                        execs: (0..shards.len())
+                            .map(|_| t.executor())
+                            .collect::<Result<Vec<_>>>()?,
+                    }),
+                    None => None,
+                }
+            }
+            None => None,
+        };
         Ok(Engine {
             shards,
             pool,
@@ -594,6 +659,7 @@ impl Engine {
             l2: vec![0.0; out],
             head,
             pooled: vec![0.0; opts.batch * head_k],
+            tail,
         })
     }
 
@@ -626,15 +692,29 @@ impl Engine {
         p.macs() * (self.batch / p.options.batch.max(1)) as u64
     }
 
-    /// Activation memory of all executors, bytes.
+    /// The plan step from which a micro-batched engine runs its steps over groups of
+    /// images on a plan for the group (its last stage: see [`crate::tail`]), and the
+    /// group size, if it does.
+    pub fn batched_tail(&self) -> Option<(usize, usize)> {
+        self.tail.as_ref().map(|t| (t.from, t.images))
+    }
+
+    /// All executors: the shards, then their batched tails.
+    fn executors(&self) -> impl Iterator<Item = &Executor> {
+        self.shards
+            .iter()
+            .chain(self.tail.iter().flat_map(|t| &t.execs))
+    }
+
+    /// Activation memory of all executors (batched tails included), bytes.
     pub fn arena_bytes(&self) -> usize {
-        self.shards.iter().map(|e| e.plan().arena_bytes()).sum()
+        self.executors().map(|e| e.plan().arena_bytes()).sum()
     }
 
     /// Kernel scratch of all executors' threads, bytes (allocated with the engine,
     /// besides the arenas; see [`Executor::workspace_bytes`]).
     pub fn workspace_bytes(&self) -> usize {
-        self.shards.iter().map(Executor::workspace_bytes).sum()
+        self.executors().map(Executor::workspace_bytes).sum()
     }
 
     /// Runs on an NCHW input (`batch x in_channels x height x width`).
@@ -665,9 +745,17 @@ impl Engine {
         let (d, per) = (self.dim, self.batch.div_ceil(self.shards.len()));
         // The head's input channels (0 without a batched head).
         let (head, k) = (self.head, self.pooled.len() / self.batch.max(1));
+        // The batched tail, if any: where it starts, what it reads, its steps and group.
+        let tail = self
+            .tail
+            .as_ref()
+            .map(|t| (t.from, t.src, t.steps, t.images));
         // One shard's share: its images in order, and after each its descriptors, or
-        // its pooled features when the head runs batched.
+        // its pooled features when the head runs batched. With a batched tail, whole
+        // groups of images run up to the tail one at a time, then the tail once over
+        // the group; the images short of a group run alone.
         let shard = |ex: &mut Executor,
+                     mut tex: Option<&mut Executor>,
                      x: &[f32],
                      raw: &mut [f32],
                      l2: &mut [f32],
@@ -675,13 +763,50 @@ impl Engine {
                      mut times: Option<&mut Vec<f64>>|
          -> Result<()> {
             let mut step_times = Vec::new();
+            let n = x.len() / img.max(1);
+            let mut grouped = 0;
+            if let (Some((from, src, steps, g)), Some(tex)) = (tail, tex.as_deref_mut()) {
+                grouped = n / g * g;
+                for g0 in (0..grouped).step_by(g) {
+                    for slot in 0..g {
+                        let xi = &x[(g0 + slot) * img..(g0 + slot + 1) * img];
+                        match times.as_deref_mut() {
+                            Some(t) => {
+                                ex.run_prefix(xi, from, Some(&mut step_times))?;
+                                add_times(t, &step_times, 0);
+                            }
+                            None => ex.run_prefix(xi, from, None)?,
+                        }
+                        tex.load_image_from(ex, src, slot)?;
+                    }
+                    match times.as_deref_mut() {
+                        Some(t) => {
+                            step_times.clear();
+                            tex.run_steps(0..steps, Some(&mut step_times));
+                            add_times(t, &step_times, from);
+                        }
+                        None => tex.run_steps(0..steps, None),
+                    }
+                    let rows = g0..g0 + g;
+                    match head {
+                        Some(_) => {
+                            let r = tex.plan().steps[steps].inputs[0];
+                            tex.gather_into(r, &mut pooled[rows.start * k..rows.end * k]);
+                        }
+                        None => {
+                            tex.read_into("descriptor", &mut raw[rows.start * d..rows.end * d])?;
+                            tex.read_into("descriptor_l2", &mut l2[rows.start * d..rows.end * d])?;
+                        }
+                    }
+                }
+            }
             let steps = head.unwrap_or(usize::MAX);
-            for (i, xi) in x.chunks(img).enumerate() {
+            for i in grouped..n {
+                let xi = &x[i * img..(i + 1) * img];
                 match times.as_deref_mut() {
                     Some(t) => {
                         ex.run_prefix(xi, steps, Some(&mut step_times))?;
-                        t.resize(step_times.len(), 0.0);
-                        t.iter_mut().zip(&step_times).for_each(|(a, b)| *a += b);
+                        add_times(t, &step_times, 0);
                     }
                     None => ex.run_prefix(xi, steps, None)?,
                 }
@@ -706,6 +831,7 @@ impl Engine {
             // One shard (one thread): every image in turn, on the caller's thread.
             shard(
                 &mut self.shards[0],
+                self.tail.as_mut().and_then(|t| t.execs.first_mut()),
                 input_nchw,
                 &mut self.raw,
                 &mut self.l2,
@@ -734,21 +860,24 @@ impl Engine {
             self.raw.as_mut_ptr(),
             self.l2.as_mut_ptr(),
             self.pooled.as_mut_ptr(),
+            self.tail
+                .as_mut()
+                .map_or(std::ptr::null_mut(), |t| t.execs.as_mut_ptr()),
         );
         let work = |i: usize, _thread: usize| {
             let imgs = (i * per).min(self.batch)..((i + 1) * per).min(self.batch);
             // SAFETY: the pool runs each task index `i < n` once, and the shards' image
             // ranges are disjoint and inside the batch, so shard `i` and these rows are
             // this task's alone while it runs.
-            let (ex, raw, l2, pooled) = unsafe { ptrs.take(i, imgs.clone(), (d, k)) };
+            let (ex, raw, l2, pooled, tex) = unsafe { ptrs.take(i, imgs.clone(), (d, k)) };
             let x = &input_nchw[imgs.start * img..imgs.end * img];
             let r = if i == 0 {
                 match times.lock() {
-                    Ok(mut t) => shard(ex, x, raw, l2, pooled, t.as_deref_mut()),
+                    Ok(mut t) => shard(ex, tex, x, raw, l2, pooled, t.as_deref_mut()),
                     Err(_) => Err(Error::input("profiling lock poisoned")),
                 }
             } else {
-                shard(ex, x, raw, l2, pooled, None)
+                shard(ex, tex, x, raw, l2, pooled, None)
             };
             if let (Err(e), Ok(mut f)) = (r, failed.lock()) {
                 f.get_or_insert(e);

@@ -72,6 +72,47 @@ fn batch_of_n_equals_n_batches_of_one() {
     }
 }
 
+/// Batches larger than the batched tail's group run whole groups through the tail and
+/// the rest image by image, in f32 and f16, on one and two threads: every image's
+/// descriptor is the one it gets alone, bit for bit. (MobileNetV3 is the network
+/// with a tail: see `depthwise_networks_are_micro_batched_and_resnet_is_not`.)
+#[test]
+fn batched_tail_groups_match_images_run_alone() {
+    // 19 images on two shards: 10 (two groups of 4, two alone) and 9 (two groups, one).
+    let (name, n) = ("tiny_mobilenet_v3_large", 19);
+    let m = tiny(name);
+    let x = input(n, 3, 64, 11);
+    let per = 3 * 64 * 64;
+    for precision in [Precision::F32, Precision::F16] {
+        let opts = |batch, threads| EngineOptions {
+            batch,
+            threads,
+            precision,
+            ..EngineOptions::new(64)
+        };
+        let mut one = Engine::new(&m, opts(1, 1)).unwrap();
+        assert_eq!(one.batched_tail(), None, "one image has no group");
+        let ones: Vec<_> = (0..n)
+            .map(|b| one.embed(&x[b * per..(b + 1) * per]).unwrap())
+            .collect();
+        for threads in [1, 2] {
+            let mut e = Engine::new(&m, opts(n, threads)).unwrap();
+            let (from, group) = e.batched_tail().expect("a batched tail");
+            assert!(group == 4 && from > 0 && from < e.plan().steps.len());
+            let all = e.embed(&x).unwrap();
+            for (b, o) in ones.iter().enumerate() {
+                let rows = b * all.d..(b + 1) * all.d;
+                let what = format!("{precision:?} {threads} threads, image {b}");
+                assert_eq!(&all.raw[rows.clone()], &o.raw[..], "{what}");
+                assert_eq!(&all.l2[rows], &o.l2[..], "{what} (L2)");
+            }
+            let t = e.run_profiled(&x).unwrap();
+            assert_eq!(t.len(), e.plan().steps.len());
+            assert!(t[from..].iter().sum::<f64>() > 0.0, "tail steps are timed");
+        }
+    }
+}
+
 #[test]
 fn runs_at_every_input_size_and_one_channel_matches_three() {
     for name in TINY {
@@ -342,10 +383,12 @@ fn synthetic_state_dicts_round_trip_through_the_loader() {
 /// shards; ResNet keeps one batched plan. Sizes, MACs and profiles account for that.
 #[test]
 fn depthwise_networks_are_micro_batched_and_resnet_is_not() {
-    for (name, micro) in [
-        ("tiny_shufflenet_v2", true),
-        ("tiny_mobilenet_v3_large", true),
-        ("tiny_resnet18", false),
+    // ShuffleNetV2 gets no batched tail: the planner finds no tail whose steps are
+    // its one-image plan's last ones.
+    for (name, micro, tail) in [
+        ("tiny_shufflenet_v2", true, false),
+        ("tiny_mobilenet_v3_large", true, true),
+        ("tiny_resnet18", false, false),
     ] {
         let m = tiny(name);
         let opts = EngineOptions {
@@ -361,7 +404,19 @@ fn depthwise_networks_are_micro_batched_and_resnet_is_not() {
             if micro { (2, 1) } else { (1, 5) },
             "{name}"
         );
-        assert_eq!(e.arena_bytes(), e.shards() * e.plan().arena_bytes());
+        // Each shard's three images make one group for the batched tail (the second
+        // shard's two run alone), whose executors add their arenas.
+        assert_eq!(
+            e.batched_tail().map(|(_, g)| g),
+            tail.then_some(3),
+            "{name}"
+        );
+        let shards_arena = e.shards() * e.plan().arena_bytes();
+        if tail {
+            assert!(e.arena_bytes() > shards_arena, "{name}");
+        } else {
+            assert_eq!(e.arena_bytes(), shards_arena, "{name}");
+        }
         // A micro-batched f32 engine runs its descriptor head once over the batch.
         assert_eq!(
             e.batched_from(),
