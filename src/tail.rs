@@ -23,9 +23,10 @@ use crate::plan::{build_plan, infer_sizes, Plan, PlanOptions, Region};
 use std::sync::Arc;
 
 /// Images a batched tail runs at once. MobileNetV3-Large f32 at 256 x 256, batch 32,
-/// 1 thread, median of 6 alternating runs on a noisy machine: 211 images/s with no
-/// tail, 233 with groups of 4, 222 with groups of 8 (a tail from the last stage's
-/// first block: 238 with groups of 4, for 1.5 MB of arena an image instead of 0.6).
+/// 1 thread, median of 6 alternating runs on a shared 2-vCPU Zen 5 (AVX-512): 211
+/// images/s with no tail, 233 with groups of 4, 222 with groups of 8 (a tail from
+/// the last stage's first block: 238 with groups of 4, for 1.5 MB of arena an image
+/// instead of 0.6).
 pub(crate) const TAIL_BATCH: usize = 4;
 
 /// Where a graph's batched tail begins: the node index of the cut and the one tensor
