@@ -406,8 +406,9 @@ impl Executor {
 
     /// Runs plan steps `steps` (clipped to the plan) on what the arena holds, without
     /// loading an input: the batched tail of a micro-batched engine runs this way once
-    /// its input region is filled (see [`Executor::load_image_from`]). Step times go
-    /// into `times` when given (resized to the step count; entry `i` is step `i`).
+    /// its input region is filled (see [`Executor::load_image_from`]). Step wall times
+    /// are added into `times` when given (grown to the step count; entry `i` is step
+    /// `i`).
     pub(crate) fn run_steps(&mut self, steps: Range<usize>, mut times: Option<&mut Vec<f64>>) {
         if let Some(t) = times.as_deref_mut() {
             t.resize(self.plan.steps.len(), 0.0);

@@ -692,9 +692,10 @@ impl Engine {
         p.macs() * (self.batch / p.options.batch.max(1)) as u64
     }
 
-    /// The plan step from which a micro-batched engine runs its steps over groups of
-    /// images on a plan for the group (its last stage: see [`crate::tail`]), and the
-    /// group size, if it does.
+    /// The plan step from which a micro-batched engine runs the rest of the network
+    /// once over each group of its images, on a plan for the group (MobileNetV3's last
+    /// stage, whose weights outweigh its activations), and the group size, if it does.
+    /// Results are the same, bit for bit, as image by image.
     pub fn batched_tail(&self) -> Option<(usize, usize)> {
         self.tail.as_ref().map(|t| (t.from, t.images))
     }
