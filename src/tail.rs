@@ -99,8 +99,10 @@ impl Tail {
 
 /// Plans the tail of `g` (see [`last_stage_cut`]) for `images` images, with the
 /// options `one` (its one-image plan) was built with. `None` when the graph has no
-/// such cut, or the tail plan's steps are not exactly `one`'s last steps (a fusion
-/// across the cut, say): the engine then runs every step image by image.
+/// such cut, the tail plan's steps are not exactly `one`'s last steps (a fusion
+/// across the cut, say), or no tail step reads the crossing tensor whole (ShuffleNetV2's
+/// blocks read it as two channel halves): the engine then runs every step image by
+/// image.
 pub(crate) fn plan_tail(g: &Graph, one: &Plan, images: usize) -> Option<Tail> {
     let o = one.options;
     let (j, t) = last_stage_cut(g, o.height, o.width)?;

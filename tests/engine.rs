@@ -383,8 +383,9 @@ fn synthetic_state_dicts_round_trip_through_the_loader() {
 /// shards; ResNet keeps one batched plan. Sizes, MACs and profiles account for that.
 #[test]
 fn depthwise_networks_are_micro_batched_and_resnet_is_not() {
-    // ShuffleNetV2 gets no batched tail: the planner finds no tail whose steps are
-    // its one-image plan's last ones.
+    // ShuffleNetV2 gets no batched tail: its last blocks read the tensor at the cut
+    // only as two channel halves, and the tail is joined only where a step reads that
+    // tensor whole.
     for (name, micro, tail) in [
         ("tiny_shufflenet_v2", true, false),
         ("tiny_mobilenet_v3_large", true, true),
