@@ -400,30 +400,25 @@ impl Executor {
                 );
             }
         }
-        self.run_steps_inner(0..steps, mono.is_some(), times);
+        self.run_steps_inner(steps, mono.is_some(), times);
         Ok(())
     }
 
-    /// Runs plan steps `steps` (clipped to the plan) on what the arena holds, without
+    /// Runs the plan's first `steps` steps (clipped to the plan) on what the arena holds, without
     /// loading an input: the batched tail of a micro-batched engine runs this way once
     /// its input region is filled (see [`Executor::load_image_from`]). Step wall times
     /// are added into `times` when given (grown to the step count; entry `i` is step
     /// `i`).
-    pub(crate) fn run_steps(&mut self, steps: Range<usize>, mut times: Option<&mut Vec<f64>>) {
+    pub(crate) fn run_steps(&mut self, steps: usize, mut times: Option<&mut Vec<f64>>) {
         if let Some(t) = times.as_deref_mut() {
             t.resize(self.plan.steps.len(), 0.0);
         }
         self.run_steps_inner(steps, false, times);
     }
 
-    /// The step loop of a run: steps `steps`, the first convolution's 1-channel form in
+    /// The step loop of a run: the first `steps` steps, the first convolution's 1-channel form in
     /// place of its step when `mono` (the loaded input is replicated).
-    fn run_steps_inner(
-        &mut self,
-        steps: Range<usize>,
-        mono: bool,
-        mut times: Option<&mut Vec<f64>>,
-    ) {
+    fn run_steps_inner(&mut self, steps: usize, mono: bool, mut times: Option<&mut Vec<f64>>) {
         let plan = Arc::clone(&self.plan);
         let o = plan.options;
         let arena = ArenaPtr(self.arena.as_mut_ptr() as *mut u8);
@@ -438,8 +433,7 @@ impl Executor {
             ws: Workspaces(self.workspaces.as_mut_ptr(), self.workspaces.len()),
         };
         let mut run_all = || {
-            let end = steps.end.min(plan.steps.len());
-            for (i, step) in plan.steps.iter().enumerate().take(end).skip(steps.start) {
+            for (i, step) in plan.steps.iter().enumerate().take(steps) {
                 let t0 = times.as_ref().map(|_| std::time::Instant::now());
                 // SAFETY: `build_plan` checked that every step's output span is inside
                 // the arena and disjoint from its input spans; steps run one after

@@ -359,9 +359,10 @@ pub struct Engine {
 
 /// A micro-batched engine's batched tail: each shard runs its images up to step `from`
 /// one at a time, hands each image's `src` tensor to its tail executor, and runs the
-/// tail's first `steps` steps once over every group of the tail's batch size. A
-/// shard's last images short of a group run image by image, all steps.
-struct TailRun {
+/// tail's first `steps` steps once over every group of `images`. A shard's last
+/// images short of a group run image by image, all steps.
+#[derive(Clone, Copy)]
+struct TailAt {
     /// The one-image plan's step where the tail starts.
     from: usize,
     /// The tensor the tail starts from, in the one-image plan.
@@ -370,6 +371,15 @@ struct TailRun {
     steps: usize,
     /// Images per group.
     images: usize,
+    /// The tail plan's pooled features (the batched head's input), when the engine
+    /// has a batched head.
+    pooled: Option<Region>,
+}
+
+/// A batched tail and one executor for it per shard.
+struct TailRun {
+    /// Where it joins the one-image plan and what it runs.
+    at: TailAt,
     /// One tail executor per shard.
     execs: Vec<Executor>,
 }
@@ -481,12 +491,28 @@ fn run_head(
     Ok(())
 }
 
-/// Adds step times `src` into `dst` from entry `at` on (`dst` grows as needed).
-fn add_times(dst: &mut Vec<f64>, src: &[f64], at: usize) {
-    if dst.len() < at + src.len() {
-        dst.resize(at + src.len(), 0.0);
+/// Runs `run`, handing it `scratch` (cleared) to record its step times in when
+/// profiling (`times` given), and adds those into `times` from entry `at` on (`times`
+/// grows as needed).
+fn timed(
+    times: Option<&mut Vec<f64>>,
+    scratch: &mut Vec<f64>,
+    at: usize,
+    run: impl FnOnce(Option<&mut Vec<f64>>) -> Result<()>,
+) -> Result<()> {
+    let Some(dst) = times else {
+        return run(None);
+    };
+    scratch.clear();
+    run(Some(&mut *scratch))?;
+    if dst.len() < at + scratch.len() {
+        dst.resize(at + scratch.len(), 0.0);
     }
-    dst[at..].iter_mut().zip(src).for_each(|(a, b)| *a += b);
+    dst[at..]
+        .iter_mut()
+        .zip(scratch.iter())
+        .for_each(|(a, b)| *a += b);
+    Ok(())
 }
 
 /// Pointers the tasks of one micro-batched run share: the shard executors and the
@@ -628,26 +654,29 @@ impl Engine {
         } else {
             None
         };
-        let tail = match tail {
-            Some(t) => {
-                let steps = match (head, batched_head(&t.plan)) {
-                    (Some(s), Some(ts)) if t.from + ts == s => Some(ts),
-                    (None, None) => Some(t.plan.steps.len()),
-                    _ => None,
-                };
-                match steps {
-                    Some(steps) => Some(TailRun {
-                        from: t.from,
-                        src: t.src,
-                        steps,
-                        images: t.images(),
-                        execs: (0..shards.len())
-                            .map(|_| t.executor())
-                            .collect::<Result<Vec<_>>>()?,
-                    }),
-                    None => None,
-                }
+        // The tail runs up to its own batched head where the engine has one (the
+        // same step), else to its end.
+        let tail = tail.and_then(|t| match (head, batched_head(&t.plan)) {
+            (Some(s), Some(ts)) if t.from + ts == s => Some((t, ts)),
+            (None, None) => {
+                let n = t.plan.steps.len();
+                Some((t, n))
             }
+            _ => None,
+        });
+        let tail = match tail {
+            Some((t, steps)) => Some(TailRun {
+                at: TailAt {
+                    from: t.from,
+                    src: t.src,
+                    steps,
+                    images: t.images(),
+                    pooled: head.map(|_| t.plan.steps[steps].inputs[0]),
+                },
+                execs: (0..shards.len())
+                    .map(|_| t.executor())
+                    .collect::<Result<Vec<_>>>()?,
+            }),
             None => None,
         };
         Ok(Engine {
@@ -697,7 +726,7 @@ impl Engine {
     /// stage, whose weights outweigh its activations), and the group size, if it does.
     /// Results are the same, bit for bit, as image by image.
     pub fn batched_tail(&self) -> Option<(usize, usize)> {
-        self.tail.as_ref().map(|t| (t.from, t.images))
+        self.tail.as_ref().map(|t| (t.at.from, t.at.images))
     }
 
     /// All executors: the shards, then their batched tails.
@@ -746,11 +775,7 @@ impl Engine {
         let (d, per) = (self.dim, self.batch.div_ceil(self.shards.len()));
         // The head's input channels (0 without a batched head).
         let (head, k) = (self.head, self.pooled.len() / self.batch.max(1));
-        // The batched tail, if any: where it starts, what it reads, its steps and group.
-        let tail = self
-            .tail
-            .as_ref()
-            .map(|t| (t.from, t.src, t.steps, t.images));
+        let tail = self.tail.as_ref().map(|t| t.at);
         // One shard's share: its images in order, and after each its descriptors, or
         // its pooled features when the head runs batched. With a batched tail, whole
         // groups of images run up to the tail one at a time, then the tail once over
@@ -766,34 +791,23 @@ impl Engine {
             let mut step_times = Vec::new();
             let n = x.len() / img.max(1);
             let mut grouped = 0;
-            if let (Some((from, src, steps, g)), Some(tex)) = (tail, tex.as_deref_mut()) {
-                grouped = n / g * g;
-                for g0 in (0..grouped).step_by(g) {
-                    for slot in 0..g {
+            if let (Some(at), Some(tex)) = (tail, tex.as_deref_mut()) {
+                grouped = n / at.images * at.images;
+                for g0 in (0..grouped).step_by(at.images) {
+                    for slot in 0..at.images {
                         let xi = &x[(g0 + slot) * img..(g0 + slot + 1) * img];
-                        match times.as_deref_mut() {
-                            Some(t) => {
-                                ex.run_prefix(xi, from, Some(&mut step_times))?;
-                                add_times(t, &step_times, 0);
-                            }
-                            None => ex.run_prefix(xi, from, None)?,
-                        }
-                        tex.load_image_from(ex, src, slot)?;
+                        timed(times.as_deref_mut(), &mut step_times, 0, |st| {
+                            ex.run_prefix(xi, at.from, st)
+                        })?;
+                        tex.load_image_from(ex, at.src, slot)?;
                     }
-                    match times.as_deref_mut() {
-                        Some(t) => {
-                            step_times.clear();
-                            tex.run_steps(0..steps, Some(&mut step_times));
-                            add_times(t, &step_times, from);
-                        }
-                        None => tex.run_steps(0..steps, None),
-                    }
-                    let rows = g0..g0 + g;
-                    match head {
-                        Some(_) => {
-                            let r = tex.plan().steps[steps].inputs[0];
-                            tex.gather_into(r, &mut pooled[rows.start * k..rows.end * k]);
-                        }
+                    timed(times.as_deref_mut(), &mut step_times, at.from, |st| {
+                        tex.run_steps(at.steps, st);
+                        Ok(())
+                    })?;
+                    let rows = g0..g0 + at.images;
+                    match at.pooled {
+                        Some(r) => tex.gather_into(r, &mut pooled[rows.start * k..rows.end * k]),
                         None => {
                             tex.read_into("descriptor", &mut raw[rows.start * d..rows.end * d])?;
                             tex.read_into("descriptor_l2", &mut l2[rows.start * d..rows.end * d])?;
@@ -804,13 +818,9 @@ impl Engine {
             let steps = head.unwrap_or(usize::MAX);
             for i in grouped..n {
                 let xi = &x[i * img..(i + 1) * img];
-                match times.as_deref_mut() {
-                    Some(t) => {
-                        ex.run_prefix(xi, steps, Some(&mut step_times))?;
-                        add_times(t, &step_times, 0);
-                    }
-                    None => ex.run_prefix(xi, steps, None)?,
-                }
+                timed(times.as_deref_mut(), &mut step_times, 0, |st| {
+                    ex.run_prefix(xi, steps, st)
+                })?;
                 match head {
                     Some(s) => {
                         let r = ex.plan().steps[s].inputs[0];

@@ -29,13 +29,17 @@ use std::sync::Arc;
 /// instead of 0.6).
 pub(crate) const TAIL_BATCH: usize = 4;
 
-/// Where a graph's batched tail begins: the node index of the cut and the one tensor
-/// that crosses it (made before the cut, read after it). The cut lies after the first
+/// Where a graph's batched tail begins: the node index of the cut, and the one tensor
+/// that crosses it (made before the cut, read after it) with its height and width. The cut lies after the first
 /// node whose output has the graph's smallest spatial size (over 1 x 1), where a
 /// single tensor of that size crosses; the smallest such tensor wins, the earliest on
 /// ties (MobileNetV3: after `features.13`, the 8 x 8 x 160 block output). `None` when
 /// there is no such cut or a named output is made before it.
-pub(crate) fn last_stage_cut(g: &Graph, h: usize, w: usize) -> Option<(usize, TensorId)> {
+pub(crate) fn last_stage_cut(
+    g: &Graph,
+    h: usize,
+    w: usize,
+) -> Option<(usize, TensorId, (usize, usize))> {
     let sizes = infer_sizes(g, h, w).ok()?;
     let px = |t: TensorId| sizes[t].0 * sizes[t].1;
     let min_px = g
@@ -71,7 +75,7 @@ pub(crate) fn last_stage_cut(g: &Graph, h: usize, w: usize) -> Option<(usize, Te
             best = Some((size, j, t));
         }
     }
-    best.map(|(_, j, t)| (j, t))
+    best.map(|(_, j, t)| (j, t, sizes[t]))
 }
 
 /// A batched tail and where it joins the one-image plan.
@@ -105,8 +109,7 @@ impl Tail {
 /// image.
 pub(crate) fn plan_tail(g: &Graph, one: &Plan, images: usize) -> Option<Tail> {
     let o = one.options;
-    let (j, t) = last_stage_cut(g, o.height, o.width)?;
-    let (ht, wt) = *infer_sizes(g, o.height, o.width).ok()?.get(t)?;
+    let (j, t, (ht, wt)) = last_stage_cut(g, o.height, o.width)?;
     let tail = Graph {
         tensors: g.tensors.clone(),
         nodes: g.nodes[j..].to_vec(),
