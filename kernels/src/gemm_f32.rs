@@ -12,7 +12,7 @@
 //! (`conv_igemm_f32`), which feeds them one A row pointer per output pixel and tap.
 //! [`gemm_f32_interleave_panels`] stores each C row interleaved with a row of a second
 //! tensor (ShuffleNetV2's concat + 2-group channel shuffle) from the same epilogue.
-//! On AVX2 a plain GEMM's whole row tiles run as one strip per panel block
+//! On AVX2 and AVX-512 a plain GEMM's whole row tiles run as one strip per panel block
 //! ([`crate::ukernel_f32::run_gemm_strip`]): one call instead of one a tile. The
 //! driver and dispatch around each tile were the largest share of a short-K tile's
 //! non-FMA instructions (about 280 of 608 at K = 16, callgrind).

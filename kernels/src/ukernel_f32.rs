@@ -34,8 +34,9 @@
 //! one-row product (a GEMV: the SE block's linears, the head at batch 1) runs four
 //! panels side by side ([`run_row_tiles`]): 8 accumulators and four B streams instead
 //! of two and one. A plain GEMM (one tap, A rows at one stride) runs its whole row
-//! tiles on AVX2 as a strip ([`run_gemm_strip`]): the dispatch done once for the
-//! strip, the row pointers and arguments once a row tile instead of once a tile.
+//! tiles on AVX2 and AVX-512 as a strip ([`run_gemm_strip`]): the dispatch done once
+//! for the strip, the row pointers and arguments once a row tile instead of once a
+//! tile.
 //!
 //! The same kernels serve the f16 GEMM and convolutions ([`TileElem`] = `f16`): B
 //! panels, residual and C are then IEEE half, widened with `vcvtph2ps` as each B row is
@@ -453,14 +454,15 @@ pub struct Strip {
     /// Columns of the block's last panel, `1..=NR`.
     pub last_cols: usize,
     /// Run a last panel of at most half `NR` columns as tall tiles
-    /// ([`run_tall_half_tile`]) on every even row tile, over it and the next.
+    /// ([`run_tall_half_tile`]) on every even row tile, over it and the next (AVX2
+    /// only: the one family with tall tiles).
     pub tall: bool,
 }
 
 /// Whether `family` runs a plain GEMM's whole row tiles in one call per panel block
 /// ([`run_gemm_strip`]).
 pub fn has_gemm_strips(family: Family) -> bool {
-    cfg!(target_arch = "x86_64") && family == Family::Avx2
+    cfg!(target_arch = "x86_64") && matches!(family, Family::Avx2 | Family::Avx512)
 }
 
 /// Runs `s.tiles` consecutive `MR`-row tiles of a one-tap product over `s.panels`
@@ -487,18 +489,22 @@ pub unsafe fn run_gemm_strip<E: TileElem, B: TileElem>(
     debug_assert!(has_gemm_strips(family) && t.taps == 1);
     debug_assert!(!s.tall || (s.tiles.is_multiple_of(2) && 2 * s.last_cols <= family.nr()));
     #[cfg(target_arch = "x86_64")]
-    // SAFETY: forwarded contract (AVX2 + FMA + F16C, as `Isa::Avx2` requires).
-    unsafe {
-        if t.ilv.is_null() {
-            x86::avx2_strip::<false, E, B>(t, s)
-        } else {
-            x86::avx2_strip::<true, E, B>(t, s)
-        }
+    match (family, t.ilv.is_null()) {
+        // SAFETY: forwarded contract (AVX2 + FMA + F16C, as `Isa::Avx2` requires).
+        (Family::Avx2, true) => unsafe { x86::avx2_strip::<false, E, B>(t, s) },
+        // SAFETY: as above.
+        (Family::Avx2, false) => unsafe { x86::avx2_strip::<true, E, B>(t, s) },
+        // SAFETY: forwarded contract (AVX-512F/BW/VL; `s.tall` is never set, as
+        // `has_tall_half_tile` is false for this family).
+        (Family::Avx512, true) => unsafe { x86::avx512_strip::<false, E, B>(t, s) },
+        // SAFETY: as above.
+        (Family::Avx512, false) => unsafe { x86::avx512_strip::<true, E, B>(t, s) },
+        _ => unreachable!("no GEMM strips for {family:?}"),
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
         let _ = (family, t, s);
-        unreachable!("AVX2 strips on a non-x86 target")
+        unreachable!("GEMM strips on a non-x86 target")
     }
 }
 
@@ -652,49 +658,131 @@ mod x86 {
         const MR: usize = Family::Avx512.mr();
         const NR: usize = Family::Avx512.nr();
         let mut acc = [[_mm512_setzero_ps(); V]; R];
-        let mut b = t.b;
         for tap in 0..t.taps {
             let mut a = [std::ptr::null::<f32>(); R];
             for r in 0..R {
                 // SAFETY: `a` holds `taps * MR` pointers (contract).
                 a[r] = unsafe { *t.a.add(tap * MR + r) };
             }
-            for kk in 0..t.kc {
-                let mut bv = [_mm512_setzero_ps(); V];
-                for v in 0..V {
-                    // SAFETY: the panel has `taps * kc` rows of NR values; `b` is at row
-                    // `tap * kc + kk`, and `16 * v + 16 <= NR`.
-                    bv[v] = unsafe {
-                        if B::HALF {
-                            _mm512_cvtph_ps(_mm256_loadu_si256(b.add(16 * v) as *const __m256i))
-                        } else {
-                            _mm512_loadu_ps(b.add(16 * v) as *const f32)
-                        }
-                    };
-                }
-                // Prefetch the B row 8 steps ahead (both lines): when the panel comes from
-                // L3 (the 4608-deep ResNet 3x3 at 512 channels) this measured +10-20%; no
-                // change on L2-resident panels. A prefetch never faults, so running past
-                // the panel's end is harmless (and the address is never dereferenced).
-                // A half row is one line.
-                let ahead = b.wrapping_add(8 * NR);
-                _mm_prefetch::<_MM_HINT_T0>(ahead as *const i8);
-                if !B::HALF {
-                    _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(16) as *const i8);
-                }
-                for r in 0..R {
-                    // SAFETY: row pointer `r < R` is valid for `kc` reads (contract).
-                    let x = _mm512_set1_ps(unsafe { *a[r].add(kk) });
-                    for v in 0..V {
-                        acc[r][v] = _mm512_fmadd_ps(x, bv[v], acc[r][v]);
-                    }
-                }
-                // SAFETY: stays within (or one past) the panel.
-                b = unsafe { b.add(NR) };
-            }
+            // SAFETY: tap `tap`'s rows and its `kc` rows of the panel (contract).
+            acc = unsafe { avx512_k::<R, V, B>(acc, &a, t.b.wrapping_add(tap * t.kc * NR), t.kc) };
         }
         // SAFETY: forwarded contract (C, bias and residual extents).
         unsafe { with_act!(t.act, ACT => epilogue512::<R, V, ACT, IL, E, B>(acc, t)) }
+    }
+
+    /// `kc` reduction steps of an `R x 16V` AVX-512 tile: A rows `a`, the panel's rows
+    /// from `b` (the K loop of [`avx512_tile`] and [`avx512_strip`]).
+    ///
+    /// Not a `target_feature` function, so that it can be `#[inline(always)]`: it is
+    /// only called from AVX-512 kernels, where its intrinsics inline.
+    ///
+    /// # Safety
+    /// Each `a[r]` is valid for `kc` reads and `b` for `kc * NR`; AVX-512F/BW/VL and FMA
+    /// are available.
+    #[inline(always)]
+    unsafe fn avx512_k<const R: usize, const V: usize, B: TileElem>(
+        mut acc: [[__m512; V]; R],
+        a: &[*const f32; R],
+        mut b: *const B,
+        kc: usize,
+    ) -> [[__m512; V]; R] {
+        const NR: usize = Family::Avx512.nr();
+        for kk in 0..kc {
+            let mut bv = [_mm512_setzero_ps(); V];
+            for v in 0..V {
+                // SAFETY: `b` is at panel row `kk`; `16 * v + 16 <= NR`.
+                bv[v] = unsafe {
+                    if B::HALF {
+                        _mm512_cvtph_ps(_mm256_loadu_si256(b.add(16 * v) as *const __m256i))
+                    } else {
+                        _mm512_loadu_ps(b.add(16 * v) as *const f32)
+                    }
+                };
+            }
+            // Prefetch the B row 8 steps ahead (both lines): when the panel comes from
+            // L3 (the 4608-deep ResNet 3x3 at 512 channels) this measured +10-20%; no
+            // change on L2-resident panels. A prefetch never faults, so running past
+            // the panel's end is harmless (and the address is never dereferenced).
+            // A half row is one line.
+            let ahead = b.wrapping_add(8 * NR);
+            _mm_prefetch::<_MM_HINT_T0>(ahead as *const i8);
+            if !B::HALF {
+                _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(16) as *const i8);
+            }
+            for r in 0..R {
+                // SAFETY: row pointer `r` is valid for `kc` reads (contract).
+                let x = _mm512_set1_ps(unsafe { *a[r].add(kk) });
+                for v in 0..V {
+                    acc[r][v] = _mm512_fmadd_ps(x, bv[v], acc[r][v]);
+                }
+            }
+            // SAFETY: stays within (or one past) the panel.
+            b = unsafe { b.add(NR) };
+        }
+        acc
+    }
+
+    /// `run_gemm_strip` on AVX-512: the activation picked once for the whole strip.
+    ///
+    /// # Safety
+    /// As `run_gemm_strip` (never `s.tall`); `IL` iff `t.ilv` is set.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,fma")]
+    pub unsafe fn avx512_strip<const IL: bool, E: TileElem, B: TileElem>(
+        t: &TileArgs<E, B>,
+        s: &Strip,
+    ) {
+        // SAFETY: forwarded contract.
+        unsafe { with_act!(t.act, ACT => avx512_strip_act::<ACT, IL, E, B>(t, s)) }
+    }
+
+    /// The strip loop of [`avx512_strip`] for one activation: row tile after row tile,
+    /// and within one the block's panels left to right, each tile [`avx512_k`] and
+    /// [`epilogue512`] as in [`avx512_tile`] (a last panel of at most 16 columns with
+    /// one vector a row).
+    ///
+    /// # Safety
+    /// As `run_gemm_strip` (never `s.tall`); `IL` iff `t.ilv` is set.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,fma")]
+    #[inline]
+    unsafe fn avx512_strip_act<const ACT: u8, const IL: bool, E: TileElem, B: TileElem>(
+        t: &TileArgs<E, B>,
+        s: &Strip,
+    ) {
+        const MR: usize = Family::Avx512.mr();
+        const NR: usize = Family::Avx512.nr();
+        let step = |p: *const E, by: usize| if p.is_null() { p } else { p.wrapping_add(by) };
+        let last = s.panels - 1;
+        for i in 0..s.tiles {
+            let base = s.a.wrapping_add(i * MR * s.lda);
+            let a: [*const f32; MR] = std::array::from_fn(|r| base.wrapping_add(r * s.lda));
+            let mut u = *t;
+            u.c = t.c.wrapping_add(i * MR * t.ldc);
+            u.res = step(t.res, i * MR * t.res_stride);
+            u.ilv = step(t.ilv, i * MR * t.ilv_stride);
+            u.cols = NR;
+            for _ in 0..last {
+                // SAFETY: a full tile (row tile `i`, a panel before the last) inside the
+                // extents the caller guarantees.
+                unsafe {
+                    let acc = avx512_k::<MR, 2, B>([[_mm512_setzero_ps(); 2]; MR], &a, u.b, u.kc);
+                    epilogue512::<MR, 2, ACT, IL, E, B>(acc, &u);
+                }
+                u.next_panel(NR, s.stride, IL);
+            }
+            u.cols = s.last_cols;
+            // SAFETY: the last panel's tile of row tile `i`, inside the extents the
+            // caller guarantees.
+            unsafe {
+                if u.cols > 16 {
+                    let acc = avx512_k::<MR, 2, B>([[_mm512_setzero_ps(); 2]; MR], &a, u.b, u.kc);
+                    epilogue512::<MR, 2, ACT, IL, E, B>(acc, &u);
+                } else {
+                    let acc = avx512_k::<MR, 1, B>([[_mm512_setzero_ps(); 1]; MR], &a, u.b, u.kc);
+                    epilogue512::<MR, 1, ACT, IL, E, B>(acc, &u);
+                }
+            }
+        }
     }
 
     /// Bias, residual, activation `ACT` and the masked store of an `R x 16V` tile
