@@ -4,7 +4,10 @@ ONNX Runtime, ncnn) on the same fixture weights, input size and thread count.
 
 The runtimes are run interleaved, round after round; each configuration keeps its best
 median over the rounds (on a shared machine interference only ever slows a run down,
-so the best median is the least disturbed), and ratios are taken between those.
+so the best median is the least disturbed), and ratios are taken between those. The
+last column gives the spread of the f32 ratio taken within each round (EdgeLPR and ORT
+run minutes apart at most), lowest to highest: how far one sitting's ratio can be
+trusted on a noisy machine.
 
 Usage (peers need the venv described in peers.py's header):
   python3 benches/compare_peers.py --venv /path/to/peers-venv [--rounds 3] [--threads 1,2]
@@ -39,10 +42,12 @@ def main():
     ap.add_argument("--edgelpr", default=os.path.join(ROOT, "target", "release", "edgelpr"))
     ap.add_argument("--quantised", help="directory of <model>.int8.safetensors files for EdgeLPR")
     a = ap.parse_args()
-    best = {}
+    best, rounds = {}, []
     def keep(key, ms):
         best[key] = min(best.get(key, float("inf")), ms)
+        rounds[-1][key] = ms
     for _ in range(a.rounds):
+        rounds.append({})
         for t in a.threads.split(","):
             for m in MODELS:
                 w = os.path.join(SHARED, "fixtures", m + ".safetensors")
@@ -56,8 +61,8 @@ def main():
     runtimes = ["edgelpr-" + p for p in a.precisions.split(",")] + a.peers.split(",")
     int8 = "edgelpr-int8" in runtimes and "ort-int8" in runtimes
     print("| model | threads | batch | " + " | ".join(f"{r} ms" for r in runtimes) + " | edgelpr-f32 / ort-f32 |"
-          + (" edgelpr-int8 / ort-int8 |" if int8 else ""))
-    print("|---" * (4 + len(runtimes) + int8) + "|")
+          + (" edgelpr-int8 / ort-int8 |" if int8 else "") + " f32 ratio per round |")
+    print("|---" * (5 + len(runtimes) + int8) + "|")
     for m in MODELS:
         for t in [int(x) for x in a.threads.split(",")]:
             for b in [int(x) for x in a.batches.split(",")]:
@@ -69,6 +74,9 @@ def main():
                 if int8:
                     q, o = best.get((m, "edgelpr-int8", b, t)), best.get((m, "ort-int8", b, t))
                     row += f" {q / o:.2f} |" if q and o else " - |"
+                per = sorted(r[(m, "edgelpr-f32", b, t)] / r[(m, "ort-f32", b, t)] for r in rounds
+                             if (m, "edgelpr-f32", b, t) in r and (m, "ort-f32", b, t) in r)
+                row += f" {per[0]:.2f}-{per[-1]:.2f} |" if per else " - |"
                 print(row)
 
 
