@@ -723,6 +723,26 @@ mod x86 {
         acc
     }
 
+    /// Row tile `i` of strip `s` (of `MR`-row tiles): its A row pointers, and `t` moved
+    /// to the tile of its rows and the strip's first panel (C, residual and `ilv` rows
+    /// from `i * MR`; `nr` columns).
+    #[inline(always)]
+    fn strip_row_tile<const MR: usize, E: TileElem, B: TileElem>(
+        t: &TileArgs<E, B>,
+        s: &Strip,
+        i: usize,
+        nr: usize,
+    ) -> ([*const f32; MR], TileArgs<E, B>) {
+        let step = |p: *const E, by: usize| if p.is_null() { p } else { p.wrapping_add(by) };
+        let base = s.a.wrapping_add(i * MR * s.lda);
+        let mut u = *t;
+        u.c = t.c.wrapping_add(i * MR * t.ldc);
+        u.res = step(t.res, i * MR * t.res_stride);
+        u.ilv = step(t.ilv, i * MR * t.ilv_stride);
+        u.cols = nr;
+        (std::array::from_fn(|r| base.wrapping_add(r * s.lda)), u)
+    }
+
     /// `run_gemm_strip` on AVX-512: the activation picked once for the whole strip.
     ///
     /// # Safety
@@ -751,16 +771,9 @@ mod x86 {
     ) {
         const MR: usize = Family::Avx512.mr();
         const NR: usize = Family::Avx512.nr();
-        let step = |p: *const E, by: usize| if p.is_null() { p } else { p.wrapping_add(by) };
         let last = s.panels - 1;
         for i in 0..s.tiles {
-            let base = s.a.wrapping_add(i * MR * s.lda);
-            let a: [*const f32; MR] = std::array::from_fn(|r| base.wrapping_add(r * s.lda));
-            let mut u = *t;
-            u.c = t.c.wrapping_add(i * MR * t.ldc);
-            u.res = step(t.res, i * MR * t.res_stride);
-            u.ilv = step(t.ilv, i * MR * t.ilv_stride);
-            u.cols = NR;
+            let (a, mut u) = strip_row_tile::<MR, E, B>(t, s, i, NR);
             for _ in 0..last {
                 // SAFETY: a full tile (row tile `i`, a panel before the last) inside the
                 // extents the caller guarantees.
@@ -1083,17 +1096,10 @@ mod x86 {
         const MR: usize = Family::Avx2.mr();
         const NR: usize = Family::Avx2.nr();
         const TALL: usize = super::AVX2_TALL_MR;
-        let step = |p: *const E, by: usize| if p.is_null() { p } else { p.wrapping_add(by) };
         let zero = [[_mm256_setzero_ps(); 2]; MR];
         let last = s.panels - 1;
         for i in 0..s.tiles {
-            let base = s.a.wrapping_add(i * MR * s.lda);
-            let a: [*const f32; MR] = std::array::from_fn(|r| base.wrapping_add(r * s.lda));
-            let mut u = *t;
-            u.c = t.c.wrapping_add(i * MR * t.ldc);
-            u.res = step(t.res, i * MR * t.res_stride);
-            u.ilv = step(t.ilv, i * MR * t.ilv_stride);
-            u.cols = NR;
+            let (a, mut u) = strip_row_tile::<MR, E, B>(t, s, i, NR);
             for _ in 0..last {
                 // SAFETY: a full tile (row tile `i`, a panel before the last) inside the
                 // extents the caller guarantees.
@@ -1116,7 +1122,7 @@ mod x86 {
                     epilogue256::<MR, 1, ACT, IL, E, B>(acc, &u);
                 } else if i % 2 == 0 {
                     let a: [*const f32; TALL] =
-                        std::array::from_fn(|r| base.wrapping_add(r * s.lda));
+                        std::array::from_fn(|r| a[0].wrapping_add(r * s.lda));
                     let acc = avx2_k::<TALL, 1, B>([[_mm256_setzero_ps(); 1]; TALL], &a, u.b, u.kc);
                     epilogue256::<TALL, 1, ACT, IL, E, B>(acc, &u);
                 }
