@@ -404,11 +404,11 @@ impl Executor {
         Ok(())
     }
 
-    /// Runs the plan's first `steps` steps (clipped to the plan) on what the arena holds, without
-    /// loading an input: the batched tail of a micro-batched engine runs this way once
-    /// its input region is filled (see [`Executor::load_image_from`]). Step wall times
-    /// are added into `times` when given (grown to the step count; entry `i` is step
-    /// `i`).
+    /// Runs the plan's first `steps` steps (clipped to the plan) on what the arena
+    /// holds, without loading an input: the batched tail of a micro-batched engine runs
+    /// this way once its input region is filled (see [`Executor::load_image_from`]).
+    /// Step wall times are added into `times` when given (grown to the step count;
+    /// entry `i` is step `i`).
     pub(crate) fn run_steps(&mut self, steps: usize, mut times: Option<&mut Vec<f64>>) {
         if let Some(t) = times.as_deref_mut() {
             t.resize(self.plan.steps.len(), 0.0);
@@ -416,8 +416,9 @@ impl Executor {
         self.run_steps_inner(steps, false, times);
     }
 
-    /// The step loop of a run: the first `steps` steps, the first convolution's 1-channel form in
-    /// place of its step when `mono` (the loaded input is replicated).
+    /// The step loop of a run: the first `steps` steps, the first convolution's
+    /// 1-channel form in place of its step when `mono` (the loaded input is
+    /// replicated).
     fn run_steps_inner(&mut self, steps: usize, mono: bool, mut times: Option<&mut Vec<f64>>) {
         let plan = Arc::clone(&self.plan);
         let o = plan.options;

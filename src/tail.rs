@@ -30,11 +30,12 @@ use std::sync::Arc;
 pub(crate) const TAIL_BATCH: usize = 4;
 
 /// Where a graph's batched tail begins: the node index of the cut, and the one tensor
-/// that crosses it (made before the cut, read after it) with its height and width. The cut lies after the first
-/// node whose output has the graph's smallest spatial size (over 1 x 1), where a
-/// single tensor of that size crosses; the smallest such tensor wins, the earliest on
-/// ties (MobileNetV3: after `features.13`, the 8 x 8 x 160 block output). `None` when
-/// there is no such cut or a named output is made before it.
+/// that crosses it (made before the cut, read after it) with its height and width.
+/// The cut lies after the first node whose output has the graph's smallest spatial
+/// size (over 1 x 1), where a single tensor of that size crosses; the smallest such
+/// tensor wins, the earliest on ties (MobileNetV3: after `features.13`, the 8 x 8 x
+/// 160 block output). `None` when there is no such cut or a named output is made
+/// before it.
 pub(crate) fn last_stage_cut(
     g: &Graph,
     h: usize,
@@ -104,9 +105,9 @@ impl Tail {
 /// Plans the tail of `g` (see [`last_stage_cut`]) for `images` images, with the
 /// options `one` (its one-image plan) was built with. `None` when the graph has no
 /// such cut, the tail plan's steps are not exactly `one`'s last steps (a fusion
-/// across the cut, say), or no tail step reads the crossing tensor whole (ShuffleNetV2's
-/// blocks read it as two channel halves): the engine then runs every step image by
-/// image.
+/// across the cut, say), or no tail step reads the crossing tensor whole
+/// (ShuffleNetV2's blocks read it as two channel halves): the engine then runs every
+/// step image by image.
 pub(crate) fn plan_tail(g: &Graph, one: &Plan, images: usize) -> Option<Tail> {
     let o = one.options;
     let (j, t, (ht, wt)) = last_stage_cut(g, o.height, o.width)?;
