@@ -854,8 +854,12 @@ const PIXEL_SPLIT_RATIO: usize = 4;
 
 /// Multiply-accumulates below which a GEMM-like step runs as one task: the small 1-pixel
 /// convolutions of MobileNetV3's SE blocks (the smallest, 72 -> 24 channels, is 1728
-/// MACs) are not worth handing to another thread. A judgement, not a tuned value.
-const MIN_PARALLEL_MACS: usize = 64 * 1024;
+/// MACs) are not worth handing to another thread. At 64 Ki the two 480 <-> 120 SE
+/// convolutions of `features.11` (57 600 MACs, 230 KB of weights each) ran on one
+/// thread; splitting them measured 2.191 -> 2.033 ms (min) and 2.137 -> 2.122 ms over
+/// two sittings of 12 and 14 alternated rounds (MobileNetV3, batch 1, 2 threads): a
+/// small gain at most. The blocks below them (<= 3 840 MACs) stay on one thread.
+const MIN_PARALLEL_MACS: usize = 32 * 1024;
 
 /// Output elements below which an elementwise step runs on one thread.
 const MIN_PARALLEL_ELEMS: usize = 16 * 1024;
