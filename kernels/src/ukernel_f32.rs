@@ -488,6 +488,10 @@ pub unsafe fn run_gemm_strip<E: TileElem, B: TileElem>(
 ) {
     debug_assert!(has_gemm_strips(family) && t.taps == 1);
     debug_assert!(!s.tall || (s.tiles.is_multiple_of(2) && 2 * s.last_cols <= family.nr()));
+    debug_assert!(
+        !(s.tall && matches!(family, Family::Avx512)),
+        "the AVX-512 strip has no tall tiles"
+    );
     #[cfg(target_arch = "x86_64")]
     match (family, t.ilv.is_null()) {
         // SAFETY: forwarded contract (AVX2 + FMA + F16C, as `Isa::Avx2` requires).
