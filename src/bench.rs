@@ -127,9 +127,20 @@ pub fn profile(model: &Model, cfg: &BenchConfig, runs: usize) -> Result<Profile>
     let shard_images =
         (cfg.batch.div_ceil(engine.shards()) / plan.options.batch.max(1)).max(1) as u64;
     let head = engine.batched_from().unwrap_or(usize::MAX);
+    // The input is replicated, so where the plan has a 1-channel form of the first
+    // conv (`Plan::mono`) that step ran in its place: report its kernel and MACs.
+    let plane = cfg.size * cfg.size;
+    let mono = plan
+        .mono
+        .as_ref()
+        .filter(|_| crate::exec::replicated(&input, cfg.batch, opts.in_channels, plane));
     let mut p = Profile::default();
     let mut kinds: Vec<(String, f64, u64)> = Vec::new();
     for (i, step) in plan.steps.iter().enumerate() {
+        let step = match mono {
+            Some(m) if m.index == i => &m.step,
+            _ => step,
+        };
         let images = if i >= head {
             cfg.batch as u64
         } else {

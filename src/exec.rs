@@ -614,7 +614,7 @@ fn zeroed_arena(lines: usize) -> Result<Vec<Line>> {
 /// a length the caller has checked) holds the same plane in each channel, bit for
 /// bit. Planes are compared in blocks so a non-replicated input is told apart within
 /// its first differing block.
-fn replicated(x: &[f32], n: usize, c: usize, plane: usize) -> bool {
+pub(crate) fn replicated(x: &[f32], n: usize, c: usize, plane: usize) -> bool {
     const BLOCK: usize = 1024;
     debug_assert_eq!(x.len(), n * c * plane);
     c > 1

@@ -587,3 +587,49 @@ fn replicated_three_channel_input_runs_the_one_channel_first_conv() {
         }
     }
 }
+
+/// `bench::profile` reports the step that ran: on its replicated input the first conv
+/// runs in its 1-channel form (`Plan::mono`), so that step's kernel and MACs, not
+/// those of the 3-channel step it replaced, are what the profile lists.
+#[test]
+fn profile_reports_the_one_channel_first_conv_that_ran() {
+    let mut with_mono = 0;
+    for name in TINY {
+        let m = tiny(name);
+        let cfg = edgelpr::bench::BenchConfig {
+            batch: 1,
+            size: 64,
+            threads: 1,
+            seconds: 0.0,
+            min_runs: 1,
+            precision: Precision::F32,
+        };
+        let engine = Engine::new(&m, EngineOptions::new(64)).unwrap_or_else(|e| panic!("{e}"));
+        let plan = engine.plan();
+        let p = edgelpr::bench::profile(&m, &cfg, 1).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(p.steps.len(), plan.steps.len(), "{name}");
+        let Some(mono) = &plan.mono else { continue };
+        with_mono += 1;
+        let three = &plan.steps[mono.index];
+        assert!(
+            mono.step.macs * 3 == three.macs,
+            "{name}: 1-channel MACs are a third"
+        );
+        let row = p
+            .steps
+            .iter()
+            .find(|s| s.0 == mono.step.name)
+            .unwrap_or_else(|| panic!("{name}: no `{}` in the profile", mono.step.name));
+        assert_eq!(
+            row.1,
+            mono.step.kernel.name(),
+            "{name}: kernel of the first conv"
+        );
+        assert_eq!(row.3, mono.step.macs, "{name}: MACs of the first conv");
+        let total: u64 = p.by_kernel.iter().map(|k| k.2).sum();
+        let want: u64 =
+            plan.steps.iter().map(|s| s.macs).sum::<u64>() - three.macs + mono.step.macs;
+        assert_eq!(total, want, "{name}: MACs over the kernels");
+    }
+    assert!(with_mono > 0, "no tiny model has a 1-channel first conv");
+}
