@@ -611,8 +611,9 @@ fn profile_reports_the_one_channel_first_conv_that_ran() {
         let Some(mono) = &plan.mono else { continue };
         with_mono += 1;
         let three = &plan.steps[mono.index];
-        assert!(
-            mono.step.macs * 3 == three.macs,
+        assert_eq!(
+            mono.step.macs * 3,
+            three.macs,
             "{name}: 1-channel MACs are a third"
         );
         let row = p

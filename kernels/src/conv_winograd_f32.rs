@@ -750,9 +750,13 @@ fn gemm_points(
         for j in 0..panels {
             let panel =
                 w.u.panel((p * panels + j) * ic * nr..(p * panels + j + 1) * ic * nr);
+            // Row blocks of equal size: 16 tiles run as 8 + 8, not 14 + 2 (a 2-row
+            // tail is latency-bound on its 4 accumulators; ResNet18's layer4 tile
+            // GEMMs, 1 thread, 1.32 -> 1.05 ms in a harness).
+            let per = t.div_ceil(t.div_ceil(mr));
             let mut r0 = 0;
             while r0 < t {
-                let rows = (t - r0).min(mr);
+                let rows = (t - r0).min(per);
                 let c = &mut mp[r0 * ocp + j * nr..(r0 + rows - 1) * ocp + (j + 1) * nr];
                 // Blocked summation: each KC-long partial sum starts from zero and is
                 // then added to C, which keeps f32 rounding far below one long chain
@@ -1150,19 +1154,21 @@ unsafe fn gemm_avx512_rows<const R: usize, E: TileElem>(
         unsafe {
             let (b0, b1) = if E::HALF {
                 let bp = b.add(kk * 32) as *const __m256i;
-                // As below: the panel, 8 rows (512 bytes) ahead.
-                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(16) as *const i8);
+                // As below: the panel, 64 rows (4 KB of half) ahead.
+                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(128) as *const i8);
                 (
                     _mm512_cvtph_ps(_mm256_loadu_si256(bp)),
                     _mm512_cvtph_ps(_mm256_loadu_si256(bp.add(1))),
                 )
             } else {
                 let bp = b.add(kk * 32) as *const f32;
-                // The panel streams from L2 (or L3, for wide layers) on the first
-                // row block: ask for it 8 rows (1 KB) ahead. A prefetch past the
-                // panel's end reads nothing it may not.
-                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(8 * 32) as *const i8);
-                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(8 * 32 + 16) as *const i8);
+                // The panel streams from L3 or DRAM (wide layers: U is 9.4-16.8 MB
+                // at 256-512 channels) on the first row block: ask for it 64 rows
+                // (8 KB) ahead, a DRAM latency early (8 rows, 1 KB, left ResNet18
+                // 13-19% slower at batch 1). A prefetch past the panel's end reads
+                // nothing it may not.
+                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(64 * 32) as *const i8);
+                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(64 * 32 + 16) as *const i8);
                 (_mm512_loadu_ps(bp), _mm512_loadu_ps(bp.add(16)))
             };
             for r in 0..R {

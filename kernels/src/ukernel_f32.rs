@@ -489,8 +489,8 @@ pub unsafe fn run_gemm_strip<E: TileElem, B: TileElem>(
     debug_assert!(has_gemm_strips(family) && t.taps == 1);
     debug_assert!(!s.tall || (s.tiles.is_multiple_of(2) && 2 * s.last_cols <= family.nr()));
     debug_assert!(
-        !(s.tall && matches!(family, Family::Avx512)),
-        "the AVX-512 strip has no tall tiles"
+        !s.tall || has_tall_half_tile(family, s.last_cols),
+        "tall strip tiles need the family's tall half-tile kernel"
     );
     #[cfg(target_arch = "x86_64")]
     match (family, t.ilv.is_null()) {
@@ -601,6 +601,12 @@ mod x86 {
     use crate::Activation;
     use std::arch::x86_64::*;
 
+    /// How many B rows ahead the AVX-512 tiles prefetch: 64 rows of 32 f32 (8 KB).
+    /// ResNet18 at batch 1 went 14.8 -> 12.0 ms on 1 thread and 8.5 -> 7.0 on 2
+    /// against 8 rows (Zen 5, with the Winograd GEMMs' prefetch moved alike; best of
+    /// 5-10 alternated runs), MobileNetV3 3% at most.
+    const PREFETCH_ROWS: usize = 64;
+
     /// `$body` once for each listed index below `$n` (a const), bound as `$i`: a loop
     /// unrolled at expansion time, whatever LLVM's unroll threshold.
     macro_rules! unroll {
@@ -704,12 +710,13 @@ mod x86 {
                     }
                 };
             }
-            // Prefetch the B row 8 steps ahead (both lines): when the panel comes from
-            // L3 (the 4608-deep ResNet 3x3 at 512 channels) this measured +10-20%; no
-            // change on L2-resident panels. A prefetch never faults, so running past
-            // the panel's end is harmless (and the address is never dereferenced).
-            // A half row is one line.
-            let ahead = b.wrapping_add(8 * NR);
+            // Prefetch the B row `PREFETCH_ROWS` steps (8 KB of f32) ahead, both lines:
+            // panels that stream from L3 or DRAM (ResNet18's 4608-deep 3x3s at 512
+            // channels, MobileNetV3's wide 1x1s) need the lines requested a DRAM
+            // latency early, which 8 rows (1 KB) was not. A prefetch never faults, so
+            // running past the panel's end is harmless (and the address is never
+            // dereferenced). A half row is one line.
+            let ahead = b.wrapping_add(PREFETCH_ROWS * NR);
             _mm_prefetch::<_MM_HINT_T0>(ahead as *const i8);
             if !B::HALF {
                 _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(16) as *const i8);
