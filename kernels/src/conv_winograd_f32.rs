@@ -1254,6 +1254,8 @@ unsafe fn gemm_avx2_rows<const R: usize, E: TileElem>(
                 )
             } else {
                 let bp = b.add(kk * 16) as *const f32;
+                // As in `gemm_avx512_rows`: 8 KB (128 rows) ahead.
+                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(128 * 16) as *const i8);
                 (_mm256_loadu_ps(bp), _mm256_loadu_ps(bp.add(8)))
             };
             for r in 0..R {

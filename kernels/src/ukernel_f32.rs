@@ -607,6 +607,9 @@ mod x86 {
     /// 5-10 alternated runs), MobileNetV3 3% at most.
     const PREFETCH_ROWS: usize = 64;
 
+    /// The AVX2 tiles' prefetch distance: the same 8 KB, in 16-wide rows.
+    const PREFETCH_ROWS_AVX2: usize = 128;
+
     /// `$body` once for each listed index below `$n` (a const), bound as `$i`: a loop
     /// unrolled at expansion time, whatever LLVM's unroll threshold.
     macro_rules! unroll {
@@ -1065,6 +1068,8 @@ mod x86 {
                     }
                 };
             }
+            // As on AVX-512: the B row 8 KB of f32 ahead (one line a row here).
+            _mm_prefetch::<_MM_HINT_T0>(b.wrapping_add(PREFETCH_ROWS_AVX2 * NR) as *const i8);
             for r in 0..R {
                 // SAFETY: row pointer `r` is valid for `kc` reads (contract).
                 let x = _mm256_set1_ps(unsafe { *a[r].add(kk) });
