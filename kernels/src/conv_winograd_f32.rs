@@ -1164,9 +1164,9 @@ unsafe fn gemm_avx512_rows<const R: usize, E: TileElem>(
                 let bp = b.add(kk * 32) as *const f32;
                 // The panel streams from L3 or DRAM (wide layers: U is 9.4-16.8 MB
                 // at 256-512 channels) on the first row block: ask for it 64 rows
-                // (8 KB) ahead, a DRAM latency early (8 rows, 1 KB, left ResNet18
-                // 13-19% slower at batch 1). A prefetch past the panel's end reads
-                // nothing it may not.
+                // (8 KB) ahead, a DRAM latency early (8 rows, 1 KB, was not: see
+                // `PREFETCH_ROWS` in `ukernel_f32` for what the two changes gave).
+                // A prefetch past the panel's end reads nothing it may not.
                 _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(64 * 32) as *const i8);
                 _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(64 * 32 + 16) as *const i8);
                 (_mm512_loadu_ps(bp), _mm512_loadu_ps(bp.add(16)))

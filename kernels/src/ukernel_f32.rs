@@ -602,9 +602,9 @@ mod x86 {
     use std::arch::x86_64::*;
 
     /// How many B rows ahead the AVX-512 tiles prefetch: 64 rows of 32 f32 (8 KB).
-    /// ResNet18 at batch 1 went 14.8 -> 12.0 ms on 1 thread and 8.5 -> 7.0 on 2
-    /// against 8 rows (Zen 5, with the Winograd GEMMs' prefetch moved alike; best of
-    /// 5-10 alternated runs), MobileNetV3 3% at most.
+    /// Against 8 rows, with the Winograd tile GEMMs' prefetch moved alike (Zen 5,
+    /// batch 1, best of 5-6 alternated runs): ResNet18 14.8 -> 12.0 ms on 1 thread,
+    /// 8.2-8.5 -> 6.9-7.2 ms on 2; MobileNetV3 3% at most.
     const PREFETCH_ROWS: usize = 64;
 
     /// The AVX2 tiles' prefetch distance: the same 8 KB, in 16-wide rows.
