@@ -743,17 +743,16 @@ fn gemm_points(
     gemm: &mut GemmFn,
 ) {
     let (ic, nr, ocp, panels) = (w.ic, w.nr, w.ocp(), w.panels());
-    let mr = mr_for(w.isa);
+    // Row blocks of equal size: 16 tiles run as 8 + 8, not 14 + 2 (a 2-row tail is
+    // latency-bound on its 4 accumulators; BENCHMARKS.md, fourth session of
+    // 2026-12-25).
+    let per = t.div_ceil(t.div_ceil(mr_for(w.isa)));
     for p in 0..w.variant.points() {
         let vp = &v[p * vs..p * vs + t * ic];
         let mp = &mut m[p * ms..p * ms + t * ocp];
         for j in 0..panels {
             let panel =
                 w.u.panel((p * panels + j) * ic * nr..(p * panels + j + 1) * ic * nr);
-            // Row blocks of equal size: 16 tiles run as 8 + 8, not 14 + 2 (a 2-row
-            // tail is latency-bound on its 4 accumulators; ResNet18's layer4 tile
-            // GEMMs, 1 thread, 1.32 -> 1.05 ms in a harness).
-            let per = t.div_ceil(t.div_ceil(mr));
             let mut r0 = 0;
             while r0 < t {
                 let rows = (t - r0).min(per);
@@ -1085,6 +1084,15 @@ fn gemm_scalar_rows<const R: usize, E: TileElem>(
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
+/// [`PREFETCH_AHEAD_BYTES`](crate::ukernel_f32) in the AVX-512 tile GEMMs' panel rows
+/// (32 f32).
+#[cfg(target_arch = "x86_64")]
+const AHEAD_512: usize = crate::ukernel_f32::PREFETCH_AHEAD_BYTES / (32 * 4);
+
+/// The same distance in the AVX2 tile GEMMs' panel rows (16 f32).
+#[cfg(target_arch = "x86_64")]
+const AHEAD_256: usize = crate::ukernel_f32::PREFETCH_AHEAD_BYTES / (16 * 4);
+
 /// AVX-512 tile GEMM, 32-wide panels, up to 14 rows.
 ///
 /// # Safety
@@ -1154,8 +1162,8 @@ unsafe fn gemm_avx512_rows<const R: usize, E: TileElem>(
         unsafe {
             let (b0, b1) = if E::HALF {
                 let bp = b.add(kk * 32) as *const __m256i;
-                // As below: the panel, 64 rows (4 KB of half) ahead.
-                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(128) as *const i8);
+                // As below, the same number of (half-width) rows ahead.
+                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(2 * AHEAD_512) as *const i8);
                 (
                     _mm512_cvtph_ps(_mm256_loadu_si256(bp)),
                     _mm512_cvtph_ps(_mm256_loadu_si256(bp.add(1))),
@@ -1163,12 +1171,11 @@ unsafe fn gemm_avx512_rows<const R: usize, E: TileElem>(
             } else {
                 let bp = b.add(kk * 32) as *const f32;
                 // The panel streams from L3 or DRAM (wide layers: U is 9.4-16.8 MB
-                // at 256-512 channels) on the first row block: ask for it 64 rows
-                // (8 KB) ahead, a DRAM latency early (8 rows, 1 KB, was not: see
-                // `PREFETCH_ROWS` in `ukernel_f32` for what the two changes gave).
-                // A prefetch past the panel's end reads nothing it may not.
-                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(64 * 32) as *const i8);
-                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(64 * 32 + 16) as *const i8);
+                // at 256-512 channels) on the first row block: ask for it
+                // `PREFETCH_AHEAD_BYTES` ahead. A prefetch past the panel's end reads
+                // nothing it may not.
+                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(AHEAD_512 * 32) as *const i8);
+                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(AHEAD_512 * 32 + 16) as *const i8);
                 (_mm512_loadu_ps(bp), _mm512_loadu_ps(bp.add(16)))
             };
             for r in 0..R {
@@ -1254,8 +1261,8 @@ unsafe fn gemm_avx2_rows<const R: usize, E: TileElem>(
                 )
             } else {
                 let bp = b.add(kk * 16) as *const f32;
-                // As in `gemm_avx512_rows`: 8 KB (128 rows) ahead.
-                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(128 * 16) as *const i8);
+                // As in `gemm_avx512_rows`.
+                _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(AHEAD_256 * 16) as *const i8);
                 (_mm256_loadu_ps(bp), _mm256_loadu_ps(bp.add(8)))
             };
             for r in 0..R {

@@ -386,6 +386,15 @@ pub unsafe fn run_tall_half_tile<E: TileElem, B: TileElem>(
 /// Panels a one-row product multiplies side by side ([`run_row_tiles`]).
 pub const ROW_PANELS: usize = 4;
 
+/// How far ahead of the row in use the x86 f32 GEMM tiles (here and in the Winograd
+/// tile GEMMs) prefetch their B panel, in bytes of f32 rows (f16 panels, where they
+/// prefetch, go the same number of rows ahead: half the bytes). Panels that stream from L3 or DRAM need
+/// each line asked for about a DRAM latency early, which 1 KB was not. Against 1 KB
+/// (Zen 5, batch 1, best of 5-6 alternated runs, BENCHMARKS.md): ResNet18 14.8 ->
+/// 12.0 ms on 1 thread, 8.2-8.5 -> 6.9-7.2 ms on 2; MobileNetV3 3% at most.
+#[cfg(target_arch = "x86_64")]
+pub(crate) const PREFETCH_AHEAD_BYTES: usize = 8 * 1024;
+
 /// Whether `family` has the multi-panel one-row kernel for a panel of `cols` columns:
 /// the x86 families, on panels wider than half of `NR` (two vectors a panel).
 ///
@@ -601,14 +610,13 @@ mod x86 {
     use crate::Activation;
     use std::arch::x86_64::*;
 
-    /// How many B rows ahead the AVX-512 tiles prefetch: 64 rows of 32 f32 (8 KB).
-    /// Against 8 rows, with the Winograd tile GEMMs' prefetch moved alike (Zen 5,
-    /// batch 1, best of 5-6 alternated runs): ResNet18 14.8 -> 12.0 ms on 1 thread,
-    /// 8.2-8.5 -> 6.9-7.2 ms on 2; MobileNetV3 3% at most.
-    const PREFETCH_ROWS: usize = 64;
+    use super::PREFETCH_AHEAD_BYTES;
 
-    /// The AVX2 tiles' prefetch distance: the same 8 KB, in 16-wide rows.
-    const PREFETCH_ROWS_AVX2: usize = 128;
+    /// [`PREFETCH_AHEAD_BYTES`] in the AVX-512 tiles' B rows (64 rows of 32 f32).
+    const PREFETCH_ROWS: usize = PREFETCH_AHEAD_BYTES / (Family::Avx512.nr() * 4);
+
+    /// [`PREFETCH_AHEAD_BYTES`] in the AVX2 tiles' B rows (128 rows of 16 f32).
+    const PREFETCH_ROWS_AVX2: usize = PREFETCH_AHEAD_BYTES / (Family::Avx2.nr() * 4);
 
     /// `$body` once for each listed index below `$n` (a const), bound as `$i`: a loop
     /// unrolled at expansion time, whatever LLVM's unroll threshold.
@@ -713,12 +721,10 @@ mod x86 {
                     }
                 };
             }
-            // Prefetch the B row `PREFETCH_ROWS` steps (8 KB of f32) ahead, both lines:
-            // panels that stream from L3 or DRAM (ResNet18's 4608-deep 3x3s at 512
-            // channels, MobileNetV3's wide 1x1s) need the lines requested a DRAM
-            // latency early, which 8 rows (1 KB) was not. A prefetch never faults, so
-            // running past the panel's end is harmless (and the address is never
-            // dereferenced). A half row is one line.
+            // Prefetch the B row `PREFETCH_ROWS` steps ahead, both lines (see
+            // `PREFETCH_AHEAD_BYTES`). A prefetch never faults, so running past the
+            // panel's end is harmless (and the address is never dereferenced). A
+            // half row is one line.
             let ahead = b.wrapping_add(PREFETCH_ROWS * NR);
             _mm_prefetch::<_MM_HINT_T0>(ahead as *const i8);
             if !B::HALF {
@@ -1068,7 +1074,7 @@ mod x86 {
                     }
                 };
             }
-            // As on AVX-512: the B row 8 KB of f32 ahead (one line a row here).
+            // As on AVX-512, `PREFETCH_ROWS_AVX2` rows ahead (one line a row here).
             _mm_prefetch::<_MM_HINT_T0>(b.wrapping_add(PREFETCH_ROWS_AVX2 * NR) as *const i8);
             for r in 0..R {
                 // SAFETY: row pointer `r` is valid for `kc` reads (contract).
